@@ -1,0 +1,1 @@
+"""Robot behaviours: the action scales of the provider tasks and the receiver behaviours."""

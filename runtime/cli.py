@@ -1,0 +1,68 @@
+"""The `nao-session` command line.
+
+Each command lives with the concept it belongs to; this module only gathers them. A command
+module exposes ``add_commands(subparsers)``, which adds its sub-parsers and sets
+``handler=<callable(args) -> int>`` on each.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from runtime import __version__
+from runtime.errors import EXIT_USER_ERROR, UserError
+
+# Modules that contribute sub-commands, in the order they appear in `--help`.
+COMMAND_MODULES: tuple[str, ...] = (
+    "runtime.commands_session",
+    "runtime.fake_robot",
+    "runtime.inspect_log",
+    "runtime.planning_cli",
+    "runtime.profiles_cli",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad options with exit code 2 and our one-line style."""
+
+    def error(self, message: str) -> None:  # noqa: D401 - argparse API
+        self.print_usage(sys.stderr)
+        print(f"nao-session: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USER_ERROR)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nao-session", description="Session runtime for NAO in autism therapy research.")
+    parser.add_argument("--version", action="version", version=f"nao-session {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # that command is not built yet
+                continue
+            raise
+        module.add_commands(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return EXIT_USER_ERROR
+    try:
+        return int(args.handler(args) or 0)
+    except UserError as exc:
+        print(f"nao-session: error: {exc.format()}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("nao-session: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
