@@ -1,0 +1,99 @@
+"""The provider tasks' action scales (table 2.1), read from action_scales.toml.
+
+`ActionScale.perform(level, ctx)` executes one action on the robot and screens and returns
+when it has finished executing (the moment the trial's timeout starts).
+"""
+from __future__ import annotations
+
+import asyncio
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any, Literal
+
+from runtime.robot import Robot
+from runtime.screens import Screens
+
+TaskName = Literal["JATT", "NAME"]
+
+
+@dataclass(frozen=True)
+class ActionLevel:
+    level: int
+    gaze: str | None = None
+    say: str | None = None
+    point: str | None = None
+    video: str | None = None
+    lights: str | None = None
+    wave: bool = False
+
+
+@dataclass
+class ActionContext:
+    """What an action needs to know about the task instance it belongs to."""
+
+    robot: Robot
+    screens: Screens
+    target_screen: str          # "left" | "right"
+    child_name: str
+    clip: str                   # the part's clip, for the video elements
+    clip_loops: bool = False
+    speech_options: dict[str, Any] | None = None
+
+    def place(self, where: str) -> str:
+        return f"screen_{self.target_screen}" if where == "target_screen" else where
+
+
+@dataclass(frozen=True)
+class ActionScale:
+    task: str
+    goal: str
+    levels: dict[int, ActionLevel]
+
+    @property
+    def top(self) -> int:
+        return max(self.levels)
+
+    async def perform(self, level: int, ctx: ActionContext) -> None:
+        spec = self.levels[min(level, self.top)]
+        if spec.gaze:
+            await ctx.robot.look_at(ctx.place(spec.gaze))
+        together: list[Any] = []
+        if spec.say:
+            together.append(ctx.robot.say(spec.say.format(name=ctx.child_name), **(ctx.speech_options or {})))
+        if spec.point:
+            together.append(ctx.robot.point(ctx.place(spec.point), arm=_arm_towards(ctx.target_screen)))
+        if spec.video:
+            together.append(ctx.screens.clip(ctx.target_screen, ctx.clip, muted=spec.video == "muted",
+                                             loop=ctx.clip_loops,
+                                             sound="localised" if spec.video == "localised_sound" else "none"))
+        if spec.lights:
+            together.append(ctx.robot.leds(spec.lights, color="white", duration_s=1.0))
+        if spec.wave:
+            together.append(ctx.robot.wave("right"))
+        await run_together(together)
+
+
+async def run_together(awaitables: list[Any]) -> None:
+    """Run robot/screen commands at the same time; if one fails or we are cancelled, cancel the rest."""
+    tasks = [asyncio.ensure_future(a) for a in awaitables]
+    try:
+        await asyncio.gather(*tasks)
+    finally:
+        for task in tasks:
+            task.cancel()
+
+
+def _arm_towards(screen: str) -> str:
+    # Screens are named from the robot's point of view (calibration: screen_left has yaw > 0),
+    # so the robot points at the left screen with its left arm.
+    return "left" if screen == "left" else "right"
+
+
+def load_action_scales() -> dict[str, ActionScale]:
+    data = tomllib.loads(resources.files("behaviours").joinpath("action_scales.toml").read_text("utf-8"))
+    scales: dict[str, ActionScale] = {}
+    for task, spec in data.items():
+        levels = {int(k): ActionLevel(level=int(k), **v) for k, v in spec["levels"].items()}
+        scales[task] = ActionScale(task=task, goal=spec["goal"], levels=levels)
+    return scales

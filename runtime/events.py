@@ -1,0 +1,83 @@
+"""Events: everything that happens in a session is an `Event` on a topic.
+
+An event carries the session-clock time `t` (seconds since the session started, monotonic), a
+sequence number given by the bus, the topic and a JSON-serialisable payload. The topics and
+their JSON schemas below are the log contract: the MCAP recorder writes one channel per topic
+with its schema, and analysis, replay and rerun read them back.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+# --- topics -------------------------------------------------------------------------------
+SESSION = "/session"            # start, pause, resume, abort, end, link problems
+PHASE = "/phase"                # greeting, assessment, theme, main, farewell
+STORY = "/story"                # narration segments, questions, imitation prompts
+TASK_TRIAL = "/task/trial"      # one per executed (or aborted) trial
+TASK_INSTANCE = "/task/instance"  # one per finished task instance
+PROFILE = "/profile"            # the assessed profile after assessment
+WIZARD = "/wizard"              # every wizard input, accepted or not
+ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
+ROBOT_EVENT = "/robot/event"    # completion, perception, link state
+SCREEN_COMMAND = "/screen/command"
+SCREEN_EVENT = "/screen/event"
+RECEIVER = "/receiver"          # receiver-task decisions (robot as a simulated child)
+TRAINING = "/training"          # trainee codings and their accuracy
+
+_NUM = {"type": "number"}
+_STR = {"type": "string"}
+_NULLABLE_INT = {"type": ["integer", "null"]}
+_LEVELS = {"type": "array", "items": {"type": "integer", "minimum": 1}}
+
+
+def _obj(required: dict[str, Any], **optional: Any) -> dict[str, Any]:
+    props = dict(required)
+    props.update(optional)
+    return {"type": "object", "properties": props, "required": sorted(required), "additionalProperties": True}
+
+
+TASK_KEYS = {"task": {"enum": ["JATT", "NAME"]}, "phase": {"enum": ["assessment", "main"]},
+             "index": {"type": "integer", "minimum": 1}}
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    SESSION: _obj({"kind": {"enum": ["start", "pause", "resume", "abort", "end", "link_lost",
+                                     "link_restored", "error", "warning", "screen_lost",
+                                     "screen_restored", "customisation"]}},
+                  reason=_STR),
+    PHASE: _obj({"phase": _STR}, mode=_STR),
+    STORY: _obj({"part": _STR, "kind": {"enum": ["narration", "question", "imitation", "greeting",
+                                                 "farewell"]}}, text=_STR),
+    TASK_TRIAL: _obj({**TASK_KEYS, "trial": {"type": "integer", "minimum": 1},
+                      "level": {"type": "integer", "minimum": 1},
+                      "outcome": {"enum": ["success", "timeout", "aborted"]},
+                      "t_start": _NUM, "t_end": _NUM},
+                     mode=_STR, screen=_STR, action_done=_NUM, success_at=_NUM),
+    TASK_INSTANCE: _obj({**TASK_KEYS, "mode": {"enum": ["assess", "therapy", "explore", "optimal"]},
+                         "screen": {"enum": ["left", "right"]}, "plan": _LEVELS, "executed": _LEVELS,
+                         "success_trial": _NULLABLE_INT, "success_level": _NULLABLE_INT},
+                        skipped={"type": "boolean"}),
+    PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"},
+                   "samples": {"type": "object"}}),
+    WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
+    ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
+    ROBOT_EVENT: _obj({"kind": _STR}, op=_STR, id={"type": "integer"}),
+    SCREEN_COMMAND: _obj({"screen": {"enum": ["left", "right"]}, "op": _STR, "id": {"type": "integer"}},
+                         args={"type": "object"}),
+    SCREEN_EVENT: _obj({"screen": {"enum": ["left", "right"]}, "kind": _STR},
+                       presented_at=_NUM, latency_ms=_NUM),
+    RECEIVER: _obj({"kind": _STR}),
+    TRAINING: _obj({"kind": _STR}),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """One thing that happened. `t` is on the session clock, in seconds."""
+
+    topic: str
+    t: float
+    data: dict[str, Any] = field(default_factory=dict)
+    seq: int = 0
+    wall: float = 0.0  # seconds since the epoch when it happened (for the wall-clock timeline)
+

@@ -1,0 +1,117 @@
+"""The robot port: what the session asks of a robot, whatever the backend.
+
+A backend (`fake_robot.InProcessFakeRobot`, `fake_robot.ZmqFakeRobot`, `naoqi_robot.NaoqiRobot`)
+implements `RobotBackend`: `execute(op, args)` is an awaitable that completes when the robot
+has *finished* (speech spoken, motion done), so trial timeouts start at the right moment;
+robot state and perception arrive as an async iterator of events (`events()`), consumed by a
+background task the session owns and cancels.
+
+`Robot` is the facade the behaviours use. Every command goes through `Robot.run()`, which
+records `/robot/command` before sending and `/robot/event` (done, interrupted, failed) after,
+so logging is structured and in one place rather than sprinkled through behaviour code.
+
+Primitives (op → args):
+  say(text, [speed])                   speak; completes when spoken
+  look_at(target)                      gaze shift; target = a named place or {"yaw","pitch"} degrees
+  point(target, [arm], [hold_s])       point at a place and lower the arm again
+  wave([arm])                          wave an arm
+  leds(pattern, [color], [duration_s]) eye/chest LEDs: "blink", "on", "off"
+  gesture(name, [side])                storyteller gestures ("explain", "open", ...)
+  breathing(enabled)                   idle weight shift (about 30 per minute)
+  posture(name)                        "Stand", "StandInit", "Crouch", ...
+  stop()                               stop speech and motion at once, hold posture
+Places: screen_left, screen_right, child, familiar, therapist, object, snack_left, snack_right.
+"""
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Any, Protocol
+
+from runtime.bus import EventBus
+from runtime.events import ROBOT_COMMAND, ROBOT_EVENT
+
+PRIMITIVES = ("say", "look_at", "point", "wave", "leds", "gesture", "breathing", "posture", "stop")
+PLACES = ("screen_left", "screen_right", "child", "familiar", "therapist", "object", "snack_left",
+          "snack_right", "front")
+
+
+class RobotLinkError(RuntimeError):
+    """The robot cannot be reached, or the link dropped while a command was running."""
+
+
+class RobotBackend(Protocol):
+    name: str
+
+    async def connect(self) -> None: ...
+
+    async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        """Run one primitive; return {"status": "done"|"interrupted", ...} when finished."""
+        ...
+
+    async def safe_stop(self) -> None:
+        """Stop speech and motion, hold a safe standing posture, LEDs neutral. Never raises."""
+        ...
+
+    def events(self) -> AsyncIterator[dict[str, Any]]:
+        """Perception and link events: {"kind": "touch"|"word"|"sound"|"link_lost"|"link_restored", ...}."""
+        ...
+
+    async def close(self) -> None: ...
+
+
+class Robot:
+    """The facade behaviours call. Commands are awaitables; every one is logged."""
+
+    def __init__(self, backend: RobotBackend, bus: EventBus) -> None:
+        self.backend = backend
+        self.bus = bus
+        self._next_id = 0
+        self.link_up = True
+
+    async def run(self, op: str, **args: Any) -> dict[str, Any]:
+        self._next_id += 1
+        command_id = self._next_id
+        self.bus.publish(ROBOT_COMMAND, {"op": op, "id": command_id, "args": args})
+        try:
+            result = await self.backend.execute(op, args)
+        except asyncio.CancelledError:
+            self.bus.publish(ROBOT_EVENT, {"kind": "cancelled", "op": op, "id": command_id})
+            raise
+        except RobotLinkError as exc:
+            self.bus.publish(ROBOT_EVENT, {"kind": "failed", "op": op, "id": command_id, "error": str(exc)})
+            raise
+        self.bus.publish(ROBOT_EVENT, {"kind": result.get("status", "done"), "op": op, "id": command_id,
+                                       **{k: v for k, v in result.items() if k != "status"}})
+        return result
+
+    async def say(self, text: str, **options: Any) -> dict[str, Any]:
+        return await self.run("say", text=text, **options)
+
+    async def look_at(self, target: str | dict[str, float]) -> dict[str, Any]:
+        return await self.run("look_at", target=target)
+
+    async def point(self, target: str, arm: str = "auto") -> dict[str, Any]:
+        return await self.run("point", target=target, arm=arm)
+
+    async def wave(self, arm: str = "right") -> dict[str, Any]:
+        return await self.run("wave", arm=arm)
+
+    async def leds(self, pattern: str, color: str = "white", duration_s: float = 1.0) -> dict[str, Any]:
+        return await self.run("leds", pattern=pattern, color=color, duration_s=duration_s)
+
+    async def gesture(self, name: str, side: str = "right") -> dict[str, Any]:
+        return await self.run("gesture", name=name, side=side)
+
+    async def breathing(self, enabled: bool) -> dict[str, Any]:
+        return await self.run("breathing", enabled=enabled)
+
+    async def posture(self, name: str) -> dict[str, Any]:
+        return await self.run("posture", name=name)
+
+    async def stop(self) -> None:
+        """Safe stop: logged, then the backend's own safe stop (which never raises)."""
+        self._next_id += 1
+        self.bus.publish(ROBOT_COMMAND, {"op": "stop", "id": self._next_id, "args": {}})
+        await self.backend.safe_stop()
+        self.bus.publish(ROBOT_EVENT, {"kind": "done", "op": "stop", "id": self._next_id})

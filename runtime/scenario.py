@@ -1,0 +1,148 @@
+"""Scenario files: the study's protocol as data (see docs/scenarios.md and scenarios/*.toml).
+
+A scenario names its story, the timing of trials, the phases with their modes, the
+preconditions, the screens and the robot's calibration (where the screens, the child and the
+people are, in the robot's frame). `load_scenario()` validates all of it, including the story
+and its media, and raises `UserError` naming the file and key for any problem.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from runtime.errors import UserError
+from runtime.story import LoadedStory, load_story
+from runtime.validation import Strict, read_toml, validate
+
+Mode = Literal["assess", "therapy", "explore", "optimal"]
+MainMode = Literal["therapy", "explore", "optimal"]
+
+
+class SessionSection(Strict):
+    title: str = Field(min_length=1)
+    story: str = Field(min_length=1, description="path of the story file, relative to the scenario")
+    language: str = "English"
+    speech_speed: float = Field(default=100.0, ge=50, le=200, description="percent of normal TTS speed")
+    robot_name: str = "NAO"
+
+
+class Timing(Strict):
+    trial_timeout_s: float = Field(default=3.5, gt=0, le=60)
+    horizon: int = Field(default=4, ge=1, le=50)
+    name_task_after_s: float = Field(default=5.0, ge=0, le=60)
+    clip_end: Literal["hold", "loop"] = "hold"
+    black_between_parts_s: float = Field(default=1.0, ge=0, le=10)
+    ask_name_again_after_s: float = Field(default=6.0, gt=0, le=60)
+    imitation_coding_window_s: float = Field(default=8.0, gt=0, le=120)
+    pause_between_lines_s: float = Field(default=0.4, ge=0, le=10)
+    narration_lines: int | None = Field(default=None, ge=1, description="tell at most this many lines per part")
+
+
+class Preconditions(Strict):
+    wizard_confirms: bool = False
+    confirm_timeout_s: float | None = Field(default=None, gt=0)
+
+
+class Greeting(Strict):
+    enabled: bool = True
+
+
+class Assessment(Strict):
+    parts: int = Field(default=4, ge=1, le=50, description="how many story parts, from the first")
+    mode: Literal["assess"] = "assess"
+    first_screen: Literal["counterbalanced", "left", "right"] = "counterbalanced"
+
+
+class Main(Strict):
+    parts: int = Field(default=8, ge=0, le=100, description="how many story parts after the assessment")
+    modes: list[MainMode] = Field(default_factory=lambda: ["therapy", "explore"], min_length=1)
+    first_mode: Literal["counterbalanced"] | MainMode = "counterbalanced"
+    max_same_screen_in_a_row: int = Field(default=2, ge=1)
+    params: str | None = Field(default=None, description="planning parameter file for mode 'optimal'")
+    reward: float | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _first_mode_in_modes(self) -> "Main":
+        if self.first_mode != "counterbalanced" and self.first_mode not in self.modes:
+            raise ValueError(f"first_mode {self.first_mode!r} is not one of modes {self.modes}")
+        return self
+
+
+class Theme(Strict):
+    before_main: bool = True
+    at_farewell: bool = True
+
+
+class ScreensSection(Strict):
+    brightness: float = Field(default=0.4, gt=0, le=1)
+    jatt_sound: Literal["screen_speakers", "panned"] = "screen_speakers"
+
+
+class Place(Strict):
+    yaw: float = Field(ge=-119.5, le=119.5, description="degrees, positive to the robot's left")
+    pitch: float = Field(default=0.0, ge=-38.5, le=29.5, description="degrees, positive down")
+    distance_m: float = Field(default=1.0, gt=0, le=10)
+
+
+def _place(yaw: float, pitch: float, distance: float = 1.0) -> Place:
+    return Place(yaw=yaw, pitch=pitch, distance_m=distance)
+
+
+class Calibration(Strict):
+    """Where things are in the robot's frame; defaults follow the study's layout (fig. 2.1)."""
+
+    child: Place = _place(0, 5, 0.6)
+    screen_left: Place = _place(35, 0, 1.2)
+    screen_right: Place = _place(-35, 0, 1.2)
+    familiar: Place = _place(55, -10, 1.5)
+    therapist: Place = _place(-55, -10, 1.5)
+    object: Place = _place(0, 20, 0.5)
+    snack_left: Place = _place(20, 25, 0.4)
+    snack_right: Place = _place(-20, 25, 0.4)
+
+
+class Scenario(Strict):
+    kind: Literal["storytelling"] = "storytelling"
+    session: SessionSection
+    timing: Timing = Timing()
+    preconditions: Preconditions = Preconditions()
+    greeting: Greeting = Greeting()
+    assessment: Assessment = Assessment()
+    main: Main = Main()
+    theme: Theme = Theme()
+    screens: ScreensSection = ScreensSection()
+    calibration: Calibration = Calibration()
+
+
+class LoadedScenario:
+    def __init__(self, scenario: Scenario, path: Path, story: LoadedStory) -> None:
+        self.scenario = scenario
+        self.path = path
+        self.story = story
+
+    def resolve(self, relative: str) -> Path:
+        return (self.path.parent / relative).resolve()
+
+
+def load_scenario(path: Path) -> LoadedScenario:
+    path = Path(path)
+    raw = read_toml(path)
+    kind = raw.get("kind", "storytelling") if isinstance(raw, dict) else None
+    if kind != "storytelling":
+        raise UserError(f"this scenario kind is not runnable here: {kind!r} (expected 'storytelling')",
+                        file=path, where="kind")
+    scenario = validate(Scenario, raw, path)
+    story_path = (path.parent / scenario.session.story).resolve()
+    if not story_path.is_file():
+        raise UserError(f"story file not found: {scenario.session.story} (resolved to {story_path})",
+                        file=path, where="session.story")
+    story = load_story(story_path)
+    needed = scenario.assessment.parts + scenario.main.parts
+    if needed > len(story.story.parts):
+        raise UserError(f"the phases need {needed} story parts (assessment.parts + main.parts) "
+                        f"but the story has {len(story.story.parts)}", file=path, where="main.parts")
+    if scenario.main.params is not None and not (path.parent / scenario.main.params).is_file():
+        raise UserError(f"parameter file not found: {scenario.main.params}", file=path, where="main.params")
+    return LoadedScenario(scenario, path, story)
