@@ -1,0 +1,127 @@
+#!/usr/bin/env python3
+"""Write examples/synthetic_clinic.csv: a SYNTHETIC table of ADOS Module 1 codes.
+
+No real child is in it. It exists so `nao-session profiles fit` has something to read, tests have
+a realistic input, and the benchmark has 29 features. The numbers come from a stated structure:
+
+* 279 children (the size of the thesis' dataset, §4.2.1), 29 of the 34 features of table A.3.
+  The thesis keeps the 29 features common to ADOS and ADOS-2 without listing them; here the five
+  left out are B13a–B16 (SOVE, SOVP, QSR, ENG, QRAP), an arbitrary choice that keeps all 16
+  scoring features and the receiver's RNA, RJA, LANG, PNT.
+* A latent Gaussian vector whose correlation depends only on the behavioural categories of table
+  A.3 (A language and communication, B reciprocal social interaction, C play, D stereotyped
+  behaviours and restricted interests, E other abnormal behaviours):
+
+      within A, B or C: 0.55      between A, B, C: 0.40
+      within D: 0.30              D with A, B, C: 0.20
+      within E: 0.20              E with A, B, C: 0.05      E with D: -0.05
+
+  (strong positive correlation in the social-communication features, weak or slightly negative in
+  D and E, as fig. 4.4 describes qualitatively).
+* Each latent value cut at the Gaussian quantiles of a stated marginal (`MARGINALS` below).
+* §4.2.1's data problems, on purpose: 10 blanks (8 in IN, as in the thesis' data, where IN had
+  most NaNs), and special codes: IN 8 ×4, STER 8 ×3, RINT 7 ×1.
+
+Usage: python scripts/make_synthetic_clinic.py [--out examples/synthetic_clinic.csv] [--n 279] [--seed 2020]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import norm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from runtime import ados  # noqa: E402
+
+LEFT_OUT = ("SOVE", "SOVP", "QSR", "ENG", "QRAP")
+LABELS = tuple(label for label in ados.LABELS if label not in LEFT_OUT)
+CATEGORY = {f.label: f.item[0] for f in ados.FEATURES}  # 'A'..'E'
+
+WITHIN = {"A": 0.55, "B": 0.55, "C": 0.55, "D": 0.30, "E": 0.20}
+BETWEEN = {frozenset("AB"): 0.40, frozenset("AC"): 0.40, frozenset("BC"): 0.40,
+           frozenset("AD"): 0.20, frozenset("BD"): 0.20, frozenset("CD"): 0.20,
+           frozenset("AE"): 0.05, frozenset("BE"): 0.05, frozenset("CE"): 0.05, frozenset("DE"): -0.05}
+
+# Stated marginals P(code = 0..max) by code range, with milder ones for category E and INJ.
+MARGINALS = {
+    2: (0.30, 0.40, 0.30),
+    3: (0.25, 0.30, 0.30, 0.15),
+    4: (0.20, 0.25, 0.25, 0.20, 0.10),
+    "E": (0.55, 0.35, 0.10),
+    "INJ": (0.80, 0.15, 0.05),
+}
+
+BLANKS = {"IN": 8, "SVOC": 1, "PLY": 1}
+SPECIAL = {"IN": (8, 4), "STER": (8, 3), "RINT": (7, 1)}
+
+
+def latent_correlation(labels: tuple[str, ...] = LABELS) -> np.ndarray:
+    """The stated latent correlation matrix (category-block structure above)."""
+    m = len(labels)
+    c = np.eye(m)
+    for i in range(m):
+        for j in range(i + 1, m):
+            a, b = CATEGORY[labels[i]], CATEGORY[labels[j]]
+            c[i, j] = c[j, i] = WITHIN[a] if a == b else BETWEEN[frozenset(a + b)]
+    return c
+
+
+def marginal(label: str) -> tuple[float, ...]:
+    if label == "INJ":
+        return MARGINALS["INJ"]
+    if CATEGORY[label] == "E":
+        return MARGINALS["E"]
+    return MARGINALS[ados.feature(label).max_code]
+
+
+def generate(n: int, seed: int) -> list[list[str]]:
+    rng = np.random.default_rng(seed)
+    corr = latent_correlation()
+    z = rng.standard_normal((n, len(LABELS))) @ np.linalg.cholesky(corr).T
+    codes = np.empty_like(z, dtype=int)
+    for j, label in enumerate(LABELS):
+        cuts = norm.ppf(np.cumsum(marginal(label))[:-1])
+        codes[:, j] = np.searchsorted(cuts, z[:, j])
+    cells = codes.astype(str).astype(object)
+    spoiled = set()
+
+    def spoil(label: str, value: str, count: int) -> None:
+        j = LABELS.index(label)
+        free = [i for i in range(n) if (i, j) not in spoiled]
+        for i in rng.choice(free, size=count, replace=False):
+            spoiled.add((int(i), j))
+            cells[i, j] = value
+
+    for label, count in BLANKS.items():
+        spoil(label, "", count)
+    for label, (code, count) in SPECIAL.items():
+        spoil(label, str(code), count)
+    return [[f"SYN{i + 1:04d}", *row] for i, row in enumerate(cells.tolist())]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "examples" / "synthetic_clinic.csv")
+    parser.add_argument("--n", type=int, default=279)
+    parser.add_argument("--seed", type=int, default=2020)
+    args = parser.parse_args(argv)
+    rows = generate(args.n, args.seed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    header = [
+        "# SYNTHETIC DATA - not real children. Generated by scripts/make_synthetic_clinic.py",
+        f"# (n={args.n}, seed={args.seed}) from a stated category-block correlation structure;",
+        "# see that script's docstring and docs/profiles.md. Blanks and codes 7/8 are deliberate.",
+    ]
+    lines = header + [",".join(["ID", *LABELS])] + [",".join(row) for row in rows]
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(f"wrote {args.out} ({args.n} SYNTHETIC children, {len(LABELS)} features)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
