@@ -16,8 +16,10 @@ PHASE = "/phase"                # greeting, assessment, theme, main, farewell
 STORY = "/story"                # narration segments, questions, imitation prompts
 TASK_TRIAL = "/task/trial"      # one per executed (or aborted) trial
 TASK_INSTANCE = "/task/instance"  # one per finished task instance
+TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (drives console and simulated child)
 PROFILE = "/profile"            # the assessed profile after assessment
 WIZARD = "/wizard"              # every wizard input, accepted or not
+WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
 ROBOT_EVENT = "/robot/event"    # completion, perception, link state
 SCREEN_COMMAND = "/screen/command"
@@ -57,6 +59,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                          "screen": {"enum": ["left", "right"]}, "plan": _LEVELS, "executed": _LEVELS,
                          "success_trial": _NULLABLE_INT, "success_level": _NULLABLE_INT},
                         skipped={"type": "boolean"}),
+    TASK_PROGRESS: _obj({**TASK_KEYS, "kind": {"enum": ["instance_started", "trial_started", "action_done",
+                                                         "trial_ended", "paused"]}},
+                        trial={"type": "integer"}, level={"type": "integer"}, deadline=_NUM),
+    WIZARD_PROMPT: _obj({"kind": _STR}),
     PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"},
                    "samples": {"type": "object"}}),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),

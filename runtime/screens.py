@@ -21,7 +21,7 @@ from typing import Any, Protocol
 
 from runtime.bus import EventBus
 from runtime.clock import SessionClock
-from runtime.events import SCREEN_COMMAND, SCREEN_EVENT
+from runtime.events import SCREEN_COMMAND, SCREEN_EVENT, SESSION
 
 SCREEN_NAMES = ("left", "right")
 SCREEN_OPS = ("image", "clip", "unmute", "stop", "black", "preload")
@@ -39,6 +39,10 @@ class ScreenBackend(Protocol):
         ...
 
     def connected(self, screen: str) -> bool: ...
+
+    async def wait_connected(self, screen: str) -> None:
+        """Return once `screen` has a page connected (at once for backends without pages)."""
+        ...
 
     async def close(self) -> None: ...
 
@@ -67,6 +71,14 @@ class Screens:
             self.showing[screen] = {**self.showing[screen], "stopped": True}
         elif op != "preload":
             self.showing[screen] = {"op": op, **args}
+
+    async def wait_connected(self, screen: str) -> None:
+        """Before a task that needs `screen`: wait for its page, telling the wizard why."""
+        if self.backend.connected(screen):
+            return
+        self.bus.publish(SESSION, {"kind": "warning", "reason": f"waiting for the {screen} screen to connect"})
+        await self.backend.wait_connected(screen)
+        self.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
 
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))
@@ -99,6 +111,9 @@ class FakeScreens:
 
     def connected(self, screen: str) -> bool:
         return True
+
+    async def wait_connected(self, screen: str) -> None:
+        return None
 
     async def send(self, screen: str, op: str, args: dict[str, Any], command_id: int) -> None:
         now = self._clock.now()

@@ -1,0 +1,137 @@
+"""Commands that run sessions: `run`, `demo`, `validate`."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from runtime.clock import run_with_clock
+from runtime.errors import UserError
+from runtime.scenario import load_scenario
+from runtime.session import SessionOptions, SessionResult, run_session
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
+SIM_TASKS = ("JATT", "NAME")
+DEMO_RERUN = "off"
+
+
+def parse_sim_child(text: str) -> dict[str, int]:
+    """'JATT=2,NAME=3' → {"JATT": 2, "NAME": 3}; each 1–4, both tasks required."""
+    profile: dict[str, int] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        task, sep, value = item.partition("=")
+        task = task.strip().upper()
+        if not sep or task not in SIM_TASKS:
+            raise UserError(f"expected TASK=LEVEL items with TASK in {', '.join(SIM_TASKS)}, got {item!r}",
+                            where="--sim-child")
+        if not value.strip().isdigit() or not 1 <= int(value) <= 4:
+            raise UserError(f"the level of {task} must be 1, 2, 3 or 4, got {value.strip()!r}", where="--sim-child")
+        profile[task] = int(value)
+    missing = [t for t in SIM_TASKS if t not in profile]
+    if missing:
+        raise UserError(f"missing {', '.join(missing)} (example: JATT=2,NAME=3)", where="--sim-child")
+    return profile
+
+
+def _add_session_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
+    p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
+    p.add_argument("--sim-child", default="JATT=2,NAME=2", metavar="JATT=L,NAME=L",
+                   help="the simulated child's true response profile, 1-4 per task")
+    p.add_argument("--child-name", default="friend", help="the name the robot uses (kept out of logs)")
+    p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
+    p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
+    p.add_argument("--clock", choices=("real", "virtual"), default="real")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"))
+    p.add_argument("--log-child-name", action="store_true", help="write the child's real name into the log")
+    p.add_argument("--screens", default=None, help="fake | browser[:PORT] (default: fake)")
+    p.add_argument("--rerun", default=None, help="off | spawn | connect[=ADDR] | save=PATH (default off)")
+    p.add_argument("--curve-keys", metavar="DIR", default=None, help="CURVE keys for ZeroMQ links")
+    p.add_argument("--quiet", action="store_true", help="print only the summary")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    run = sub.add_parser("run", help="run a session from a scenario file")
+    run.add_argument("scenario", type=Path)
+    _add_session_options(run)
+    run.set_defaults(handler=_run_command)
+
+    demo = sub.add_parser("demo", help="the bundled storytelling session: fake robot, simulated child, virtual time")
+    demo.add_argument("--seed", type=int, default=1)
+    demo.add_argument("--log-dir", type=Path, default=Path("logs"))
+    demo.add_argument("--rerun", default=None, help="default: save=<log>.rrd next to the MCAP")
+    demo.set_defaults(handler=_demo_command)
+
+    validate = sub.add_parser("validate", help="check a scenario and its story and media")
+    validate.add_argument("scenario", type=Path)
+    validate.set_defaults(handler=_validate_command)
+
+
+def options_from_args(args: argparse.Namespace) -> SessionOptions:
+    if args.participant < 1:
+        raise UserError("must be a positive number", where="--participant")
+    if args.clock == "virtual" and (args.wizard != "simulated" or args.robot != "fake"):
+        raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
+                        "a person or an outside process cannot keep up with a clock that jumps", where="--clock")
+    scenario = load_scenario(args.scenario)
+    screens = args.screens or "fake"
+    if args.clock == "virtual" and screens != "fake":
+        raise UserError("virtual time needs --screens fake", where="--screens")
+    if args.wizard == "keyboard" and not sys.stdin.isatty():
+        raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
+    return SessionOptions(scenario=scenario, robot=args.robot, wizard=args.wizard,
+                          sim_child=parse_sim_child(args.sim_child), child_name=args.child_name,
+                          participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
+                          log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
+                          console=not args.quiet, curve_keys=args.curve_keys)
+
+
+def execute(options: SessionOptions) -> SessionResult:
+    async def main() -> SessionResult:
+        return await run_session(options)
+
+    return run_with_clock(main, virtual=options.clock == "virtual")
+
+
+def _print_result(result: SessionResult, wall_s: float) -> None:
+    print(f"session {result.session_id} ({result.outcome}, {wall_s:.2f} s wall time, seed {result.seed})")
+    for line in result.facts.summary_lines():
+        print(f"  {line}")
+    if result.log_path is not None:
+        print(f"log: {result.log_path}")
+
+
+def _exit_code(result: SessionResult) -> int:
+    return 0 if result.outcome in ("finished", "aborted") else 1
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    options = options_from_args(args)
+    started = time.perf_counter()
+    result = execute(options)
+    _print_result(result, time.perf_counter() - started)
+    return _exit_code(result)
+
+
+def _demo_command(args: argparse.Namespace) -> int:
+    scenario = load_scenario(DEMO_SCENARIO)
+    options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
+                             child_name="Alex", participant=1, seed=args.seed, clock="virtual",
+                             log_dir=args.log_dir, screens="fake", console=False,
+                             rerun=args.rerun or DEMO_RERUN)
+    started = time.perf_counter()
+    result = execute(options)
+    _print_result(result, time.perf_counter() - started)
+    return _exit_code(result)
+
+
+def _validate_command(args: argparse.Namespace) -> int:
+    loaded = load_scenario(args.scenario)
+    story = loaded.story.story
+    cfg = loaded.scenario
+    print(f"{args.scenario}: ok — {cfg.session.title}")
+    print(f"  story: {loaded.story.path} ({len(story.parts)} parts, all media present)")
+    print(f"  assessment: {cfg.assessment.parts} parts; main: {cfg.main.parts} parts, modes {cfg.main.modes}")
+    print(f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}")
+    return 0

@@ -1,0 +1,327 @@
+"""Assembling and running one session: clock, bus, recorder, robot, screens, wizard, runner.
+
+`run_session(options)` owns every background task (robot events, screen events, recorder
+flushing, the wizard) and cancels them explicitly at the end. Whatever ends the session —
+finished, aborted by the wizard, Ctrl-C, SIGTERM, an error — the `finally` path makes the robot
+still and silent (stop speech and motion, keep standing), blanks both screens, logs the end and
+closes the MCAP log properly.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import secrets
+import signal
+import sys
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime import __version__
+from runtime.analysis import SessionFacts
+from runtime.bus import EventBus, PrivacyFilter
+from runtime.clock import SessionClock
+from runtime.console import LineConsole, SessionStatus
+from runtime.errors import UserError
+from runtime.events import ROBOT_EVENT, SCREEN_EVENT, SESSION
+from runtime.recorder import McapRecorder, sha256_of
+from runtime.robot import Robot, RobotBackend, RobotLinkError
+from runtime.runner import SessionRunner
+from runtime.scenario import LoadedScenario
+from runtime.screens import Screens
+from runtime.simulated_child import SimulatedChild
+
+SAFE_STOP_TIMEOUT_S = 3.0
+
+
+@dataclass
+class SessionOptions:
+    scenario: LoadedScenario
+    robot: str = "fake"                       # fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]
+    wizard: str = "keyboard"                  # keyboard | simulated
+    sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
+    child_name: str = "friend"
+    participant: int = 1
+    seed: int | None = None
+    clock: str = "real"                       # real | virtual
+    log_dir: Path = Path("logs")
+    log_child_name: bool = False
+    record: bool = True
+    screens: str = "fake"                     # fake | browser[:PORT]
+    rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
+    console: bool = True
+    curve_keys: str | None = None
+
+
+@dataclass
+class SessionResult:
+    session_id: str
+    outcome: str
+    log_path: Path | None
+    facts: SessionFacts
+    seed: int
+    wall_s: float = 0.0
+
+
+def new_session_id(participant: int) -> str:
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return f"{stamp}-p{participant:03d}-{secrets.token_hex(3)}"
+
+
+def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
+    if spec == "fake":
+        from runtime.fake_robot import InProcessFakeRobot
+
+        return InProcessFakeRobot()
+    if spec.startswith("fake+"):
+        from runtime.fake_robot import ZmqFakeRobot
+
+        curve = None
+        if options.curve_keys:
+            from runtime.security import CurveKeys
+
+            curve = CurveKeys.load(options.curve_keys)
+        return ZmqFakeRobot(spec.removeprefix("fake+"), curve=curve)
+    if spec.startswith("naoqi://"):
+        try:
+            from runtime.naoqi_robot import NaoqiRobot
+        except ImportError as exc:
+            raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
+                            where="--robot") from None
+        return NaoqiRobot.from_url(spec, calibration=options.scenario.scenario.calibration)
+    raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
+                    where="--robot")
+
+
+def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions) -> Any:
+    if spec == "fake":
+        from runtime.screens import FakeScreens
+
+        return FakeScreens(clock)
+    if spec.startswith("browser"):
+        try:
+            from runtime.browser_screens import BrowserScreens
+        except ImportError:
+            raise UserError("browser screens are not available in this build", where="--screens") from None
+        port = int(spec.split(":", 1)[1]) if ":" in spec else 8765
+        return BrowserScreens(clock=clock, port=port, story=options.scenario.story,
+                              brightness=options.scenario.scenario.screens.brightness,
+                              jatt_sound=options.scenario.scenario.screens.jatt_sound)
+    raise UserError(f"unknown screens {spec!r}: expected fake or browser[:PORT]", where="--screens")
+
+
+def _optimal_planner(options: SessionOptions) -> Any:
+    main = options.scenario.scenario.main
+    if "optimal" not in main.modes:
+        return None
+    from runtime import planning
+
+    params_path = options.scenario.resolve(main.params) if main.params else None
+    params = planning.load_params(params_path)
+
+    def plan(task: str, profile: int, horizon: int) -> list[int]:
+        reward = main.reward if main.reward is not None else params.reward
+        return list(planning.plan(params.task(task), profile, horizon, reward).sequence)
+
+    return plan
+
+
+class _Session:
+    """One running session's parts and background tasks."""
+
+    def __init__(self, options: SessionOptions) -> None:
+        self.options = options
+        loop = asyncio.get_running_loop()
+        self.clock = SessionClock(loop, virtual=options.clock == "virtual")
+        self.seed = options.seed if options.seed is not None else secrets.randbits(32)
+        self.session_id = new_session_id(options.participant)
+        self.bus = EventBus(self.clock, PrivacyFilter(options.child_name, keep_name=options.log_child_name))
+        self.facts = SessionFacts()
+        self.bus.subscribe(self.facts)
+        self.status = SessionStatus(self.clock.now)
+        self.bus.subscribe(self.status)
+        self.tasks: list[asyncio.Task[Any]] = []
+        self.recorder: McapRecorder | None = None
+        self.done = asyncio.Event()
+        self.rerun: Any = None
+
+    def metadata(self, backend: str) -> dict[str, str]:
+        scenario = self.options.scenario
+        return {"session_id": self.session_id, "version": __version__, "scenario_path": str(scenario.path),
+                "scenario_sha256": sha256_of(scenario.path), "story_path": str(scenario.story.path),
+                "story_sha256": sha256_of(scenario.story.path), "seed": str(self.seed),
+                "participant": str(self.options.participant), "clock": self.options.clock,
+                "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens,
+                "child_name_logged": str(self.options.log_child_name).lower(),
+                "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
+                if self.options.wizard == "simulated" else "",
+                "title": scenario.scenario.session.title,
+                "started_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+
+    def start_recorder(self, backend: str) -> None:
+        if not self.options.record:
+            return
+        scenario = self.options.scenario
+        path = self.options.log_dir / f"{self.session_id}.mcap"
+        self.recorder = McapRecorder(path, metadata=self.metadata(backend),
+                                     attachments={scenario.path.name: scenario.path,
+                                                  scenario.story.path.name: scenario.story.path})
+        self.bus.subscribe(self.recorder)
+        if not self.clock.virtual:
+            self.spawn(self._flush_periodically())
+
+    def spawn(self, coro: Any) -> None:
+        self.tasks.append(asyncio.create_task(coro))
+
+    async def _flush_periodically(self) -> None:
+        assert self.recorder is not None
+        while True:
+            await asyncio.sleep(0.1)
+            self.recorder.tick()
+
+    async def cancel_tasks(self) -> None:
+        for task in self.tasks:
+            task.cancel()
+        for task in self.tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self.tasks.clear()
+
+
+async def _follow_robot(backend: RobotBackend, session: _Session, runner: SessionRunner) -> None:
+    async for event in backend.events():
+        kind = event.get("kind")
+        session.bus.publish(ROBOT_EVENT, dict(event))
+        if kind == "link_lost":
+            runner.on_link(False, str(event.get("address", "")))
+        elif kind == "link_restored":
+            runner.on_link(True, str(event.get("address", "")))
+
+
+async def _follow_screens(backend: Any, session: _Session) -> None:
+    async for event in backend.events():
+        kind = event.get("kind")
+        session.bus.publish(SCREEN_EVENT, dict(event))
+        if kind == "disconnected":
+            session.bus.publish(SESSION, {"kind": "screen_lost", "reason": f"{event.get('screen')} screen"})
+        elif kind == "connected":
+            session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{event.get('screen')} screen"})
+
+
+async def run_session(options: SessionOptions) -> SessionResult:
+    session = _Session(options)
+    rng_root = np.random.SeedSequence(session.seed)
+    session_rng, child_rng = (np.random.default_rng(s) for s in rng_root.spawn(2))
+    backend = make_robot_backend(options.robot, options)
+    try:
+        await backend.connect()
+    except RobotLinkError as exc:
+        raise UserError(str(exc), where="--robot") from None
+    screen_backend = make_screen_backend(options.screens, session.clock, options)
+    await screen_backend.start()
+    session.start_recorder(backend.name)
+    if options.rerun != "off":
+        from runtime.rerun_view import RerunView
+
+        session.rerun = RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
+                                        log_path=session.recorder.path if session.recorder else None)
+    robot = Robot(backend, session.bus)
+    screens = Screens(screen_backend, session.bus, options.scenario.story.clip_durations())
+    from behaviours.action_scales import load_action_scales
+
+    runner = SessionRunner(scenario=options.scenario, bus=session.bus, robot=robot, screens=screens,
+                           scales=load_action_scales(), rng=session_rng, participant=options.participant,
+                           child_name=options.child_name, optimal=_optimal_planner(options))
+    session.spawn(_follow_robot(backend, session, runner))
+    session.spawn(_follow_screens(screen_backend, session))
+    if options.wizard == "simulated":
+        session.bus.subscribe(SimulatedChild(session.bus, runner.wizard_input, profile=options.sim_child,
+                                             rng=child_rng, timeout_s=options.scenario.scenario.timing.trial_timeout_s))
+        if options.console:
+            session.bus.subscribe(LineConsole())
+    else:
+        from runtime.wizard import KeyboardWizard, run_keyboard
+
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.scenario.session.title)
+        session.spawn(run_keyboard(keyboard, session.done))
+    outcome = "error"
+    loop = asyncio.get_running_loop()
+    main_task = asyncio.current_task()
+    restore = _install_signal_handlers(loop, main_task, session)
+    started = loop.time()
+    try:
+        outcome = await runner.run()
+    except asyncio.CancelledError:
+        outcome = "interrupted"
+        if main_task is not None:
+            main_task.uncancel()
+    except Exception as exc:  # a bug, not a user mistake: log it, stop safely, report
+        outcome = "error"
+        session.bus.publish(SESSION, {"kind": "error", "reason": f"{type(exc).__name__}: {exc}"})
+        _write_crash_report(session, exc)
+    finally:
+        await _safe_stop(robot, screens, session)
+        session.bus.publish(SESSION, {"kind": "end", "outcome": outcome})
+        session.done.set()
+        await session.cancel_tasks()
+        restore()
+        if session.rerun is not None:
+            session.rerun.close()
+        if session.recorder is not None:
+            session.recorder.close()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(backend.close(), 2.0)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(screen_backend.close(), 2.0)
+    return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
+                         session.facts, session.seed, wall_s=loop.time() - started)
+
+
+async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
+    """Robot still and silent, screens black — on every exit path, never raising."""
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        await asyncio.wait_for(robot.stop(), SAFE_STOP_TIMEOUT_S)
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        await asyncio.wait_for(screens.both("black"), SAFE_STOP_TIMEOUT_S)
+
+
+def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None,
+                             session: _Session) -> Any:
+    """SIGINT/SIGTERM end the session through the safe-stop path (a second signal is ignored)."""
+    if main is None or session.clock.virtual:
+        return lambda: None
+    fired = {"n": 0}
+
+    def on_signal(name: str) -> None:
+        fired["n"] += 1
+        if fired["n"] == 1:
+            print(f"\nnao-session: {name}: stopping the robot safely…", file=sys.stderr, flush=True)
+            session.bus.publish(SESSION, {"kind": "warning", "reason": f"{name} received"})
+            main.cancel()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, on_signal, sig.name)
+            installed.append(sig)
+
+    def restore() -> None:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+    return restore
+
+
+def _write_crash_report(session: _Session, exc: BaseException) -> None:
+    text = "".join(traceback.format_exception(exc))
+    privacy = PrivacyFilter(session.options.child_name, keep_name=session.options.log_child_name)
+    path = session.options.log_dir / f"{session.session_id}.crash.txt"
+    with contextlib.suppress(OSError):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(privacy.apply(text), encoding="utf-8")
+    print(f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; "
+          f"details in {path}", file=sys.stderr)
