@@ -223,6 +223,13 @@ class SessionRunner:
         if not self._abort:
             self.bus.publish(SESSION, {"kind": "resume"})
 
+    def attach_simulated_wizard(self, parts: Any) -> None:
+        """`--wizard simulated`: the simulated child presses the wizard's keys."""
+        from runtime.simulated_child import SimulatedChild
+
+        self.bus.subscribe(SimulatedChild(self.bus, self.wizard_input, profile=parts.options.sim_child,
+                                          rng=parts.child_rng, timeout_s=self.cfg.timing.trial_timeout_s))
+
     # --- wizard input ----------------------------------------------------------------------------------
     def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
                      value: int | None = None) -> bool:

@@ -8,13 +8,18 @@ and its media, and raises `UserError` naming the file and key for any problem.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, model_validator
 
 from runtime.errors import UserError
 from runtime.story import LoadedStory, load_story
 from runtime.validation import Strict, read_toml, validate
+
+if TYPE_CHECKING:
+    from runtime.modes import OptimalPlanner
+    from runtime.runner import SessionRunner
+    from runtime.session import SessionParts
 
 Mode = Literal["assess", "therapy", "explore", "optimal"]
 MainMode = Literal["therapy", "explore", "optimal"]
@@ -124,6 +129,45 @@ class LoadedScenario:
 
     def resolve(self, relative: str) -> Path:
         return (self.path.parent / relative).resolve()
+
+    # --- what runtime.session needs of any scenario kind (the `Program` protocol) ---------------
+    @property
+    def title(self) -> str:
+        return self.scenario.session.title
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.scenario.calibration
+
+    def attachments(self) -> dict[str, Path]:
+        """Files stored in the log, by label (the metadata names them `<label>_path`)."""
+        return {"scenario": self.path, "story": self.story.path}
+
+    def clip_durations(self) -> dict[str, float]:
+        return self.story.clip_durations()
+
+    def build_runner(self, parts: "SessionParts") -> "SessionRunner":
+        from behaviours.action_scales import load_action_scales
+        from runtime.runner import SessionRunner
+
+        options = parts.options
+        return SessionRunner(scenario=self, bus=parts.bus, robot=parts.robot, screens=parts.screens,
+                             scales=load_action_scales(), rng=parts.rng, participant=options.participant,
+                             child_name=options.child_name, optimal=self._optimal_planner())
+
+    def _optimal_planner(self) -> "OptimalPlanner | None":
+        main = self.scenario.main
+        if "optimal" not in main.modes:
+            return None
+        from runtime import planning
+
+        params = planning.load_params(self.resolve(main.params) if main.params else None)
+        reward = main.reward if main.reward is not None else params.reward
+
+        def plan(task: str, profile: int, horizon: int) -> list[int]:
+            return list(planning.plan(params.task(task), profile, horizon, reward).sequence)
+
+        return plan
 
 
 def load_scenario(path: Path) -> LoadedScenario:

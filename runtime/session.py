@@ -17,7 +17,7 @@ import sys
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -30,17 +30,14 @@ from runtime.errors import UserError
 from runtime.events import ROBOT_EVENT, SCREEN_EVENT, SESSION
 from runtime.recorder import McapRecorder, sha256_of
 from runtime.robot import Robot, RobotBackend, RobotLinkError
-from runtime.runner import SessionRunner
-from runtime.scenario import LoadedScenario
 from runtime.screens import Screens
-from runtime.simulated_child import SimulatedChild
 
 SAFE_STOP_TIMEOUT_S = 3.0
 
 
 @dataclass
 class SessionOptions:
-    scenario: LoadedScenario
+    scenario: Program
     robot: str = "fake"                       # fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]
     wizard: str = "keyboard"                  # keyboard | simulated
     sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
@@ -55,6 +52,37 @@ class SessionOptions:
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
+
+
+@dataclass
+class SessionParts:
+    """What a scenario's runner gets to work with (see `Program`)."""
+
+    bus: EventBus
+    robot: Robot
+    screens: Screens
+    rng: np.random.Generator        # the session's own stream (plans, counterbalancing)
+    child_rng: np.random.Generator  # the simulated child's / operator's stream
+    options: "SessionOptions"
+
+
+class Runner(Protocol):
+    async def run(self) -> str: ...                      # "finished" | "aborted"
+    def wizard_input(self, action: str, **kw: Any) -> bool: ...
+    def on_link(self, up: bool, detail: str = "") -> None: ...
+    def attach_simulated_wizard(self, parts: SessionParts) -> None: ...
+
+
+class Program(Protocol):
+    """A loaded scenario of any kind: what the session needs to know to run it."""
+
+    path: Path
+    title: str
+    calibration: Any
+
+    def attachments(self) -> dict[str, Path]: ...
+    def clip_durations(self) -> dict[str, float]: ...
+    def build_runner(self, parts: SessionParts) -> Runner: ...
 
 
 @dataclass
@@ -92,7 +120,7 @@ def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
         except ImportError as exc:
             raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
                             where="--robot") from None
-        return NaoqiRobot.from_url(spec, calibration=options.scenario.scenario.calibration)
+        return NaoqiRobot.from_url(spec, calibration=options.scenario.calibration)
     raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
                     where="--robot")
 
@@ -112,22 +140,6 @@ def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions)
                               brightness=options.scenario.scenario.screens.brightness,
                               jatt_sound=options.scenario.scenario.screens.jatt_sound)
     raise UserError(f"unknown screens {spec!r}: expected fake or browser[:PORT]", where="--screens")
-
-
-def _optimal_planner(options: SessionOptions) -> Any:
-    main = options.scenario.scenario.main
-    if "optimal" not in main.modes:
-        return None
-    from runtime import planning
-
-    params_path = options.scenario.resolve(main.params) if main.params else None
-    params = planning.load_params(params_path)
-
-    def plan(task: str, profile: int, horizon: int) -> list[int]:
-        reward = main.reward if main.reward is not None else params.reward
-        return list(planning.plan(params.task(task), profile, horizon, reward).sequence)
-
-    return plan
 
 
 class _Session:
@@ -151,25 +163,23 @@ class _Session:
 
     def metadata(self, backend: str) -> dict[str, str]:
         scenario = self.options.scenario
-        return {"session_id": self.session_id, "version": __version__, "scenario_path": str(scenario.path),
-                "scenario_sha256": sha256_of(scenario.path), "story_path": str(scenario.story.path),
-                "story_sha256": sha256_of(scenario.story.path), "seed": str(self.seed),
-                "participant": str(self.options.participant), "clock": self.options.clock,
+        files = {f"{label}_path": str(path) for label, path in scenario.attachments().items()}
+        hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
+        return {"session_id": self.session_id, "version": __version__, **files, **hashes,
+                "seed": str(self.seed), "participant": str(self.options.participant), "clock": self.options.clock,
                 "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens,
                 "child_name_logged": str(self.options.log_child_name).lower(),
                 "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
                 if self.options.wizard == "simulated" else "",
-                "title": scenario.scenario.session.title,
+                "title": scenario.title,
                 "started_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
 
     def start_recorder(self, backend: str) -> None:
         if not self.options.record:
             return
-        scenario = self.options.scenario
         path = self.options.log_dir / f"{self.session_id}.mcap"
         self.recorder = McapRecorder(path, metadata=self.metadata(backend),
-                                     attachments={scenario.path.name: scenario.path,
-                                                  scenario.story.path.name: scenario.story.path})
+                                     attachments={p.name: p for p in self.options.scenario.attachments().values()})
         self.bus.subscribe(self.recorder)
         if not self.clock.virtual:
             self.spawn(self._flush_periodically())
@@ -192,7 +202,7 @@ class _Session:
         self.tasks.clear()
 
 
-async def _follow_robot(backend: RobotBackend, session: _Session, runner: SessionRunner) -> None:
+async def _follow_robot(backend: RobotBackend, session: _Session, runner: Runner) -> None:
     async for event in backend.events():
         kind = event.get("kind")
         session.bus.publish(ROBOT_EVENT, dict(event))
@@ -230,23 +240,20 @@ async def run_session(options: SessionOptions) -> SessionResult:
         session.rerun = RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
                                         log_path=session.recorder.path if session.recorder else None)
     robot = Robot(backend, session.bus)
-    screens = Screens(screen_backend, session.bus, options.scenario.story.clip_durations())
-    from behaviours.action_scales import load_action_scales
-
-    runner = SessionRunner(scenario=options.scenario, bus=session.bus, robot=robot, screens=screens,
-                           scales=load_action_scales(), rng=session_rng, participant=options.participant,
-                           child_name=options.child_name, optimal=_optimal_planner(options))
+    screens = Screens(screen_backend, session.bus, options.scenario.clip_durations())
+    parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
+                         options=options)
+    runner = options.scenario.build_runner(parts)
     session.spawn(_follow_robot(backend, session, runner))
     session.spawn(_follow_screens(screen_backend, session))
     if options.wizard == "simulated":
-        session.bus.subscribe(SimulatedChild(session.bus, runner.wizard_input, profile=options.sim_child,
-                                             rng=child_rng, timeout_s=options.scenario.scenario.timing.trial_timeout_s))
+        runner.attach_simulated_wizard(parts)
         if options.console:
             session.bus.subscribe(LineConsole())
     else:
         from runtime.wizard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.scenario.session.title)
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title)
         session.spawn(run_keyboard(keyboard, session.done))
     outcome = "error"
     loop = asyncio.get_running_loop()
