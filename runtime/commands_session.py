@@ -39,7 +39,7 @@ def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
     p.add_argument("--sim-child", default="JATT=2,NAME=2", metavar="JATT=L,NAME=L",
                    help="the simulated child's true response profile, 1-4 per task")
-    p.add_argument("--child-name", default="friend", help="the name the robot uses (kept out of logs)")
+    p.add_argument("--child-name", default=None, help="the name the robot uses (kept out of logs); default 'friend'")
     p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
     p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
     p.add_argument("--clock", choices=("real", "virtual"), default="real")

@@ -74,9 +74,10 @@ DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
 class FakeRobotCore:
     """The simulated robot itself, independent of transport and clock."""
 
-    def __init__(self, sleep: Sleep = asyncio.sleep) -> None:
+    def __init__(self, sleep: Sleep = asyncio.sleep, time_scale: float = 1.0) -> None:
         self.state = RobotState()
-        self._sleep = sleep
+        self._raw_sleep = sleep
+        self.time_scale = time_scale  # < 1 makes every primitive faster (quick real-clock tests)
         self._running: set[asyncio.Task[Any]] = set()
         self.perception: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
 
@@ -145,6 +146,9 @@ class FakeRobotCore:
             if op in state.moving:
                 state.moving.remove(op)
         return {"status": "done", "duration": duration}
+
+    async def _sleep(self, seconds: float) -> None:
+        await self._raw_sleep(seconds * self.time_scale)
 
     def _settle(self, op: str) -> None:
         if op == "say":
@@ -254,12 +258,13 @@ class InProcessFakeRobot:
 class FakeRobotServer:
     """Serves a `FakeRobotCore` on a ZeroMQ ROUTER socket (see docs/fake-robot-protocol.md)."""
 
-    def __init__(self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None) -> None:
+    def __init__(self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None,
+                 time_scale: float = 1.0) -> None:
         import zmq
         import zmq.asyncio
 
         self.bind = bind
-        self.core = FakeRobotCore()
+        self.core = FakeRobotCore(time_scale=time_scale)
         self.watchdog_s = watchdog_s
         self._ctx = zmq.asyncio.Context()
         self._sock = self._ctx.socket(zmq.ROUTER)
@@ -517,6 +522,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--watchdog", type=float, default=WATCHDOG_S,
                    help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)")
     p.add_argument("--curve-keys", metavar="DIR", help="require CURVE authentication with keys from DIR")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="multiply every primitive's duration (0.25 = four times faster; for quick tests)")
     p.set_defaults(handler=_serve_command)
 
 
@@ -527,12 +534,14 @@ def _serve_command(args: argparse.Namespace) -> int:
 
         curve = CurveKeys.load(args.curve_keys)
     if args.watchdog <= 0:
-        raise UserError("--watchdog must be a positive number of seconds")
-    return asyncio.run(_serve(args.bind, args.watchdog, curve))
+        raise UserError("must be a positive number of seconds", where="--watchdog")
+    if not 0 < args.time_scale <= 100:
+        raise UserError("must be between 0 and 100", where="--time-scale")
+    return asyncio.run(_serve(args.bind, args.watchdog, curve, args.time_scale))
 
 
-async def _serve(bind: str, watchdog_s: float, curve: Any) -> int:
-    server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve)
+async def _serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
+    server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale)
     loop = asyncio.get_running_loop()
     main = asyncio.current_task()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from runtime.runner import SessionRunner
     from runtime.session import SessionParts
 
+DEFAULT_CHILD_NAME = "friend"  # what the robot calls a child whose name was not given
 Mode = Literal["assess", "therapy", "explore", "optimal"]
 MainMode = Literal["therapy", "explore", "optimal"]
 
@@ -153,7 +154,7 @@ class LoadedScenario:
         options = parts.options
         return SessionRunner(scenario=self, bus=parts.bus, robot=parts.robot, screens=parts.screens,
                              scales=load_action_scales(), rng=parts.rng, participant=options.participant,
-                             child_name=options.child_name, optimal=self._optimal_planner())
+                             child_name=options.child_name or DEFAULT_CHILD_NAME, optimal=self._optimal_planner())
 
     def _optimal_planner(self) -> "OptimalPlanner | None":
         main = self.scenario.main

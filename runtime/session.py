@@ -41,7 +41,7 @@ class SessionOptions:
     robot: str = "fake"                       # fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]
     wizard: str = "keyboard"                  # keyboard | simulated
     sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
-    child_name: str = "friend"
+    child_name: str | None = None           # None: the robot says "friend" and nothing is redacted
     participant: int = 1
     seed: int | None = None
     clock: str = "real"                       # real | virtual

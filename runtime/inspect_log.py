@@ -1,0 +1,80 @@
+"""`nao-session inspect LOG.mcap [--json | --csv FILE]`: a session's phases, instances and trials."""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from runtime.analysis import TRIAL_COLUMNS, SessionFacts
+from runtime.errors import UserError
+from runtime.recorder import LogContents, read_log
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("inspect", help="show a session log's phases, task instances and trials")
+    p.add_argument("log", type=Path)
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help="print everything as one JSON object")
+    out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per trial (SPSS/Excel/pandas)")
+    p.set_defaults(handler=_inspect_command)
+
+
+def load(path: Path) -> tuple[LogContents, SessionFacts]:
+    contents = read_log(path)
+    if contents.damaged:
+        print(f"nao-session: warning: {path} is damaged ({contents.damage.strip('; ')}); "
+              f"read {len(contents.events)} intact events anyway (`nao-session recover` rewrites it)",
+              file=sys.stderr)
+    return contents, SessionFacts.from_events(contents.events)
+
+
+def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
+    return {"session": contents.session, "damaged": contents.damaged, "outcome": facts.outcome,
+            "phases": [{"phase": p, "t": t} for p, t in facts.phases], "profile": facts.profile,
+            "instances": facts.instances, "trials": facts.trials}
+
+
+def write_csv(path: Path, contents: LogContents, facts: SessionFacts) -> int:
+    rows = facts.trial_rows(contents.session)
+    try:
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(TRIAL_COLUMNS), extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+    except OSError as exc:
+        raise UserError(f"cannot write: {exc.strerror}", file=path) from None
+    return len(rows)
+
+
+def table(contents: LogContents, facts: SessionFacts) -> list[str]:
+    session = contents.session
+    lines = [f"session {session.get('session_id', '?')}  participant {session.get('participant', '?')}  "
+             f"seed {session.get('seed', '?')}  clock {session.get('clock', '?')}  "
+             f"robot {session.get('robot_backend', '?')}", *facts.summary_lines(), "",
+             f"{'phase':<11}{'task':<6}{'#':>3}  {'mode':<8}{'screen':<7}{'plan':<14}{'executed':<14}success"]
+    for inst in facts.instances:
+        success = f"trial {inst['success_trial']} (level {inst['success_level']})" if inst["success_trial"] else "—"
+        if inst.get("skipped"):
+            success += " (skipped)"
+        lines.append(f"{inst['phase']:<11}{inst['task']:<6}{inst['index']:>3}  {inst['mode']:<8}{inst['screen']:<7}"
+                     f"{_levels(inst['plan']):<14}{_levels(inst['executed']):<14}{success}")
+    return lines
+
+
+def _levels(levels: list[int]) -> str:
+    return "⟨" + ",".join(str(x) for x in levels) + "⟩"
+
+
+def _inspect_command(args: argparse.Namespace) -> int:
+    contents, facts = load(args.log)
+    if args.json:
+        print(json.dumps(as_json(contents, facts), indent=2))
+    elif args.csv:
+        n = write_csv(args.csv, contents, facts)
+        print(f"wrote {n} trials to {args.csv}")
+    else:
+        print("\n".join(table(contents, facts)))
+    return 0
