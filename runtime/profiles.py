@@ -534,20 +534,58 @@ def mean_mapping_params(correlation: np.ndarray, marginals: Sequence[np.ndarray]
     )
 
 
+def _cut(z: np.ndarray, cuts: Sequence[np.ndarray]) -> np.ndarray:
+    """Latent rows (k, n) → codes (k, n): the number of thresholds below each value."""
+    out = np.zeros(z.shape, dtype=np.int8)
+    for j, cut in enumerate(cuts):
+        row = out[j]
+        for t in np.asarray(cut, dtype=np.float32):
+            row += z[j] > t
+    return out
+
+
 def mean_mapping_sample(params: MeanMappingParams, n: int, rng: np.random.Generator) -> np.ndarray:
     """Steps 3 and 4: latent normals with the latent correlation, cut at the thresholds → (n, M) int8.
 
-    Works feature-major (M, n) for speed and returns the transposed view; code = the number of
-    thresholds below the latent value.
+    Works feature-major (M, n) for speed and returns the transposed view.
     """
     m = len(params.labels)
     z = params.cholesky.astype(np.float32) @ rng.standard_normal((m, n), dtype=np.float32)
-    out = np.zeros((m, n), dtype=np.int8)
-    for j, cut in enumerate(params.cuts):
-        row = out[j]
-        for t in cut.astype(np.float32):
-            row += z[j] > t
-    return out.T
+    return _cut(z, params.cuts).T
+
+
+@dataclass(frozen=True)
+class _StagedSampler:
+    """Mean mapping in two stages when ψ reads only some features (`columns`): with those features
+    first, the Cholesky factor is lower triangular, so their latent values need only their own
+    normals. The other features are drawn for accepted vectors only, from the same joint law."""
+
+    head: tuple[int, ...]
+    rest: tuple[int, ...]
+    chol: np.ndarray  # float32, of the latent matrix permuted head + rest
+    cuts: tuple[np.ndarray, ...]
+
+    @classmethod
+    def build(cls, params: MeanMappingParams, head: Sequence[int]) -> _StagedSampler:
+        rest = tuple(j for j in range(len(params.labels)) if j not in set(head))
+        perm = [*head, *rest]
+        chol = np.linalg.cholesky(params.latent[np.ix_(perm, perm)]).astype(np.float32)
+        return cls(tuple(head), rest, chol, tuple(params.cuts[j] for j in perm))
+
+    def draw_head(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        k = len(self.head)
+        e = rng.standard_normal((k, n), dtype=np.float32)
+        return e, _cut(self.chol[:k, :k] @ e, self.cuts[:k])
+
+    def complete(self, e_head: np.ndarray, codes_head: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        k, n = e_head.shape
+        out = np.empty((len(self.head) + len(self.rest), n), dtype=np.int8)
+        out[list(self.head)] = codes_head
+        if self.rest:
+            e_rest = rng.standard_normal((len(self.rest), n), dtype=np.float32)
+            z_rest = self.chol[k:, :k] @ e_head + self.chol[k:, k:] @ e_rest
+            out[list(self.rest)] = _cut(z_rest, self.cuts[k:])
+        return out.T
 
 
 # =========================================================================== descriptor constraint ψ
@@ -579,6 +617,13 @@ class TotalRange:
     def __call__(self, codes: np.ndarray, labels: Sequence[str]) -> np.ndarray:
         totals = ados.score_matrix(codes, labels, self.language)[:, 0]
         return (totals >= self.lo) & (totals <= self.hi)
+
+    def columns(self, labels: Sequence[str]) -> list[int]:
+        """Indices of the features ψ reads (lets `db_mms` draw the others only for accepted vectors)."""
+        needed = set(ados.algorithm_items(ados.UNION) if self.language == "auto" else ados.algorithm_items(self.language))
+        if self.language == "auto":
+            needed.add("LANG")
+        return [j for j, label in enumerate(labels) if label in needed]
 
     def describe(self) -> str:
         span = f"= {self.lo}" if self.lo == self.hi else f"in {self.lo}–{self.hi}"
@@ -674,16 +719,19 @@ def db_mms(
     if psi is None:
         codes = mean_mapping_sample(params, m, rng)
         return SampleResult(labels, codes, m, m, None, marginals, params)
+    head = list(psi.columns(labels)) if hasattr(psi, "columns") else list(range(len(labels)))
+    staged = _StagedSampler.build(params, head)
+    head_labels = [labels[j] for j in head]
     kept: list[np.ndarray] = []
     accepted = drawn = 0
     batch = min(max(4 * m, 20_000), 250_000, max_draws)
     while accepted < m:
-        codes = mean_mapping_sample(params, batch, rng)
-        ok = np.asarray(psi(codes, labels), dtype=bool)
+        e_head, codes_head = staged.draw_head(batch, rng)
+        ok = np.asarray(psi(codes_head.T, head_labels), dtype=bool)
         drawn += batch
         hits = int(ok.sum())
         if hits:
-            kept.append(codes[ok])
+            kept.append(staged.complete(e_head[:, ok], codes_head[:, ok], rng))
             accepted += hits
         if accepted >= m:
             break

@@ -355,6 +355,30 @@ def test_every_accepted_sample_satisfies_psi(model: profiles.ProfileModel, unifo
         assert psi.lo <= ados.score(row, lang).total <= psi.hi
 
 
+class _AcceptAllReadingSome:
+    """ψ that accepts everything but declares it reads only a few features: exercises the staged draw."""
+
+    def __call__(self, codes: np.ndarray, labels: list[str]) -> np.ndarray:
+        assert list(labels) == ["SVOC", "GES", "EYE", "SINT"]
+        return np.ones(len(codes), dtype=bool)
+
+    def columns(self, labels: list[str]) -> list[int]:
+        return [labels.index(x) for x in ("SVOC", "GES", "EYE", "SINT")]
+
+    def describe(self) -> str:
+        return "all"
+
+
+def test_staged_draw_keeps_the_joint_law(model: profiles.ProfileModel, uniform_params: profiles.MeanMappingParams) -> None:
+    """Drawing ψ's features first and the rest only for accepted vectors changes nothing."""
+    result = profiles.db_mms(model, 30_000, _AcceptAllReadingSome(), params=uniform_params, seed=5)
+    assert result.acceptance_rate == 1.0 and result.codes.shape == (30_000, 29)
+    rmse, worst = profiles.sample_correlation_rmse(result.codes, model.correlation)
+    assert rmse < 0.012 and worst < 0.04
+    for j, p in enumerate(uniform_params.marginals):
+        assert np.max(np.abs(np.bincount(result.codes[:, j], minlength=len(p)) / 30_000 - p)) < 0.015
+
+
 def test_impossible_psi_fails_at_once(model: profiles.ProfileModel) -> None:
     zero = dataclasses.replace(model, marginals=tuple(tuple([1.0] + [0.0] * (len(p) - 1)) for p in model.marginals))
     with pytest.raises(profiles.RareConstraintError, match="impossible") as info:
