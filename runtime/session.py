@@ -17,6 +17,7 @@ import sys
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -52,6 +53,9 @@ class SessionOptions:
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
+    # Called once the runner exists, before the session starts: scripted wizards in tests,
+    # tools that watch a session in-process. Not used by the command line.
+    on_start: Callable[[SessionParts, Runner], None] | None = None
 
 
 @dataclass
@@ -92,7 +96,7 @@ class SessionResult:
     log_path: Path | None
     facts: SessionFacts
     seed: int
-    wall_s: float = 0.0
+    session_s: float = 0.0  # length on the session clock
 
 
 def new_session_id(participant: int) -> str:
@@ -244,6 +248,8 @@ async def run_session(options: SessionOptions) -> SessionResult:
     parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
                          options=options)
     runner = options.scenario.build_runner(parts)
+    if options.on_start is not None:
+        options.on_start(parts, runner)
     session.spawn(_follow_robot(backend, session, runner))
     session.spawn(_follow_screens(screen_backend, session))
     if options.wizard == "simulated":
@@ -285,7 +291,7 @@ async def run_session(options: SessionOptions) -> SessionResult:
         with contextlib.suppress(Exception):
             await asyncio.wait_for(screen_backend.close(), 2.0)
     return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
-                         session.facts, session.seed, wall_s=loop.time() - started)
+                         session.facts, session.seed, session_s=loop.time() - started)
 
 
 async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:

@@ -1,32 +1,49 @@
 """Stories: the text the robot tells and the media the screens show (see stories/README.md)."""
 from __future__ import annotations
 
+import string
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AfterValidator, Field, field_validator
 
 from runtime.errors import UserError
 from runtime.validation import Strict, read_toml, validate
 
 ImitationKind = Literal["fly", "run", "cover_eyes", "look_around"]
+PLACEHOLDERS = {"name"}
+
+
+def _check_placeholders(text: str) -> str:
+    """Spoken text may use {name} only (write {{ and }} for literal braces)."""
+    try:
+        fields = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
+    except ValueError as exc:
+        raise ValueError(f"bad placeholder in {text!r}: {exc} (write {{{{ and }}}} for literal braces)") from None
+    unknown = fields - PLACEHOLDERS
+    if unknown:
+        raise ValueError(f"unknown placeholder {{{sorted(unknown)[0]}}} in {text!r}: only {{name}} is replaced")
+    return text
+
+
+SpeechText = Annotated[str, Field(min_length=1), AfterValidator(_check_placeholders)]
 
 
 class Greeting(Strict):
-    introduction: str = Field(min_length=1)
-    ask_name: str = Field(min_length=1)
-    ask_again: str | None = None
-    thanks: str = "Nice to meet you, {name}!"
+    introduction: SpeechText
+    ask_name: SpeechText
+    ask_again: SpeechText | None = None
+    thanks: SpeechText = "Nice to meet you, {name}!"
 
 
 class Farewell(Strict):
-    text: str = Field(min_length=1)
+    text: SpeechText
 
 
 class Imitation(Strict):
-    prompt: str = Field(min_length=1)
+    prompt: SpeechText
     kind: ImitationKind
-    praise: str = "Well done!"
+    praise: SpeechText = "Well done!"
 
 
 class StoryPart(Strict):
@@ -35,10 +52,9 @@ class StoryPart(Strict):
     still: str = Field(min_length=1)
     clip: str = Field(min_length=1)
     clip_duration_s: float = Field(default=12.0, gt=0, le=600)
-    narration: list[str] = Field(min_length=1)
-    question: str | None = None
+    narration: list[SpeechText] = Field(min_length=1)
+    question: SpeechText | None = None
     imitation: Imitation | None = None
-    after_clip: str | None = None
 
     @field_validator("narration")
     @classmethod
@@ -54,7 +70,7 @@ class Story(Strict):
     language: str = "English"
     theme_clip: str = Field(min_length=1)
     theme_duration_s: float = Field(default=15.0, gt=0, le=600)
-    theme_intro: str = "Let's listen to our story's song!"
+    theme_intro: SpeechText = "Let's listen to our story's song!"
     greeting: Greeting
     farewell: Farewell
     parts: list[StoryPart] = Field(min_length=1)

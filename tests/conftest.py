@@ -1,0 +1,100 @@
+"""Shared fixtures: the repository's scenarios, free ports, a fake robot in its own process."""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SCENARIOS = REPO / "scenarios"
+STORY = REPO / "stories" / "pip-learns-to-fly" / "story.toml"
+CLI = [sys.executable, "-m", "runtime.cli"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def nao_session(*args: str, timeout: float = 120, **kw: object) -> subprocess.CompletedProcess[str]:
+    """Run the real command line in a subprocess."""
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, **kw)  # type: ignore[call-overload]
+
+
+class FakeRobotProcess:
+    def __init__(self, port: int, *extra: str) -> None:
+        self.port = port
+        self.address = f"tcp://127.0.0.1:{port}"
+        self.extra = extra
+        self.proc: subprocess.Popen[str] | None = None
+
+    def start(self) -> "FakeRobotProcess":
+        self.proc = subprocess.Popen([*CLI, "fake-robot", "--bind", self.address, *self.extra], cwd=REPO,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()  # "fake-robot: listening on …"
+        assert "listening" in line, line + (self.proc.stderr.read() if self.proc.stderr else "")
+        return self
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+    def state(self) -> dict:
+        """Ask the running fake robot for its state over the real protocol."""
+        import json
+
+        import zmq
+
+        ctx = zmq.Context()
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVTIMEO, 3000)
+        sock.connect(self.address)
+        try:
+            sock.send(json.dumps({"type": "state"}).encode())
+            while True:
+                reply = json.loads(sock.recv())
+                if reply.get("type") == "state":
+                    return reply
+        finally:
+            sock.close(0)
+            ctx.term()
+
+
+@pytest.fixture
+def fake_robot() -> Iterator[FakeRobotProcess]:
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    try:
+        yield robot
+    finally:
+        robot.stop()
+
+
+@pytest.fixture(autouse=True)
+def _no_color(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NO_COLOR", "1")
+
+
+def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return False
+
+
+os.environ.setdefault("PYTHONUNBUFFERED", "1")

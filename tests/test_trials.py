@@ -1,0 +1,167 @@
+"""A success arriving at every moment of a trial; pause, skip and abort — in virtual time.
+
+A scripted wizard presses keys at exact session-clock offsets from the trial's events, so each
+case is deterministic (virtual time: no scheduling noise).
+"""
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from conftest import SCENARIOS
+from runtime.commands_session import execute
+from runtime.events import TASK_PROGRESS, Event
+from runtime.recorder import LogContents, read_log
+from runtime.scenario import load_scenario
+from runtime.session import SessionOptions, SessionParts
+
+TIMEOUT = 1.0  # smoke.toml's trial timeout
+
+
+class ScriptedWizard:
+    """Presses `action` `delay` seconds after a progress event matching `when` (once)."""
+
+    def __init__(self) -> None:
+        self.rules: list[tuple[Callable[[dict[str, Any]], bool], float, str]] = []
+        self.runner: Any = None
+        self.parts: SessionParts | None = None
+
+    def at(self, when: Callable[[dict[str, Any]], bool], delay: float, action: str) -> "ScriptedWizard":
+        self.rules.append((when, delay, action))
+        return self
+
+    def attach(self, parts: SessionParts, runner: Any) -> None:
+        self.runner, self.parts = runner, parts
+        parts.bus.subscribe(self)
+
+    def on_event(self, event: Event) -> None:
+        if event.topic != TASK_PROGRESS:
+            return
+        for rule in list(self.rules):
+            when, delay, action = rule
+            if when(event.data):
+                self.rules.remove(rule)
+                asyncio.get_running_loop().call_later(delay, self.runner.wizard_input, action)
+
+
+def trial(task: str, n: int, kind: str = "trial_started", phase: str = "assessment") -> Callable[[dict[str, Any]], bool]:
+    return lambda d: (d["kind"], d["task"], d["phase"], d["index"], d.get("trial")) == (kind, task, phase, 1, n)
+
+
+def run(tmp_path: Path, wizard: ScriptedWizard, **kw: Any) -> tuple[str, LogContents, SessionParts]:
+    # A child who never responds on their own: only the script's presses count.
+    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+                             sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False,
+                             seed=1, on_start=lambda parts, runner: _quiet_child(parts, runner, wizard), **kw)
+    result = execute(options)
+    assert wizard.parts is not None
+    return result.outcome, read_log(result.log_path), wizard.parts
+
+
+def _quiet_child(parts: SessionParts, runner: Any, wizard: ScriptedWizard) -> None:
+    """Replace the simulated child's successes: answer the greeting, never succeed in tasks."""
+    runner.attach_simulated_wizard = lambda parts: _greeting_only(parts, runner)
+    wizard.attach(parts, runner)
+
+
+def _greeting_only(parts: SessionParts, runner: Any) -> None:
+    from runtime.events import WIZARD_PROMPT
+
+    class Greeter:
+        def on_event(self, event: Event) -> None:
+            if event.topic == WIZARD_PROMPT:
+                action = {"ask_name": "child_answered", "imitation": "imitation", "precondition": "confirm"}
+                value = 2 if event.data["kind"] == "imitation" else None
+                asyncio.get_running_loop().call_later(0.1, lambda: runner.wizard_input(
+                    action[event.data["kind"]], source="simulated", value=value))
+
+    parts.bus.subscribe(Greeter())
+
+
+def first_instance(log: LogContents, task: str) -> dict[str, Any]:
+    return next(i for i in log.topic("/task/instance") if i["task"] == task and i["phase"] == "assessment")
+
+
+def trials_of(log: LogContents, task: str, phase: str = "assessment") -> list[dict[str, Any]]:
+    return [t for t in log.topic("/task/trial") if t["task"] == task and t["phase"] == phase and t["index"] == 1]
+
+
+def test_no_press_exhausts_the_plan(tmp_path: Path) -> None:
+    outcome, log, _ = run(tmp_path, ScriptedWizard())
+    assert outcome == "finished"
+    inst = first_instance(log, "JATT")
+    assert inst["executed"] == [1, 2, 3, 4] and inst["success_trial"] is None
+
+
+def test_success_before_the_action_starts_is_not_counted(tmp_path: Path) -> None:
+    # Right after the last NAME trial of the part: the screens go black, no trial is running.
+    wizard = ScriptedWizard().at(trial("NAME", 4, "trial_ended"), 0.0, "success")
+    _, log, _ = run(tmp_path, wizard)
+    rejected = [w for w in log.topic("/wizard") if w["action"] == "success"]
+    assert rejected and not rejected[0]["accepted"] and rejected[0]["reason"] == "no trial is running"
+
+
+def test_success_while_the_robot_still_speaks_counts(tmp_path: Path) -> None:
+    wizard = ScriptedWizard().at(trial("JATT", 1), 0.05, "success")
+    _, log, _ = run(tmp_path, wizard)
+    (t1,) = trials_of(log, "JATT")
+    assert t1["outcome"] == "success" and "action_done" not in t1
+    assert t1["success_at"] == pytest.approx(t1["t_start"] + 0.05)
+    assert first_instance(log, "JATT")["success_trial"] == 1
+
+
+@pytest.mark.parametrize("offset, expected_trial", [(-0.001, 1), (+0.002, 2)])
+def test_success_on_the_timeout_edge(tmp_path: Path, offset: float, expected_trial: int) -> None:
+    wizard = ScriptedWizard().at(trial("NAME", 1, "action_done"), TIMEOUT + offset, "success")
+    _, log, _ = run(tmp_path, wizard)
+    inst = first_instance(log, "NAME")
+    assert inst["success_trial"] == expected_trial
+    first = trials_of(log, "NAME")[0]
+    assert first["outcome"] == ("success" if expected_trial == 1 else "timeout")
+
+
+def test_pause_aborts_the_trial_and_resume_reruns_it(tmp_path: Path) -> None:
+    wizard = (ScriptedWizard().at(trial("JATT", 2), 0.1, "pause")
+              .at(trial("JATT", 2), 5.0, "success")      # ignored: the session is paused
+              .at(trial("JATT", 2), 10.0, "resume"))
+    _, log, _ = run(tmp_path, wizard)
+    levels = [(t["trial"], t["level"], t["outcome"]) for t in trials_of(log, "JATT")]
+    assert levels[:3] == [(1, 1, "timeout"), (2, 2, "aborted"), (2, 2, "timeout")]
+    assert first_instance(log, "JATT")["executed"] == [1, 2, 3, 4]
+    kinds = [s["kind"] for s in log.topic("/session")]
+    assert kinds.count("pause") == 1 and kinds.count("resume") == 1
+    ignored = [w for w in log.topic("/wizard") if w["action"] == "success"]
+    assert ignored[0]["accepted"] is False and ignored[0]["reason"] == "session is paused"
+    pause_t = next(s.t for s in log.events if s.topic == "/session" and s.data["kind"] == "pause")
+    stops = [e for e in log.events if e.topic == "/robot/command" and e.data["op"] == "stop"]
+    assert stops and stops[0].t >= pause_t  # the robot is stopped when paused
+
+
+def test_skip_ends_the_instance(tmp_path: Path) -> None:
+    wizard = ScriptedWizard().at(trial("NAME", 2), 0.1, "skip")
+    _, log, _ = run(tmp_path, wizard)
+    inst = first_instance(log, "NAME")
+    assert inst.get("skipped") is True and inst["executed"] == [1]
+
+
+def test_abort_needs_confirmation_and_stops_safely(tmp_path: Path) -> None:
+    wizard = (ScriptedWizard().at(trial("JATT", 1), 0.1, "abort")
+              .at(trial("JATT", 1), 0.2, "cancel_abort")
+              .at(trial("JATT", 3), 0.1, "abort")
+              .at(trial("JATT", 3), 0.3, "confirm_abort"))
+    outcome, log, parts = run(tmp_path, wizard)
+    assert outcome == "aborted"
+    assert not [i for i in log.topic("/task/instance") if i["task"] == "JATT"]  # never finished
+    assert [w["accepted"] for w in log.topic("/wizard") if "abort" in w["action"]] == [True, True, True, True]
+    assert trials_of(log, "JATT")[-1]["outcome"] == "aborted"
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "aborted"}
+    robot_commands = [e.data["op"] for e in log.events if e.topic == "/robot/command"]
+    screen_commands = [e.data for e in log.events if e.topic == "/screen/command"]
+    assert robot_commands[-1] == "stop"
+    assert {c["screen"] for c in screen_commands[-2:]} == {"left", "right"}
+    assert all(c["op"] == "black" for c in screen_commands[-2:])
+    assert parts.robot.backend.core.still_and_silent  # type: ignore[attr-defined]
