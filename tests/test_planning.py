@@ -465,6 +465,9 @@ def test_fig_3_9_sequences_with_the_shipped_weights():
             assert list(got[task, prof]) == sorted(got[task, prof])
     for prof in planning.PROFILES:  # NAME is the harder task: equal or higher levels
         assert all(n >= j for j, n in zip(got["JATT", prof], got["NAME", prof]))
+    for (task, f), seq in got.items():  # never below Therapy mode's <f, f, f+1, f+1> (§3.5.2)
+        therapy = (4, 4, 4, 4) if f >= 4 else (f, f, f + 1, f + 1)
+        assert all(a >= b for a, b in zip(seq, therapy))
 
 
 def test_profile_5_is_planned_as_4_and_history_models_run():
