@@ -152,6 +152,7 @@ def algorithm_score(code: int) -> int:
 
 
 _SCORE_OF_CODE = np.array([0, 1, 2, 2, 2, -1, -1, 0, 0, 0], dtype=np.int16)  # codes 5, 6 do not exist
+_SCORE_OF_CODE.setflags(write=False)
 
 
 def algorithm_scores(codes: np.ndarray) -> np.ndarray:

@@ -717,7 +717,8 @@ def db_mms(
         psi.check_reachable(labels, params.marginals)
     describe = psi.describe() if psi is not None and hasattr(psi, "describe") else ("custom ψ" if psi is not None else None)
     if psi is None:
-        codes = mean_mapping_sample(params, m, rng)
+        chunks = [mean_mapping_sample(params, min(250_000, m - start), rng) for start in range(0, m, 250_000)]
+        codes = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
         return SampleResult(labels, codes, m, m, None, marginals, params)
     head = list(psi.columns(labels)) if hasattr(psi, "columns") else list(range(len(labels)))
     staged = _StagedSampler.build(params, head)
@@ -875,13 +876,12 @@ def receiver_profile_from_sample(
     vector = result.rows()[0]
     scoring = language if psi is not None else "auto"
     scored: dict[str, Any] = {}
-    if "LANG" in model.labels or scoring != "auto":
-        try:
-            row = ados.score_matrix(result.codes[:1], model.labels, scoring)[0]
-            lang = ados.language_from_lang_code(vector["LANG"]) if scoring == "auto" else scoring
-            scored = {"language": lang, "total": int(row[0]), "subtotals": dict(zip(ados.SUBTOTALS, map(int, row[1:])))}
-        except ValueError:
-            scored = {}  # the model lacks scoring features: no total to report
+    try:
+        row = ados.score_matrix(result.codes[:1], model.labels, scoring)[0]
+        lang = ados.language_from_lang_code(vector["LANG"]) if scoring == "auto" else scoring
+        scored = {"language": lang, "total": int(row[0]), "subtotals": dict(zip(ados.SUBTOTALS, map(int, row[1:])))}
+    except ValueError:
+        pass  # the model lacks some scoring features (and there was no total range): no total to report
     return {
         "RNA": vector["RNA"],
         "RJA": vector["RJA"],
@@ -897,7 +897,7 @@ def receiver_profile_from_sample(
 
 
 def format_receiver_profile(profile: Mapping[str, Any]) -> str:
-    """One line for the operator: 'RNA=1 RJA=2 LANG=0 PNT=3 (sampled, total 14, none)'."""
+    """One line for the operator: 'RNA=1 RJA=3 LANG=2 PNT=0 (sampled from m.json, total 14 (some))'."""
     core = " ".join(f"{k}={profile[k]}" for k in RECEIVER_FEATURES)
     extra = f", total {profile['total']} ({profile['language']})" if "total" in profile else ""
     return f"{core} (sampled from {Path(str(profile.get('model', ''))).name}{extra})"
