@@ -379,6 +379,17 @@ def _select(values: np.ndarray, scale: float) -> np.ndarray:
     return np.argmax(values <= best + _TIE_RTOL * (np.abs(best) + scale), axis=-1)
 
 
+def _stage(p: np.ndarray, follow: np.ndarray | float, c: np.ndarray, reward: float,
+           scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """One backward step over M histories: p (M, N), follow = O* after each h ∪ a (M, N).
+
+    Returns the chosen action and its value (1 − p) O*_next + c − pR for every history.
+    """
+    values = (1.0 - p) * follow + c[None, :] - p * reward
+    choice = _select(values, scale)
+    return choice, values[np.arange(p.shape[0]), choice]
+
+
 def _check_inputs(costs: Sequence[float], horizon: int, reward: float) -> np.ndarray:
     c = np.asarray(costs, dtype=float)
     if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)) or np.any(c < 0):
@@ -497,10 +508,8 @@ def _counts_dp(c: np.ndarray, prob: ProbFn, features: CountFeatures, horizon: in
         h = hists[k]
         p = _check_probs(np.broadcast_to(prob(levels[None, :], features(h, k)), h.shape), "probabilities")
         follow = value_next[children[k]] if k < horizon - 1 else 0.0
-        values = (1.0 - p) * follow + c[None, :] - p * reward
-        choice[k] = _select(values, scale)
+        choice[k], value_next = _stage(p, follow, c, reward, scale)
         probs[k] = p
-        value_next = values[np.arange(h.shape[0]), choice[k]]
     actions = np.empty(horizon, dtype=np.intp)
     along = np.empty(horizon)
     row = 0
@@ -600,9 +609,7 @@ def g_oassistme(costs: Sequence[float], prob: ProbFn, feature: HistoryFeature, h
     for k in range(horizon - 1, -1, -1):
         p = probs[k]
         follow = value_next.reshape(p.shape) if k < horizon - 1 else 0.0
-        values = (1.0 - p) * follow + c[None, :] - p * reward
-        choice[k] = _select(values, scale)
-        value_next = values[np.arange(p.shape[0]), choice[k]]
+        choice[k], value_next = _stage(p, follow, c, reward, scale)
     actions = np.empty(horizon, dtype=np.intp)
     along = np.empty(horizon)
     row = 0
