@@ -34,6 +34,15 @@ def parse_sim_child(text: str) -> dict[str, int]:
     return profile
 
 
+ROBOT_SCHEMES = ("fake", "fake+tcp://", "fake+ipc://", "naoqi://")
+
+
+def check_robot_spec(spec: str) -> None:
+    if spec != "fake" and not spec.startswith(ROBOT_SCHEMES[1:]):
+        raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
+                        where="--robot")
+
+
 def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
     p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
@@ -71,11 +80,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 def options_from_args(args: argparse.Namespace) -> SessionOptions:
     if args.participant < 1:
         raise UserError("must be a positive number", where="--participant")
+    check_robot_spec(args.robot)
+    screens = args.screens or "fake"
+    if screens != "fake" and screens != "browser" and not screens.startswith("browser:"):
+        raise UserError(f"unknown screens {screens!r}: expected fake or browser[:PORT]", where="--screens")
     if args.clock == "virtual" and (args.wizard != "simulated" or args.robot != "fake"):
         raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
                         "a person or an outside process cannot keep up with a clock that jumps", where="--clock")
     scenario = load_scenario(args.scenario)
-    screens = args.screens or "fake"
     if args.clock == "virtual" and screens != "fake":
         raise UserError("virtual time needs --screens fake", where="--screens")
     if args.wizard == "keyboard" and not sys.stdin.isatty():

@@ -1,0 +1,149 @@
+"""Malformed input gets one clear line naming the file, the place and the problem; exit code 2."""
+from __future__ import annotations
+
+import re
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from conftest import SCENARIOS, STORY, free_port, nao_session
+
+STORY_DIR = STORY.parent
+
+
+def make_scenario(tmp_path: Path, edit: Callable[[str], str] = lambda s: s,
+                  edit_story: Callable[[str], str] | None = None) -> Path:
+    """A copy of smoke.toml (and, if edited, of the story with its media) in tmp_path."""
+    story = STORY
+    if edit_story is not None:
+        copy = tmp_path / "story"
+        shutil.copytree(STORY_DIR, copy)
+        story = copy / "story.toml"
+        story.write_text(edit_story(story.read_text()))
+    text = (SCENARIOS / "smoke.toml").read_text().replace('"../stories/pip-learns-to-fly/story.toml"',
+                                                          f'"{story.as_posix()}"')
+    path = tmp_path / "scenario.toml"
+    path.write_text(edit(text))
+    return path
+
+
+def replace(old: str, new: str) -> Callable[[str], str]:
+    def edit(text: str) -> str:
+        assert old in text, old
+        return text.replace(old, new, 1)
+    return edit
+
+
+SCENARIO_CASES = {
+    "toml syntax": (replace("trial_timeout_s = 1.0", "trial_timeout_s = = 1.0"), "line 11", "invalid TOML"),
+    "unknown key": (replace("horizon = 4", "horizont = 4"), "timing.horizont", "unknown key"),
+    "negative timeout": (replace("trial_timeout_s = 1.0", "trial_timeout_s = -1"), "timing.trial_timeout_s",
+                         "greater than 0"),
+    "horizon not a number": (replace("horizon = 4", 'horizon = "four"'), "timing.horizon", "integer"),
+    "unknown mode": (replace('modes = ["therapy", "explore"]', 'modes = ["therapy", "random"]'), "main.modes[1]",
+                     "therapy"),
+    "first mode not listed": (replace('first_mode = "therapy"', 'first_mode = "optimal"'), "main",
+                              "not one of modes"),
+    "missing story": (lambda s: re.sub(r"^story = .*$", "", s, flags=re.M), "session.story", "missing"),
+    "story not found": (lambda s: s.replace("story.toml\"", "nope.toml\"", 1), "session.story", "story file not found"),
+    "too many parts": (replace("parts = 2", "parts = 40"), "main.parts", "story parts"),
+    "bad clip end": (replace("horizon = 4", 'horizon = 4\nclip_end = "fade"'), "timing.clip_end", "hold"),
+    "wrong kind": (lambda s: 'kind = "dance"\n' + s, "kind", "kind"),
+}
+
+STORY_CASES = {
+    "story syntax": (replace('title = "Pip Learns to Fly"', 'title = "Pip'), "story.toml", "invalid TOML"),
+    "missing media": (replace('still = "media/p01.png"', 'still = "media/p99.png"'), "parts[0].still",
+                      "media file not found"),
+    "empty narration line": (replace('"This is Pip.",', '"",'), "parts[0].narration", "empty"),
+    "unknown placeholder": (replace('"This is Pip.",', '"This is {nmae}.",'), "parts[0].narration",
+                            "unknown placeholder"),
+    "bad imitation kind": (lambda s: s.replace('kind = "fly"', 'kind = "swim"', 1), "imitation.kind", "fly"),
+    "duplicate part id": (replace('id = "p02-rosa"', 'id = "p01-pip"'), "parts", "used twice"),
+}
+
+
+def assert_clear_error(done, *needles: str) -> None:  # type: ignore[no-untyped-def]
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert "Traceback" not in done.stderr and "Traceback" not in done.stdout
+    message = done.stderr.strip().splitlines()[-1]
+    assert message.startswith("nao-session: error:"), done.stderr
+    for needle in needles:
+        assert needle in message, (needle, message)
+
+
+@pytest.mark.parametrize("case", sorted(SCENARIO_CASES))
+def test_malformed_scenario(tmp_path: Path, case: str) -> None:
+    edit, where, problem = SCENARIO_CASES[case]
+    path = make_scenario(tmp_path, edit)
+    assert_clear_error(nao_session("validate", str(path)), "scenario.toml", where, problem)
+
+
+@pytest.mark.parametrize("case", sorted(STORY_CASES))
+def test_malformed_story(tmp_path: Path, case: str) -> None:
+    edit, where, problem = STORY_CASES[case]
+    path = make_scenario(tmp_path, edit_story=edit)
+    assert_clear_error(nao_session("validate", str(path)), "story.toml", where, problem)
+
+
+def test_missing_scenario_file(tmp_path: Path) -> None:
+    assert_clear_error(nao_session("run", str(tmp_path / "none.toml"), "--wizard", "simulated"), "none.toml",
+                       "file not found")
+
+
+def test_scenario_is_a_directory(tmp_path: Path) -> None:
+    assert_clear_error(nao_session("validate", str(tmp_path)), "is a directory")
+
+
+def test_scenario_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("title = 'caf\xe9'".encode("latin-1"))
+    assert_clear_error(nao_session("validate", str(path)), "latin1.toml", "not UTF-8")
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--sim-child", "JATT=7,NAME=2"], ("--sim-child", "1, 2, 3 or 4")),
+    (["--sim-child", "JATT=2"], ("--sim-child", "missing NAME")),
+    (["--sim-child", "GAZE=2,NAME=2"], ("--sim-child", "TASK=LEVEL")),
+    (["--robot", "pepper://x"], ("--robot", "unknown robot")),
+    (["--participant", "0"], ("--participant", "positive")),
+    (["--clock", "virtual", "--robot", "fake+tcp://127.0.0.1:1"], ("--clock", "virtual time")),
+    (["--screens", "projector"], ("--screens", "unknown screens")),
+])
+def test_bad_run_options(args: list[str], needles: tuple[str, ...]) -> None:
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+                       *args) if "--clock" not in args else \
+        nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", *args)
+    assert_clear_error(done, *needles)
+
+
+def test_virtual_clock_refused_for_a_person() -> None:
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "keyboard", "--clock", "virtual")
+    assert_clear_error(done, "--clock", "--wizard simulated")
+
+
+def test_unknown_option_value() -> None:
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "telepathic")
+    assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_unreachable_fake_robot(tmp_path: Path) -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot", f"fake+{address}",
+                       "--log-dir", str(tmp_path))
+    assert_clear_error(done, "--robot", address, "cannot reach")
+
+
+def test_inspect_not_a_log(tmp_path: Path) -> None:
+    bogus = tmp_path / "notes.mcap"
+    bogus.write_text("these are not the logs you are looking for")
+    assert_clear_error(nao_session("inspect", str(bogus)), "notes.mcap", "not a readable MCAP")
+    assert_clear_error(nao_session("inspect", str(tmp_path / "absent.mcap")), "absent.mcap", "no such log")
+
+
+def test_validate_accepts_the_shipped_scenarios() -> None:
+    for name in ("storytelling.toml", "smoke.toml"):
+        done = nao_session("validate", str(SCENARIOS / name))
+        assert done.returncode == 0 and ": ok" in done.stdout, done.stderr
