@@ -21,6 +21,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.inspect_log",
     "runtime.planning_cli",
     "runtime.profiles_cli",
+    "runtime.security",
+    "runtime.recover",
 )
 
 

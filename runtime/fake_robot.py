@@ -270,6 +270,7 @@ class FakeRobotServer:
         self._sock = self._ctx.socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self._curve = curve
         if curve is not None:
             curve.apply_server(self._sock, self._ctx)
         try:
@@ -298,6 +299,8 @@ class FakeRobotServer:
                 task.cancel()
             await self.core.safe_stop()
             self._sock.close(0)
+            if self._curve is not None:
+                self._curve.close()  # the ZAP authenticator's socket would block ctx.term()
             self._ctx.term()
 
     async def _send(self, ident: bytes, message: dict[str, Any]) -> None:
@@ -533,6 +536,9 @@ def _serve_command(args: argparse.Namespace) -> int:
         from runtime.security import CurveKeys
 
         curve = CurveKeys.load(args.curve_keys)
+    from runtime.security import require_curve_off_loopback
+
+    require_curve_off_loopback(args.bind, curve, where="--bind")
     if args.watchdog <= 0:
         raise UserError("must be a positive number of seconds", where="--watchdog")
     if not 0 < args.time_scale <= 100:

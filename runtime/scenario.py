@@ -109,6 +109,11 @@ class Calibration(Strict):
     snack_right: Place = _place(-20, 25, 0.4)
 
 
+class Security(Strict):
+    curve_keys: str | None = Field(default=None, min_length=1,
+                                   description="CURVE key directory for ZeroMQ links, relative to the scenario")
+
+
 class Scenario(Strict):
     kind: Literal["storytelling"] = "storytelling"
     session: SessionSection
@@ -120,6 +125,7 @@ class Scenario(Strict):
     theme: Theme = Theme()
     screens: ScreensSection = ScreensSection()
     calibration: Calibration = Calibration()
+    security: Security = Security()
 
 
 class LoadedScenario:

@@ -112,12 +112,10 @@ def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
     if spec.startswith("fake+"):
         from runtime.fake_robot import ZmqFakeRobot
 
-        curve = None
-        if options.curve_keys:
-            from runtime.security import CurveKeys
+        from runtime.security import session_keys
 
-            curve = CurveKeys.load(options.curve_keys)
-        return ZmqFakeRobot(spec.removeprefix("fake+"), curve=curve)
+        address = spec.removeprefix("fake+")
+        return ZmqFakeRobot(address, curve=session_keys(options, address))
     if spec.startswith("naoqi://"):
         try:
             from runtime.naoqi_robot import NaoqiRobot
