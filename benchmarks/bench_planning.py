@@ -50,9 +50,9 @@ def run() -> None:
     rng = np.random.default_rng(2020)
     costs10 = rng.uniform(10, 100, 10)
     probs10 = np.sort(rng.uniform(0.02, 0.95, 10))
-    _emit("oassistme_N10_T10000", _timings(lambda: planning.oassistme(costs10, probs10, 10_000, _REWARD), 200))
+    _emit("planning.oassistme.N10.T10000", _timings(lambda: planning.oassistme(costs10, probs10, 10_000, _REWARD), 200))
     for horizon in (10, 100, 1000, 100_000):
-        _measure(f"oassistme_N10_T{horizon}", lambda h=horizon: planning.oassistme(costs10, probs10, h, _REWARD))
+        _measure(f"planning.oassistme.N10.T{horizon}", lambda h=horizon: planning.oassistme(costs10, probs10, h, _REWARD))
 
     cost_model = planning.logistic_model((2.19, -1.04, 0.81, 0.0025), 2)   # cost in table-3.2 units
     rep_model = planning.logistic_model((1.81, -1.61, 0.61, -0.76), 2)      # NAME, repetitions
@@ -62,14 +62,14 @@ def run() -> None:
         return 1.0 if prefix and prefix[-1] == action else 0.0
 
     cases: dict[str, tuple[Callable[[int], object], tuple[int, ...]]] = {
-        "cs_oassistme_N4": (lambda h: planning.cs_oassistme(_JATT_COSTS, cost_model, h, _REWARD), (2, 4, 6, 8, 10, 12)),
-        "rs_oassistme_N4": (lambda h: planning.rs_oassistme(_JATT_COSTS, rep_model, h, _REWARD), (2, 4, 6, 8, 10, 12)),
-        "g_oassistme_N4": (lambda h: planning.g_oassistme(_JATT_COSTS, feature_model, immediate_repeat, h, _REWARD),
+        "planning.cs_oassistme.N4": (lambda h: planning.cs_oassistme(_JATT_COSTS, cost_model, h, _REWARD), (2, 4, 6, 8, 10, 12)),
+        "planning.rs_oassistme.N4": (lambda h: planning.rs_oassistme(_JATT_COSTS, rep_model, h, _REWARD), (2, 4, 6, 8, 10, 12)),
+        "planning.g_oassistme.N4": (lambda h: planning.g_oassistme(_JATT_COSTS, feature_model, immediate_repeat, h, _REWARD),
                            (2, 4, 6, 8, 9)),
     }
     for name, (fn, horizons) in cases.items():
         for horizon in horizons:
-            _measure(f"{name}_T{horizon}", lambda h=horizon: fn(h))
+            _measure(f"{name}.T{horizon}", lambda h=horizon: fn(h))
 
 
 if __name__ == "__main__":
