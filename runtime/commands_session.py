@@ -114,8 +114,12 @@ def _print_result(result: SessionResult, wall_s: float) -> None:
         print(f"log: {result.log_path}")
 
 
+EXIT_CODES = {"finished": 0, "aborted": 0, "interrupted": 130, "error": 1}
+
+
 def _exit_code(result: SessionResult) -> int:
-    return 0 if result.outcome in ("finished", "aborted") else 1
+    """0 when the session finished or the wizard aborted it; 130 for Ctrl-C/SIGTERM; 1 for an error."""
+    return EXIT_CODES.get(result.outcome, 1)
 
 
 def _run_command(args: argparse.Namespace) -> int:

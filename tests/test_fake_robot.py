@@ -1,0 +1,158 @@
+"""The fake robot as its own process on a real socket: protocol, whole sessions, safe stop."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import zmq
+
+from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, nao_session, wait_until
+from runtime.fake_robot import speech_duration
+from runtime.recorder import read_log
+
+
+class RawClient:
+    """A bare DEALER speaking the documented JSON protocol (docs/fake-robot-protocol.md)."""
+
+    def __init__(self, address: str) -> None:
+        self.ctx = zmq.Context()
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.RCVTIMEO, 5000)
+        self.sock.connect(address)
+
+    def send(self, message: dict | bytes) -> None:
+        self.sock.send(message if isinstance(message, bytes) else json.dumps(message).encode())
+
+    def expect(self, kind: str) -> dict:
+        while True:
+            message = json.loads(self.sock.recv())
+            if message.get("type") == kind:
+                return message
+
+    def close(self) -> None:
+        self.sock.close(0)
+        self.ctx.term()
+
+
+@pytest.fixture
+def client(fake_robot: FakeRobotProcess):  # type: ignore[no-untyped-def]
+    c = RawClient(fake_robot.address)
+    yield c
+    c.close()
+
+
+def test_hello_command_reply_and_state(client: RawClient) -> None:
+    client.send({"type": "hello", "role": "controller"})
+    welcome = client.expect("welcome")
+    assert welcome["robot"] == "fake" and welcome["protocol"] == 1 and welcome["state"]["posture"] == "Stand"
+    text = "Hello, look at that!"
+    started = time.monotonic()
+    client.send({"type": "command", "id": 7, "op": "say", "args": {"text": text}})
+    reply = client.expect("reply")
+    elapsed = time.monotonic() - started
+    assert reply["id"] == 7 and reply["status"] == "done"
+    assert reply["duration"] == pytest.approx(speech_duration(text))  # reported unscaled duration
+    assert elapsed >= speech_duration(text) * 0.25 * 0.9  # --time-scale 0.25: really waited
+    client.send({"type": "command", "id": 8, "op": "look_at", "args": {"target": "screen_left"}})
+    client.expect("reply")
+    client.send({"type": "state"})
+    state = client.expect("state")
+    assert state["state"]["gaze_target"] == "screen_left" and state["state"]["head_yaw_deg"] > 0
+    assert state["still_and_silent"] is True
+
+
+def test_stop_interrupts_a_running_command(client: RawClient) -> None:
+    client.send({"type": "hello"})
+    client.expect("welcome")
+    client.send({"type": "command", "id": 1, "op": "say", "args": {"text": "x" * 400}})
+    time.sleep(0.3)
+    client.send({"type": "state"})
+    assert client.expect("state")["state"]["speaking"]
+    client.send({"type": "command", "id": 2, "op": "stop", "args": {}})
+    replies = {r["id"]: r for r in (client.expect("reply"), client.expect("reply"))}
+    assert replies[1]["status"] == "interrupted" and replies[2]["status"] == "done"
+    client.send({"type": "state"})
+    state = client.expect("state")
+    assert state["still_and_silent"] and state["state"]["posture"] == "Stand" and state["state"]["stiff"]
+
+
+def test_perception_injection_reaches_the_controller(fake_robot: FakeRobotProcess, client: RawClient) -> None:
+    client.send({"type": "hello"})
+    client.expect("welcome")
+    tester = RawClient(fake_robot.address)
+    try:
+        tester.send({"type": "inject", "event": {"event": "word", "text": "NAO!", "azimuth_deg": 60}})
+        assert tester.expect("injected")["event"]["kind"] == "word"
+        event = client.expect("event")["event"]
+        assert event == {"kind": "word", "text": "NAO!", "confidence": 1.0, "azimuth_deg": 60.0}
+        tester.send({"type": "inject", "event": {"event": "touch", "sensor": "elbow"}})
+        assert "sensor" in tester.expect("error")["error"]
+    finally:
+        tester.close()
+
+
+def test_bad_messages_are_rejected_and_the_robot_keeps_serving(client: RawClient) -> None:
+    for bad in (b"not json", b"[1,2]", json.dumps({"type": "dance"}).encode(), b"\xff\xfe"):
+        client.send(bad)
+        assert client.expect("error")["error"]
+    client.send({"type": "command", "id": 1, "op": "say", "args": {"text": "hi"}})  # before hello
+    assert client.expect("reply")["status"] == "error"
+    client.send({"type": "hello"})
+    client.expect("welcome")
+    client.send({"type": "command", "id": 2, "op": "fly", "args": {}})
+    assert "unknown op" in client.expect("reply")["error"]
+    client.send({"type": "state"})
+    assert client.expect("state")["state"]["posture"] == "Stand"
+
+
+def _session_cmd(fake_robot: FakeRobotProcess, tmp_path: Path, scenario: str = "smoke.toml") -> list[str]:
+    return [*CLI, "run", str(SCENARIOS / scenario), "--wizard", "simulated", "--robot", f"fake+{fake_robot.address}",
+            "--seed", "4", "--log-dir", str(tmp_path), "--child-name", "Mirabel"]
+
+
+def test_whole_session_against_the_robot_process(fake_robot: FakeRobotProcess, tmp_path: Path) -> None:
+    done = subprocess.run(_session_cmd(fake_robot, tmp_path), capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert "outcome: finished" in done.stdout
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    assert not log.damaged and log.session["robot_backend"] == "fake+tcp"
+    done_ops = [e["op"] for e in log.topic("/robot/event") if e["kind"] == "done"]
+    sent_ops = [e["op"] for e in log.topic("/robot/command")]
+    assert sorted(done_ops) == sorted(sent_ops)  # every command completed on the robot
+    assert {"say", "look_at", "point", "gesture", "breathing", "posture", "stop"} <= set(sent_ops)
+    state = fake_robot.state()
+    assert state["still_and_silent"] and state["state"]["safe_stops"] >= 1
+    assert state["state"]["commands"] >= len([o for o in sent_ops if o != "stop"])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_the_robot_and_closes_the_log(fake_robot: FakeRobotProcess, tmp_path: Path, sig: int) -> None:
+    proc = subprocess.Popen(_session_cmd(fake_robot, tmp_path, "storytelling.toml"), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert wait_until(lambda: any(tmp_path.glob("*.mcap")), 20)
+    time.sleep(4.0)  # somewhere in the greeting or the first part
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "stopping the robot safely" in err and "Traceback" not in err
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    assert not log.damaged
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "interrupted"}
+    screen = [c for c in log.topic("/screen/command")][-2:]
+    assert [c["op"] for c in screen] == ["black", "black"]
+    assert [c["op"] for c in log.topic("/robot/command")][-1] == "stop"
+    state = fake_robot.state()
+    assert state["still_and_silent"] and state["state"]["posture"] == "Stand" and state["state"]["stiff"]
+
+
+def test_fake_robot_bad_bind_address(fake_robot: FakeRobotProcess) -> None:
+    for address in ("tcp://127.0.0.1:99999", fake_robot.address):  # no such port; already in use
+        done = nao_session("fake-robot", "--bind", address, timeout=30)
+        assert done.returncode == 2 and "cannot bind" in done.stderr and "Traceback" not in done.stderr
