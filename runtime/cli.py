@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.inspect_log",
     "runtime.planning_cli",
     "runtime.profiles_cli",
+    "runtime.replay",
     "runtime.security",
     "runtime.recover",
 )
