@@ -141,17 +141,18 @@ class LogContents:
 
 def read_log(path: Path) -> LogContents:
     """Read a session log; fall back to a streaming salvage if the writer did not finish it."""
-    from mcap.exceptions import McapError
-
     from runtime.errors import UserError
 
     if not path.exists():
         raise UserError("no such log file", file=path)
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError(f"cannot read: {exc.strerror or exc}", file=path) from None
     contents = LogContents(path=path)
     try:
         _read_complete(io.BytesIO(data), contents)
-    except (McapError, OSError, ValueError, KeyError, IndexError, EOFError, AssertionError) as exc:
+    except _decode_errors() as exc:
         contents = LogContents(path=path, damaged=True, damage=f"{type(exc).__name__}: {exc}".strip())
         _salvage(data, contents)
         if not contents.events and not contents.metadata:
@@ -160,16 +161,29 @@ def read_log(path: Path) -> LogContents:
     return contents
 
 
+def _decode_errors() -> tuple[type[BaseException], ...]:
+    """What mcap, zstandard and lz4 raise on damaged or hostile bytes (found by tests/test_fuzz.py)."""
+    import struct
+
+    import zstandard
+    from mcap.exceptions import McapError
+
+    # RuntimeError: lz4's corrupt-frame error; MemoryError: a forged uncompressed size.
+    return (McapError, OSError, ValueError, KeyError, IndexError, EOFError, AssertionError, TypeError,
+            struct.error, OverflowError, MemoryError, RuntimeError, zstandard.ZstdError)
+
+
 def _decode(topic: str, log_time: int, publish_time: int, raw: bytes) -> Event | None:
+    """One message as an Event, or None if its bytes are not one of ours (never raises)."""
     try:
         payload = json.loads(raw)
-    except (ValueError, UnicodeDecodeError):
+        if not isinstance(payload, dict):
+            return None
+        t = float(payload.pop("t", log_time / 1e9))
+        seq = int(payload.pop("seq", 0))
+    except (ValueError, TypeError, OverflowError, RecursionError):
         return None
-    if not isinstance(payload, dict):
-        return None
-    t = payload.pop("t", log_time / 1e9)
-    seq = payload.pop("seq", 0)
-    return Event(topic=topic, t=float(t), data=payload, seq=int(seq), wall=publish_time / 1e9)
+    return Event(topic=topic, t=t, data=payload, seq=seq, wall=publish_time / 1e9)
 
 
 def _read_complete(stream: BinaryIO, contents: LogContents) -> None:
@@ -189,15 +203,38 @@ def _read_complete(stream: BinaryIO, contents: LogContents) -> None:
             contents.events.append(event)
 
 
-def _salvage(data: bytes, contents: LogContents) -> None:
-    """Read every intact record of a log whose writer was killed (no footer, torn last record)."""
-    from mcap.exceptions import McapError
-    from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+def intact_records(data: bytes, notes: list[str]) -> Iterator[Any]:
+    """Every intact record of a possibly damaged MCAP, in file order, with chunks opened.
+
+    A chunk that fails its CRC or does not decompress is skipped; reading stops at the first
+    torn record (a killed writer's last bytes). What was skipped is appended to `notes`.
+    """
+    from mcap.records import Chunk
     from mcap.stream_reader import StreamReader, breakup_chunk
 
-    channels: dict[int, str] = {}
+    errors = _decode_errors()
+    try:
+        for record in StreamReader(io.BytesIO(data), emit_chunks=True, record_size_limit=_RECORD_LIMIT).records:
+            if not isinstance(record, Chunk):
+                yield record
+            elif record.uncompressed_size > _RECORD_LIMIT:
+                notes.append(f"skipped a chunk claiming {record.uncompressed_size} bytes")
+            else:
+                try:
+                    yield from breakup_chunk(record, validate_crc=True)
+                except errors as exc:  # a torn or corrupted chunk
+                    notes.append(f"skipped a damaged chunk ({type(exc).__name__}: {exc})")
+    except errors as exc:
+        notes.append(f"stopped at a torn record ({type(exc).__name__}: {exc})")
 
-    def take(record: Any) -> None:
+
+def _salvage(data: bytes, contents: LogContents) -> None:
+    """Read every intact record of a log whose writer was killed (no footer, torn last record)."""
+    from mcap.records import Attachment, Channel, Message, Metadata
+
+    channels: dict[int, str] = {}
+    notes: list[str] = []
+    for record in intact_records(data, notes):
         if isinstance(record, Channel):
             channels[record.id] = record.topic
         elif isinstance(record, Message) and record.channel_id in channels:
@@ -208,19 +245,7 @@ def _salvage(data: bytes, contents: LogContents) -> None:
             contents.metadata[record.name] = dict(record.metadata)
         elif isinstance(record, Attachment):
             contents.attachments[record.name] = bytes(record.data)
-
-    try:
-        for record in StreamReader(io.BytesIO(data), emit_chunks=True, record_size_limit=_RECORD_LIMIT).records:
-            if isinstance(record, Chunk):
-                try:
-                    for inner in breakup_chunk(record, validate_crc=True):
-                        take(inner)
-                except (McapError, ValueError, KeyError, EOFError) as exc:  # a torn chunk
-                    contents.damage += f"; skipped a damaged chunk ({exc})"
-            else:
-                take(record)
-    except (McapError, ValueError, KeyError, EOFError, IndexError, AssertionError) as exc:
-        contents.damage += f"; stopped at a torn record ({type(exc).__name__})"
+    contents.damage += "".join(f"; {note}" for note in notes)
 
 
 def iter_events(path: Path) -> Iterator[Event]:
