@@ -153,6 +153,6 @@ def test_signal_stops_the_robot_and_closes_the_log(fake_robot: FakeRobotProcess,
 
 
 def test_fake_robot_bad_bind_address(fake_robot: FakeRobotProcess) -> None:
-    for address in ("tcp://127.0.0.1:99999", fake_robot.address):  # no such port; already in use
+    for address in ("tcp://127.0.0.1:port", fake_robot.address):  # not a port; already in use
         done = nao_session("fake-robot", "--bind", address, timeout=30)
         assert done.returncode == 2 and "cannot bind" in done.stderr and "Traceback" not in done.stderr
