@@ -294,8 +294,12 @@ class NaoqiRobot:
         self._last_sound: tuple[float, float] | None = None   # (monotonic time, azimuth)
 
     @classmethod
-    def from_url(cls, url: str, *, calibration: Any = None, **options: Any) -> "NaoqiRobot":
+    def from_url(cls, url: str, *, calibration: Any = None, program: Any = None, **options: Any) -> "NaoqiRobot":
+        """Build from `naoqi://HOST[:PORT]`; the speech language comes from the scenario (`program`)."""
         host, port = parse_url(url)
+        language = getattr(getattr(getattr(program, "scenario", None), "session", None), "language", None)
+        if isinstance(language, str) and "language" not in options:
+            options["language"] = language
         return cls(host, port, calibration=calibration, **options)
 
     # --- connection ------------------------------------------------------------------------------

@@ -122,7 +122,7 @@ def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
         except ImportError as exc:
             raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
                             where="--robot") from None
-        return NaoqiRobot.from_url(spec, calibration=options.scenario.calibration)
+        return NaoqiRobot.from_url(spec, calibration=options.scenario.calibration, program=options.scenario)
     raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
                     where="--robot")
 
