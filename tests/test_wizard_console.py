@@ -1,0 +1,76 @@
+"""The wizard console in a real terminal: tmux runs it, send-keys presses the wizard's keys."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import uuid
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, SCENARIOS, wait_until
+from runtime.recorder import read_log
+
+pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+
+
+class Tmux:
+    def __init__(self, command: str) -> None:
+        self.name = f"nao-{uuid.uuid4().hex[:8]}"
+        subprocess.run(["tmux", "new-session", "-d", "-s", self.name, "-x", "160", "-y", "45", command],
+                       check=True, cwd=REPO)
+
+    def screen(self) -> str:
+        done = subprocess.run(["tmux", "capture-pane", "-p", "-t", self.name], capture_output=True, text=True)
+        return done.stdout
+
+    def press(self, *keys: str) -> None:
+        subprocess.run(["tmux", "send-keys", "-t", self.name, *keys], check=True)
+
+    def wait_for(self, text: str, timeout: float = 30.0) -> str:
+        assert wait_until(lambda: text in self.screen(), timeout), f"{text!r} never shown:\n{self.screen()}"
+        return self.screen()
+
+    def kill(self) -> None:
+        subprocess.run(["tmux", "kill-session", "-t", self.name], capture_output=True)
+
+
+def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:
+    exit_file = tmp_path / "exit"
+    python = Path(REPO / ".venv" / "bin" / "python")
+    python = python if python.exists() else Path(shutil.which("python3") or "python3")
+    command = (f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
+               f"--child-name Quillon --log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
+    tmux = Tmux(command)
+    try:
+        screen = tmux.wait_for("did the child answer its name?")
+        assert "phase: greeting" in screen and "robot link: up" in screen and "SPACE=success" in screen
+        tmux.press("c")
+        screen = tmux.wait_for("task: JATT #1")
+        assert "mode assess" in screen and "[1] 2 3 4" in screen
+        tmux.press("Space")
+        tmux.wait_for("wizard: success")
+        tmux.press("m")
+        tmux.wait_for("wizard: mark")
+        tmux.press("p")
+        screen = tmux.wait_for("PAUSED")
+        tmux.press("r")
+        tmux.wait_for("wizard: resume")
+        tmux.press("a")
+        tmux.wait_for("press the abort key again")
+        tmux.press("y")
+        assert wait_until(exit_file.exists, 30), tmux.screen()
+        assert exit_file.read_text().strip() == "0"
+    finally:
+        tmux.kill()
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    inputs = [(w["action"], w["accepted"], w["source"]) for w in log.topic("/wizard")]
+    for expected in [("child_answered", True, "keyboard"), ("success", True, "keyboard"), ("mark", True, "keyboard"),
+                     ("pause", True, "keyboard"), ("resume", True, "keyboard"), ("abort", True, "keyboard"),
+                     ("confirm_abort", True, "keyboard")]:
+        assert expected in inputs, (expected, inputs)
+    keys = {w["action"]: w["key"] for w in log.topic("/wizard")}
+    assert keys["success"] == "SPACE" and keys["child_answered"] == "c"
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "aborted"}
+    assert "Quillon" not in str(log.events)
