@@ -189,14 +189,15 @@ class BrowserScreens:
 
         app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._index)
+        app.router.add_get("/favicon.ico", _no_content)
         app.router.add_get("/screen/{screen}", self._page)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws/{screen}", self._websocket)
         app.router.add_get("/media/{path:.+}", self._media_file)
-        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._runner.setup()
         sock = self._bind()
-        await web.SockSite(self._runner, sock, shutdown_timeout=1.0).start()
+        await web.SockSite(self._runner, sock).start()
         self.port = int(sock.getsockname()[1])
         if self.announce:
             for screen in SCREEN_NAMES:
@@ -488,6 +489,12 @@ class BrowserScreens:
             state.held_at_s = float(position)
 
 
+async def _no_content(request: web.Request) -> web.StreamResponse:
+    from aiohttp import web
+
+    return web.Response(status=204)
+
+
 async def _send_quietly(page: _Page, message: dict[str, Any]) -> None:
     with contextlib.suppress(Exception):
         await page.ws.send_str(json.dumps(message))
@@ -525,3 +532,44 @@ def _story_media(story: LoadedStory) -> dict[str, Path]:
 
 def _page_file(name: str) -> Path:
     return Path(str(resources.files("runtime").joinpath("screen_page", name)))
+
+
+class EventCollector:
+    """Follows a backend's events and lets a caller await the one it expects (checks, tests, benchmarks)."""
+
+    def __init__(self, backend: BrowserScreens) -> None:
+        self.backend = backend
+        self.events: list[dict[str, Any]] = []
+        self._changed = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> EventCollector:
+        self._task = asyncio.ensure_future(self._follow())
+        return self
+
+    async def _follow(self) -> None:
+        async for event in self.backend.events():
+            self.events.append(event)
+            self._changed.set()
+
+    def mark(self) -> int:
+        """A position in the events seen so far, for `wait_for(since=...)`."""
+        return len(self.events)
+
+    async def wait_for(self, timeout: float = 10.0, since: int = 0, **match: Any) -> dict[str, Any]:
+        """The first event from position `since` (already seen or to come) whose fields equal `match`."""
+        async def find() -> dict[str, Any]:
+            checked = since
+            while True:
+                for event in self.events[checked:]:
+                    if all(event.get(k) == v for k, v in match.items()):
+                        return event
+                checked = max(checked, len(self.events))
+                self._changed.clear()
+                await self._changed.wait()
+
+        return await asyncio.wait_for(find(), timeout)
+
+    def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()

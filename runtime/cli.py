@@ -18,10 +18,10 @@ from runtime.errors import EXIT_USER_ERROR, UserError
 COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands_session",
     "runtime.fake_robot",
-    "runtime.naoqi_emulator",
     "runtime.inspect_log",
     "runtime.planning_cli",
     "runtime.profiles_cli",
+    "runtime.screens_check",
     "runtime.replay",
     "runtime.security",
     "runtime.recover",

@@ -53,6 +53,8 @@ class SessionOptions:
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
+    profile: str | None = None                # receiver scenarios: --profile
+    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
     # Called once the runner exists, before the session starts: scripted wizards in tests,
     # tools that watch a session in-process. Not used by the command line.
     on_start: Callable[[SessionParts, Runner], None] | None = None
@@ -134,11 +136,11 @@ def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions)
         return FakeScreens(clock)
     if spec.startswith("browser"):
         try:
-            from runtime.browser_screens import BrowserScreens
+            from runtime.browser_screens import BrowserScreens, parse_screens_address
         except ImportError:
             raise UserError("browser screens are not available in this build", where="--screens") from None
-        port = int(spec.split(":", 1)[1]) if ":" in spec else 8765
-        return BrowserScreens(clock=clock, port=port, story=options.scenario.story,
+        host, port = parse_screens_address(spec)
+        return BrowserScreens(clock=clock, host=host, port=port, story=options.scenario.story,
                               brightness=options.scenario.scenario.screens.brightness,
                               jatt_sound=options.scenario.scenario.screens.jatt_sound)
     raise UserError(f"unknown screens {spec!r}: expected fake or browser[:PORT]", where="--screens")
@@ -257,7 +259,8 @@ async def run_session(options: SessionOptions) -> SessionResult:
     else:
         from runtime.wizard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title)
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
+                                  keymap=getattr(runner, "keymap", None))
         session.spawn(run_keyboard(keyboard, session.done))
     outcome = "error"
     loop = asyncio.get_running_loop()

@@ -1,0 +1,172 @@
+"""`nao-session screens-check SCENARIO`: check both displays and the sound before the child comes in.
+
+Serves the screen pages exactly as a session would (same port, brightness and sound settings),
+waits for both pages, shows the test pattern on both, then every still of the story on both
+screens and every clip once — each part's clip on one screen, alternating, with its sound
+localised on that screen, and the theme on both — and ends on black. It prints what each page
+reported (and how long the page took to present it), so a missing display, a file the browser
+cannot decode or a blocked sound shows up here rather than in front of the child.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from runtime.errors import UserError
+
+DEFAULT_WAIT_S = 300.0
+
+
+@dataclass
+class CheckOptions:
+    scenario: Path
+    screens: str = "browser"
+    pattern_s: float = 5.0
+    still_s: float = 2.0
+    clip_max_s: float | None = None
+    wait_s: float = DEFAULT_WAIT_S
+
+
+@dataclass
+class CheckResult:
+    lines: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")
+    p.add_argument("--pattern-s", type=float, default=5.0, help="seconds the test pattern stays up")
+    p.add_argument("--still-s", type=float, default=2.0, help="seconds each still stays up")
+    p.add_argument("--clip-max-s", type=float, default=None, help="cut each clip after this many seconds")
+    p.add_argument("--wait-s", type=float, default=DEFAULT_WAIT_S, help="how long to wait for both pages")
+    p.set_defaults(handler=_command)
+
+
+def _command(args: argparse.Namespace) -> int:
+    for name in ("pattern_s", "still_s", "wait_s", "clip_max_s"):
+        value = getattr(args, name)
+        if value is not None and not 0 <= value <= 3600:
+            raise UserError("must be between 0 and 3600 seconds", where="--" + name.replace("_", "-"))
+    if not args.screens.startswith("browser"):
+        raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
+    options = CheckOptions(scenario=args.scenario, screens=args.screens, pattern_s=args.pattern_s,
+                           still_s=args.still_s, clip_max_s=args.clip_max_s, wait_s=args.wait_s)
+    from runtime.clock import run_with_clock
+
+    result = run_with_clock(lambda: check_screens(options), virtual=False)
+    for problem in result.problems:
+        print(f"problem: {problem}", flush=True)
+    print("screens check: " + ("ok" if not result.problems else f"{len(result.problems)} problem(s)"), flush=True)
+    return 0 if not result.problems else 1
+
+
+async def check_screens(options: CheckOptions) -> CheckResult:
+    from runtime.browser_screens import BrowserScreens, EventCollector, parse_screens_address
+    from runtime.clock import SessionClock
+    from runtime.scenario import load_scenario
+
+    loaded = load_scenario(options.scenario)
+    story = getattr(loaded, "story", None)
+    if story is None:
+        raise UserError("this scenario has no story whose media could be checked", file=options.scenario)
+    host, port = parse_screens_address(options.screens)
+    settings = loaded.scenario.screens
+    clock = SessionClock(asyncio.get_running_loop(), virtual=False)
+    backend = BrowserScreens(clock=clock, host=host, port=port, story=story, brightness=settings.brightness,
+                             jatt_sound=settings.jatt_sound)
+    await backend.start()
+    events = EventCollector(backend).start()
+    check = _Check(backend, events, options)
+    try:
+        await check.wait_for_pages()
+        await check.run(story)
+    finally:
+        events.stop()
+        await backend.close()
+    return check.result
+
+
+class _Check:
+    def __init__(self, backend: Any, events: Any, options: CheckOptions) -> None:
+        self.backend = backend
+        self.events = events
+        self.options = options
+        self.result = CheckResult()
+        self._id = 0
+
+    async def wait_for_pages(self) -> None:
+        for screen in ("left", "right"):
+            if not self.backend.connected(screen):
+                print(f"waiting for the {screen} screen page: {self.backend.url(screen)}", flush=True)
+            try:
+                await asyncio.wait_for(self.backend.wait_connected(screen), self.options.wait_s)
+            except asyncio.TimeoutError:
+                raise UserError(f"the {screen} screen page did not connect within {self.options.wait_s:g} s "
+                                f"(open {self.backend.url(screen)})", where="screens-check") from None
+
+    async def run(self, story: Any) -> None:
+        await self.both("pattern", {}, "pattern_shown", "test pattern")
+        await asyncio.sleep(self.options.pattern_s)
+        for part in story.story.parts:
+            await self.both("image", {"media": part.still}, "image_shown", part.still)
+            await asyncio.sleep(self.options.still_s)
+        for i, part in enumerate(story.story.parts):
+            screen = "left" if i % 2 == 0 else "right"
+            await self.both("black", {}, "black_shown", None, quiet=True)
+            await self.clip([screen], part.clip, "localised", part.clip_duration_s)
+        await self.clip(["left", "right"], story.story.theme_clip, "stereo", story.story.theme_duration_s)
+        await self.both("black", {}, "black_shown", "black")
+
+    def next_id(self) -> int:
+        self._id += 1
+        return self._id
+
+    async def show(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float = 10.0
+                   ) -> dict[str, Any] | None:
+        command_id = self.next_id()
+        await self.backend.send(screen, op, args, command_id)
+        try:
+            return await self.events.wait_for(timeout, screen=screen, command_id=command_id, kind=kind)
+        except asyncio.TimeoutError:
+            errors = [e.get("reason", "") for e in self.events.events
+                      if e.get("screen") == screen and str(e.get("kind", "")).startswith("page_")
+                      and e.get("media") == args.get("media")]
+            detail = f": {errors[-1]}" if errors else ""
+            self.result.problems.append(f"{screen}: {op} {args.get('media', '')} was not presented{detail}")
+            return None
+
+    async def both(self, op: str, args: dict[str, Any], kind: str, label: str | None, quiet: bool = False) -> None:
+        reports = await asyncio.gather(*(self.show(s, op, args, kind) for s in ("left", "right")))
+        if label is not None and not quiet:
+            self._line(label, dict(zip(("left", "right"), reports)))
+
+    async def clip(self, screens: list[str], media: str, sound: str, duration_s: float) -> None:
+        args = {"media": media, "muted": False, "loop": False, "sound": sound, "duration_s": duration_s}
+        started = {screen: await self.show(screen, "clip", args, "clip_started") for screen in screens}
+        self._line(f"{media} ({sound} sound)", started)
+        for screen, report in started.items():
+            if report is not None and report.get("sound_blocked"):
+                self.result.problems.append(f"{screen}: the browser blocked the sound of {media}")
+        limit = duration_s + 5.0 if self.options.clip_max_s is None else self.options.clip_max_s
+        ended = await asyncio.gather(*(self._ended(s, int(r["command_id"]), limit) for s, r in started.items() if r))
+        if self.options.clip_max_s is None and not all(ended):
+            self.result.problems.append(f"{media}: the end of the clip was not reported")
+        for screen in screens:
+            await self.backend.send(screen, "stop", {}, self.next_id())
+
+    async def _ended(self, screen: str, command_id: int, limit: float) -> bool:
+        try:
+            await self.events.wait_for(limit, screen=screen, command_id=command_id, kind="clip_ended")
+            return True
+        except asyncio.TimeoutError:
+            return False
+
+    def _line(self, label: str, reports: dict[str, dict[str, Any] | None]) -> None:
+        shown = ", ".join(f"{s} {r['latency_ms']:.0f} ms" if r else f"{s} NOT SHOWN" for s, r in reports.items())
+        self.result.lines.append(f"  {label}: {shown}")
+        print(self.result.lines[-1], flush=True)

@@ -1,0 +1,413 @@
+"""The browser screens in a real headless Chromium: pages, pixels, clips, sound routing, reconnection.
+
+Every check drives the real server (aiohttp, real sockets) and the real page in Debian's
+chromium through Playwright (never a downloaded browser); the test skips when no chromium
+binary is installed. Waits are for the page's own reports, with generous timeouts.
+"""
+from __future__ import annotations
+
+import asyncio
+import io
+import shutil
+import subprocess
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from runtime.browser_screens import (BrowserScreens, EventCollector, ScreenState, audio_for, is_loopback,
+                                     parse_screens_address)
+from runtime.errors import UserError
+from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
+
+STORY_MEDIA = REPO / "stories" / "pip-learns-to-fly" / "media"
+STILL_A = (200, 120, 40)
+STILL_B = (40, 160, 220)
+BRIGHTNESS = 0.5
+VIEW = {"width": 320, "height": 180}
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--autoplay-policy=no-user-gesture-required"]
+
+
+def chromium_binary() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
+
+
+CHROMIUM = chromium_binary()
+browser_test = pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium)")
+
+
+# --- a small story with known still colours -----------------------------------------------------
+STORY_TOML = """
+title = "Screens test"
+theme_clip = "media/theme.webm"
+theme_duration_s = 15.0
+[greeting]
+introduction = "Hello!"
+ask_name = "What is your name?"
+[farewell]
+text = "Goodbye!"
+[[parts]]
+id = "a"
+still = "media/a.png"
+clip = "media/a.webm"
+narration = ["One."]
+[[parts]]
+id = "b"
+still = "media/b.png"
+clip = "media/b.webm"
+narration = ["Two."]
+"""
+
+
+@pytest.fixture
+def story_path(tmp_path: Path) -> Path:
+    from PIL import Image
+
+    media = tmp_path / "story" / "media"
+    media.mkdir(parents=True)
+    Image.new("RGB", (64, 36), STILL_A).save(media / "a.png")
+    Image.new("RGB", (64, 36), STILL_B).save(media / "b.png")
+    for name, source in (("a.webm", "p01.webm"), ("b.webm", "p02.webm"), ("theme.webm", "theme.webm")):
+        shutil.copy(STORY_MEDIA / source, media / name)
+    path = tmp_path / "story" / "story.toml"
+    path.write_text(STORY_TOML, encoding="utf-8")
+    return path
+
+
+def scenario_for(story: Path, jatt_sound: str = "panned") -> Path:
+    path = story.parent / "scenario.toml"
+    path.write_text(f'[session]\ntitle = "Screens check"\nstory = "{story.name}"\n'
+                    f'[assessment]\nparts = 1\n[main]\nparts = 1\n'
+                    f'[screens]\nbrightness = {BRIGHTNESS}\njatt_sound = "{jatt_sound}"\n', encoding="utf-8")
+    return path
+
+
+# --- harness: the server and a browser on one loop -----------------------------------------------
+@dataclass
+class Rig:
+    backend: BrowserScreens
+    events: EventCollector
+    browser: Any
+    next_id: int = 0
+
+    async def open(self, screen: str, url: str | None = None) -> Any:
+        mark = self.events.mark()
+        page = await self.browser.new_page(viewport=VIEW)
+        await page.goto(url or self.backend.url(screen))
+        await self.events.wait_for(20, since=mark, screen=screen, kind="connected")
+        return page
+
+    async def command(self, screen: str, op: str, kind: str | None, **args: Any) -> dict[str, Any] | None:
+        self.next_id += 1
+        mark = self.events.mark()
+        await self.backend.send(screen, op, args, self.next_id)
+        if kind is None:
+            return None
+        return await self.events.wait_for(20, since=mark, screen=screen, command_id=self.next_id, kind=kind)
+
+
+@asynccontextmanager
+async def rig(story: Path, **options: Any) -> AsyncIterator[Rig]:
+    from playwright.async_api import async_playwright
+
+    from runtime.clock import SessionClock
+    from runtime.story import load_story
+
+    clock = SessionClock(asyncio.get_running_loop(), virtual=False)
+    options.setdefault("brightness", BRIGHTNESS)
+    backend = BrowserScreens(clock=clock, port=0, story=load_story(story), announce=False, **options)
+    await backend.start()
+    events = EventCollector(backend).start()
+    try:
+        async with async_playwright() as p:
+            browser = await p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            try:
+                yield Rig(backend, events, browser)
+            finally:
+                await browser.close()
+    finally:
+        events.stop()
+        await backend.close()
+
+
+def run(body: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(asyncio.wait_for(body(), 90))
+
+
+async def pixels(page: Any) -> Any:
+    from PIL import Image
+
+    return Image.open(io.BytesIO(await page.screenshot())).convert("RGB")
+
+
+def assert_colour(image: Any, expected: tuple[int, int, int], where: str, tolerance: int = 6) -> None:
+    w, h = image.size
+    for x, y in ((w // 2, h // 2), (w // 4, h // 4), (3 * w // 4, 3 * h // 4)):
+        got = image.getpixel((x, y))
+        assert all(abs(g - e) <= tolerance for g, e in zip(got, expected)), f"{where}: pixel {(x, y)} is {got}, expected {expected}"
+
+
+def dimmed(colour: tuple[int, int, int]) -> tuple[int, int, int]:
+    return tuple(round(c * BRIGHTNESS) for c in colour)  # type: ignore[return-value]
+
+
+async def clip_state(page: Any) -> dict[str, Any]:
+    return (await page.evaluate("window.screenState()"))["clip"]
+
+
+# --- without a browser ----------------------------------------------------------------------------
+def test_screens_address_parsing() -> None:
+    assert parse_screens_address("browser") == ("127.0.0.1", 8765)
+    assert parse_screens_address("browser:9000") == ("127.0.0.1", 9000)
+    assert parse_screens_address("browser:0.0.0.0:9001") == ("0.0.0.0", 9001)
+    assert parse_screens_address("browser:[::1]:9002") == ("::1", 9002)
+    for bad in ("browser:", "browser:port", "browser:70000", "browserx"):
+        with pytest.raises(UserError):
+            parse_screens_address(bad)
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
+
+
+def test_sound_routing_rules() -> None:
+    localised = {"media": "m.webm", "muted": False, "sound": "localised"}
+    assert audio_for("left", localised, "panned") == {"muted": False, "pan": -1.0}
+    assert audio_for("right", localised, "panned") == {"muted": False, "pan": 1.0}
+    assert audio_for("right", localised, "screen_speakers") == {"muted": False, "pan": None}
+    assert audio_for("left", {"muted": True, "sound": "none"}, "panned")["muted"] is True
+    assert audio_for("left", {"muted": False, "sound": "none"}, "screen_speakers")["muted"] is True
+    theme = {"media": "t.webm", "muted": False, "sound": "stereo"}
+    playing = ScreenState(op="clip", args={**theme, "_sent_at": 10.0})
+    second = audio_for("right", theme, "panned", playing, now=10.01)
+    assert second["muted"] is True and second["pan"] == 0.0      # the theme is not heard twice
+    assert audio_for("right", theme, "panned", playing, now=30.0) == {"muted": False, "pan": 0.0}
+    assert audio_for("right", theme, "screen_speakers", playing, now=10.01) == {"muted": False, "pan": None}
+
+
+def test_clip_position_for_restoring() -> None:
+    state = ScreenState(op="clip", args={"duration_s": 12.0, "loop": False}, started_at=100.0)
+    assert state.clip_position(105.0) == (5.0, False)
+    assert state.clip_position(200.0) == (12.0, True)                    # ended: hold the last frame
+    looping = ScreenState(op="clip", args={"duration_s": 12.0, "loop": True}, started_at=100.0)
+    assert looping.clip_position(125.0) == pytest.approx((1.0, False))
+    stopped = ScreenState(op="clip", args={"duration_s": 12.0}, started_at=100.0, held_at_s=3.5)
+    assert stopped.clip_position(150.0) == (3.5, True)
+
+
+# --- in Chromium ----------------------------------------------------------------------------------
+@browser_test
+def test_page_connects_and_shows_still_then_black(story_path: Path) -> None:
+    async def body() -> None:
+        async with rig(story_path) as r:
+            page = await r.open("left")
+            assert r.backend.connected("left") and not r.backend.connected("right")
+            before = r.backend.clock.now()
+            shown = await r.command("left", "image", "image_shown", media="media/a.png")
+            assert shown is not None
+            assert before <= shown["presented_at"] <= r.backend.clock.now()
+            assert 0 <= shown["latency_ms"] < 5000 and shown["media"] == "media/a.png"
+            assert_colour(await pixels(page), dimmed(STILL_A), "still a at brightness 0.5")
+            await r.command("left", "image", "image_shown", media="media/b.png")
+            assert_colour(await pixels(page), dimmed(STILL_B), "still b")
+            black = await r.command("left", "black", "black_shown")
+            assert black is not None and black["presented_at"] >= shown["presented_at"]
+            assert_colour(await pixels(page), (0, 0, 0), "black", tolerance=1)
+            state = await page.evaluate("window.screenState()")
+            assert state["shown"] == [] and state["brightness"] == pytest.approx(BRIGHTNESS)
+
+    run(body)
+
+
+@browser_test
+def test_clips_play_muted_or_localised_stop_and_end(story_path: Path) -> None:
+    async def body() -> None:
+        async with rig(story_path, jatt_sound="panned") as r:
+            left, right = await r.open("left"), await r.open("right")
+            muted = await r.command("left", "clip", "clip_started", media="media/a.webm", muted=True,
+                                    loop=False, sound="none", duration_s=12.0)
+            assert muted is not None and muted["muted"] is True and muted["paused"] is False
+            t0 = (await clip_state(left))["currentTime"]
+            await asyncio.sleep(0.5)
+            playing = await clip_state(left)
+            assert playing["currentTime"] > t0 and not playing["paused"] and playing["muted"]
+            assert max((await pixels(left)).getpixel((160, 90))) > 10        # a video frame, not black
+
+            loud = await r.command("right", "clip", "clip_started", media="media/b.webm", muted=False,
+                                   loop=True, sound="localised", duration_s=12.0)
+            assert loud is not None and loud["muted"] is False and loud["pan"] == 1.0 and loud["loop"] is True
+            state = await right.evaluate("window.screenState()")
+            assert state["clip"]["pan"] == 1.0 and not state["clip"]["muted"] and state["audio"] == "running"
+
+            await r.command("left", "unmute", "clip_unmuted")
+            assert (await clip_state(left))["muted"] is False
+            stopped = await r.command("left", "stop", "clip_stopped")
+            assert stopped is not None and stopped["paused"] is True
+            held = await clip_state(left)
+            await asyncio.sleep(0.3)
+            assert (await clip_state(left))["currentTime"] == held["currentTime"]    # holds its frame
+            assert held["paused"]
+
+            ending = await r.command("left", "clip", "clip_started", media="media/a.webm", muted=True,
+                                     loop=False, sound="none", from_s=11.0, duration_s=12.0)
+            assert ending is not None
+            ended = await r.events.wait_for(20, screen="left", kind="clip_ended", command_id=r.next_id)
+            assert ended["presented_at"] > ending["presented_at"] + 0.5
+            assert (await clip_state(left))["ended"] is True
+            image = await pixels(left)
+            assert max(image.getpixel((160, 90))) > 10      # the last frame stays, not black
+
+    run(body)
+
+
+@browser_test
+def test_reconnecting_page_gets_the_current_state(story_path: Path) -> None:
+    async def body() -> None:
+        async with rig(story_path) as r:
+            page = await r.open("left")
+            await r.command("left", "image", "image_shown", media="media/a.png")
+            mark = r.events.mark()
+            await page.close()
+            await r.events.wait_for(20, since=mark, screen="left", kind="disconnected")
+            assert not r.backend.connected("left")
+            await r.command("left", "image", None, media="media/b.png")   # sent while no page is there
+            mark = r.events.mark()
+            page = await r.open("left")
+            restored = await r.events.wait_for(20, since=mark, screen="left", kind="image_shown")
+            assert restored["restored"] is True and restored["command_id"] == r.next_id
+            assert_colour(await pixels(page), dimmed(STILL_B), "restored still")
+
+            started = await r.command("left", "clip", "clip_started", media="media/a.webm", muted=True, loop=False,
+                                      sound="none", duration_s=12.0)
+            assert started is not None
+            await asyncio.sleep(1.0)
+            await page.close()
+            mark = r.events.mark()
+            page = await r.open("left")
+            again = await r.events.wait_for(20, since=mark, screen="left", kind="clip_started")
+            assert again["restored"] is True and again["position_s"] >= 0.9
+            state = await clip_state(page)
+            assert state["media"] == "media/a.webm" and not state["paused"] and state["currentTime"] >= 0.9
+
+            newer = await r.browser.new_page(viewport=VIEW)          # a second page takes over the screen
+            mark = r.events.mark()
+            await newer.goto(r.backend.url("left"))
+            await r.events.wait_for(20, since=mark, screen="left", kind="clip_started", restored=True)
+            await asyncio.sleep(1.5)
+            assert (await page.evaluate("window.screenState()"))["connected"] is False
+            assert r.backend.connected("left")
+
+    run(body)
+
+
+@browser_test
+def test_non_loopback_needs_the_token(story_path: Path) -> None:
+    async def body() -> None:
+        import aiohttp
+
+        async with rig(story_path, host="0.0.0.0", token="s3cret-token") as r:
+            base = f"http://127.0.0.1:{r.backend.port}"
+            assert r.backend.url("left").endswith("/screen/left?token=s3cret-token")
+            async with aiohttp.ClientSession() as http:
+                for path in ("/ws/left", "/media/media/a.png", "/ws/left?token=wrong"):
+                    async with http.get(base + path) as resp:
+                        assert resp.status == 403, path
+                async with http.get(base + "/media/media/a.png?token=s3cret-token") as resp:
+                    assert resp.status == 200
+                async with http.get(base + "/media/story.toml?token=s3cret-token") as resp:
+                    assert resp.status == 404         # only the story's media are served
+            page = await r.open("left", url=f"{base}/screen/left?token=s3cret-token")
+            await r.command("left", "image", "image_shown", media="media/a.png")
+            assert_colour(await pixels(page), dimmed(STILL_A), "still through the token")
+
+    run(body)
+
+
+@browser_test
+def test_screens_check_command(story_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    port = free_port()
+    scenario = scenario_for(story_path)
+    proc = subprocess.Popen([*CLI, "screens-check", str(scenario), "--screens", f"browser:{port}",
+                             "--pattern-s", "0.3", "--still-s", "0.2", "--clip-max-s", "0.5", "--wait-s", "60"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        assert "left screen page" in proc.stderr.readline()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            pages = [browser.new_page(viewport=VIEW) for _ in range(2)]
+            for page, screen in zip(pages, ("left", "right")):
+                page.goto(f"http://127.0.0.1:{port}/screen/{screen}")
+            out, err = proc.communicate(timeout=60)
+            browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out + err
+    for label in ("test pattern", "media/a.png", "media/b.png", "media/a.webm (localised sound)",
+                  "media/b.webm (localised sound)", "media/theme.webm (stereo sound)"):
+        assert f"  {label}: " in out, out
+    assert "NOT SHOWN" not in out and "screens check: ok" in out
+
+
+def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:
+    port = free_port()
+    result = subprocess.run([*CLI, "screens-check", str(scenario_for(story_path)), "--screens", f"browser:{port}",
+                             "--wait-s", "0.5"], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert result.returncode == 2
+    assert "the left screen page did not connect within 0.5 s" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+# --- a whole session with real screens ---------------------------------------------------------------
+@browser_test
+def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    from runtime.recorder import read_log
+
+    port = free_port()
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
+                             f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
+                             "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        assert "left screen page" in proc.stderr.readline()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            for screen in ("left", "right"):
+                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}")
+            out, err = proc.communicate(timeout=150)
+            browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        robot.stop()
+    assert proc.returncode == 0, out + err
+    log = read_log(next(tmp_path.glob("*.mcap")))
+    commands = {e.data["id"]: e for e in log.events if e.topic == "/screen/command"}
+    reports = [e for e in log.events if e.topic == "/screen/event" and "presented_at" in e.data]
+    kinds = {e.data["kind"] for e in reports}
+    assert {"image_shown", "black_shown", "clip_started"} <= kinds, kinds
+    end = max(e.t for e in log.events)
+    for event in reports:
+        command = commands[event.data["command_id"]]
+        assert command.data["screen"] == event.data["screen"]
+        assert command.t - 0.05 <= event.data["presented_at"] <= end + 0.05
+        assert 0 <= event.data["latency_ms"] < 5000
+    shown = {(e.data["screen"], e.data["kind"]) for e in reports}
+    assert ("left", "black_shown") in shown and ("right", "black_shown") in shown
+    assert any(m.get("screens") == f"browser:{port}" for m in log.metadata.values())
