@@ -18,6 +18,7 @@ from runtime.errors import EXIT_USER_ERROR, UserError
 COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands_session",
     "runtime.fake_robot",
+    "runtime.naoqi_emulator",
     "runtime.inspect_log",
     "runtime.planning_cli",
     "runtime.profiles_cli",

@@ -53,8 +53,6 @@ class SessionOptions:
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
-    profile: str | None = None                # receiver scenarios: --profile
-    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
     # Called once the runner exists, before the session starts: scripted wizards in tests,
     # tools that watch a session in-process. Not used by the command line.
     on_start: Callable[[SessionParts, Runner], None] | None = None
@@ -259,8 +257,7 @@ async def run_session(options: SessionOptions) -> SessionResult:
     else:
         from runtime.wizard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
-                                  keymap=getattr(runner, "keymap", None))
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title)
         session.spawn(run_keyboard(keyboard, session.done))
     outcome = "error"
     loop = asyncio.get_running_loop()
