@@ -64,6 +64,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     run = sub.add_parser("run", help="run a session from a scenario file")
     run.add_argument("scenario", type=Path)
     _add_session_options(run)
+    run.add_argument("--profile", default=None, metavar="RNA=v,RJA=v,LANG=v,PNT=v|random|customisations|sampled:MODEL.json",
+                     help="receiver scenarios: the robot's simulated-child profile (default: the scenario's)")
+    run.add_argument("--perception-script", type=Path, default=None, metavar="FILE",
+                     help="receiver scenarios: timed perception events (JSON lines) fed to the fake robot")
     run.set_defaults(handler=_run_command)
 
     demo = sub.add_parser("demo", help="the bundled storytelling session: fake robot, simulated child, virtual time")
@@ -92,7 +96,10 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         raise UserError("virtual time needs --screens fake", where="--screens")
     if args.wizard == "keyboard" and not sys.stdin.isatty():
         raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
-    return SessionOptions(scenario=scenario, robot=args.robot, wizard=args.wizard,
+    from runtime.receiver_scenario import receiver_session_options
+
+    receiver = receiver_session_options(scenario, args)  # --profile, --perception-script (checked)
+    return SessionOptions(**receiver, scenario=scenario, robot=args.robot, wizard=args.wizard,
                           sim_child=parse_sim_child(args.sim_child), child_name=args.child_name,
                           participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
                           log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
@@ -144,6 +151,9 @@ def _demo_command(args: argparse.Namespace) -> int:
 
 def _validate_command(args: argparse.Namespace) -> int:
     loaded = load_scenario(args.scenario)
+    if getattr(loaded, "kind", "") == "receiver":
+        print("\n".join(loaded.describe_lines()))  # type: ignore[attr-defined]
+        return 0
     story = loaded.story.story
     cfg = loaded.scenario
     print(f"{args.scenario}: ok — {cfg.session.title}")

@@ -115,6 +115,8 @@ class SessionStatus:
 
 def _prompt_text(data: dict[str, Any]) -> str:
     kind = data["kind"]
+    if data.get("text"):  # prompts that carry their own wording (receiver codings, feedback)
+        return str(data["text"])
     if kind == "ask_name":
         return f"did the child answer its name? c = child, o = parent (ask {data.get('asks')})"
     if kind == "imitation":

@@ -181,6 +181,10 @@ def load_scenario(path: Path) -> LoadedScenario:
     path = Path(path)
     raw = read_toml(path)
     kind = raw.get("kind", "storytelling") if isinstance(raw, dict) else None
+    if kind == "receiver":  # the reversed tasks (robot as a simulated child): runtime.receiver_scenario
+        from runtime.receiver_scenario import load_receiver
+
+        return load_receiver(path, raw)  # type: ignore[return-value]
     if kind != "storytelling":
         raise UserError(f"this scenario kind is not runnable here: {kind!r} (expected 'storytelling')",
                         file=path, where="kind")

@@ -53,6 +53,8 @@ class SessionOptions:
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
+    profile: str | None = None                # receiver scenarios: --profile
+    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
     # Called once the runner exists, before the session starts: scripted wizards in tests,
     # tools that watch a session in-process. Not used by the command line.
     on_start: Callable[[SessionParts, Runner], None] | None = None
@@ -257,7 +259,8 @@ async def run_session(options: SessionOptions) -> SessionResult:
     else:
         from runtime.wizard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title)
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
+                                  keymap=getattr(runner, "keymap", None))
         session.spawn(run_keyboard(keyboard, session.done))
     outcome = "error"
     loop = asyncio.get_running_loop()

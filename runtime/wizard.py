@@ -47,7 +47,8 @@ Submit = Callable[..., bool]  # submit(action, *, source, key, value) -> accepte
 class KeyboardWizard:
     """A full-terminal console; `run()` until `stop()` is called at the end of the session."""
 
-    def __init__(self, status: SessionStatus, submit: Submit, title: str) -> None:
+    def __init__(self, status: SessionStatus, submit: Submit, title: str,
+                 keymap: tuple[Key, ...] | None = None) -> None:
         from prompt_toolkit.application import Application
         from prompt_toolkit.key_binding import KeyBindings
         from prompt_toolkit.layout import HSplit, Layout, Window
@@ -56,8 +57,9 @@ class KeyboardWizard:
         self._status = status
         self._submit = submit
         self._title = title
+        self._keymap = keymap or KEYMAP  # a scenario kind may bring its own keys (receiver tasks)
         bindings = KeyBindings()
-        for key in KEYMAP:
+        for key in self._keymap:
             bindings.add(key.key)(self._handler(key))
         bindings.add("c-c")(lambda event: self._submit("abort", source="keyboard", key="ctrl-c"))
         body = Window(FormattedTextControl(self._render), wrap_lines=True)
@@ -70,7 +72,7 @@ class KeyboardWizard:
         return handle
 
     def _render(self) -> str:
-        keys = "  ".join(f"{k.label}={k.action if k.value is None else f'imitation {k.value}'}" for k in KEYMAP)
+        keys = "  ".join(f"{k.label}={k.action if k.value is None else f'{k.action} {k.value}'}" for k in self._keymap)
         lines = [f"nao-session wizard — {self._title}", *self._status.lines(), "", keys]
         return "\n".join(lines)
 
