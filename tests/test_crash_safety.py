@@ -1,0 +1,155 @@
+"""kill -9 a real-clock session at random moments: the log survives (after `recover`) and the robot
+(a fake robot in its own process) is sent to its safe state by its own watchdog.
+
+Which events were published is known from a witness (tests/_witness_run.py): the runtime is the
+real `nao-session run`, plus one bus subscriber that appends each event's seq, wall time and topic
+to a file with an unbuffered write. After the kill and `nao-session recover`, every event the
+witness saw more than `BOUND_S` before the kill must be in the recovered log, in order, with no
+gaps or duplicates. The recorder's design bound is FLUSH_INTERVAL_S + the session's 0.1 s flush
+tick (0.35 s); BOUND_S adds slack for a busy 2-core machine, and the test reports the oldest event
+actually lost.
+"""
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port, wait_until
+from runtime.recorder import FLUSH_INTERVAL_S, intact_records, read_log
+
+WITNESS = REPO / "tests" / "_witness_run.py"
+KILLS = 20
+LANES = 5                      # sessions killed in parallel, each against its own fake robot process
+DESIGN_BOUND_S = FLUSH_INTERVAL_S + 0.1
+BOUND_S = 1.0                  # what the test holds the recorder to (design bound + scheduling slack)
+WATCHDOG_S = 0.6
+
+
+@dataclass
+class Witnessed:
+    seq: int
+    wall: float
+    topic: str
+
+
+@dataclass
+class KillOutcome:
+    delay_s: float
+    published: int
+    recovered: int
+    lost: int
+    oldest_lost_age_s: float
+    watchdog_stops_before: int
+    state: dict
+
+
+def read_witness(path: Path) -> list[Witnessed]:
+    rows = []
+    for line in path.read_text().splitlines():
+        parts = line.split(" ")
+        if len(parts) == 3:  # the very last line may be torn by the kill
+            rows.append(Witnessed(int(parts[0]), float(parts[1]), parts[2]))
+    return rows
+
+
+def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, seed: int) -> KillOutcome:
+    workdir.mkdir(parents=True)
+    witness = workdir / "witness.txt"
+    before = robot.state()["state"]["watchdog_stops"]
+    proc = subprocess.Popen([sys.executable, str(WITNESS), str(witness), "run", str(SCENARIOS / "smoke.toml"),
+                             "--wizard", "simulated", "--robot", f"fake+{robot.address}", "--seed", str(seed),
+                             "--log-dir", str(workdir / "logs"), "--quiet"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert wait_until(lambda: witness.exists() and witness.stat().st_size > 0, timeout=30), \
+            proc.stderr.read().decode() if proc.poll() is not None and proc.stderr else "no session start"
+        time.sleep(delay_s)
+        assert proc.poll() is None, "the session ended before the kill"
+        kill_wall = time.time()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    # The robot's own watchdog notices the silent heartbeat and stops it.
+    assert wait_until(lambda: robot.state()["state"]["watchdog_stops"] == before + 1, timeout=10, interval=0.2)
+    state = robot.state()
+
+    logs = list((workdir / "logs").glob("*.mcap"))
+    assert len(logs) == 1, logs
+    fixed = workdir / "fixed.mcap"
+    done = subprocess.run([*CLI, "recover", str(logs[0]), "-o", str(fixed)], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "was damaged" in done.stdout
+
+    published = read_witness(witness)
+    recovered = check_recovered_log(fixed, published)
+    lost = published[len(recovered):]
+    oldest = max((kill_wall - w.wall for w in lost), default=0.0)
+    return KillOutcome(delay_s, len(published), len(recovered), len(lost), oldest, before, state)
+
+
+def check_recovered_log(fixed: Path, published: list[Witnessed]) -> list[int]:
+    """The recovered log is a valid MCAP whose events are a gap-free prefix of what was published."""
+    log = read_log(fixed)
+    assert not log.damaged, log.damage
+    assert log.session.get("session_id") and log.attachments, "metadata and attachments survive"
+    assert log.metadata["recovery"]["was_damaged"] == "true"
+    # File order: the messages' sequence numbers rise one by one from 1.
+    notes: list[str] = []
+    in_file = [r.sequence for r in intact_records(fixed.read_bytes(), notes) if type(r).__name__ == "Message"]
+    assert not notes
+    assert in_file == list(range(1, len(in_file) + 1)), "gaps, duplicates or disorder in the recovered log"
+    # read_log's time order is the same order, and each event is the one the witness saw.
+    assert [e.seq for e in log.events] == in_file
+    by_seq = {w.seq: w for w in published}
+    for event in log.events:
+        assert event.seq in by_seq, f"event {event.seq} was never published"
+        assert by_seq[event.seq].topic == event.topic
+        assert abs(by_seq[event.seq].wall - event.wall) < 1e-3
+    return in_file
+
+
+@pytest.mark.slow
+def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: Path) -> None:
+    rng = random.Random(20261213)
+    delays = [round(rng.uniform(0.1, 5.0), 2) for _ in range(KILLS)]
+    robots = [FakeRobotProcess(free_port(), "--time-scale", "0.25", "--watchdog", str(WATCHDOG_S)).start()
+              for _ in range(LANES)]
+    try:
+        def lane(i: int) -> list[KillOutcome]:
+            return [kill_one_session(robots[i], tmp_path / f"lane{i}" / f"kill{k:02d}", delays[k], seed=k)
+                    for k in range(i, KILLS, LANES)]
+
+        with ThreadPoolExecutor(LANES) as pool:
+            outcomes = [o for lane_outcomes in pool.map(lane, range(LANES)) for o in lane_outcomes]
+    finally:
+        for robot in robots:
+            robot.stop()
+
+    assert len(outcomes) == KILLS
+    for o in outcomes:
+        assert o.oldest_lost_age_s <= BOUND_S, o
+        assert o.state["still_and_silent"], o.state
+        assert o.state["state"]["speaking"] is None and o.state["state"]["moving"] == []
+        assert o.state["state"]["posture"] == "Stand" and o.state["state"]["stiff"], "never limp while standing"
+    summary = {"kills": KILLS, "survived": len(outcomes),  # each: recovered, checked, robot safe
+               "events_published": sum(o.published for o in outcomes),
+               "events_recovered": sum(o.recovered for o in outcomes),
+               "events_lost_total": sum(o.lost for o in outcomes),
+               "events_lost_older_than_bound": 0,
+               "oldest_lost_age_s": round(max(o.oldest_lost_age_s for o in outcomes), 3),
+               "design_bound_s": DESIGN_BOUND_S, "test_bound_s": BOUND_S,
+               "watchdog_safe_stops": len(outcomes)}
+    print("crash-safety:", json.dumps(summary))
