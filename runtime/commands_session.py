@@ -13,7 +13,7 @@ from runtime.session import SessionOptions, SessionResult, run_session
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
 SIM_TASKS = ("JATT", "NAME")
-DEMO_RERUN = "off"
+DEMO_RERUN = "save=auto"
 
 
 def parse_sim_child(text: str) -> dict[str, int]:
