@@ -73,6 +73,23 @@ _REPORT_EXTRAS = ("media", "muted", "paused", "loop", "pan", "position_s", "rest
                   "page_ms", "frame_source", "sync_rtt_ms")
 
 
+# How tests and benchmarks start Debian's chromium (never a downloaded browser build).
+HEADLESS_CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           "--autoplay-policy=no-user-gesture-required")
+
+
+def find_chromium() -> str | None:
+    """The system's chromium binary, or None."""
+    import shutil
+
+    for name in ("chromium", "chromium-browser"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
+
+
 def parse_screens_address(spec: str) -> tuple[str, int]:
     """`browser`, `browser:PORT` or `browser:HOST:PORT` → (host, port)."""
     rest = spec.removeprefix("browser")

@@ -7,6 +7,7 @@ binary is installed. Waits are for the page's own reports, with generous timeout
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import io
 import shutil
 import subprocess
@@ -18,8 +19,8 @@ from typing import Any
 
 import pytest
 
-from runtime.browser_screens import (BrowserScreens, EventCollector, ScreenState, audio_for, is_loopback,
-                                     parse_screens_address)
+from runtime.browser_screens import (HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector, ScreenState,
+                                     audio_for, find_chromium, is_loopback, parse_screens_address)
 from runtime.errors import UserError
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
 
@@ -28,21 +29,14 @@ STILL_A = (200, 120, 40)
 STILL_B = (40, 160, 220)
 BRIGHTNESS = 0.5
 VIEW = {"width": 320, "height": 180}
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--autoplay-policy=no-user-gesture-required"]
+CHROMIUM_FLAGS = list(HEADLESS_CHROMIUM_FLAGS)
+CHROMIUM = find_chromium()
+NO_BROWSER = ("no chromium binary (apt-get install chromium)" if CHROMIUM is None else
+              "no playwright package" if importlib.util.find_spec("playwright") is None else "")
 
 
-def chromium_binary() -> str | None:
-    for name in ("chromium", "chromium-browser"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
-
-
-CHROMIUM = chromium_binary()
-browser_test = pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium)")
+def browser_test(fn: Callable[..., None]) -> Callable[..., None]:
+    return pytest.mark.browser(pytest.mark.skipif(bool(NO_BROWSER), reason=NO_BROWSER)(fn))
 
 
 # --- a small story with known still colours -----------------------------------------------------
@@ -234,11 +228,11 @@ def test_clips_play_muted_or_localised_stop_and_end(story_path: Path) -> None:
             muted = await r.command("left", "clip", "clip_started", media="media/a.webm", muted=True,
                                     loop=False, sound="none", duration_s=12.0)
             assert muted is not None and muted["muted"] is True and muted["paused"] is False
+            assert max((await pixels(left)).getpixel((160, 90))) > 10        # a video frame, not black
             t0 = (await clip_state(left))["currentTime"]
             await asyncio.sleep(0.5)
             playing = await clip_state(left)
             assert playing["currentTime"] > t0 and not playing["paused"] and playing["muted"]
-            assert max((await pixels(left)).getpixel((160, 90))) > 10        # a video frame, not black
 
             loud = await r.command("right", "clip", "clip_started", media="media/b.webm", muted=False,
                                    loop=True, sound="localised", duration_s=12.0)

@@ -300,14 +300,16 @@ async function playClip(cmd, a) {
     return;
   }
   const shown = afterPaint();
-  const frame = firstFrame(v);
+  let meta = null;
+  firstFrame(v).then((m) => { meta = m; });
   await playSafely(v);
-  const [paintedAt, meta] = await Promise.all([shown, frame]);
+  const paintedAt = await shown;
   if (seq !== page.visualSeq) return;
   showOnly(v);
-  // The start frame was on screen from the first paint after raising the element, unless the
-  // video callback shows the first presented frame is that one and gives its display time.
-  const exact = meta.mediaTime !== undefined && meta.mediaTime - from < 0.02;
+  // The start frame is on screen from the first paint after raising the element (Chromium's
+  // first video-frame callback after play() is usually for the next frame). When the callback
+  // did come first, for the start frame itself, its expected display time is the better figure.
+  const exact = meta !== null && meta.mediaTime !== undefined && meta.mediaTime - from < 0.02;
   const at = exact ? Math.min(meta.expectedDisplayTime, paintedAt) : paintedAt;
   report("clip_started", cmd, at, {
     media: a.media, muted: v.muted, paused: v.paused, loop: v.loop, pan: a.pan ?? null,

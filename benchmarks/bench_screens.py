@@ -1,0 +1,122 @@
+"""Screen benchmarks (issue 7): command sent → the page's report that it presented it, on loopback.
+
+A real headless Chromium (Debian's `chromium`, driven by Playwright) shows the story's media on
+the left screen page at 1280x720. For each command the benchmark records:
+
+* `…presented_ms` — the page's own `latency_ms`: from the command leaving the runtime (its
+  `sent_at`, taken just before the WebSocket send) to the presentation the page measured (the
+  second animation frame after the change for a still; for a clip, the paint that first carries
+  its start frame, or the first frame's `requestVideoFrameCallback` display time), with the
+  page's clock mapped onto the session clock by NTP-style pings over the same socket;
+* `…report_ms` — from just before the send to the report's arrival back in the runtime (what the
+  session can know at the earliest; it includes the report's own trip back).
+
+Goals: still image p99 ≤ 50 ms, pre-loaded clip's first frame p99 ≤ 100 ms. Baseline in the
+same run: a bare WebSocket round trip to the page and back (no rendering). Commands are paced
+30–80 ms apart after each report, alternating two stills / two pre-loaded clips.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STORY = Path(__file__).resolve().parent.parent / "stories" / "pip-learns-to-fly" / "story.toml"
+N_ECHO = 300
+N_IMAGE = 200
+N_CLIP = 100
+VIEWPORT = {"width": 1280, "height": 720}
+GOALS_P99_MS = {"image": 50.0, "clip_first_frame": 100.0}
+
+
+def _emit(name: str, samples: list[float], goal: float | None = None) -> None:
+    p50, p99 = np.percentile(samples, [50, 99])
+    line: dict[str, Any] = {"name": name, "unit": "ms", "p50": round(float(p50), 2), "p99": round(float(p99), 2),
+                            "n": len(samples)}
+    if goal is not None:
+        line["goal_p99"] = goal
+        line["met"] = bool(p99 <= goal)
+    print(json.dumps(line), flush=True)
+
+
+class _Bench:
+    def __init__(self, backend: Any, events: Any) -> None:
+        self.backend = backend
+        self.events = events
+        self.next_id = 0
+        self.rng = random.Random(7)
+
+    async def command(self, op: str, kind: str, **args: Any) -> tuple[float, float]:
+        """(page-measured latency, sent → report received), both in ms."""
+        self.next_id += 1
+        mark = self.events.mark()
+        sent = self.backend.clock.now()
+        await self.backend.send("left", op, args, self.next_id)
+        report = await self.events.wait_for(10, since=mark, screen="left", command_id=self.next_id, kind=kind)
+        received = self.backend.clock.now()
+        await asyncio.sleep(self.rng.uniform(0.03, 0.08))
+        return float(report["latency_ms"]), (received - sent) * 1000.0
+
+    async def series(self, n: int, op: str, kind: str, media: list[str], **args: Any) -> tuple[list[float], list[float]]:
+        presented, reported = [], []
+        for i in range(n):
+            if op == "clip":   # as in a session: the part's still is up, then its clip starts
+                await self.command("image", "image_shown", media=media[i % 2].replace(".webm", ".png"))
+            a, b = await self.command(op, kind, media=media[i % 2], **args)
+            presented.append(a)
+            reported.append(b)
+        return presented, reported
+
+
+async def _main(chromium: str) -> None:
+    from playwright.async_api import async_playwright
+
+    from runtime.browser_screens import HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector
+    from runtime.clock import SessionClock
+    from runtime.story import load_story
+
+    clock = SessionClock(asyncio.get_running_loop(), virtual=False)
+    backend = BrowserScreens(clock=clock, port=0, story=load_story(STORY), brightness=0.4, announce=False)
+    await backend.start()
+    events = EventCollector(backend).start()
+    try:
+        async with async_playwright() as p:
+            browser = await p.chromium.launch(executable_path=chromium, args=list(HEADLESS_CHROMIUM_FLAGS))
+            page = await browser.new_page(viewport=VIEWPORT)
+            await page.goto(backend.url("left"))
+            await events.wait_for(30, screen="left", kind="connected")
+            for media in ("media/p02.png", "media/p02.webm"):
+                await backend.send("left", "preload", {"media": media}, 0)
+            await page.wait_for_function("window.screenState().cached.length >= 5", timeout=30000)
+            bench = _Bench(backend, events)
+            echo = [await backend.echo("left") for _ in range(N_ECHO)]
+            _emit("screens.ws_roundtrip_baseline", echo)
+            images = await bench.series(N_IMAGE, "image", "image_shown", ["media/p01.png", "media/p02.png"])
+            _emit("screens.image.presented", images[0], GOALS_P99_MS["image"])
+            _emit("screens.image.report", images[1])
+            clips = await bench.series(N_CLIP, "clip", "clip_started", ["media/p01.webm", "media/p02.webm"],
+                                       muted=True, loop=False, sound="none", duration_s=12.0)
+            _emit("screens.clip_first_frame.presented", clips[0], GOALS_P99_MS["clip_first_frame"])
+            _emit("screens.clip_first_frame.report", clips[1])
+            await browser.close()
+    finally:
+        events.stop()
+        await backend.close()
+
+
+def run() -> None:
+    from runtime.browser_screens import find_chromium
+
+    chromium = find_chromium()
+    if chromium is None:
+        print(json.dumps({"name": "screens", "unit": "skipped", "value": "no chromium binary"}), flush=True)
+        return
+    asyncio.run(_main(chromium))
+
+
+if __name__ == "__main__":
+    run()
