@@ -342,7 +342,12 @@ async def perform_blend(behaviours: Sequence[ReceiverBehaviour], ctx: ResponseCo
 
 async def _act(action: dict[str, Any], ctx: ResponseContext, gazes: Any) -> None:
     robot = ctx.robot
-    if "look_at" in action:
+    if "random_gaze" in action:  # first: it has a "hold" key of its own
+        for _ in range(int(action["random_gaze"])):
+            yaw, pitch = next(gazes, (0.0, 0.0))
+            await robot.look_at(_angles_dict(yaw, pitch))
+            await ctx.sleep(float(action.get("hold", 0.3)))
+    elif "look_at" in action:
         await robot.look_at(ctx.resolve(action["look_at"]))
     elif "point" in action:
         target = ctx.resolve(action["point"])
@@ -352,11 +357,6 @@ async def _act(action: dict[str, Any], ctx: ResponseContext, gazes: Any) -> None
         await robot.say(action["say"], **ctx.speech)
     elif "hold" in action:
         await ctx.sleep(float(action["hold"]))
-    elif "leds" in action:
-        await robot.leds(action["leds"], color=action.get("color", "white"), duration_s=0.3)
     else:
-        for _ in range(int(action["random_gaze"])):
-            yaw, pitch = next(gazes, (0.0, 0.0))
-            await robot.look_at(_angles_dict(yaw, pitch))
-            await ctx.sleep(float(action.get("hold", 0.3)))
+        await robot.leds(action["leds"], color=action.get("color", "white"), duration_s=0.3)
 

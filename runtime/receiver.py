@@ -321,11 +321,12 @@ class ReceiverRunner:
         self.current = self._prepare(index, of, profile)
         self.profiles_seen[index] = dict(profile.values)
         self._end.clear()
-        self.bus.publish(RECEIVER, self.current.record(self.cfg.profile.blind))
+        started = self.bus.publish(RECEIVER, self.current.record(self.cfg.profile.blind)).t
         self.bus.publish(SESSION, {"kind": "customisation", "reason": self._announcement(self.current)})
         await self._idle()
         worker = self._spawn(self._worker())
-        driver = self._spawn(self._drive(index))
+        # Script times count from the session's start for the first robot, from each later robot's start.
+        driver = self._spawn(self._drive(0.0 if index == 1 else started))
         ended = self._spawn(self._end.wait())
         try:
             await self._until(driver, ended)
@@ -353,10 +354,10 @@ class ReceiverRunner:
         shown = c.profile.details.get("text") or c.profile.text()
         return f"{head}: {shown}"
 
-    async def _drive(self, index: int) -> None:
+    async def _drive(self, script_start: float) -> None:
         """What happens during a customisation: the script, the simulated therapist, or the operator."""
         if self.script is not None:
-            await self._play_script(0.0 if index == 1 else self.clock.now())
+            await self._play_script(script_start)
             await self._wait_quiet()
             self._end.set()
         elif self.simulated and self._can_inject():
