@@ -199,6 +199,7 @@ class BrowserScreens:
         self._events: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
         self._runner: web.AppRunner | None = None
         self._echo_n = 0
+        self._instance = secrets.token_hex(8)   # a page that meets a new server drops its media cache
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -453,7 +454,7 @@ class BrowserScreens:
         self._events.put_nowait({"screen": screen, "kind": "disconnected"})
 
     async def _greet(self, screen: str, page: _Page) -> None:
-        hello = {"type": "hello", "screen": screen, "brightness": self.brightness, "jatt_sound": self.jatt_sound,
+        hello = {"type": "hello", "instance": self._instance, "screen": screen, "brightness": self.brightness, "jatt_sound": self.jatt_sound,
                  "max_videos": MAX_PAGE_VIDEOS, "server_ms": self.clock.now() * 1000.0,
                  "preload": [m for m in self._first_media(screen) if m in self._media], "keep": self._keep()}
         await page.ws.send_str(json.dumps(hello))

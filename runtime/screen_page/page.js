@@ -101,6 +101,7 @@ function handle(msg, now) {
 }
 
 function onHello(msg) {
+  if (page.config.instance && page.config.instance !== msg.instance) dropCache();   // a new session
   page.config = { ...page.config, ...msg };
   dim.style.opacity = String(Math.max(0, Math.min(1, 1 - Number(msg.brightness))));
   waiting.classList.add("gone");
@@ -190,6 +191,12 @@ function forget(item) {
     if (item.kind === "video") { item.el.removeAttribute("src"); item.el.load(); }
   }
   if (item.url) URL.revokeObjectURL(item.url);
+}
+
+function dropCache() {
+  for (const item of [...page.cache.values()]) {
+    if (!(item.el && item.el.classList.contains("on"))) forget(item);
+  }
 }
 
 function evict() {
