@@ -94,10 +94,11 @@ def read_calls(path: Path) -> list[dict[str, Any]]:
 class Activities:
     """Calls in progress: each holds resources (joints, "speech", LED groups) until done or interrupted."""
 
-    def __init__(self) -> None:
+    def __init__(self, time_scale: float = 1.0) -> None:
         self._lock = threading.Lock()
         self._items: dict[int, tuple[Any, frozenset[str], threading.Timer, Any]] = {}
         self._next = 0
+        self.time_scale = time_scale   # < 1 makes every call faster (quick real-clock tests)
 
     def start(self, duration: float, resources: Iterable[str], value: Any = None,
               on_done: Callable[[], None] | None = None) -> Any:
@@ -107,7 +108,7 @@ class Activities:
         with self._lock:
             self._next += 1
             key = self._next
-            timer = threading.Timer(max(0.0, duration), self._finish, (key, on_done))
+            timer = threading.Timer(max(0.0, duration) * self.time_scale, self._finish, (key, on_done))
             timer.daemon = True
             self._items[key] = (promise, frozenset(resources), timer, value)
         timer.start()
@@ -164,9 +165,9 @@ def _max_time(times: Any) -> float:
 class EmulatedNao:
     """The emulated robot: state shared by its services, the call record and the activities."""
 
-    def __init__(self, log: CallLog) -> None:
+    def __init__(self, log: CallLog, time_scale: float = 1.0) -> None:
         self.log = log
-        self.activities = Activities()
+        self.activities = Activities(time_scale)
         self.lock = threading.Lock()
         self.posture = "Crouch"
         self.awake = False
@@ -589,7 +590,7 @@ def _open_record(path: Path | None) -> TextIO | None:
         raise UserError(f"cannot write the call record: {exc.strerror}", file=path, where="--record") from None
 
 
-def serve(listen: str, record: Path | None, *, ready: Callable[[str], None] | None = None,
+def serve(listen: str, record: Path | None, *, time_scale: float = 1.0, ready: Callable[[str], None] | None = None,
           stop: threading.Event | None = None) -> int:
     """Serve the emulated NAO on `listen` until `stop` is set (or SIGINT/SIGTERM)."""
     _check_listen(listen)
@@ -598,7 +599,7 @@ def serve(listen: str, record: Path | None, *, ready: Callable[[str], None] | No
 
     qi.logging.setLevel(qi.logging.ERROR)
     log = CallLog(_open_record(record))
-    nao = EmulatedNao(log)
+    nao = EmulatedNao(log, time_scale)
     session = qi.Session()
     try:
         session.listenStandalone(listen)
@@ -625,6 +626,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--listen", default="tcp://127.0.0.1:9559", help="tcp://HOST:PORT (default %(default)s)")
     p.add_argument("--record", type=Path, default=None, metavar="CALLS.jsonl",
                    help="write every call as a JSON line to this file")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="multiply every simulated duration (below 1: faster, for quick tests; default %(default)s)")
     p.set_defaults(handler=_command)
 
 
@@ -633,6 +636,8 @@ def _command(args: argparse.Namespace) -> int:
         import qi  # noqa: F401
     except ImportError:
         raise UserError("the NAOqi emulator needs the 'qi' package; install nao-session[naoqi]") from None
+    if not 0 < args.time_scale <= 100:
+        raise UserError("must be between 0 and 100", where="--time-scale")
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -640,6 +645,6 @@ def _command(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
-    code = serve(args.listen, args.record, stop=stop)
+    code = serve(args.listen, args.record, time_scale=args.time_scale, stop=stop)
     print("naoqi-emulator: stopped", file=sys.stderr, flush=True)
     return code

@@ -235,13 +235,18 @@ def _close_in_background(session: Any) -> threading.Thread:
     return thread
 
 
+async def _join(threads: Sequence[threading.Thread], timeout: float) -> None:
+    """Wait (without blocking the loop) for closing threads: libqi aborts the process if the
+    interpreter exits while a session is still closing."""
+    deadline = time.monotonic() + timeout
+    while any(t.is_alive() for t in threads) and time.monotonic() < deadline:
+        await asyncio.sleep(0.01)
+
+
 async def _close_and_wait(link: _Link, timeout: float) -> None:
     link.alive = False
     link.disconnect_signals()
-    thread = _close_in_background(link.session)
-    deadline = time.monotonic() + timeout
-    while thread.is_alive() and time.monotonic() < deadline:
-        await asyncio.sleep(0.01)
+    await _join([_close_in_background(link.session)], timeout)
 
 
 def parse_url(url: str) -> tuple[str, int]:
@@ -289,6 +294,7 @@ class NaoqiRobot:
         self._tasks: list[asyncio.Task[Any]] = []
         self._reconnecting: asyncio.Task[None] | None = None
         self._closed = False
+        self._closing: list[threading.Thread] = []
         self._stop_epoch = 0
         self._head: tuple[float, float] | None = (0.0, 0.0)   # last commanded HeadYaw, HeadPitch (rad)
         self._last_sound: tuple[float, float] | None = None   # (monotonic time, azimuth)
@@ -309,7 +315,8 @@ class NaoqiRobot:
         try:
             link = await self._open_link()
         except RobotLinkError as exc:
-            raise RobotLinkError(f"cannot reach the NAO at {self.address} ({exc}); check the address, the "
+            detail = str(exc).replace(f" on the NAO at {self.address}", "")
+            raise RobotLinkError(f"cannot reach the NAO at {self.address} ({detail}); check the address, the "
                                  f"network and that NAOqi runs on the robot") from None
         self._link, self.link_up = link, True
         self._tasks.append(asyncio.create_task(self._heartbeat(), name="naoqi-heartbeat"))
@@ -328,10 +335,8 @@ class NaoqiRobot:
             link.signals.append((session.disconnected, link_id, session))
             await self._setup(link)
         except (RobotLinkError, RuntimeError) as exc:
-            link.alive = False
-            link.disconnect_signals()
-            _close_in_background(session)
-            raise RobotLinkError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+            await _close_and_wait(link, 2.0)
+            raise RobotLinkError(_first_line(exc)) from None
         return link
 
     async def _fetch_services(self, link: _Link) -> None:
@@ -433,7 +438,7 @@ class NaoqiRobot:
                 future.set_exception(error)
         self._pending.clear()
         link.disconnect_signals()
-        _close_in_background(link.session)
+        self._closing.append(_close_in_background(link.session))
         self._emit({"kind": "link_lost", "address": self.address, "reason": reason})
         self._reconnecting = asyncio.get_running_loop().create_task(self._reconnect(), name="naoqi-reconnect")
 
@@ -504,10 +509,10 @@ class NaoqiRobot:
         try:
             return await asyncio.wait_for(future, timeout)
         except asyncio.TimeoutError:
-            raise RobotLinkError(f"{what} did not finish within {timeout:.1f} s") from None
-        except _QiError as exc:
-            raise RobotLinkError(f"{what} failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else 'error'}") \
+            raise RobotLinkError(f"{what} did not finish within {timeout:.1f} s on the NAO at {self.address}") \
                 from None
+        except _QiError as exc:
+            raise RobotLinkError(f"{what} failed on the NAO at {self.address}: {_first_line(exc)}") from None
         finally:
             self._pending.discard(future)
 
@@ -518,7 +523,7 @@ class NaoqiRobot:
         try:
             return getattr(link.services[service], method)(*args, _async=True)
         except RuntimeError as exc:
-            raise RobotLinkError(f"{service}.{method} failed: {str(exc).splitlines()[0] if str(exc) else exc}") \
+            raise RobotLinkError(f"{service}.{method} failed on the NAO at {self.address}: {_first_line(exc)}") \
                 from None
 
     async def _call(self, link: _Link | None, service: str, method: str, *args: Any, timeout: float) -> Any:
@@ -687,6 +692,7 @@ class NaoqiRobot:
         self._tasks.clear()
         link, self._link = self._link, None
         self.link_up = False
+        await _join(self._closing, 2.0)
         if link is None or not link.alive:
             return
         releases = [(name, "unsubscribe", SUBSCRIBER) for name in PERCEPTION_SERVICES if name in link.services]
@@ -694,6 +700,11 @@ class NaoqiRobot:
             await asyncio.gather(*(self._call(link, *call, timeout=SAFE_STOP_CALL_S) for call in releases),
                                  return_exceptions=True)
         await _close_and_wait(link, 2.0)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _side(value: Any) -> str:
