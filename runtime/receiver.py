@@ -38,7 +38,7 @@ import numpy as np
 from behaviours.receiver import (ACTIONS, FEATURES, TASK_FEATURES, ReceiverBehaviour, ResponseContext,
                                  draw_random_gazes, perform_blend)
 from runtime.errors import UserError
-from runtime.events import RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZARD, WIZARD_PROMPT, Event
+from runtime.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZARD, WIZARD_PROMPT, Event
 from runtime.receiver_scenario import (ReceiverProfile, ReceiverProgram, normalise_phrase, profile_spec_for,
                                        resolve_profiles)
 from runtime.training import FEATURE_NAMES, TrainingLog, feedback_text
@@ -248,6 +248,29 @@ class _Aborted(Exception):
     pass
 
 
+class _CodingInputs:
+    """Trainee key presses for one robot's codings; accepts no more than there are features to code."""
+
+    def __init__(self, features: int) -> None:
+        self.queue: asyncio.Queue[int | str] = asyncio.Queue()
+        self.features = features
+        self.slots = features          # features not coded yet, minus codes already queued
+
+    def code(self, value: int) -> tuple[bool, str]:
+        if self.slots <= 0:
+            return False, "every feature is coded"
+        self.slots -= 1
+        self.queue.put_nowait(value)
+        return True, ""
+
+    def undo(self) -> tuple[bool, str]:
+        if self.slots >= self.features:
+            return False, "nothing to undo"
+        self.slots += 1
+        self.queue.put_nowait("undo")
+        return True, ""
+
+
 def receiver_keymap() -> tuple[Any, ...]:
     from runtime.wizard import Key
 
@@ -288,7 +311,7 @@ class ReceiverRunner:
         self.profiles_seen: dict[int, dict[str, int]] = {}
         self._queue: asyncio.Queue[_Response] = asyncio.Queue()
         self._response_task: asyncio.Task[None] | None = None
-        self._waiting: dict[str, asyncio.Future[Any]] = {}
+        self._codings: _CodingInputs | None = None
         self._end = asyncio.Event()
         self._stop = asyncio.Event()       # abort confirmed: leave now
         self._abort_pending = False
@@ -322,7 +345,11 @@ class ReceiverRunner:
         self.profiles_seen[index] = dict(profile.values)
         self._end.clear()
         started = self.bus.publish(RECEIVER, self.current.record(self.cfg.profile.blind)).t
-        self.bus.publish(SESSION, {"kind": "customisation", "reason": self._announcement(self.current)})
+        announcement = self._announcement(self.current)
+        self.bus.publish(PHASE, {"phase": f"robot {index}"})
+        self.bus.publish(SESSION, {"kind": "customisation", "reason": announcement})
+        self.bus.publish(WIZARD_PROMPT, {"kind": "customisation", "customisation": index,
+                                         "text": f"{announcement} — NAME, JATT, SNACK in any order; e = done"})
         await self._idle()
         worker = self._spawn(self._worker())
         # Script times count from the session's start for the first robot, from each later robot's start.
@@ -337,6 +364,7 @@ class ReceiverRunner:
             self.current = None
         await self._idle()
         if self.cfg.training.codings:
+            self.bus.publish(PHASE, {"phase": f"coding robot {index}"})
             await self._collect_codings(index, profile)
 
     def _prepare(self, index: int, of: int, profile: ReceiverProfile) -> Customisation:
@@ -542,32 +570,36 @@ class ReceiverRunner:
 
     # --- codings ---------------------------------------------------------------------------------------------------
     async def _collect_codings(self, index: int, profile: ReceiverProfile) -> None:
+        """One value per feature; keys typed ahead of the prompts are kept (a bounded queue)."""
+        self._codings = _CodingInputs(len(FEATURES))
         coded: dict[str, int] = {}
         i = 0
-        while i < len(FEATURES):
-            feature = FEATURES[i]
-            answer = await self._wait_input("code", kind="coding", feature=feature, customisation=index,
-                                            text=f"robot {index}: code {feature} ({FEATURE_NAMES[feature]}): "
-                                                 f"0, 1, 2 or 3 (BACKSPACE: back)")
-            if answer == "undo":
-                i = max(0, i - 1)
-                continue
-            coded[feature] = int(answer)
-            i += 1
+        try:
+            while i < len(FEATURES):
+                feature = FEATURES[i]
+                self.bus.publish(WIZARD_PROMPT, {"kind": "coding", "feature": feature, "customisation": index,
+                                                 "text": f"robot {index}: code {feature} ({FEATURE_NAMES[feature]}): "
+                                                         f"0, 1, 2 or 3 (BACKSPACE: back)"})
+                answer = await self._next_coding(self._codings)
+                if answer == "undo":
+                    i = max(0, i - 1)
+                    continue
+                coded[feature] = int(answer)
+                i += 1
+        finally:
+            self._codings = None
         result = self.training.record(index, profile.values, coded)
         if self.cfg.training.feedback == "after_each":
             self.bus.publish(WIZARD_PROMPT, {"kind": "feedback", "text": feedback_text(result),
                                              "customisation": index})
 
-    async def _wait_input(self, action: str, **prompt: Any) -> Any:
-        future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
-        self._waiting[action] = future
-        self.bus.publish(WIZARD_PROMPT, prompt)
+    async def _next_coding(self, inputs: "_CodingInputs") -> int | str:
+        getter = self._spawn(inputs.queue.get())
         try:
-            await self._until(future)
-            return future.result()
+            await self._until(getter)
         finally:
-            self._waiting.pop(action, None)
+            getter.cancel()
+        return getter.result()
 
     def _finish_training(self) -> None:
         summary = self.training.publish_summary()
@@ -607,16 +639,13 @@ class ReceiverRunner:
                 return False, "no robot customisation is running"
             self._end.set()
             return True, ""
-        future = self._waiting.get("code")
-        if future is None or future.done():
+        if self._codings is None:
             return False, "no coding is asked for now"
         if action == "undo":
-            future.set_result("undo")
-            return True, ""
+            return self._codings.undo()
         if value not in (0, 1, 2, 3):
             return False, "a coding is 0, 1, 2 or 3"
-        future.set_result(value)
-        return True, ""
+        return self._codings.code(value)
 
     def _abort_input(self, action: str) -> tuple[bool, str]:
         if action == "abort":

@@ -626,3 +626,64 @@ def test_scripted_session_over_zeromq_with_a_real_fake_robot_process(tmp_path: P
     assert rs[1].ops("look_at") == [{"yaw": SOUND_AZIMUTH, "pitch": 20.0}]
     state = fake_robot.state()["state"]
     assert state["speaking"] is None and state["moving"] == [] and state["posture"] == "Stand"
+
+
+# --- sampled profiles (issue 9's DB-MMS) and the operator's view ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def clinic_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("model") / "clinic.model.json"
+    done = nao_session("profiles", "fit", str(SCENARIOS.parent / "examples" / "synthetic_clinic.csv"), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+@pytest.mark.parametrize("blind", [True, False])
+def test_sampled_profile_is_logged_and_shown_unless_blind(tmp_path: Path, clinic_model: Path, blind: bool) -> None:
+    scenario = scenario_copy(tmp_path, replace={} if blind else {"blind = true": "blind = false"})
+    write_script(tmp_path / "s.jsonl", FULL_SCRIPT)
+    log = run(tmp_path, f"sampled:{clinic_model},total=12-16", tmp_path / "s.jsonl", scenario, seed=8)
+    robot = customisation(log)
+    assert robot["source"] == "sampled" and robot["blind"] is blind
+    assert 12 <= robot["details"]["total"] <= 16 and set(robot["profile"]) == set(FEATURES)
+    shown = next(s["reason"] for s in log.topic("/session") if s["kind"] == "customisation")
+    profile_text = " ".join(f"{f}={robot['profile'][f]}" for f in FEATURES)
+    assert (profile_text in shown) is (not blind)
+    assert ("hidden" in shown) is blind
+    values: dict[str, int] = {}
+    for r in responses(log):
+        values.update(r.started["values"])
+    assert values == robot["profile"]
+
+
+@pytest.mark.skipif(__import__("shutil").which("tmux") is None, reason="needs tmux")
+def test_operator_ends_a_robot_and_the_trainee_codes_with_keys_in_a_terminal(tmp_path: Path) -> None:
+    from conftest import REPO, wait_until
+    from test_wizard_console import Tmux
+
+    exit_file = tmp_path / "exit"
+    python = REPO / ".venv" / "bin" / "python"
+    command = (f"{python if python.exists() else 'python3'} -m runtime.cli run {SCENARIO} --wizard keyboard "
+               f"--profile RNA=1,RJA=2,LANG=0,PNT=3 --seed 1 --log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
+    tmux = Tmux(command)
+    try:
+        screen = tmux.wait_for("robot 1 of 1")
+        assert "e=end" in screen and "0=code 0" in screen and "RNA=1" not in screen  # blind
+        tmux.press("e")
+        tmux.wait_for("code RNA")
+        for key in ("0", "BSpace", "1", "2", "0", "3"):
+            tmux.press(key)
+            if key == "BSpace":
+                tmux.wait_for("code RNA (")
+        assert wait_until(exit_file.exists, 30), tmux.screen()
+        assert exit_file.read_text().strip() == "0"
+    finally:
+        tmux.kill()
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    keys = [(w["action"], w.get("key")) for w in log.topic("/wizard")]
+    assert keys == [("end", "e"), ("code", "0"), ("undo", "BACKSPACE"), ("code", "1"), ("code", "2"), ("code", "0"),
+                    ("code", "3")]
+    accuracy = next(d for d in log.topic("/training") if d["kind"] == "accuracy")
+    assert accuracy["correct"] == 4 and accuracy["features"]["RNA"]["coded"] == 1
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "finished"}
