@@ -29,7 +29,7 @@ STORY = Path(__file__).resolve().parent.parent / "stories" / "pip-learns-to-fly"
 N_ECHO = 300
 N_IMAGE = 200
 N_CLIP = 100
-VIEWPORT = {"width": 1280, "height": 720}
+VIEWPORT: Any = {"width": 1280, "height": 720}
 GOALS_P99_MS = {"image": 50.0, "clip_first_frame": 100.0}
 
 
@@ -61,7 +61,8 @@ class _Bench:
         await asyncio.sleep(self.rng.uniform(0.03, 0.08))
         return float(report["latency_ms"]), (received - sent) * 1000.0
 
-    async def series(self, n: int, op: str, kind: str, media: list[str], **args: Any) -> tuple[list[float], list[float]]:
+    async def series(self, n: int, op: str, kind: str, media: list[str],
+                     **args: Any) -> tuple[list[float], list[float]]:
         presented, reported = [], []
         for i in range(n):
             if op == "clip":   # as in a session: the part's still is up, then its clip starts

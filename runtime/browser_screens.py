@@ -423,11 +423,13 @@ class BrowserScreens:
         ws = web.WebSocketResponse(heartbeat=HEARTBEAT_S, compress=False, max_msg_size=1 << 16)
         await ws.prepare(request)
         page = _Page(ws)
-        await self._attach(screen, page)
         try:
+            await self._attach(screen, page)
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
                     self._on_message(screen, page, msg.data)
+        except (ConnectionError, RuntimeError):
+            pass  # the page went away while being greeted
         finally:
             self._detach(screen, page)
         return ws
@@ -450,12 +452,13 @@ class BrowserScreens:
         if self._pages.get(screen) is not page:
             return
         del self._pages[screen]
-        self._connected[screen].clear()
-        self._events.put_nowait({"screen": screen, "kind": "disconnected"})
+        if self._connected[screen].is_set():
+            self._connected[screen].clear()
+            self._events.put_nowait({"screen": screen, "kind": "disconnected"})
 
     async def _greet(self, screen: str, page: _Page) -> None:
-        hello = {"type": "hello", "instance": self._instance, "screen": screen, "brightness": self.brightness, "jatt_sound": self.jatt_sound,
-                 "max_videos": MAX_PAGE_VIDEOS, "server_ms": self.clock.now() * 1000.0,
+        hello = {"type": "hello", "instance": self._instance, "screen": screen, "brightness": self.brightness,
+                 "jatt_sound": self.jatt_sound, "max_videos": MAX_PAGE_VIDEOS, "server_ms": self.clock.now() * 1000.0,
                  "preload": [m for m in self._first_media(screen) if m in self._media], "keep": self._keep()}
         await page.ws.send_str(json.dumps(hello))
         restore = self._restore_command(screen)
@@ -466,10 +469,12 @@ class BrowserScreens:
     def _on_message(self, screen: str, page: _Page, text: str) -> None:
         try:
             message = json.loads(text)
-        except ValueError:
-            return
-        if not isinstance(message, dict):
-            return
+            if isinstance(message, dict):
+                self._dispatch(screen, page, message)
+        except (ValueError, TypeError, KeyError):
+            return  # a garbled message from a page is dropped, never fatal
+
+    def _dispatch(self, screen: str, page: _Page, message: dict[str, Any]) -> None:
         kind = message.get("type")
         if kind == "ping":
             reply = {"type": "pong", "page_ms": message.get("page_ms"), "server_ms": self.clock.now() * 1000.0}
@@ -487,7 +492,8 @@ class BrowserScreens:
 
     def _on_report(self, screen: str, message: dict[str, Any]) -> None:
         kind = message.get("kind")
-        presented_at, latency = message.get("presented_at"), message.get("latency_ms")
+        presented_at: Any = message.get("presented_at")
+        latency: Any = message.get("latency_ms")
         if kind not in REPORT_KINDS or not _finite(presented_at) or not _finite(latency):
             return
         event: dict[str, Any] = {"screen": screen, "kind": kind, "presented_at": float(presented_at),
@@ -500,7 +506,7 @@ class BrowserScreens:
         state = self.state[screen]
         if state.op != "clip" or event["command_id"] != state.command_id:
             return
-        position = event.get("position_s")
+        position: Any = event.get("position_s")
         if event["kind"] == "clip_started" and not event.get("restored"):
             state.started_at = event["presented_at"] - float(state.args.get("from_s", 0.0))
         elif event["kind"] in ("clip_stopped", "clip_ended") and _finite(position):

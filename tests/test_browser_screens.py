@@ -28,7 +28,7 @@ STORY_MEDIA = REPO / "stories" / "pip-learns-to-fly" / "media"
 STILL_A = (200, 120, 40)
 STILL_B = (40, 160, 220)
 BRIGHTNESS = 0.5
-VIEW = {"width": 320, "height": 180}
+VIEW: Any = {"width": 320, "height": 180}
 CHROMIUM_FLAGS = list(HEADLESS_CHROMIUM_FLAGS)
 CHROMIUM = find_chromium()
 NO_BROWSER = ("no chromium binary (apt-get install chromium)" if CHROMIUM is None else
@@ -147,7 +147,8 @@ def assert_colour(image: Any, expected: tuple[int, int, int], where: str, tolera
     w, h = image.size
     for x, y in ((w // 2, h // 2), (w // 4, h // 4), (3 * w // 4, 3 * h // 4)):
         got = image.getpixel((x, y))
-        assert all(abs(g - e) <= tolerance for g, e in zip(got, expected)), f"{where}: pixel {(x, y)} is {got}, expected {expected}"
+        assert all(abs(g - e) <= tolerance for g, e in zip(got, expected)), \
+            f"{where}: pixel {(x, y)} is {got}, expected {expected}"
 
 
 def dimmed(colour: tuple[int, int, int]) -> tuple[int, int, int]:

@@ -6,7 +6,7 @@ const SCREEN = location.pathname.split("/").filter(Boolean).pop();
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
 const QUERY = TOKEN ? `?token=${encodeURIComponent(TOKEN)}` : "";
 const IMAGE_EXT = /\.(png|jpe?g|webp|gif)$/i;
-const SYNC_SAMPLES = 10;
+const SYNC_SAMPLES = 30;        // the fastest of the last 30 pings (about half a minute) sets the offset
 const NO_RECONNECT = new Set([4001]);   // replaced by a newer page for this screen
 
 const stage = document.getElementById("stage");
@@ -35,7 +35,7 @@ function connect() {
   page.ws = ws;
   ws.onopen = () => {
     page.sync = { samples: [], offset: null, rtt: null };
-    for (let i = 0; i < 5; i++) setTimeout(ping, i * 15);
+    for (let i = 0; i < 20; i++) setTimeout(ping, i * 50);   // a quick first estimate, then one a second
   };
   ws.onmessage = (ev) => {
     const now = performance.now();
@@ -411,8 +411,8 @@ function drawPattern() {
   g.strokeStyle = "#ffffff";
   g.lineWidth = Math.max(2, h / 200);
   g.strokeRect(g.lineWidth / 2, g.lineWidth / 2, w - g.lineWidth, h - g.lineWidth);   // the edges must be visible
-  g.beginPath();
-  g.arc(w / 2, h * 0.8, h * 0.12, 0, 2 * Math.PI);
+  g.beginPath();   // a circle must look round: the display's aspect ratio is right
+  g.arc(SCREEN === "left" ? w * 0.85 : w * 0.15, h * 0.8, h * 0.12, 0, 2 * Math.PI);
   g.stroke();
   g.fillStyle = "#ffffff";
   g.font = `bold ${Math.round(h / 9)}px sans-serif`;
