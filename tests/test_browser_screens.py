@@ -406,3 +406,20 @@ def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
     shown = {(e.data["screen"], e.data["kind"]) for e in reports}
     assert ("left", "black_shown") in shown and ("right", "black_shown") in shown
     assert any(m.get("screens") == f"browser:{port}" for m in log.metadata.values())
+
+
+def test_bad_or_busy_screens_port_is_a_clear_user_error() -> None:
+    import socket
+
+    base = ["run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "real", "--quiet"]
+    bad = subprocess.run([*CLI, *base, "--screens", "browser:eighty"], capture_output=True, text=True,
+                         timeout=60, cwd=REPO)
+    assert bad.returncode == 2 and "--screens: bad port 'eighty'" in bad.stderr and "Traceback" not in bad.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        taken = subprocess.run([*CLI, *base, "--screens", f"browser:{port}"], capture_output=True, text=True,
+                               timeout=60, cwd=REPO)
+    assert taken.returncode == 2 and "Traceback" not in taken.stderr
+    assert f"--screens: cannot serve the screen pages on 127.0.0.1:{port}" in taken.stderr
