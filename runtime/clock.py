@@ -13,6 +13,8 @@ behave the same way in both; only the loop differs:
 from __future__ import annotations
 
 import asyncio
+import contextvars
+import heapq
 import selectors
 import time
 from collections.abc import Awaitable, Callable
@@ -40,6 +42,60 @@ class _VirtualSelector(selectors.DefaultSelector):
         self.virtual_now += timeout
         return []
 
+    def poll_now(self) -> list[tuple[selectors.SelectorKey, int]]:
+        """The sockets that are ready right now (never waits, never moves virtual time)."""
+        return super().select(0)
+
+
+# --- the virtual loop's fast path -------------------------------------------------------------
+# A simulated storytelling session runs ~1500 loop passes and ~2000 callbacks; the standard
+# loop's per-pass and per-callback bookkeeping (debug checks, an epoll call per pass, the
+# Handle's own debug lookup) was over a third of its time. Outside debug mode the virtual loop
+# therefore runs its own lean pass with the same semantics as asyncio's `_run_once`: cancelled
+# timers dropped the same way, callbacks run in the same FIFO order, due timers moved in the
+# same order, virtual time advanced by the same arithmetic. In debug mode (`PYTHONASYNCIODEBUG`,
+# `loop.set_debug(True)`) it falls back to asyncio's own code and the selector above.
+
+#: With callbacks ready (the standard loop would poll with timeout 0), poll the sockets only
+#: every this many passes. Before virtual time jumps they are always polled, so outside I/O is
+#: never skipped over, only seen a few callbacks later at the same virtual instant.
+_BUSY_POLL_EVERY = 16
+_MIN_SCHEDULED_TIMER_HANDLES = 100          # asyncio.base_events' values
+_MIN_CANCELLED_TIMER_HANDLES_FRACTION = 0.5
+_MAXIMUM_SELECT_TIMEOUT = 24 * 3600
+
+
+class _Handle(asyncio.Handle):
+    """asyncio's Handle without the per-handle debug lookup (made only outside debug mode)."""
+
+    __slots__ = ()
+
+    def __init__(self, callback: Callable[..., Any], args: tuple[Any, ...], loop: asyncio.AbstractEventLoop,
+                 context: contextvars.Context | None = None) -> None:
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
+
+
+class _TimerHandle(asyncio.TimerHandle):
+    __slots__ = ()
+
+    def __init__(self, when: float, callback: Callable[..., Any], args: tuple[Any, ...],
+                 loop: asyncio.AbstractEventLoop, context: contextvars.Context | None = None) -> None:
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
+        self._when = when
+        self._scheduled = False
+
 
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An asyncio loop whose clock is virtual and jumps to the next timer when idle."""
@@ -48,9 +104,105 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._vselector = _VirtualSelector()
         super().__init__(self._vselector)
         self._clock_resolution = 1e-9
+        self._busy_passes = 0
+        self._self_pipe_written = False
 
     def time(self) -> float:
         return self._vselector.virtual_now
+
+    # asyncio's private loop state used below (_ready, _scheduled, _stopping, _closed, _debug,
+    # _timer_cancelled_count) is the same in CPython 3.11 and 3.12.
+    def call_soon(self, callback: Callable[..., Any], *args: Any,
+                  context: contextvars.Context | None = None) -> asyncio.Handle:
+        if self._debug:
+            return super().call_soon(callback, *args, context=context)
+        if self._closed:
+            raise RuntimeError("Event loop is closed")
+        handle = _Handle(callback, args, self, context)
+        self._ready.append(handle)  # type: ignore[attr-defined]
+        return handle
+
+    def call_at(self, when: float, callback: Callable[..., Any], *args: Any,
+                context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+        if self._debug or when is None:
+            return super().call_at(when, callback, *args, context=context)
+        if self._closed:
+            raise RuntimeError("Event loop is closed")
+        timer = _TimerHandle(when, callback, args, self, context)
+        heapq.heappush(self._scheduled, timer)  # type: ignore[attr-defined]
+        timer._scheduled = True
+        return timer
+
+    def call_later(self, delay: float, callback: Callable[..., Any], *args: Any,
+                   context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+        if self._debug or delay is None:
+            return super().call_later(delay, callback, *args, context=context)
+        return self.call_at(self._vselector.virtual_now + delay, callback, *args, context=context)
+
+    def _run_once(self) -> None:
+        if self._debug:
+            super()._run_once()  # type: ignore[misc]
+            return
+        self._drop_cancelled_timers()
+        ready, scheduled = self._ready, self._scheduled  # type: ignore[attr-defined]
+        if ready or self._stopping:  # type: ignore[attr-defined]
+            self._busy_passes += 1
+            if self._busy_passes >= _BUSY_POLL_EVERY:
+                self._poll()
+        elif scheduled:
+            if not self._poll():  # no outside I/O: jump to the next timer
+                selector = self._vselector
+                selector.virtual_now += min(max(0, scheduled[0]._when - selector.virtual_now),
+                                            _MAXIMUM_SELECT_TIMEOUT)
+        else:
+            self._process_events(self._vselector.select(None))  # type: ignore[attr-defined]
+        end_time = self._vselector.virtual_now + self._clock_resolution
+        while scheduled and scheduled[0]._when < end_time:
+            handle = heapq.heappop(scheduled)
+            handle._scheduled = False
+            ready.append(handle)
+        for _ in range(len(ready)):
+            handle = ready.popleft()
+            if not handle._cancelled:
+                handle._run()
+        handle = None  # break cycles when an exception occurs (as asyncio does)
+
+    def _write_to_self(self) -> None:
+        self._self_pipe_written = True  # call_soon_threadsafe and signal wake-ups come through here
+        super()._write_to_self()  # type: ignore[misc]
+
+    def _poll(self) -> bool:
+        """Poll the sockets without waiting; True if any I/O callback was scheduled."""
+        self._busy_passes = 0
+        selector = self._vselector
+        if len(selector.get_map()) <= 1 and not self._self_pipe_written:
+            return False  # only the loop's own wake-up pipe is registered and nobody wrote to it
+        self._self_pipe_written = False
+        events = selector.poll_now()
+        if events:
+            self._process_events(events)  # type: ignore[attr-defined]
+        return bool(events)
+
+    def _drop_cancelled_timers(self) -> None:
+        """Exactly asyncio's clean-up of cancelled timers at the start of a pass."""
+        scheduled = self._scheduled  # type: ignore[attr-defined]
+        count = len(scheduled)
+        if (count > _MIN_SCHEDULED_TIMER_HANDLES
+                and self._timer_cancelled_count / count > _MIN_CANCELLED_TIMER_HANDLES_FRACTION):
+            kept = []
+            for handle in scheduled:
+                if handle._cancelled:
+                    handle._scheduled = False
+                else:
+                    kept.append(handle)
+            heapq.heapify(kept)
+            self._scheduled = kept
+            self._timer_cancelled_count = 0
+        else:
+            while scheduled and scheduled[0]._cancelled:
+                self._timer_cancelled_count -= 1
+                handle = heapq.heappop(scheduled)
+                handle._scheduled = False
 
 
 class SessionClock:
