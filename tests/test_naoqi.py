@@ -37,9 +37,9 @@ from tests.conftest import CLI, REPO, SCENARIOS, free_port, nao_session  # noqa:
 
 pytestmark = pytest.mark.naoqi
 SMOKE = SCENARIOS / "smoke.toml"
-# With this seed and simulated child, the assessment alone runs JATT levels 1-2 and NAME 1-4 and
-# the first main part JATT 2-4 (checked against virtual-time runs), all before the outage.
-SEED, SIM_CHILD = 11, {"JATT": 4, "NAME": 3}
+# With this seed and simulated child the assessment alone runs every level of both tasks (checked
+# against virtual-time runs), all before the outage, which comes in the last task instance.
+SEED, SIM_CHILD = 9, {"JATT": 4, "NAME": 2}
 WAIT_S = 30.0
 
 
