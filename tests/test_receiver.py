@@ -25,7 +25,8 @@ from runtime.commands_session import execute
 from runtime.errors import UserError
 from runtime.events import SCHEMAS, Event
 from runtime.gbs import channels_compatible, covers, gbs, maximum_cliques
-from runtime.receiver_scenario import customisations, load_receiver, parse_profile_spec
+from runtime.receiver import load_perception_script
+from runtime.receiver_scenario import customisations, load_receiver, parse_profile_spec, receiver_session_options
 from runtime.recorder import LogContents, read_log
 from runtime.scenario import load_scenario
 from runtime.session import SessionOptions
@@ -387,20 +388,21 @@ FULL_SCRIPT = SCALES["NAME"][:5] + SCALES["JATT"][:5] + SCALES["SNACK"][:1]
 
 
 def test_all_256_profiles_load_and_respond(tmp_path: Path) -> None:
+    # One session, 256 robots one after the other (the script replayed for each), one log.
     write_script(tmp_path / "all.jsonl", FULL_SCRIPT)
-    program = load_scenario(SCENARIO)
-    for values in itertools.product(range(4), repeat=4):
-        profile = dict(zip(FEATURES, values))
-        log = run(tmp_path, ",".join(f"{f}={v}" for f, v in profile.items()), tmp_path / "all.jsonl", seed=sum(values))
-        shown = {}
-        for r in responses(log):
-            shown.update(r.started["values"])
-        assert shown == profile, profile                   # every task answered, with this profile's values
-        assert customisation(log)["profile"] == profile
-        selection = program.select(profile)             # type: ignore[attr-defined]
-        assert [b.feature for b in selection["SNACK"]] == ["LANG", "PNT"]
-        for path in (tmp_path / "logs").glob("*.mcap"):
-            path.unlink()
+    profiles = [dict(zip(FEATURES, values)) for values in itertools.product(range(4), repeat=4)]
+    spec = ";".join(",".join(f"{f}={v}" for f, v in p.items()) for p in profiles)
+    scenario = scenario_copy(tmp_path, replace={"codings = true": "codings = false"})
+    log = run(tmp_path, spec, tmp_path / "all.jsonl", scenario)
+    shown: dict[int, dict[str, int]] = {}
+    for r in responses(log):
+        shown.setdefault(r.started["customisation"], {}).update(r.started["values"])
+    robots = [d for d in log.topic("/receiver") if d["kind"] == "customisation"]
+    assert [r["profile"] for r in robots] == profiles
+    for index, profile in enumerate(profiles, 1):
+        assert shown[index] == profile, profile   # every task answered, with this profile's values
+    for robot in robots:
+        assert [b[:3] for b in robot["selection"]["SNACK"]] == ["LAN", "PNT"]
 
 
 def test_customisations_show_every_behaviour_once_and_are_reproducible(tmp_path: Path) -> None:
@@ -520,31 +522,55 @@ def test_cli_runs_a_scripted_session_and_reports(tmp_path: Path) -> None:
     assert robots[0]["profile"] == {"RNA": 1, "RJA": 2, "LANG": 0, "PNT": 3}
 
 
+def test_cli_bad_perception_script_exits_2_naming_file_and_line(tmp_path: Path) -> None:
+    script = tmp_path / "bad.jsonl"
+    script.write_text('{"t": 0.5, "event": "touch"}\n{"t": 1, "event": "wave"}\n', encoding="utf-8")
+    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual",
+                       "--perception-script", str(script), "--log-dir", str(tmp_path))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert f"nao-session: error: {script}: line 2: perception event kind must be one of" in done.stderr
+
+
 @pytest.mark.parametrize(("line", "problem"), [
-    ('{"t": 1, "event": "wave"}', "line 2: perception event kind must be one of"),
     ('{"t": 1, "event": "word", "text": "NAO!", "azimuth_deg": 400}', "line 2: 'azimuth_deg' must be between"),
     ('{"event": "touch"}', "line 2: 't' (seconds from the start) must be a number"),
     ('{"t": 1, "event": "touch", "sensor": "foot"}', "line 2: 'sensor' must be"),
     ('{"t": 1, "event": ', "line 2: not JSON"),
 ])
-def test_cli_bad_perception_script_names_file_and_line(tmp_path: Path, line: str, problem: str) -> None:
+def test_bad_perception_script_names_file_and_line(tmp_path: Path, line: str, problem: str) -> None:
     script = tmp_path / "bad.jsonl"
     script.write_text('# a comment\n' + line + "\n", encoding="utf-8")
-    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual",
-                       "--perception-script", str(script), "--log-dir", str(tmp_path))
-    assert done.returncode == 2
-    assert f"nao-session: error: {script}: {problem}" in done.stderr and "Traceback" not in done.stderr
+    with pytest.raises(UserError) as info:
+        load_perception_script(script)
+    assert info.value.format().startswith(f"{script}: {problem}")
+
+
+def test_cli_bad_profile_exits_2(tmp_path: Path) -> None:
+    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual", "--profile", "RNA=1",
+                       "--log-dir", str(tmp_path))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "nao-session: error: --profile: missing RJA, LANG, PNT" in done.stderr
 
 
 @pytest.mark.parametrize(("args", "problem"), [
-    (["--profile", "RNA=1"], "--profile: missing RJA, LANG, PNT"),
-    (["--profile", "sampled:/nonexistent/model.json"], "--profile: model file not found"),
-    (["--perception-script", "/nonexistent.jsonl"], "/nonexistent.jsonl: perception script not found"),
+    ({"profile": "sampled:/nonexistent/model.json"}, "--profile: model file not found"),
+    ({"profile": "sampled:"}, "--profile: sampled: needs a model file"),
+    ({"perception_script": Path("/nonexistent.jsonl")}, "/nonexistent.jsonl: perception script not found"),
+    ({"perception_script": "TOML"}, "bad.jsonl: line 2: not JSON"),
+    ({"perception_script": "GOOD", "robot": "naoqi://127.0.0.1"}, "--perception-script: a perception script feeds the fake robot"),
 ])
-def test_cli_bad_options_exit_2(tmp_path: Path, args: list[str], problem: str) -> None:
-    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual", *args,
-                       "--log-dir", str(tmp_path))
-    assert done.returncode == 2 and problem in done.stderr and "Traceback" not in done.stderr
+def test_bad_receiver_options(tmp_path: Path, args: dict[str, Any], problem: str) -> None:
+    from argparse import Namespace
+
+    if args.get("perception_script") == "GOOD":
+        write_script(tmp_path / "good.jsonl", FULL_SCRIPT[:1])
+        args = {**args, "perception_script": tmp_path / "good.jsonl"}
+    if args.get("perception_script") == "TOML":
+        (tmp_path / "bad.jsonl").write_text('# not a script\nkind = "receiver"\n', encoding="utf-8")
+        args = {**args, "perception_script": tmp_path / "bad.jsonl"}
+    with pytest.raises(UserError) as info:
+        receiver_session_options(load_scenario(SCENARIO), Namespace(**{"robot": "fake", **args}))
+    assert problem in info.value.format()
 
 
 def test_cli_perception_script_needs_the_fake_robot_and_a_receiver_scenario(tmp_path: Path) -> None:
