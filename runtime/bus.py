@@ -55,28 +55,33 @@ class EventBus:
         self.clock = clock
         self._privacy = privacy or PrivacyFilter(None, keep_name=False)
         self._subscribers: list[Subscriber] = []
+        self._delivery: tuple[Subscriber, ...] = ()  # a snapshot: subscribing while delivering is safe
         self._waiters: list[tuple[Predicate, asyncio.Future[Event]]] = []
         self._seq = 0
         self.subscriber_errors = 0
 
     def subscribe(self, subscriber: Subscriber) -> None:
         self._subscribers.append(subscriber)
+        self._delivery = tuple(self._subscribers)
 
     def unsubscribe(self, subscriber: Subscriber) -> None:
         if subscriber in self._subscribers:
             self._subscribers.remove(subscriber)
+            self._delivery = tuple(self._subscribers)
 
     def publish(self, topic: str, data: dict[str, Any] | None = None, *, t: float | None = None) -> Event:
+        # The hot path of every session (about a thousand events in a simulated one): positional
+        # fields make a frozen Event in half the time keywords take.
         self._seq += 1
-        now = self.clock.now() if t is None else t
-        event = Event(topic=topic, t=now, data=self._privacy.apply(data or {}), seq=self._seq,
-                      wall=self.clock.wall())
+        clock = self.clock
+        event = Event(topic, clock.now() if t is None else t, self._privacy.apply(data or {}), self._seq,
+                      clock.wall())
         self.deliver(event)
         return event
 
     def deliver(self, event: Event) -> None:
         """Hand an already-built event to subscribers and waiters (used by replay too)."""
-        for subscriber in tuple(self._subscribers):
+        for subscriber in self._delivery:
             try:
                 subscriber.on_event(event)
             except Exception as exc:  # a broken view must never stop a session
