@@ -159,7 +159,8 @@ class _Session:
         self.facts = SessionFacts()
         self.bus.subscribe(self.facts)
         self.status = SessionStatus(self.clock.now)
-        self.bus.subscribe(self.status)
+        if options.wizard != "simulated":  # only the keyboard wizard's console reads it
+            self.bus.subscribe(self.status)
         self.tasks: list[asyncio.Task[Any]] = []
         self.recorder: McapRecorder | None = None
         self.done = asyncio.Event()
