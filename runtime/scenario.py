@@ -7,6 +7,7 @@ and its media, and raises `UserError` naming the file and key for any problem.
 """
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -17,6 +18,7 @@ from runtime.story import LoadedStory, load_story
 from runtime.validation import Strict, read_toml, validate
 
 if TYPE_CHECKING:
+    from behaviours.action_scales import ActionScale
     from runtime.modes import OptimalPlanner
     from runtime.runner import SessionRunner
     from runtime.session import SessionParts
@@ -154,14 +156,22 @@ class LoadedScenario:
         return self.story.clip_durations()
 
     def build_runner(self, parts: "SessionParts") -> "SessionRunner":
-        from behaviours.action_scales import load_action_scales
         from runtime.runner import SessionRunner
 
         options = parts.options
         return SessionRunner(scenario=self, bus=parts.bus, robot=parts.robot, screens=parts.screens,
-                             scales=load_action_scales(), rng=parts.rng, participant=options.participant,
-                             child_name=options.child_name or DEFAULT_CHILD_NAME, optimal=self._optimal_planner())
+                             scales=self._action_scales, rng=parts.rng, participant=options.participant,
+                             child_name=options.child_name or DEFAULT_CHILD_NAME, optimal=self._optimal_planner)
 
+    # Both are made once per loaded scenario and shared by its sessions (`simulate` runs many):
+    # the scales are read-only data, and the planner's answers depend only on its arguments.
+    @cached_property
+    def _action_scales(self) -> "dict[str, ActionScale]":
+        from behaviours.action_scales import load_action_scales
+
+        return load_action_scales()
+
+    @cached_property
     def _optimal_planner(self) -> "OptimalPlanner | None":
         main = self.scenario.main
         if "optimal" not in main.modes:
@@ -170,9 +180,13 @@ class LoadedScenario:
 
         params = planning.load_params(self.resolve(main.params) if main.params else None)
         reward = main.reward if main.reward is not None else params.reward
+        plans: dict[tuple[str, int, int], tuple[int, ...]] = {}  # planning costs 0.5-2 ms a call
 
         def plan(task: str, profile: int, horizon: int) -> list[int]:
-            return list(planning.plan(params.task(task), profile, horizon, reward).sequence)
+            key = (task, profile, horizon)
+            if key not in plans:
+                plans[key] = tuple(planning.plan(params.task(task), profile, horizon, reward).sequence)
+            return list(plans[key])
 
         return plan
 

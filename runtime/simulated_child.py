@@ -9,6 +9,7 @@ all of this by pressing the same wizard inputs a person would.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -28,8 +29,14 @@ MIN_RESPONSE_S = 0.3
 
 def study_weights(model: str = "basic") -> dict[str, list[float]]:
     """The table-3.3 weights per task from the shipped parameter file."""
+    return {task: list(weights) for task, weights in _study_weights(model)}
+
+
+@functools.cache
+def _study_weights(model: str) -> tuple[tuple[str, tuple[float, ...]], ...]:
+    # Read once per process (immutable): every simulated session needs them.
     data = json.loads(resources.files("runtime.params").joinpath("study.json").read_text("utf-8"))
-    return {task: spec["models"][model]["weights"] for task, spec in data["tasks"].items()}
+    return tuple((task, tuple(spec["models"][model]["weights"])) for task, spec in data["tasks"].items())
 
 
 def logistic(weights: list[float], profile: int, level: int) -> float:
