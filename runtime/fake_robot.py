@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import json
 import math
+import secrets
 import signal
 import sys
 import time
@@ -282,6 +283,7 @@ class FakeRobotServer:
         self._last_heartbeat = time.monotonic()
         self._armed = False
         self.rejected = 0
+        self.boot = secrets.token_hex(4)  # changes with every start: clients notice a restarted robot
         self._tasks: set[asyncio.Task[Any]] = set()
 
     async def run(self) -> None:
@@ -325,11 +327,11 @@ class FakeRobotServer:
                 self._controller, self._armed = ident, True
                 self._last_heartbeat = time.monotonic()
             await self._send(ident, {"type": "welcome", "robot": "fake", "protocol": PROTOCOL_VERSION,
-                                     "state": asdict(self.core.state)})
+                                     "boot": self.boot, "state": asdict(self.core.state)})
         elif kind == "heartbeat":
             if ident == self._controller:
                 self._last_heartbeat = time.monotonic()
-            await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t")})
+            await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
         elif kind == "command":
             if ident != self._controller:
                 self.rejected += 1
@@ -406,6 +408,7 @@ class ZmqFakeRobot:
         self._tasks: list[asyncio.Task[Any]] = []
         self._welcome: asyncio.Future[dict[str, Any]] | None = None
         self._replies: dict[str, asyncio.Future[dict[str, Any]]] = {}
+        self._boot: str | None = None  # the server's boot id: a new one means the robot restarted
 
     async def connect(self) -> None:
         import zmq
@@ -427,6 +430,7 @@ class ZmqFakeRobot:
             await self.close()
             raise RobotLinkError(f"cannot reach the fake robot at {self.address} "
                                  f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running?)") from None
+        self._boot = self._welcome.result().get("boot")
         self.link_up = True
         self._last_ack = time.monotonic()
         if self._role == "controller":
@@ -448,7 +452,11 @@ class ZmqFakeRobot:
                     future.set_result(message)
             elif kind == "heartbeat_ack":
                 self._last_ack = time.monotonic()
+                if self.link_up and message.get("boot") != self._boot:
+                    # Restarted faster than the link timeout: its replies to our pending commands are gone.
+                    self._link_lost("restarted")
                 if not self.link_up:
+                    self._boot = message.get("boot")
                     self.link_up = True
                     await self._send({"type": "hello", "role": self._role})
                     self._events.put_nowait({"kind": "link_restored", "address": self.address})
@@ -466,12 +474,16 @@ class ZmqFakeRobot:
             await self._send({"type": "heartbeat", "t": time.monotonic()})
             await asyncio.sleep(HEARTBEAT_S)
             if self.link_up and time.monotonic() - self._last_ack > LINK_TIMEOUT_S:
-                self.link_up = False
-                for future in self._pending.values():
-                    if not future.done():
-                        future.set_exception(RobotLinkError(f"link to the fake robot at {self.address} lost"))
-                self._pending.clear()
-                self._events.put_nowait({"kind": "link_lost", "address": self.address})
+                self._link_lost("lost")
+
+    def _link_lost(self, how: str) -> None:
+        """Fail every pending command and report the link as lost (`how`: lost | restarted)."""
+        self.link_up = False
+        for future in self._pending.values():
+            if not future.done():
+                future.set_exception(RobotLinkError(f"link to the fake robot at {self.address} {how}"))
+        self._pending.clear()
+        self._events.put_nowait({"kind": "link_lost", "address": self.address, "reason": how})
 
     async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
         if not self.link_up:
