@@ -337,6 +337,11 @@ class NaoqiRobot:
         except (RobotLinkError, RuntimeError) as exc:
             await _close_and_wait(link, 2.0)
             raise RobotLinkError(_first_line(exc)) from None
+        except asyncio.CancelledError:     # close() during a reconnection attempt
+            link.alive = False
+            link.disconnect_signals()
+            self._closing.append(_close_in_background(session))
+            raise
         return link
 
     async def _fetch_services(self, link: _Link) -> None:

@@ -26,7 +26,8 @@ from behaviours.action_scales import ActionLevel, load_action_scales  # noqa: E4
 from runtime.clock import run_with_clock  # noqa: E402
 from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, TASK_PROGRESS, TASK_TRIAL, WIZARD, Event  # noqa: E402
 from runtime.fake_robot import validate_perception  # noqa: E402
-from runtime.naoqi_emulator import read_calls  # noqa: E402
+from runtime.errors import UserError  # noqa: E402
+from runtime.naoqi_emulator import read_calls, serve  # noqa: E402
 from runtime.naoqi_robot import NaoqiRobot, sound_event, speech_text, word_event  # noqa: E402
 from runtime.recorder import LogContents, read_log  # noqa: E402
 from runtime.robot import RobotLinkError  # noqa: E402
@@ -498,20 +499,26 @@ def test_unreachable_robot_is_one_clear_error(tmp_path: Path) -> None:
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("robot", ["naoqi://", "naoqi://127.0.0.1:notaport", "naoqi://127.0.0.1:9559/x"])
-def test_bad_robot_address_is_a_user_error(tmp_path: Path, robot: str) -> None:
-    proc = nao_session("run", str(SMOKE), "--wizard", "simulated", "--robot", robot, "--log-dir", str(tmp_path))
+def test_bad_robot_address_is_a_user_error(tmp_path: Path) -> None:
+    proc = nao_session("run", str(SMOKE), "--wizard", "simulated", "--robot", "naoqi://127.0.0.1:notaport",
+                       "--log-dir", str(tmp_path))
     assert proc.returncode == 2 and "--robot" in proc.stderr and "Traceback" not in proc.stderr
+    for url in ("naoqi://", "naoqi://:9559", "naoqi://host:70000", "naoqi://host/path", "naoqi://host?x=1"):
+        with pytest.raises(UserError, match="naoqi://HOST"):
+            NaoqiRobot.from_url(url)
+    assert (NaoqiRobot.from_url("naoqi://nao.local").url, NaoqiRobot.from_url("naoqi://10.0.0.2:9600").url) == \
+        ("tcp://nao.local:9559", "tcp://10.0.0.2:9600")
 
 
-def test_emulator_refuses_a_busy_port_and_a_bad_address(emulator: Emulator, tmp_path: Path) -> None:
+def test_emulator_refuses_a_busy_port_and_bad_options(emulator: Emulator, tmp_path: Path) -> None:
     busy = nao_session("naoqi-emulator", "--listen", f"tcp://127.0.0.1:{emulator.port}", timeout=30)
     assert busy.returncode == 2 and "cannot listen" in busy.stderr and "Traceback" not in busy.stderr
-    bad = nao_session("naoqi-emulator", "--listen", "udp://nowhere", timeout=30)
-    assert bad.returncode == 2 and "--listen" in bad.stderr
-    unwritable = nao_session("naoqi-emulator", "--listen", "tcp://127.0.0.1:0", "--record",
-                             str(tmp_path / "missing" / "calls.jsonl"), timeout=30)
-    assert unwritable.returncode == 2 and "--record" in unwritable.stderr
+    with pytest.raises(UserError, match="tcp://HOST:PORT") as bad:
+        serve("udp://nowhere", None)
+    assert bad.value.where == "--listen"
+    with pytest.raises(UserError, match="cannot write") as unwritable:
+        serve("tcp://127.0.0.1:0", tmp_path / "missing" / "calls.jsonl")
+    assert unwritable.value.where == "--record"
 
 
 def test_emulator_stops_cleanly_on_sigterm(emulator: Emulator) -> None:
