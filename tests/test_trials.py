@@ -165,3 +165,36 @@ def test_abort_needs_confirmation_and_stops_safely(tmp_path: Path) -> None:
     assert {c["screen"] for c in screen_commands[-2:]} == {"left", "right"}
     assert all(c["op"] == "black" for c in screen_commands[-2:])
     assert parts.robot.backend.core.still_and_silent  # type: ignore[attr-defined]
+
+
+def test_an_internal_error_still_stops_safely(tmp_path: Path) -> None:
+    """A bug mid-session (here: the robot backend raising something unexpected) ends the session
+    with outcome 'error', the robot stopped, the screens black, the log closed, and a crash
+    report without the child's name."""
+    def break_robot(parts: SessionParts, runner: Any) -> None:
+        backend = parts.robot.backend
+        execute_for_real = backend.execute
+        calls = {"n": 0}
+
+        async def flaky(op: str, args: dict[str, Any]) -> dict[str, Any]:
+            calls["n"] += 1
+            if calls["n"] == 12:
+                raise ZeroDivisionError("a bug while talking to Quintessa")
+            return await execute_for_real(op, args)
+
+        backend.execute = flaky  # type: ignore[method-assign]
+
+    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated", clock="virtual",
+                             log_dir=tmp_path, console=False, seed=1, child_name="Quintessa", on_start=break_robot)
+    result = execute(options)
+    assert result.outcome == "error"
+    log = read_log(result.log_path)
+    assert not log.damaged
+    kinds = [s["kind"] for s in log.topic("/session")]
+    assert kinds[-2:] == ["error", "end"] and "ZeroDivisionError" in log.topic("/session")[-2]["reason"]
+    assert [c["op"] for c in log.topic("/robot/command")][-1] == "stop"
+    assert [c["op"] for c in log.topic("/screen/command")][-2:] == ["black", "black"]
+    (report,) = tmp_path.glob("*.crash.txt")
+    text = report.read_text()
+    assert "ZeroDivisionError" in text and "Quintessa" not in text and "[Name]" in text
+    assert "Quintessa" not in str(log.events)
