@@ -44,6 +44,7 @@ CONNECT_TIMEOUT_S = 5.0
 SETUP_TIMEOUT_S = 5.0
 HEARTBEAT_S = 0.5
 HEARTBEAT_TIMEOUT_S = 1.5
+HEARTBEAT_MISSES = 2          # consecutive unanswered heartbeats that mean "frozen" (one Wi-Fi hiccup is not)
 BACKOFF_S = (0.2, 0.4, 0.8, 1.6, 3.0)
 CALL_MARGIN_S = 3.0           # a primitive may take this much longer than planned before it counts as lost
 SAFE_STOP_CALL_S = 1.0
@@ -270,7 +271,8 @@ class NaoqiRobot:
 
     def __init__(self, host: str, port: int = DEFAULT_PORT, *, calibration: Any = None, language: str = "English",
                  connect_timeout_s: float = CONNECT_TIMEOUT_S, heartbeat_s: float = HEARTBEAT_S,
-                 heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, backoff_s: Sequence[float] = BACKOFF_S,
+                 heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, heartbeat_misses: int = HEARTBEAT_MISSES,
+                 backoff_s: Sequence[float] = BACKOFF_S,
                  vocabulary: Sequence[str] = VOCABULARY, perception: bool = True) -> None:
         from runtime.scenario import Calibration
 
@@ -282,6 +284,7 @@ class NaoqiRobot:
         self.connect_timeout_s = connect_timeout_s
         self.heartbeat_s = heartbeat_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.heartbeat_misses = max(1, heartbeat_misses)
         self.backoff_s = tuple(backoff_s) or BACKOFF_S
         self.vocabulary = list(vocabulary)
         self.perception = perception
@@ -443,7 +446,7 @@ class NaoqiRobot:
                 future.set_exception(error)
         self._pending.clear()
         link.disconnect_signals()
-        self._closing.append(_close_in_background(link.session))
+        self._closing = [t for t in self._closing if t.is_alive()] + [_close_in_background(link.session)]
         self._emit({"kind": "link_lost", "address": self.address, "reason": reason})
         self._reconnecting = asyncio.get_running_loop().create_task(self._reconnect(), name="naoqi-reconnect")
 
@@ -467,16 +470,20 @@ class NaoqiRobot:
 
     async def _heartbeat(self) -> None:
         """A frozen robot keeps its TCP connection open: only a call that stops answering shows it."""
+        misses = 0
         while True:
             await asyncio.sleep(self.heartbeat_s)
             link = self._link
             if link is None or not link.alive:
+                misses = 0
                 continue
             try:
                 await self._call(link, "ALMemory", "ping", timeout=self.heartbeat_timeout_s)
+                misses = 0
             except RobotLinkError as exc:
-                if link.alive:
-                    self._link_down(link, f"no heartbeat answer ({exc})")
+                misses += 1
+                if link.alive and misses >= self.heartbeat_misses:
+                    self._link_down(link, f"no heartbeat answer {misses} times in a row ({exc})")
 
     # --- qi calls -----------------------------------------------------------------------------------
     def _bridge(self, qfuture: Any) -> asyncio.Future[Any]:
