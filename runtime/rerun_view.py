@@ -64,7 +64,7 @@ DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 SPAWN_PORT = 9876
 BUFFER_EVENTS = 20_000          # events held for a slow viewer before the oldest are dropped
 DRAIN_INTERVAL_S = 0.05         # how often the background thread sends what has arrived
-BATCH_EVENTS = 256              # events converted between two GIL hand-backs
+BATCH_EVENTS = 256              # events converted per batch of send_columns calls
 PROBE_TIMEOUT_S = 1.0           # a viewer that does not accept a TCP connection within this is absent
 CLOSE_TIMEOUT_FILE_S = 30.0
 CLOSE_TIMEOUT_NETWORK_S = 3.0
@@ -119,10 +119,18 @@ class ScreenFrames:
     theme) by its first frame decoded with PyAV when available.
     """
 
-    def __init__(self, story_dir: Path | None, clip_stills: dict[str, str] | None = None) -> None:
+    def __init__(self, story_dir: Path | None, clip_stills: dict[str, str] | None = None,
+                 other_media: Iterable[str] = ()) -> None:
         self.story_dir = story_dir
         self.clip_stills = clip_stills or {}
+        self.other_media = tuple(other_media)
         self._cache: dict[str, bytes | None] = {}
+
+    def preload(self) -> None:
+        """Read every picture of the story now (the live view does this before the session starts)."""
+        self.black()
+        for media in (*self.clip_stills.values(), *self.other_media):
+            self.frame(media)
 
     @classmethod
     def from_metadata(cls, metadata: dict[str, str]) -> "ScreenFrames":
@@ -131,10 +139,13 @@ class ScreenFrames:
             return cls(None)
         path = Path(story)
         stills: dict[str, str] = {}
+        other: list[str] = []
         with contextlib.suppress(OSError, tomllib.TOMLDecodeError):
-            parts = tomllib.loads(path.read_text(encoding="utf-8")).get("parts", [])
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+            parts = data.get("parts", [])
             stills = {p["clip"]: p["still"] for p in parts if isinstance(p, dict) and "clip" in p and "still" in p}
-        return cls(path.parent, stills)
+            other = [data["theme_clip"]] if isinstance(data.get("theme_clip"), str) else []
+        return cls(path.parent, stills, other)
 
     def frame(self, media: str | None) -> bytes | None:
         if media is None:
@@ -419,15 +430,17 @@ def default_blueprint() -> Any:
     import rerun.blueprint as rrb
 
     levels = rrb.ScalarAxis(range=(0.5, 5.5))
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.StateTimelineView(origin="/", contents=["session/phase", "robot/link", "screens/left",
-                                                         "screens/right"], name="phase · robot link · screens"),
+                                                         "screens/right"], name="phase · robot link · screens",
+                                  time_view=rrb.TimeAxis(view_range=whole)),
             rrb.Horizontal(
                 rrb.TimeSeriesView(origin="tasks/JATT", name="JATT trials (level; ◆ success, ✕ timeout)",
-                                   axis_y=levels),
+                                   axis_y=levels, axis_x=rrb.TimeAxis(view_range=whole)),
                 rrb.TimeSeriesView(origin="tasks/NAME", name="NAME trials (level; ◆ success, ✕ timeout)",
-                                   axis_y=levels),
+                                   axis_y=levels, axis_x=rrb.TimeAxis(view_range=whole)),
                 rrb.Spatial2DView(origin="screens/left", name="left screen"),
                 rrb.Spatial2DView(origin="screens/right", name="right screen"),
                 column_shares=[3, 3, 2, 2],
@@ -435,25 +448,27 @@ def default_blueprint() -> Any:
             rrb.Horizontal(
                 rrb.TextLogView(origin="robot", name="robot: speech, actions, link"),
                 rrb.TextLogView(origin="wizard", name="wizard inputs and prompts"),
-                rrb.TextLogView(origin="tasks", contents=["tasks/*/log"], name="trials and task instances"),
+                rrb.TextLogView(origin="tasks", name="trials and task instances"),
                 rrb.Vertical(rrb.TextLogView(origin="/", contents=["session/**", "story/**", "events/**"],
                                              name="session and story"),
                              rrb.TextDocumentView(origin="profile", name="assessed profile")),
             ),
-            row_shares=[1, 2, 2],
+            row_shares=[3, 4, 4],
         ),
-        rrb.TimePanel(timeline=SESSION_TIME),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=SESSION_TIME, state="collapsed"),
     )
 
 
 class RerunWriter:
     """Sends rows to a recording stream, one `send_columns` call per entity and archetype."""
 
-    def __init__(self, stream: Any) -> None:
+    def __init__(self, stream: Any, *, between_calls: Callable[[], None] | None = None) -> None:
         self.stream = stream
         self.rows = 0
         self._started = False
+        self._between_calls = between_calls or (lambda: None)
 
     def begin(self, metadata: dict[str, str], static_rows: list[Row], *, blueprint: bool = True) -> None:
         import rerun as rr
@@ -478,6 +493,7 @@ class RerunWriter:
             groups.setdefault((row.path, row.kind), []).append(row)
         for (path, kind), group in groups.items():
             self._send(path, kind, group)
+            self._between_calls()
         self.rows += len(rows)
 
     def _send(self, path: str, kind: str, rows: list[Row]) -> None:
@@ -628,6 +644,11 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
 
 # --- the live view -----------------------------------------------------------------------------------
 
+def _yield_gil() -> None:
+    """Let the session's thread run if it is waiting: the view holds the GIL one call at a time."""
+    time.sleep(0)
+
+
 def _warn(text: str) -> None:
     print(f"nao-session: warning: rerun: {text}", file=sys.stderr, flush=True)
 
@@ -651,6 +672,7 @@ class RerunView:
         self._open = True
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
+        self.frames = ScreenFrames.from_metadata(self.metadata)
         self.failure: str | None = None
         self.rows = 0
         self.sent_events = 0
@@ -665,6 +687,7 @@ class RerunView:
         except RuntimeError:
             loop = None
         view = cls(target, metadata, bus=bus, loop=loop)
+        view.frames.preload()  # decode the story's pictures now, not during the session
         bus.subscribe(view)
         view._thread.start()
         return view
@@ -706,8 +729,8 @@ class RerunView:
             if problems:
                 self._give_up("; ".join(problems))
                 return
-            converter = EventConverter(ScreenFrames.from_metadata(self.metadata))
-            writer = RerunWriter(stream)
+            converter = EventConverter(self.frames)
+            writer = RerunWriter(stream, between_calls=_yield_gil)
             writer.begin(self.metadata, converter.static_rows())
             self._pump(converter, writer)
             self._finish(stream)
@@ -721,9 +744,12 @@ class RerunView:
             closing = self._closing.wait(DRAIN_INTERVAL_S)
             while events:
                 batch = [events.popleft() for _ in range(min(len(events), BATCH_EVENTS))]
-                writer.write(converter.convert_all(as_logged(e) for e in batch))
+                rows: list[Row] = []
+                for event in batch:
+                    rows += converter.convert(as_logged(event))
+                    _yield_gil()
+                writer.write(rows)
                 self.sent_events += len(batch)
-                time.sleep(0)  # hand the GIL back to the session between batches
             if closing:
                 return
 

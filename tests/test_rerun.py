@@ -256,7 +256,9 @@ def test_unreachable_viewer_warns_and_the_session_runs_to_the_end(tmp_path: Path
 
 
 def test_a_viewer_that_accepts_but_never_answers_drops_the_oldest_events(tmp_path: Path) -> None:
-    """A stuck viewer (TCP accepted, no gRPC): on_event keeps appending, the oldest are dropped and counted."""
+    """A viewer that accepts TCP but never speaks gRPC. Events arrive faster than the thread drains them
+    (every 50 ms): the buffer stays bounded, the oldest are dropped and counted, and close() returns
+    within its bound although rerun's disconnect from such a viewer hangs for seconds."""
     script = textwrap.dedent("""
         import socket, sys, time
         from runtime.events import Event
@@ -265,7 +267,7 @@ def test_a_viewer_that_accepts_but_never_answers_drops_the_oldest_events(tmp_pat
         port = listener.getsockname()[1]
         view = RerunView(parse_target(f"connect=127.0.0.1:{port}", None), {"session_id": "stuck"}, buffer_events=100)
         view._thread.start()
-        time.sleep(0.3)                                 # the thread is now stuck in rerun's gRPC connect
+        time.sleep(0.3)                                 # the thread has attached its gRPC sink
         for i in range(1000):
             view.on_event(Event("/wizard", t=i * 0.01, data={"action": "mark", "accepted": True}, seq=i, wall=1.8e9))
         began = time.monotonic(); view.close(); closing = time.monotonic() - began
