@@ -523,6 +523,7 @@ class ReceiverRunner:
         """Hand a perception event to the fake robot (in-process, or over ZeroMQ)."""
         backend = self.robot.backend
         self._last_activity = self.clock.now()
+        self.bus.publish(RECEIVER, {"kind": "injected", "event": event})
         if hasattr(backend, "inject"):
             backend.inject(event)
         elif hasattr(backend, "request"):
