@@ -182,11 +182,11 @@ class EmulatedNao:
         self.asr_paused = False
         self.vocabulary: list[str] = []
         self.sound_subscribers: set[str] = set()
-        self.memory = ALMemory(self)
+        self.memory = MemoryStore()
         self.services: dict[str, Any] = {
             "ALTextToSpeech": ALTextToSpeech(self), "ALAnimatedSpeech": ALAnimatedSpeech(self),
             "ALMotion": ALMotion(self), "ALRobotPosture": ALRobotPosture(self), "ALLeds": ALLeds(self),
-            "ALAutonomousLife": ALAutonomousLife(self), "ALMemory": self.memory,
+            "ALAutonomousLife": ALAutonomousLife(self), "ALMemory": ALMemory(self),
             "ALSpeechRecognition": ALSpeechRecognition(self), "ALSoundLocalization": ALSoundLocalization(self),
             CONTROL_SERVICE: NaoEmulator(self)}
 
@@ -431,48 +431,60 @@ class _Subscriber:
         self.signal = qi.Signal("(m)")
 
 
-class ALMemory(_Service):
-    service_name = "ALMemory"
+class MemoryStore:
+    """ALMemory's keys and subscribers (kept apart from the service: libqi exports every method)."""
 
-    def __init__(self, nao: EmulatedNao) -> None:
-        super().__init__(nao)
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
         self._subscribers: dict[str, _Subscriber] = {}
         self._data: dict[str, Any] = {}
-        self._mem_lock = threading.Lock()
 
-    @recorded
-    def subscriber(self, key: str) -> Any:
-        with self._mem_lock:
-            return self._subscribers.setdefault(str(key), _Subscriber())
+    def subscriber(self, key: str) -> _Subscriber:
+        with self._lock:
+            return self._subscribers.setdefault(key, _Subscriber())
 
-    @recorded
-    def raiseEvent(self, key: str, value: Any) -> None:
-        self.emit(key, value)
+    def insert(self, key: str, value: Any) -> None:
+        with self._lock:
+            self._data[key] = value
 
-    @recorded
-    def insertData(self, key: str, value: Any) -> None:
-        with self._mem_lock:
-            self._data[str(key)] = value
-
-    def getData(self, key: str) -> Any:
-        with self._mem_lock:
-            return self._data[str(key)]
-
-    @recorded
-    def declareEvent(self, key: str) -> None:
-        return None
+    def get(self, key: str) -> Any:
+        with self._lock:
+            return self._data[key]
 
     def emit(self, key: str, value: Any) -> None:
-        """Store and signal an event, as NAOqi's ALMemory.raiseEvent does (not a bound method)."""
-        with self._mem_lock:
-            self._data[str(key)] = value
-            subscriber = self._subscribers.get(str(key))
+        """Store and signal an event, as NAOqi's ALMemory.raiseEvent does."""
+        with self._lock:
+            self._data[key] = value
+            subscriber = self._subscribers.get(key)
         if subscriber is not None:
             subscriber.signal(value)
 
     def subscribed_keys(self) -> list[str]:
-        with self._mem_lock:
+        with self._lock:
             return sorted(self._subscribers)
+
+
+class ALMemory(_Service):
+    service_name = "ALMemory"
+
+    @recorded
+    def subscriber(self, key: str) -> Any:
+        return self.nao.memory.subscriber(str(key))
+
+    @recorded
+    def raiseEvent(self, key: str, value: Any) -> None:
+        self.nao.memory.emit(str(key), value)
+
+    @recorded
+    def insertData(self, key: str, value: Any) -> None:
+        self.nao.memory.insert(str(key), value)
+
+    def getData(self, key: str) -> Any:
+        return self.nao.memory.get(str(key))
+
+    @recorded
+    def declareEvent(self, key: str) -> None:
+        return None
 
 
 class ALSpeechRecognition(_Service):
