@@ -126,6 +126,7 @@ class Recogniser:
         self._dead_zone = cfg.people.side_dead_zone_deg
         self._phrases = {normalise_phrase(p): action for action, phrases in cfg.phrases.by_action().items()
                          for p in phrases}
+        self._people = {"familiar person": cfg.calibration.familiar.yaw, "therapist": cfg.calibration.therapist.yaw}
 
     def speaker(self, azimuth: float | None) -> str:
         """familiar or therapist, from the voice's side; unclear sides count as the therapist."""
@@ -141,7 +142,11 @@ class Recogniser:
             energy = float(data.get("energy", 1.0))
             if energy < self._perception.object_min_energy:
                 return None, f"sound too weak for the object (energy {energy:g})"
-            return self._perceived("object_sound", azimuth=float(data.get("azimuth_deg", 0.0))), ""
+            azimuth = float(data.get("azimuth_deg", 0.0))
+            for person, yaw in self._people.items():
+                if abs(azimuth - yaw) <= self._perception.person_zone_deg:
+                    return None, f"a voice from the {person}'s place ({azimuth:g}°), not the object"
+            return self._perceived("object_sound", azimuth=azimuth), ""
         text = str(data.get("text", ""))
         confidence = float(data.get("confidence", 1.0))
         if confidence < self._perception.min_confidence:
@@ -233,6 +238,10 @@ class Customisation:
                 "preferred_snack": self.snack, "random_gazes": self.gazes, "blind": blind}
 
 
+def _source(data: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in data.items() if k in ("kind", "text", "azimuth_deg", "sensor", "energy")}
+
+
 def _jsonable(value: Any) -> Any:
     """numpy scalars and tuples (e.g. in a sampled profile's details) as plain JSON values."""
     return json.loads(json.dumps(value, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
@@ -312,6 +321,7 @@ class ReceiverRunner:
         self._queue: asyncio.Queue[_Response] = asyncio.Queue()
         self._response_task: asyncio.Task[None] | None = None
         self._codings: _CodingInputs | None = None
+        self._held_sound: tuple[dict[str, Any], float, asyncio.TimerHandle] | None = None
         self._end = asyncio.Event()
         self._stop = asyncio.Event()       # abort confirmed: leave now
         self._abort_pending = False
@@ -477,7 +487,7 @@ class ReceiverRunner:
 
     @property
     def busy(self) -> bool:
-        return self._response_task is not None or not self._queue.empty()
+        return self._response_task is not None or not self._queue.empty() or self._held_sound is not None
 
     async def _wait_quiet(self) -> None:
         """Until no response is running or queued and nothing was perceived for `settle_s`."""
@@ -495,7 +505,40 @@ class ReceiverRunner:
 
     def _perceive(self, data: dict[str, Any], t: float) -> None:
         self._last_activity = self.clock.now()
-        source = {k: v for k, v in data.items() if k in ("kind", "text", "azimuth_deg", "sensor", "energy")}
+        if data.get("kind") == "word":
+            self._voice_heard()
+        elif data.get("kind") == "sound" and self.cfg.perception.voice_window_s > 0:
+            self._hold_sound(data, t)
+            return
+        self._decide(data, t)
+
+    def _hold_sound(self, data: dict[str, Any], t: float) -> None:
+        """Keep a located sound back until we know it was not someone's voice (a word follows)."""
+        if self._held_sound is not None:  # a second sound: the first was not followed by a word
+            self._release_sound()
+        handle = asyncio.get_running_loop().call_later(self.cfg.perception.voice_window_s, self._release_sound)
+        self._held_sound = (data, t, handle)
+
+    def _release_sound(self) -> None:
+        if self._held_sound is None:
+            return
+        data, t, handle = self._held_sound
+        handle.cancel()
+        self._held_sound = None
+        self._last_activity = self.clock.now()
+        self._decide(data, t)
+
+    def _voice_heard(self) -> None:
+        if self._held_sound is None:
+            return
+        data, t, handle = self._held_sound
+        handle.cancel()
+        self._held_sound = None
+        self.bus.publish(RECEIVER, {"kind": "unrecognised", "perceived": _source(data), "t_perceived": t,
+                                    "reason": "the voice of the word that followed, not the object"})
+
+    def _decide(self, data: dict[str, Any], t: float) -> None:
+        source = _source(data)
         if self.current is None or self._paused:
             reason = "paused" if self._paused else "no robot customisation running (coding or between robots)"
             self.bus.publish(RECEIVER, {"kind": "ignored", "perceived": source, "reason": reason, "t_perceived": t})

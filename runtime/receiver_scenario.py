@@ -74,6 +74,11 @@ class Perception(Strict):
     min_confidence: float = Field(default=0.4, ge=0, le=1)
     object_min_energy: float = Field(default=0.0, ge=0)
     episode_reset_s: float = Field(default=20.0, gt=0, le=600)
+    # NAO localises voices too: a located sound is the toy only if no word follows it this soon
+    # (the NAOqi backend gives a word the azimuth of a sound up to 2 s before it) ...
+    voice_window_s: float = Field(default=2.0, ge=0, le=10)
+    # ... and if it does not come from where a person sits (within this many degrees of their yaw).
+    person_zone_deg: float = Field(default=20.0, ge=0, le=90)
     settle_s: float = Field(default=1.0, gt=0, le=30)
 
 

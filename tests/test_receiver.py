@@ -266,6 +266,33 @@ def test_rja2_ignores_both_spoken_levels(tmp_path: Path) -> None:
     assert r.started["level"] == 3 and r.ops("look_at") == [{"yaw": SOUND_AZIMUTH, "pitch": 20.0}]
 
 
+def test_a_located_sound_is_the_toy_only_if_it_is_not_a_voice(tmp_path: Path) -> None:
+    # As the NAOqi backend reports a voice: the sound located first, the recognised word after it.
+    write_script(tmp_path / "s.jsonl", [
+        {"event": "sound", "azimuth_deg": THERAPIST + 5, "energy": 0.5},        # from the therapist's place
+        {"event": "sound", "azimuth_deg": SOUND_AZIMUTH, "energy": 0.5},        # ... followed by a word:
+        {"event": "word", "text": "Look at THAT!", "azimuth_deg": SOUND_AZIMUTH},
+        {"event": "sound", "azimuth_deg": SOUND_AZIMUTH, "energy": 0.8},        # the toy, alone
+    ], gap=1.0)
+    log = run(tmp_path, "RNA=0,RJA=2,LANG=0,PNT=0", tmp_path / "s.jsonl")
+    reasons = [d["reason"] for d in log.topic("/receiver") if d["kind"] == "unrecognised"]
+    assert reasons == ["a voice from the therapist's place (-50°), not the object",
+                       "the voice of the word that followed, not the object"]
+    actions = [d for d in log.topic("/receiver") if d["kind"] == "action"]
+    assert [(a["action"], a["responds"]) for a in actions] == [("look_at_that", False), ("object_sound", True)]
+    (r,) = responses(log)
+    assert r.started["perceived_at"] == pytest.approx(4.0)
+    assert r.t == pytest.approx(4.0 + 2.0)   # answered once voice_window_s has passed without a word
+    assert r.ops("look_at") == [{"yaw": SOUND_AZIMUTH, "pitch": 20.0}]
+
+
+def test_without_a_voice_window_the_toy_is_answered_at_once(tmp_path: Path) -> None:
+    scenario = scenario_copy(tmp_path, replace={"voice_window_s = 2.0": "voice_window_s = 0"})
+    write_script(tmp_path / "s.jsonl", [SCALES["JATT"][4]])
+    (r,) = responses(run(tmp_path, "RNA=0,RJA=2,LANG=0,PNT=0", tmp_path / "s.jsonl", scenario))
+    assert r.t == pytest.approx(r.started["perceived_at"]) == pytest.approx(1.0)
+
+
 def test_familiar_person_on_the_right_swaps_the_sides(tmp_path: Path) -> None:
     scenario = scenario_copy(tmp_path, replace={'familiar_side = "left"': 'familiar_side = "right"',
                                                 "familiar = { yaw = 55,": "familiar = { yaw = -55,",
