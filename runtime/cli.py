@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.naoqi_emulator",
     "runtime.inspect_log",
     "runtime.planning_cli",
+    "runtime.report_cli",
     "runtime.profiles_cli",
     "runtime.screens_check",
     "runtime.replay",
