@@ -63,7 +63,7 @@ WALL_TIME = "wall_time"
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 SPAWN_PORT = 9876
 BUFFER_EVENTS = 20_000          # events held for a slow viewer before the oldest are dropped
-DRAIN_INTERVAL_S = 0.05         # how often the background thread sends what has arrived
+DRAIN_INTERVAL_S = 0.2          # how often the background thread sends what has arrived (fewer, bigger calls)
 BATCH_EVENTS = 256              # events converted per batch of send_columns calls
 PROBE_TIMEOUT_S = 1.0           # a viewer that does not accept a TCP connection within this is absent
 CLOSE_TIMEOUT_FILE_S = 30.0
@@ -71,6 +71,8 @@ CLOSE_TIMEOUT_NETWORK_S = 3.0
 SCREEN_FRAME_MAX = (320, 180)   # downscaled screen pictures (pixels)
 
 OUTCOMES = ("success", "timeout", "aborted")
+CLIP_CHANGES = {"clip_ended": "ended", "clip_stopped": "stopped", "clip_unmuted": "sound on"}  # screen events
+CLIP_COMMANDS = {"stop": "stopped", "unmute": "sound on"}                                     # screen commands
 PHASE_COLOURS = {"greeting": 0x90CAF9FF, "assessment": 0xFFB74DFF, "theme": 0xCE93D8FF,
                  "main": 0x81C784FF, "farewell": 0xB0BEC5FF}
 LINK_COLOURS = {"up": 0x66BB6AFF, "lost": 0xEF5350FF}
@@ -382,9 +384,8 @@ class EventConverter:
         screen, op = str(d.get("screen", "?")), str(d.get("op", "?"))
         if isinstance(d.get("id"), int):
             self._screen_commands[d["id"]] = d
-        if op in ("unmute", "stop") and screen in self._screen_state:
-            suffix = "sound on" if op == "unmute" else "stopped"
-            label = f"{self._screen_state[screen].split(' · ')[0]} · {suffix}"
+        if op in CLIP_COMMANDS and screen in self._screen_state:
+            label = f"{self._screen_state[screen].split(' · ')[0]} · {CLIP_COMMANDS[op]}"
             self._screen_state[screen] = label
             return [self._at(event, f"screens/{screen}", STATE, label)]
         return []
@@ -397,10 +398,11 @@ class EventConverter:
         args = command.get("args", {}) if isinstance(command.get("args"), dict) else {}
         media = d.get("media") or args.get("media")
         path = f"screens/{screen}"
-        if kind == "clip_ended":
-            return [self._at(event, path, STATE, self._set_state(screen, f"clip {_media_name(media)} · ended"), at)]
+        if kind in CLIP_CHANGES:
+            base = self._screen_state.get(screen, f"clip {_media_name(media)}").split(" · ")[0]
+            return [self._at(event, path, STATE, self._set_state(screen, f"{base} · {CLIP_CHANGES[kind]}"), at)]
         if kind not in ("image_shown", "black_shown", "clip_started"):
-            return [self._at(event, path, STATE, self._set_state(screen, kind), at)]
+            return [self._at(event, path, STATE, self._set_state(screen, kind.replace("_shown", "")), at)]
         if kind == "black_shown":
             label, frame = "black", self.frames.black()
         elif kind == "image_shown":
