@@ -89,7 +89,7 @@ def _script_line(text: str, path: Path, number: int, validate: Callable[[Any], d
     where = f"line {number}"
     try:
         item = json.loads(text)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:  # RecursionError: [[[[…]]]] nested too deep
         raise UserError(f"not JSON: {exc}", file=path, where=where) from None
     if not isinstance(item, dict):
         raise UserError("each line is a JSON object", file=path, where=where)
@@ -508,8 +508,9 @@ class ReceiverRunner:
         if data.get("kind") == "word":
             self._voice_heard()
         elif data.get("kind") == "sound" and self.cfg.perception.voice_window_s > 0:
-            self._hold_sound(data, t)
-            return
+            if self.recogniser.recognise(data)[0] is not None:  # not plainly a voice or too weak: wait
+                self._hold_sound(data, t)
+                return
         self._decide(data, t)
 
     def _hold_sound(self, data: dict[str, Any], t: float) -> None:

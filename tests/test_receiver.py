@@ -740,3 +740,57 @@ def test_operator_ends_a_robot_and_the_trainee_codes_with_keys_in_a_terminal(tmp
     accuracy = next(d for d in log.topic("/training") if d["kind"] == "accuracy")
     assert accuracy["correct"] == 4 and accuracy["features"]["RNA"]["coded"] == 1
     assert log.topic("/session")[-1] == {"kind": "end", "outcome": "finished"}
+
+
+# --- through the NAOqi backend (libqi) against the NAOqi emulator process ------------------------------------------
+
+@pytest.mark.naoqi
+def test_receiver_on_the_naoqi_backend_with_the_emulator(tmp_path: Path) -> None:
+    """Perception raised in NAOqi's own ALMemory formats; a voice's SoundLocated must not count as the toy."""
+    import asyncio
+
+    pytest.importorskip("qi")
+    from test_naoqi import Emulator
+
+    emulator = Emulator(tmp_path / "calls.jsonl").start()
+    scenario = scenario_copy(tmp_path, replace={"codings = true": "codings = false"})
+    outcome: dict[str, Any] = {}
+
+    async def drive(runner: Any) -> None:
+        try:
+            while runner.current is None:   # the robot stands up first (about 2 s on NAOqi)
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(0.5)
+            # the familiar person calls: NAO localises the voice, then recognises the word
+            assert await asyncio.to_thread(emulator.control, "sound", FAMILIAR, 0.5)
+            assert await asyncio.to_thread(emulator.control, "word", "nao", 0.9)
+            await asyncio.sleep(3.0)
+            assert await asyncio.to_thread(emulator.control, "sound", SOUND_AZIMUTH, 0.8)   # the toy
+            await asyncio.sleep(5.0)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test below
+            outcome["error"] = exc
+        runner.wizard_input("end", source="test")
+
+    def on_start(parts: Any, runner: Any) -> None:
+        outcome["task"] = asyncio.get_running_loop().create_task(drive(runner))
+
+    try:
+        options = SessionOptions(scenario=load_scenario(scenario), robot=emulator.url, wizard="simulated",
+                                 clock="real", log_dir=tmp_path / "logs", console=False, seed=2,
+                                 profile="RNA=1,RJA=2,LANG=0,PNT=0", on_start=on_start)
+        result = execute(options)
+    finally:
+        emulator.stop()
+    assert "error" not in outcome, outcome.get("error")
+    assert result.outcome == "finished"
+    log = read_log(result.log_path)  # type: ignore[arg-type]
+    assert log.session["robot_backend"].startswith("naoqi")
+    actions = [(d["action"], d["speaker"], d["responds"]) for d in log.topic("/receiver") if d["kind"] == "action"]
+    assert actions == [("name_familiar", "familiar", True), ("object_sound", None, True)]
+    unrecognised = [d["reason"] for d in log.topic("/receiver") if d["kind"] == "unrecognised"]
+    assert unrecognised == ["a voice from the familiar person's place (55°), not the object"]
+    rs = responses(log)
+    assert rs[0].ops("look_at") == ["familiar"] and rs[0].ops("say") == ["Yes?"]
+    assert rs[1].ops("look_at") == [{"yaw": SOUND_AZIMUTH, "pitch": 20.0}]
+    spoken = [c for c in emulator.calls() if c["method"] == "say"]
+    assert any("Yes?" in str(c["args"]) for c in spoken)
