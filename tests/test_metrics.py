@@ -1,0 +1,279 @@
+"""The study's metrics (table 2.2), `report` and `fit` on real MCAP logs of simulated sessions."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from conftest import SCENARIOS, nao_session
+from runtime import planning
+from runtime.cli import main as cli_main
+from runtime.errors import UserError
+from runtime.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
+from runtime.metrics import MetricsTable, compute_metrics, format_table
+from runtime.recorder import LogContents, read_log
+from runtime.report_cli import fit_logs, fit_rows, read_logs
+from runtime.simulated_child import study_weights
+from runtime.simulation import SimulationSpec, parse_profiles, run_simulation
+
+STORYTELLING = SCENARIOS / "storytelling.toml"
+COSTS = {t: planning.load_params(None).task(t).costs for t in ("JATT", "NAME")}
+
+
+def instance(task: str, mode: str, executed: list[int], success_trial: int | None, *, plan: list[int] | None = None,
+             **extra: object) -> dict[str, object]:
+    return {"task": task, "phase": "main", "index": 1, "mode": mode, "screen": "left",
+            "plan": plan or executed + [4] * (4 - len(executed)), "executed": executed,
+            "success_trial": success_trial,
+            "success_level": executed[success_trial - 1] if success_trial else None, **extra}
+
+
+HAND = [
+    instance("JATT", "therapy", [2], 1),
+    instance("JATT", "therapy", [2, 2, 3], 3),
+    instance("JATT", "therapy", [2, 2, 3, 3], None),
+    instance("JATT", "therapy", [2, 2], 2, skipped=True),  # skipped: not counted
+    instance("NAME", "explore", [4, 1], 2),
+    instance("NAME", "explore", [1, 3, 2, 4], None),
+    instance("JATT", "assess", [1, 2], 2),
+]
+
+
+# --- metrics by hand ---------------------------------------------------------------------------
+
+def test_metrics_of_hand_computed_instances() -> None:
+    rows = {(r.mode, r.task): r for r in compute_metrics(HAND)}
+    assert list(rows) == [("assess", "JATT"), ("therapy", "JATT"), ("explore", "NAME")]  # the study's order
+    therapy = rows[("therapy", "JATT")]
+    assert (therapy.n, therapy.successes) == (3, 2)
+    assert therapy.within_T_pct == pytest.approx(200 / 3)
+    assert therapy.within_2_pct == pytest.approx(100 / 3)
+    assert therapy.mean_trials == pytest.approx((1 + 3 + 4) / 3)
+    assert therapy.mean_success_level == pytest.approx((2 + 3) / 2)
+    assert therapy.horizon == "4"
+    explore = rows[("explore", "NAME")]
+    assert (explore.within_T_pct, explore.within_2_pct, explore.mean_trials, explore.mean_success_level) == \
+        (50.0, 50.0, 3.0, 1.0)
+    assess = rows[("assess", "JATT")]
+    assert (assess.within_T_pct, assess.within_2_pct, assess.mean_success_level) == (100.0, 100.0, 2.0)
+
+
+def test_within_T_is_the_full_sequence_whatever_the_horizon() -> None:
+    six = [instance("NAME", "explore", [1, 1, 1, 1, 1, 2], 6, plan=[1, 1, 1, 1, 1, 2]),
+           instance("NAME", "explore", [1, 1, 1], None, plan=[1, 1, 1])]
+    (row,) = compute_metrics(six)
+    assert (row.within_T_pct, row.within_2_pct, row.horizon) == (50.0, 0.0, "3-6")
+
+
+def test_no_success_leaves_the_level_undefined_and_the_table_says_so() -> None:
+    (row,) = compute_metrics([instance("NAME", "therapy", [3, 3, 4, 4], None)])
+    assert (row.successes, row.within_T_pct, row.mean_success_level) == (0, 0.0, None)
+    text = "\n".join(format_table([row]))
+    assert "—" in text and "average successful level" in text
+    assert format_table([]) == ["no task instances"]
+
+
+def test_merged_tables_equal_one_table_of_everything() -> None:
+    left, right = MetricsTable().add_all(HAND[:3]), MetricsTable().add_all(HAND[3:])
+    assert left.merge(right).rows() == compute_metrics(HAND)
+
+
+# --- fit rows: the history predictors of SPEC §4 -----------------------------------------------
+
+def _log(events: list[Event], metadata: dict[str, str] | None = None) -> LogContents:
+    return LogContents(path=Path("hand.mcap"), events=events, metadata={"session": metadata or {}})
+
+
+def _trial(index: int, trial: int, level: int, outcome: str, mode: str | None = "explore",
+           task: str = "JATT") -> Event:
+    data = {"task": task, "phase": "main", "index": index, "trial": trial, "level": level, "outcome": outcome,
+            "t_start": 0.0, "t_end": 1.0}
+    if mode is not None:
+        data["mode"] = mode
+    return Event(TASK_TRIAL, float(index * 10 + trial), data)
+
+
+def test_fit_rows_count_history_within_the_instance_and_skip_aborted_trials() -> None:
+    events = [Event(PROFILE, 0.0, {"RJA": 3, "RNA": 2, "samples": {}, "assessed": True}),
+              _trial(1, 1, 2, "timeout"), _trial(1, 2, 3, "aborted"), _trial(1, 2, 3, "timeout"),
+              _trial(1, 3, 2, "success"),
+              _trial(2, 1, 4, "timeout", mode=None),  # no mode in the trial: the instance's mode counts
+              _trial(3, 1, 1, "timeout", mode="therapy"),
+              Event(TASK_INSTANCE, 99.0, instance("JATT", "explore", [4], None) | {"index": 2})]
+    rows = fit_rows(_log(events), modes=["explore"], costs=COSTS)
+    c = COSTS["JATT"]
+    assert [(r["level"], r["trial"], r["cost_before"], r["repetitions_before"], r["success"]) for r in rows] == [
+        (2, 0, 0.0, 0, False), (3, 1, c[1], 0, False), (2, 2, c[1] + c[2], 1, True), (4, 0, 0.0, 0, False)]
+    assert {r["profile"] for r in rows} == {3}  # RJA for JATT
+
+
+def test_fit_rows_need_a_profile() -> None:
+    trial = _trial(1, 1, 2, "success")
+    unassessed = Event(PROFILE, 0.0, {"RJA": 0, "RNA": 0, "samples": {}, "assessed": False})
+    assert fit_rows(_log([unassessed, trial]), modes=["explore"], costs=COSTS) == []
+    simulated = fit_rows(_log([unassessed, trial], {"sim_child": "JATT=4,NAME=1"}), modes=["explore"], costs=COSTS,
+                         profile_source="simulated")
+    assert simulated[0]["profile"] == 4
+
+
+# --- on real logs ------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """120 recorded simulated sessions, children's profiles uniform over 1-4 (known weights: study basic)."""
+    out = tmp_path_factory.mktemp("simulated")
+    spec = SimulationSpec(scenario=STORYTELLING.resolve(), record=out)
+    result = run_simulation(spec, 120, profiles=parse_profiles("uniform"), seed=2024, jobs=2)
+    assert result.outcomes() == {"finished": 120}
+    return sorted(out.glob("*.mcap"))
+
+
+def test_fit_rows_agree_with_the_instances_of_a_real_log(logs: list[Path]) -> None:
+    log = read_log(logs[0])
+    rows = fit_rows(log, modes=["assess", "therapy", "explore"], costs=COSTS)
+    expected = []
+    for inst in log.topic(TASK_INSTANCE):
+        done = inst["executed"]
+        for t, level in enumerate(done):
+            expected.append((inst["task"], level, t, sum(COSTS[inst["task"]][a - 1] for a in done[:t]),
+                             done[:t].count(level), inst["success_trial"] == t + 1))
+    key = lambda r: (r[0], r[2])  # noqa: E731
+    got = [(r["task"], r["level"], r["trial"], r["cost_before"], r["repetitions_before"], r["success"]) for r in rows]
+    assert sorted(got, key=key) == sorted(expected, key=key)
+
+
+def test_fit_recovers_the_weights_the_children_were_simulated_with(logs: list[Path]) -> None:
+    contents = read_logs(logs)
+    truth = study_weights("basic")
+    fits = fit_logs(contents, models=["basic", "trial"], modes=["assess", "therapy", "explore"],
+                    profile_source="simulated")
+    for task in ("JATT", "NAME"):
+        basic = fits[task]["basic"]
+        assert basic.converged and basic.n > 1500
+        for w, se, true in zip(basic.weights, basic.standard_errors, truth[task]):
+            assert abs(w - true) < 3.5 * se, (task, basic.weights, truth[task])
+        assert basic.p_values[1] < 1e-6 and basic.p_values[2] < 1e-6  # profile and level matter
+        trial = fits[task]["trial"]  # the simulated child has no history effect
+        assert abs(trial.weights[3]) < 3.5 * trial.standard_errors[3]
+        assert trial.deviance <= basic.deviance + 1e-6  # a nested model never fits worse
+
+
+def test_fit_command_writes_a_parameter_file_plan_and_scenarios_accept(logs: list[Path], tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "fitted.json"
+    code = cli_main(["fit", *map(str, logs[:40]), "--modes", "assess,therapy,explore", "--model", "basic,repetition",
+                     "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0
+    assert "JATT  basic" in text and "NAME  repetition" in text and "residual deviance" in text
+    params = planning.load_params(out)
+    assert set(params.tasks) == {"JATT", "NAME"}
+    assert params.task("NAME").costs == COSTS["NAME"]
+    model = params.task("JATT").model("repetition")
+    assert model.predictors == ("const", "profile", "action", "repetitions") and model.standard_errors
+    assert cli_main(["plan", "--task", "NAME", "--profile", "3", "--params", str(out), "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert len(plan["sequence"]) == 4
+    scenario = tmp_path / "optimal.toml"
+    scenario.write_text(STORYTELLING.read_text().replace('story = "../stories', f'story = "{SCENARIOS}/../stories')
+                        .replace('modes = ["therapy", "explore"]', f'modes = ["optimal"]\nparams = "{out}"'))
+    result = run_simulation(SimulationSpec(scenario=scenario), 2, profiles=parse_profiles("uniform"), seed=1)
+    modes = {inst["mode"] for c in result.children for inst in c.instances if inst["phase"] == "main"}
+    assert modes == {"optimal"} and result.outcomes() == {"finished": 2}
+
+
+def test_fit_by_default_uses_explore_trials_and_the_assessed_profile(logs: list[Path],
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["fit", *map(str, logs[:30])]) == 0
+    text = capsys.readouterr().out
+    assert "modes explore, assessed profiles" in text
+    n_explore = sum(1 for p in logs[:30] for t in read_log(p).topic(TASK_TRIAL)
+                    if t.get("mode") == "explore" and t["task"] == "JATT" and t["outcome"] != "aborted")
+    assert f"JATT  basic: n = {n_explore} trials" in text
+
+
+def test_report_table_json_and_csv(logs: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    some = [str(p) for p in logs[:10]]
+    assert cli_main(["report", *some]) == 0
+    text = capsys.readouterr().out
+    assert "within-T success %" in text and "within-2 success %" in text and "explore" in text
+    assert cli_main(["report", *some, "--json"]) == 0
+    document = json.loads(capsys.readouterr().out)
+    rows = {(r["mode"], r["task"]): r for r in document["metrics"]}
+    instances = [i for p in logs[:10] for i in read_log(p).topic(TASK_INSTANCE)]
+    assert rows[("assess", "NAME")]["n"] == sum(1 for i in instances if i["mode"] == "assess" and i["task"] == "NAME")
+    explore = [i for i in instances if i["mode"] == "explore" and i["task"] == "JATT"]
+    assert rows[("explore", "JATT")]["mean_trials"] == pytest.approx(sum(len(i["executed"]) for i in explore)
+                                                                     / len(explore))
+    target = tmp_path / "metrics.csv"
+    assert cli_main(["report", *some, "--csv", str(target)]) == 0
+    with target.open() as handle:
+        table = list(csv.DictReader(handle))
+    assert [(r["mode"], r["task"]) for r in table] == list(rows)
+    assert math.isclose(float(table[0]["within_T_pct"]), document["metrics"][0]["within_T_pct"])
+
+
+def test_report_reads_a_damaged_log_and_says_so(logs: list[Path], tmp_path: Path) -> None:
+    damaged = tmp_path / "cut.mcap"
+    data = logs[0].read_bytes()
+    damaged.write_bytes(data[: int(len(data) * 0.8)])
+    done = nao_session("report", str(damaged), "--json")
+    assert done.returncode == 0, done.stderr
+    assert "damaged" in done.stderr and "cut.mcap" in done.stderr
+    assert json.loads(done.stdout)["metrics"]  # the intact part still counts
+
+
+def test_report_shows_trainee_confusion_matrices(tmp_path: Path) -> None:
+    run = nao_session("run", str(SCENARIOS / "receiver_training.toml"), "--wizard", "simulated", "--clock", "virtual",
+                      "--seed", "5", "--log-dir", str(tmp_path), "--quiet")
+    assert run.returncode == 0, run.stderr
+    (log,) = tmp_path.glob("*.mcap")
+    done = nao_session("report", str(log))
+    assert done.returncode == 0, done.stderr
+    assert "no task instances" in done.stdout
+    assert "confusion matrices" in done.stdout and "training:" in done.stdout
+    as_json = json.loads(nao_session("report", str(log), "--json").stdout)
+    (training,) = as_json["training"].values()
+    assert set(training["confusion"]) == {"RNA", "RJA", "LANG", "PNT"}
+
+
+# --- mistakes: one clear line, exit 2 ------------------------------------------------------------
+
+@pytest.mark.parametrize("args, message", [
+    (["report", "/nonexistent/x.mcap"], "no such log file"),
+    (["fit", "/nonexistent/x.mcap"], "no such log file"),
+    (["report", str(STORYTELLING)], "not a readable MCAP"),
+    (["report", str(SCENARIOS)], "is a directory"),
+])
+def test_bad_logs_are_user_errors(args: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--model", "quadratic"], "--model"),
+    (["--modes", "explore,relax"], "--modes"),
+    (["--modes", "optimal"], "no usable trials"),
+])
+def test_bad_fit_options_are_user_errors(logs: list[Path], extra: list[str], message: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["fit", str(logs[0]), *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_too_few_trials_and_unwritable_outputs_are_user_errors(logs: list[Path], tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    few = _log([Event(PROFILE, 0.0, {"RJA": 2, "RNA": 2, "samples": {}, "assessed": True}),
+                _trial(1, 1, 2, "timeout"), _trial(1, 2, 3, "success")])
+    with pytest.raises(UserError, match="JATT, model basic: 2 trials are too few"):
+        fit_logs([few], models=["basic"], modes=["explore"])
+    assert cli_main(["fit", *map(str, logs[:20]), "--out", str(tmp_path / "missing" / "p.json")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    assert cli_main(["report", str(logs[0]), "--csv", str(tmp_path / "missing" / "m.csv")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    done = nao_session("report", str(logs[0]), "--json", "--csv", "x.csv")
+    assert done.returncode == 2 and "not allowed with" in done.stderr
