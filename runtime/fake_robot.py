@@ -215,9 +215,16 @@ def validate_perception(event: Any) -> dict[str, Any]:
     return clean
 
 
+def _finite(value: float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond any float (JSON allows 1000-digit numbers)
+        return False
+
+
 def _number(event: dict[str, Any], key: str, default: float, low: float, high: float) -> float:
     value = event.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
         raise ValueError(f"'{key}' must be a number")
     if not low <= value <= high:
         raise ValueError(f"'{key}' must be between {low:g} and {high:g}, not {value}")
@@ -308,8 +315,12 @@ class FakeRobotServer:
     async def _send(self, ident: bytes, message: dict[str, Any]) -> None:
         import zmq
 
+        try:
+            body = json.dumps(message).encode()
+        except (TypeError, ValueError, RecursionError):  # an echoed field we cannot encode again
+            body = json.dumps({"type": "error", "error": "the answer could not be encoded"}).encode()
         with contextlib.suppress(zmq.ZMQError):
-            await self._sock.send_multipart([ident, json.dumps(message).encode()])
+            await self._sock.send_multipart([ident, body])
 
     async def _handle(self, ident: bytes, body: bytes) -> None:
         try:
@@ -317,7 +328,7 @@ class FakeRobotServer:
             if not isinstance(message, dict):
                 raise ValueError("message must be a JSON object")
             kind = message.get("type")
-        except (ValueError, UnicodeDecodeError) as exc:
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: [[[[…]]]]
             self.rejected += 1
             await self._send(ident, {"type": "error", "error": f"bad message: {exc}"})
             return
@@ -367,7 +378,7 @@ class FakeRobotServer:
             return
         try:
             result = await self.core.execute(op, args)
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, OverflowError) as exc:  # OverflowError: float() of a 400-digit number
             result = {"status": "error", "error": str(exc)}
         await self._send(ident, {"type": "reply", "id": command_id, **result})
 

@@ -15,7 +15,7 @@ from pydantic import Field, model_validator
 
 from runtime.errors import UserError
 from runtime.story import LoadedStory, load_story
-from runtime.validation import Strict, read_toml, validate
+from runtime.validation import Strict, file_at, read_toml, validate
 
 if TYPE_CHECKING:
     from behaviours.action_scales import ActionScale
@@ -203,15 +203,15 @@ def load_scenario(path: Path) -> LoadedScenario:
         raise UserError(f"this scenario kind is not runnable here: {kind!r} (expected 'storytelling')",
                         file=path, where="kind")
     scenario = validate(Scenario, raw, path)
-    story_path = (path.parent / scenario.session.story).resolve()
-    if not story_path.is_file():
-        raise UserError(f"story file not found: {scenario.session.story} (resolved to {story_path})",
-                        file=path, where="session.story")
+    story_path = file_at(path.parent, scenario.session.story)
+    if story_path is None:
+        raise UserError(f"story file not found: {scenario.session.story} "
+                        f"(resolved to {path.parent.resolve() / scenario.session.story})", file=path, where="session.story")
     story = load_story(story_path)
     needed = scenario.assessment.parts + scenario.main.parts
     if needed > len(story.story.parts):
         raise UserError(f"the phases need {needed} story parts (assessment.parts + main.parts) "
                         f"but the story has {len(story.story.parts)}", file=path, where="main.parts")
-    if scenario.main.params is not None and not (path.parent / scenario.main.params).is_file():
+    if scenario.main.params is not None and file_at(path.parent, scenario.main.params) is None:
         raise UserError(f"parameter file not found: {scenario.main.params}", file=path, where="main.params")
     return LoadedScenario(scenario, path, story)

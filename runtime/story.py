@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, field_validator
 
 from runtime.errors import UserError
-from runtime.validation import Strict, read_toml, validate
+from runtime.validation import Strict, file_at, read_toml, validate
 
 ImitationKind = Literal["fly", "run", "cover_eyes", "look_around"]
 PLACEHOLDERS = {"name"}
@@ -114,7 +114,7 @@ class LoadedStory:
         for i, part in enumerate(self.story.parts):
             refs += [(f"parts[{i}].still", part.still), (f"parts[{i}].clip", part.clip)]
         for where, relative in refs:
-            if not self.media(relative).is_file():
+            if file_at(self.root, relative) is None:
                 raise UserError(f"media file not found: {relative} (looked in {self.root})", file=self.path,
                                 where=where)
 

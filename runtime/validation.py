@@ -42,6 +42,16 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise UserError(f"invalid TOML: {problem}", file=path, where=where) from None
 
 
+def file_at(base: Path, relative: str) -> Path | None:
+    """`base / relative`, resolved, if it is an existing file; None otherwise — also for names no file
+    system accepts (too long, a NUL byte), which `Path.resolve()`/`is_file()` raise on."""
+    try:
+        path = (base / relative).resolve()
+        return path if path.is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
 def key_path(loc: tuple[Any, ...]) -> str:
     out = ""
     for part in loc:
