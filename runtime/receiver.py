@@ -142,11 +142,11 @@ class Recogniser:
             energy = float(data.get("energy", 1.0))
             if energy < self._perception.object_min_energy:
                 return None, f"sound too weak for the object (energy {energy:g})"
-            azimuth = float(data.get("azimuth_deg", 0.0))
+            located = float(data.get("azimuth_deg", 0.0))
             for person, yaw in self._people.items():
-                if abs(azimuth - yaw) <= self._perception.person_zone_deg:
-                    return None, f"a voice from the {person}'s place ({azimuth:g}°), not the object"
-            return self._perceived("object_sound", azimuth=azimuth), ""
+                if abs(located - yaw) <= self._perception.person_zone_deg:
+                    return None, f"a voice from the {person}'s place ({located:g}°), not the object"
+            return self._perceived("object_sound", azimuth=located), ""
         text = str(data.get("text", ""))
         confidence = float(data.get("confidence", 1.0))
         if confidence < self._perception.min_confidence:
@@ -154,8 +154,8 @@ class Recogniser:
         phrase = self._phrases.get(normalise_phrase(text))
         if phrase is None:
             return None, f"not a phrase of table 5.1: {text!r}"
-        azimuth = data.get("azimuth_deg")
-        azimuth = float(azimuth) if azimuth is not None else None
+        raw_azimuth = data.get("azimuth_deg")
+        azimuth = float(raw_azimuth) if raw_azimuth is not None else None
         speaker = self.speaker(azimuth)
         action = {"name": f"name_{speaker}", "look": "look", "look_at_that": "look_at_that", "snack": "snack"}[phrase]
         return self._perceived(action, speaker=speaker, azimuth=azimuth, text=text), ""
@@ -198,7 +198,8 @@ class ReceiverBrain:
         episode = self._episodes.setdefault(p.task, _Episode())
         episode.counts[p.action] += 1
         episode.last_t = t
-        responders, waiting = [], []
+        responders: list[tuple[ReceiverBehaviour, int]] = []
+        waiting: list[tuple[ReceiverBehaviour, int]] = []
         for behaviour in self.selection[p.task]:
             if p.action not in behaviour.triggers:
                 continue

@@ -123,9 +123,9 @@ def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> l
     lines.append("         " + "   ".join(f"{f:<11}" for f in FEATURES))
     lines.append("         " + "   ".join(" ".join(str(v) for v in VALUES) + " " * 4 for _ in FEATURES))
     for value in VALUES:
-        cells = ["".join(f"{summary['confusion'][f][value][c] or '.'} " for c in VALUES).rstrip() + " " * 4
-                 for f in FEATURES]
-        lines.append(f"       {value} " + "   ".join(cells))
+        row = ["".join(f"{summary['confusion'][f][value][c] or '.'} " for c in VALUES).rstrip() + " " * 4
+               for f in FEATURES]
+        lines.append(f"       {value} " + "   ".join(row))
     return lines
 
 
