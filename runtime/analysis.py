@@ -38,7 +38,8 @@ class SessionFacts:
             self.profile = event.data
         elif topic == SESSION:
             self.session_events.append({"t": event.t, **event.data})
-        self.end_t = max(self.end_t, event.t)
+        if event.t > self.end_t:  # (not max(): this runs for every event of a session)
+            self.end_t = event.t
 
     @classmethod
     def from_events(cls, events: Iterable[Event]) -> "SessionFacts":
@@ -73,6 +74,8 @@ class SessionFacts:
 
     def summary_lines(self) -> list[str]:
         lines = [f"phases: {' → '.join(p for p, _ in self.phases)}  ({self.end_t:.1f} s on the session clock)"]
+        if not self.instances and self.profile is None:  # not a provider session (e.g. receiver training)
+            return [*lines, f"outcome: {self.outcome}"]
         per_phase: dict[str, int] = defaultdict(int)
         for inst in self.instances:
             per_phase[inst["phase"]] += 1
