@@ -61,14 +61,14 @@ class RobotState:
     commands: int = 0
 
 
-# Gaze angles (degrees; yaw positive to the robot's left) for the named places of the study's
-# layout (SPEC §2, fig. 2.1): the robot faces the child, screens at about 90° on both sides of
-# the child's chair, seen from the robot about 35° left and right.
+# Gaze angles (degrees; yaw positive to the robot's left, pitch positive down as NAOqi's
+# HeadPitch and the scenario's [calibration]) for the named places of the study's layout
+# (SPEC §2, fig. 2.1), the same defaults as runtime.scenario.Calibration.
 DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
-    "front": (0.0, 0.0), "child": (0.0, -5.0),
-    "screen_left": (35.0, -5.0), "screen_right": (-35.0, -5.0),
-    "familiar": (50.0, 5.0), "therapist": (-50.0, 5.0), "object": (0.0, -20.0),
-    "snack_left": (20.0, -25.0), "snack_right": (-20.0, -25.0),
+    "front": (0.0, 0.0), "child": (0.0, 5.0),
+    "screen_left": (35.0, 0.0), "screen_right": (-35.0, 0.0),
+    "familiar": (55.0, -10.0), "therapist": (-55.0, -10.0), "object": (0.0, 20.0),
+    "snack_left": (20.0, 25.0), "snack_right": (-20.0, 25.0),
 }
 
 

@@ -34,6 +34,7 @@ from runtime.robot import Robot, RobotBackend, RobotLinkError
 from runtime.screens import Screens
 
 SAFE_STOP_TIMEOUT_S = 3.0
+BLACK_REPORT_WAIT_S = 0.5  # how long the end of a session waits for the pages' last report
 
 
 @dataclass
@@ -229,51 +230,56 @@ async def _follow_screens(backend: Any, session: _Session) -> None:
 
 async def run_session(options: SessionOptions) -> SessionResult:
     session = _Session(options)
-    rng_root = np.random.SeedSequence(session.seed)
-    session_rng, child_rng = (np.random.default_rng(s) for s in rng_root.spawn(2))
     backend = make_robot_backend(options.robot, options)
     try:
         await backend.connect()
     except RobotLinkError as exc:
         raise UserError(str(exc), where="--robot") from None
-    screen_backend = make_screen_backend(options.screens, session.clock, options)
-    await screen_backend.start()
-    session.start_recorder(backend.name)
-    if options.rerun != "off":
-        from runtime.rerun_view import RerunView
+    try:
+        screen_backend = make_screen_backend(options.screens, session.clock, options)
+        await screen_backend.start()
+        try:
+            return await _run_connected(session, backend, screen_backend)
+        finally:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(screen_backend.close(), 2.0)
+    finally:
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(backend.close(), 2.0)
 
-        session.rerun = RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
-                                        log_path=session.recorder.path if session.recorder else None)
+
+async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: Any) -> SessionResult:
+    """The session proper, once the robot and the screens are there (they are closed by the caller)."""
+    options = session.options
+    session_rng, child_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(session.seed).spawn(2))
     robot = Robot(backend, session.bus)
     screens = Screens(screen_backend, session.bus, options.scenario.clip_durations())
-    parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
-                         options=options)
-    runner = options.scenario.build_runner(parts)
-    if options.on_start is not None:
-        options.on_start(parts, runner)
-    session.spawn(_follow_robot(backend, session, runner))
-    session.spawn(_follow_screens(screen_backend, session))
-    if options.wizard == "simulated":
-        runner.attach_simulated_wizard(parts)
-        if options.console:
-            session.bus.subscribe(LineConsole())
-    else:
-        from runtime.wizard import KeyboardWizard, run_keyboard
-
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
-                                  keymap=getattr(runner, "keymap", None))
-        session.spawn(run_keyboard(keyboard, session.done))
     outcome = "error"
     loop = asyncio.get_running_loop()
     main_task = asyncio.current_task()
     restore = _install_signal_handlers(loop, main_task, session)
     started = loop.time()
     try:
+        session.start_recorder(backend.name)
+        if options.rerun != "off":
+            from runtime.rerun_view import RerunView
+
+            session.rerun = RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
+                                            log_path=session.recorder.path if session.recorder else None)
+        parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
+                             options=options)
+        runner = options.scenario.build_runner(parts)
+        if options.on_start is not None:
+            options.on_start(parts, runner)
+        _start_listeners(session, parts, runner, backend, screen_backend)
         outcome = await runner.run()
     except asyncio.CancelledError:
         outcome = "interrupted"
         if main_task is not None:
             main_task.uncancel()
+    except UserError:
+        outcome = "refused"
+        raise
     except Exception as exc:  # a bug, not a user mistake: log it, stop safely, report
         outcome = "error"
         session.bus.publish(SESSION, {"kind": "error", "reason": f"{type(exc).__name__}: {exc}"})
@@ -288,12 +294,26 @@ async def run_session(options: SessionOptions) -> SessionResult:
             session.rerun.close()
         if session.recorder is not None:
             session.recorder.close()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(backend.close(), 2.0)
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(screen_backend.close(), 2.0)
     return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
                          session.facts, session.seed, session_s=loop.time() - started)
+
+
+def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend,
+                     screen_backend: Any) -> None:
+    """Background tasks the session owns: robot and screen events, and the wizard."""
+    options = session.options
+    session.spawn(_follow_robot(backend, session, runner))
+    session.spawn(_follow_screens(screen_backend, session))
+    if options.wizard == "simulated":
+        runner.attach_simulated_wizard(parts)
+        if options.console:
+            session.bus.subscribe(LineConsole())
+    else:
+        from runtime.wizard import KeyboardWizard, run_keyboard
+
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
+                                  keymap=getattr(runner, "keymap", None))
+        session.spawn(run_keyboard(keyboard, session.done))
 
 
 async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
@@ -302,6 +322,20 @@ async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
         await asyncio.wait_for(robot.stop(), SAFE_STOP_TIMEOUT_S)
     with contextlib.suppress(Exception, asyncio.CancelledError):
         await asyncio.wait_for(screens.both("black"), SAFE_STOP_TIMEOUT_S)
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        await asyncio.wait_for(_black_reported(screens, session), BLACK_REPORT_WAIT_S)
+
+
+async def _black_reported(screens: Screens, session: _Session) -> None:
+    """Wait for connected pages to report the final black, so the log records what the child saw."""
+    from runtime.screens import SCREEN_NAMES
+
+    if screens.backend.name == "fake":
+        return
+    waiting = {s for s in SCREEN_NAMES if screens.backend.connected(s)}
+    while waiting:
+        event = await session.bus.wait_for(lambda e: e.topic == SCREEN_EVENT and e.data.get("kind") == "black_shown")
+        waiting.discard(event.data.get("screen"))
 
 
 def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None,
