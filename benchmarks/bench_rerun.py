@@ -10,7 +10,8 @@
   task waiting on that success sends the next robot command. Measured: from the press to the
   fake robot's reply to that command, in ms. Configs: `off` (no RerunView), `save` (RerunView
   writing an .rrd), `grpc` (RerunView streaming to a headless `rerun --serve-grpc` viewer server).
-  The loop publishes ~10 events every ~10 ms, far more than a real session (~2 events/s).
+  The loop publishes ~10 events every ~10 ms, far more than a real session (~2 events/s). The
+  three configs alternate in blocks of 30 presses (50 blocks each, order rotated).
 * `rerun_session_success_to_first_command.<config>` — real storytelling-like sessions (the
   runner, bench_session's scenario and timer) with and without the live view streaming to the
   headless viewer server; fewer samples, the real path.
@@ -32,8 +33,8 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 STORY = REPO / "stories" / "pip-learns-to-fly" / "story.toml"
-ROUNDS = 10
-PRESSES_PER_ROUND = 150
+ROUNDS = 50             # configurations interleaved in short blocks, so the VM's load bursts hit all alike
+PRESSES_PER_ROUND = 30
 
 
 def _emit(name: str, unit: str, samples: list[float] | None = None, value: float | None = None, **extra: Any) -> None:
@@ -202,8 +203,10 @@ async def _success_loop(robot_port: int, grpc_port: int, folder: Path) -> dict[s
     samples: dict[str, list[float]] = {name: [] for name in specs}
     try:
         await _presses(bus, robot, 50)  # warm up
+        names = list(specs)
         for rnd in range(ROUNDS):
-            for name, spec in specs.items():
+            for name in names[rnd % 3:] + names[:rnd % 3]:  # rotate the order from round to round
+                spec = specs[name]
                 view = RerunView.start(spec, bus, _metadata(f"bench-{name}-{rnd}")) if spec else None
                 samples[name] += await _presses(bus, robot, PRESSES_PER_ROUND)
                 if view is not None:

@@ -674,22 +674,26 @@ class RerunView:
         self._open = True
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
-        self.frames = ScreenFrames.from_metadata(self.metadata)
         self.failure: str | None = None
-        self.rows = 0
         self.sent_events = 0
+        # Everything that costs GIL time happens here, before the session starts: decoding the
+        # story's pictures, building and sending the blueprint and properties (rerun buffers
+        # them until the thread attaches the sink). The thread then only converts and sends.
+        self.frames = ScreenFrames.from_metadata(self.metadata)
+        self.frames.preload()
+        self._stream = new_stream(self.metadata.get("session_id") or "session")
+        self._converter = EventConverter(self.frames)
+        self._writer = RerunWriter(self._stream, between_calls=_yield_gil)
+        self._writer.begin(self.metadata, self._converter.static_rows())
 
     @classmethod
     def start(cls, spec: str, bus: Any, metadata: dict[str, str], log_path: Path | None = None) -> "RerunView":
         target = parse_target(spec, log_path)
-        import rerun  # noqa: F401  (0.5 s; here, before the session starts, not in the middle of it)
-
         try:
             loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
         except RuntimeError:
             loop = None
         view = cls(target, metadata, bus=bus, loop=loop)
-        view.frames.preload()  # decode the story's pictures now, not during the session
         bus.subscribe(view)
         view._thread.start()
         return view
@@ -697,6 +701,10 @@ class RerunView:
     @property
     def dropped(self) -> int:
         return self._buffer.dropped
+
+    @property
+    def rows(self) -> int:
+        return self._writer.rows
 
     # -- the session side: never blocks
     def on_event(self, event: Event) -> None:
@@ -726,17 +734,12 @@ class RerunView:
     # -- the background thread
     def _run(self) -> None:
         try:
-            stream = new_stream(self.metadata.get("session_id") or "session")
-            problems = attach_sinks(stream, [self.target])
+            problems = attach_sinks(self._stream, [self.target])
             if problems:
                 self._give_up("; ".join(problems))
                 return
-            converter = EventConverter(self.frames)
-            writer = RerunWriter(stream, between_calls=_yield_gil)
-            writer.begin(self.metadata, converter.static_rows())
-            self._pump(converter, writer)
-            self._finish(stream)
-            self.rows = writer.rows
+            self._pump(self._converter, self._writer)
+            self._finish(self._stream)
         except Exception as exc:  # a broken view must never stop a session
             self._give_up(f"live view stopped ({type(exc).__name__}: {exc})")
 
