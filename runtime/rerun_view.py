@@ -625,7 +625,12 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
     for target in targets:
         if target.kind == "save":
             assert target.path is not None
-            target.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                target.path.parent.mkdir(parents=True, exist_ok=True)
+                target.path.open("wb").close()  # rerun would only fail later, in set_sinks
+            except OSError as exc:
+                problems.append(f"cannot write {target.path} ({exc.strerror or exc})")
+                continue
             sinks.append(rr.FileSink(str(target.path)))
             continue
         if target.kind == "spawn":

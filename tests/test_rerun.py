@@ -341,6 +341,15 @@ def test_replay_user_errors(tmp_path: Path) -> None:
     assert nowhere.returncode == 2 and "Traceback" not in nowhere.stderr
 
 
+def test_replay_into_an_unwritable_place_is_a_user_error(recorded: Recorded, tmp_path: Path) -> None:
+    (tmp_path / "a-file").write_text("")
+    log = recorded.log.path
+    run = cli("replay", str(log), "--save", str(tmp_path / "a-file" / "out.rrd"))
+    assert run.returncode == 2 and "cannot write" in run.stderr and "Traceback" not in run.stderr, run.stderr
+    wrong = cli("replay", str(log), "--save", str(tmp_path / "out.txt"))
+    assert wrong.returncode == 2 and "--save" in wrong.stderr
+
+
 def test_demo_writes_the_rrd_next_to_the_log(tmp_path: Path) -> None:
     run = cli("demo", "--log-dir", str(tmp_path))
     assert run.returncode == 0, run.stderr
