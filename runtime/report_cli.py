@@ -304,21 +304,29 @@ def _write_csv(path: Path, rows: list[Metrics]) -> None:
         raise UserError(f"cannot write: {exc.strerror or exc}", file=path) from None
 
 
-def _training(logs: Sequence["LogContents"], *, as_json: bool) -> dict[str, Any] | list[str]:
-    """The receiver-training part, per log that holds trainee codings."""
+def _training_reports(logs: Sequence["LogContents"]) -> dict[str, dict[str, Any]]:
+    """The receiver-training part (runtime.training), per log that holds trainee codings."""
     from runtime.training import training_report
 
-    reports: dict[str, Any] = {}
+    reports = {}
+    for contents in logs:
+        if any(e.topic == TRAINING for e in contents.events):
+            report = training_report(contents.events, as_json=True)
+            if report:
+                reports[str(contents.path)] = report
+    return reports  # type: ignore[return-value]
+
+
+def _training_lines(logs: Sequence["LogContents"]) -> list[str]:
+    from runtime.training import training_report
+
     lines: list[str] = []
     for contents in logs:
-        if not any(e.topic == TRAINING for e in contents.events):
-            continue
-        report = training_report(contents.events, as_json=as_json)
-        if not report:
-            continue
-        reports[str(contents.path)] = report
-        lines += ["", f"{contents.path}:", str(report)]
-    return reports if as_json else lines
+        if any(e.topic == TRAINING for e in contents.events):
+            text = training_report(contents.events)
+            if text:
+                lines += ["", f"{contents.path}:", str(text)]
+    return lines
 
 
 def _report_command(args: argparse.Namespace) -> int:
@@ -329,7 +337,7 @@ def _report_command(args: argparse.Namespace) -> int:
     rows = table.rows()
     if args.json:
         document: dict[str, Any] = {"logs": [str(c.path) for c in logs], "metrics": [r.as_dict() for r in rows]}
-        training = _training(logs, as_json=True)
+        training = _training_reports(logs)
         if training:
             document["training"] = training
         print(json.dumps(document, indent=2))
@@ -340,9 +348,9 @@ def _report_command(args: argparse.Namespace) -> int:
         return 0
     print(f"{len(logs)} log(s), {table.instances} task instances")
     print("\n".join(format_table(rows)))
-    training_lines = _training(logs, as_json=False)
+    training_lines = _training_lines(logs)
     if training_lines:
-        print("\n".join(training_lines))  # type: ignore[arg-type]
+        print("\n".join(training_lines))
     return 0
 
 

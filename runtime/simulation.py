@@ -45,6 +45,7 @@ LEVELS = (1, 2, 3, 4)
 FEATURE_OF_TASK = {"JATT": "RJA", "NAME": "RNA"}
 MAIN_MODES = ("therapy", "explore", "optimal")
 _INSTANCE_KEYS = ("task", "phase", "mode", "plan", "executed", "success_trial", "success_level", "skipped")
+_CHUNK_MAX = 50  # sessions a worker runs per task: small enough that Ctrl-C waits ~2 s at most
 _TASK_SPLIT = re.compile(r"[,;]\s*(?=[A-Za-z_]+\s*=)")
 
 
@@ -226,7 +227,7 @@ def _worker_init() -> None:
 
 
 def _chunks(n: int, jobs: int) -> Iterator[range]:
-    size = max(1, min(250, math.ceil(n / (jobs * 4))))
+    size = max(1, min(_CHUNK_MAX, math.ceil(n / (jobs * 4))))
     for start in range(0, n, size):
         yield range(start, min(n, start + size))
 
