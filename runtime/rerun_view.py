@@ -394,7 +394,8 @@ class EventConverter:
         d = event.data
         screen, kind = str(d.get("screen", "?")), str(d.get("kind", "?"))
         at = float(d["presented_at"]) if isinstance(d.get("presented_at"), (int, float)) else event.t
-        command = self._screen_commands.get(d.get("command_id"), {}) if isinstance(d.get("command_id"), int) else {}
+        command_id = d.get("command_id")
+        command = self._screen_commands.get(command_id, {}) if isinstance(command_id, int) else {}
         args = command.get("args", {}) if isinstance(command.get("args"), dict) else {}
         media = d.get("media") or args.get("media")
         path = f"screens/{screen}"
@@ -403,6 +404,7 @@ class EventConverter:
             return [self._at(event, path, STATE, self._set_state(screen, f"{base} · {CLIP_CHANGES[kind]}"), at)]
         if kind not in ("image_shown", "black_shown", "clip_started"):
             return [self._at(event, path, STATE, self._set_state(screen, kind.replace("_shown", "")), at)]
+        frame: bytes | None
         if kind == "black_shown":
             label, frame = "black", self.frames.black()
         elif kind == "image_shown":
@@ -480,7 +482,8 @@ class RerunWriter:
         title = metadata.get("title", "session")
         self.stream.send_recording_name(f"{title} · {metadata.get('session_id', '?')}")
         if metadata:
-            self.stream.send_property("session", rr.AnyValues(**{k: str(v) for k, v in sorted(metadata.items())}))
+            values = {k: str(v) for k, v in sorted(metadata.items())}
+            self.stream.send_property("session", rr.AnyValues(**values))  # type: ignore[arg-type]
         self.write(static_rows)
 
     def write(self, rows: list[Row]) -> None:
