@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import tracemalloc
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -235,28 +234,28 @@ def test_a_slow_consumer_drops_instead_of_growing() -> None:
 
 # --- soak ---------------------------------------------------------------------------------------------
 
-SOAK_SESSIONS = 100
+SOAK_SESSIONS = 200  # benchmarks/bench_soak.py runs 1,000
 
 
-def soak(n: int, log_dir: Path | None, warmup: int = 10) -> dict[str, float]:
-    """Run `n` simulated smoke sessions back to back; traced memory after the warm-up and at the end."""
+def soak(n: int, log_dir: Path, warmup: int = 50) -> dict[str, float]:
+    """Run `n` simulated smoke sessions back to back in this process; live objects and RSS after the
+    warm-up and at the end."""
+    from benchmarks.bench_soak import _rss_kb
     from runtime.commands_session import execute
 
     scenario = load_scenario(SCENARIOS / "smoke.toml")
-    tracemalloc.start()
-    marks: list[int] = []
-    try:
-        for i in range(n):
-            options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", clock="virtual",
-                                     log_dir=log_dir or Path("."), record=log_dir is not None, console=False, seed=i)
-            assert execute(options).outcome == "finished"
-            if i + 1 in (warmup, n):
-                gc.collect()
-                marks.append(tracemalloc.get_traced_memory()[0])
-    finally:
-        tracemalloc.stop()
-    return {"sessions": n, "traced_after_warmup_kb": marks[0] / 1024, "traced_at_end_kb": marks[1] / 1024,
-            "growth_per_session_b": (marks[1] - marks[0]) / (n - warmup)}
+    marks: list[tuple[int, int]] = []
+    for i in range(n):
+        options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", clock="virtual",
+                                 log_dir=log_dir, console=False, seed=i)
+        assert execute(options).outcome == "finished"
+        if i + 1 in (warmup, n):
+            gc.collect()
+            marks.append((len(gc.get_objects()), _rss_kb()))
+    (objects_0, rss_0), (objects_1, rss_1) = marks
+    return {"sessions": n, "live_objects_after_warmup": objects_0, "live_objects_at_end": objects_1,
+            "rss_after_warmup_kb": rss_0, "rss_at_end_kb": rss_1,
+            "rss_growth_per_session_b": round((rss_1 - rss_0) * 1024 / (n - warmup), 1)}
 
 
 @pytest.mark.slow
@@ -264,4 +263,5 @@ def test_soak_back_to_back_sessions_flat_memory(tmp_path: Path) -> None:
     figures = soak(SOAK_SESSIONS, tmp_path)
     print("soak:", json.dumps(figures))
     assert len(list(tmp_path.glob("*.mcap"))) == SOAK_SESSIONS
-    assert figures["growth_per_session_b"] < 2048, figures
+    assert figures["live_objects_at_end"] - figures["live_objects_after_warmup"] < 100, figures
+    assert figures["rss_growth_per_session_b"] < 4096, figures
