@@ -153,3 +153,68 @@ def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: P
                "design_bound_s": DESIGN_BOUND_S, "test_bound_s": BOUND_S,
                "watchdog_safe_stops": len(outcomes)}
     print("crash-safety:", json.dumps(summary))
+
+
+def damaged_copy(tmp_path: Path, seed: int) -> tuple[Path, int]:
+    """A whole virtual session's log cut in the middle of its last chunk, where a killed writer
+    leaves it: no footer, no summary, a torn last record. Returns it and the complete event count."""
+    from mcap.reader import make_reader
+
+    from runtime.commands_session import execute
+    from runtime.scenario import load_scenario
+    from runtime.session import SessionOptions
+
+    result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "storytelling.toml"), robot="fake",
+                                    wizard="simulated", clock="virtual", log_dir=tmp_path, console=False, seed=seed))
+    assert result.log_path is not None
+    with result.log_path.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 2
+    last = max(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(result.log_path.read_bytes()[: last.chunk_start_offset + last.chunk_length // 2])
+    return damaged, len(read_log(result.log_path).events)
+
+
+def test_inspect_and_replay_say_when_they_read_a_damaged_log(tmp_path: Path) -> None:
+    damaged, complete = damaged_copy(tmp_path, seed=1)
+    salvaged = read_log(damaged)
+    assert salvaged.damaged and 0 < len(salvaged.events) < complete
+
+    inspected = subprocess.run([*CLI, "inspect", str(damaged)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert inspected.returncode == 0 and "damaged" in inspected.stderr and "nao-session recover" in inspected.stderr
+    assert "session " in inspected.stdout
+    replayed = subprocess.run([*CLI, "replay", str(damaged), "--save", str(tmp_path / "r.rrd")], cwd=REPO,
+                              capture_output=True, text=True, timeout=120)
+    assert replayed.returncode == 0, replayed.stderr
+    assert "not closed properly" in replayed.stderr and f"{len(salvaged.events)} events" in replayed.stdout
+
+    fixed = tmp_path / "fixed.mcap"
+    done = subprocess.run([*CLI, "recover", str(damaged), "-o", str(fixed)], cwd=REPO, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0 and f"wrote {len(salvaged.events)} messages" in done.stdout
+    clean = subprocess.run([*CLI, "inspect", str(fixed)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert clean.returncode == 0 and "damaged" not in clean.stderr
+    again = subprocess.run([*CLI, "recover", str(damaged), "-o", str(fixed)], cwd=REPO, capture_output=True, text=True,
+                           timeout=60)
+    assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_recovered_log_reads_in_rerun_and_the_mcap_library(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    from runtime.recover import recover
+
+    damaged, _ = damaged_copy(tmp_path, seed=2)
+    recovery = recover(damaged)
+    assert recovery.messages > 0
+    with recovery.output.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == recovery.messages
+        assert sum(1 for _ in reader.iter_messages()) == recovery.messages
+    import rerun.chunk  # noqa: F401 - rerun reads it without --recover (it refuses unfinished files)
+
+    rows = sum(c.num_rows for c in rerun.chunk.McapReader(str(recovery.output)).stream() if not c.is_static)
+    assert rows == recovery.messages  # one row per message, per topic entity
