@@ -85,6 +85,10 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     if args.participant < 1:
         raise UserError("must be a positive number", where="--participant")
     check_robot_spec(args.robot)
+    if args.rerun and args.rerun != "off":
+        from runtime.rerun_view import parse_target
+
+        parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
     screens = args.screens or "fake"
     if screens != "fake" and screens != "browser" and not screens.startswith("browser:"):
         raise UserError(f"unknown screens {screens!r}: expected fake or browser[:PORT]", where="--screens")

@@ -156,6 +156,7 @@ class _Session:
         self.clock = SessionClock(loop, virtual=options.clock == "virtual")
         self.seed = options.seed if options.seed is not None else secrets.randbits(32)
         self.session_id = new_session_id(options.participant)
+        self.started_utc = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
         self.bus = EventBus(self.clock, PrivacyFilter(options.child_name, keep_name=options.log_child_name))
         self.facts = SessionFacts()
         self.bus.subscribe(self.facts)
@@ -178,7 +179,7 @@ class _Session:
                 "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
                 if self.options.wizard == "simulated" else "",
                 "title": scenario.title,
-                "started_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+                "started_utc": self.started_utc}
 
     def start_recorder(self, backend: str) -> None:
         if not self.options.record:
