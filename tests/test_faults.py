@@ -30,6 +30,7 @@ from runtime.scenario import load_scenario
 from runtime.session import SessionOptions, SessionParts, run_session
 
 FAULTS = 3
+CHILD = "Quillon"
 FREEZE_S = 2.5  # longer than the link timeout (1 s): the session must notice and pause
 
 # A fake robot process with everything imported, that binds the moment it reads a line: a robot
@@ -142,7 +143,7 @@ def faulty_session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, Fault
     log_dir = tmp_path_factory.mktemp("faults")
     driver = FaultDriver(free_port())
     options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{driver.robot.address}",
-                             wizard="simulated", clock="real", log_dir=log_dir, console=False, seed=11,
+                             wizard="simulated", clock="real", log_dir=log_dir, console=False, seed=11, child_name=CHILD,
                              on_start=driver.on_start)
 
     async def main() -> Any:
@@ -216,6 +217,16 @@ def test_nothing_lost_or_duplicated(faulty_session: Any) -> None:
         assert len(executed) == len(d["executed"])
     ids = [d["id"] for d in log.topic("/robot/command")]
     assert len(ids) == len(set(ids))
+
+
+def test_the_name_stays_out_of_a_faulty_sessions_log_and_console(faulty_session: Any) -> None:
+    result, _, _, console = faulty_session
+    from runtime.recorder import intact_records
+
+    data = result.log_path.read_bytes()
+    records = [repr(vars(r)) for r in intact_records(data, [])]
+    assert any("[Name]" in r for r in records)
+    assert not any(CHILD in r for r in records) and CHILD.encode() not in data and CHILD not in console
 
 
 # --- bounded buffers ---------------------------------------------------------------------------------
