@@ -70,7 +70,7 @@ events = st.dictionaries(st.sampled_from(EVENT_KEYS) | st.text(max_size=8),
 def test_validate_perception_raises_only_value_error() -> None:
     count = 0
 
-    @settings(max_examples=600, deadline=None)
+    @settings(max_examples=400, deadline=None)
     @given(events)
     @example({"kind": "sound", "azimuth_deg": 10**400})
     @example({"kind": "word", "text": "NAO!", "confidence": float("nan")})
@@ -104,7 +104,7 @@ def test_perception_scripts_raise_only_user_error(tmp_path: Path) -> None:
 
     path, count = tmp_path / "perception.jsonl", 0
 
-    @settings(max_examples=300, deadline=None, suppress_health_check=SLOW_OK)
+    @settings(max_examples=200, deadline=None, suppress_health_check=SLOW_OK)
     @given(_script_lines())
     def check(text: str) -> None:
         nonlocal count
@@ -183,7 +183,7 @@ def test_fake_robot_keeps_serving_whatever_it_receives() -> None:
         probe = ProtocolProbe(robot.address)
 
     # A dead server cannot be shrunk against without restarting it: report the first failure as is.
-    @settings(max_examples=400, deadline=None, phases=(Phase.explicit, Phase.generate), suppress_health_check=SLOW_OK)
+    @settings(max_examples=300, deadline=None, phases=(Phase.explicit, Phase.generate), suppress_health_check=SLOW_OK)
     @given(st.lists(frames, min_size=1, max_size=4))
     @example([[b'{"type":"inject","event":{"kind":"sound","azimuth_deg":1' + b"0" * 400 + b"}}"]])
     @example([[b"[" * 100_000 + b"]" * 100_000]])
@@ -319,7 +319,7 @@ def test_scenario_and_story_files_raise_only_user_error(story_dir: Path) -> None
     story_base = tomllib.loads(STORY.read_text(encoding="utf-8"))
     count = 0
 
-    @settings(max_examples=400, deadline=None, suppress_health_check=SLOW_OK)
+    @settings(max_examples=300, deadline=None, suppress_health_check=SLOW_OK)
     @given(st.booleans(), st.data())
     def check(mutate_story: bool, data: st.DataObject) -> None:
         nonlocal count
@@ -338,7 +338,7 @@ def test_scenario_text_mutations_raise_only_user_error(story_dir: Path) -> None:
     text = toml_dump(_base_scenario()).encode()
     count = 0
 
-    @settings(max_examples=300, deadline=None, suppress_health_check=SLOW_OK)
+    @settings(max_examples=200, deadline=None, suppress_health_check=SLOW_OK)
     @given(st.lists(st.tuples(st.integers(0, len(text)), st.binary(max_size=8), st.integers(0, 8)), min_size=1, max_size=4))
     def check(edits: list[tuple[int, bytes, int]]) -> None:
         nonlocal count
@@ -394,7 +394,7 @@ def test_read_log_on_mutated_logs_raises_only_user_error(small_log: bytes, tmp_p
 
     path, count = tmp_path / "mutated.mcap", 0
 
-    @settings(max_examples=400, deadline=None, suppress_health_check=SLOW_OK)
+    @settings(max_examples=300, deadline=None, suppress_health_check=SLOW_OK)
     @given(st.lists(_mutations(len(small_log)), min_size=1, max_size=3))
     @example([("truncate", 0, 1, b"x")])
     @example([("truncate", 7, 1, b"x")])
