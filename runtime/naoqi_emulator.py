@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import re
+import os
 import signal
 import sys
 import threading
@@ -659,4 +660,7 @@ def _command(args: argparse.Namespace) -> int:
         signal.signal(sig, on_signal)
     code = serve(args.listen, args.record, time_scale=args.time_scale, stop=stop)
     print("naoqi-emulator: stopped", file=sys.stderr, flush=True)
-    return code
+    sys.stdout.flush()
+    # libqi's threads may still be tearing down: interpreter finalisation then sometimes aborts
+    # the process (SIGABRT, seen 1 run in 6). Everything is closed and flushed: leave at once.
+    os._exit(code)
