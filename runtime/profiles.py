@@ -68,10 +68,27 @@ class ClinicTable:
     codes: np.ndarray  # int16; -1 = blank; 7/8/9 = special code
     ignored_columns: tuple[str, ...]
     source: str
+    synthetic: bool = False  # the file's name or a comment line says SYNTHETIC
 
     @property
     def n(self) -> int:
         return int(self.codes.shape[0])
+
+
+SYNTHETIC_LABEL = "SYNTHETIC DATA - not real children"
+
+
+def _says_synthetic(path: Path, comments: Sequence[str]) -> bool:
+    """True when the CSV's file name or one of its comment lines says it is synthetic."""
+    return "synthetic" in path.name.lower() or any("synthetic" in line.lower() for line in comments)
+
+
+def provenance_note(source: str, synthetic: bool) -> dict[str, Any]:
+    """What a model records of where its aggregates came from: the CSV's file name (never a row)."""
+    note: dict[str, Any] = {"source": source, "synthetic": synthetic}
+    if synthetic:
+        note["label"] = SYNTHETIC_LABEL
+    return note
 
 
 def _sniff_delimiter(header_line: str) -> str:
@@ -144,7 +161,9 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
         raise UserError(f"cannot read clinic table: {exc.strerror}", file=path) from None
     except UnicodeDecodeError:
         raise UserError("not a text (UTF-8) CSV file", file=path) from None
-    lines = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip() and not line.lstrip().startswith("#")]
+    all_lines = text.splitlines()
+    lines = [(n, line) for n, line in enumerate(all_lines, start=1) if line.strip() and not line.lstrip().startswith("#")]
+    comments = [line for line in all_lines if line.lstrip().startswith("#")]
     if not lines:
         raise UserError("empty clinic table: expected a header of table A.3 labels, then one child a row", file=path)
     header_no, header_line = lines[0]
@@ -166,7 +185,7 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
         )
     order = sorted(range(len(labels)), key=lambda k: ados.LABELS.index(labels[k]))  # table A.3 order
     codes = np.array(rows, dtype=np.int16)[:, order]
-    return ClinicTable(tuple(labels[k] for k in order), codes, tuple(ignored), str(path))
+    return ClinicTable(tuple(labels[k] for k in order), codes, tuple(ignored), str(path), _says_synthetic(path, comments))
 
 
 @dataclass(frozen=True)
@@ -231,7 +250,18 @@ class ProfileModel:
     n_children: int
     constant: tuple[str, ...] = ()
     preprocessing: dict[str, Any] = field(default_factory=dict)
-    source: str = ""
+    source: str = ""  # the clinic CSV's file name (provenance; never its rows)
+    synthetic: bool = False
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return provenance_note(self.source, self.synthetic)
+
+    def provenance_line(self) -> str:
+        """'fitted on X.csv (N children)', with the SYNTHETIC label when the data were synthetic."""
+        where = f"fitted on {self.source}" if self.source else "fitted on an unnamed table"
+        label = f" - {SYNTHETIC_LABEL}" if self.synthetic else ""
+        return f"{where} ({self.n_children} children){label}"
 
     @property
     def max_codes(self) -> tuple[int, ...]:
@@ -254,6 +284,7 @@ class ProfileModel:
             "version": MODEL_VERSION,
             "instrument": "ADOS-2 Module 1 (thesis table A.3 labels)",
             "note": "aggregates only: marginals and correlations of the clinic's codes; no child's row is stored",
+            "provenance": self.provenance,
             "n_children": self.n_children,
             "features": [
                 {"label": label, "max_code": len(p) - 1, "marginal": [round(x, 12) for x in p]}
@@ -285,7 +316,8 @@ def _correlations(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]
     return corr(x), corr(np.apply_along_axis(rankdata, 0, x)), constant
 
 
-def fit_model(codes: np.ndarray, labels: Sequence[str], *, preprocessing: dict[str, Any] | None = None, source: str = "") -> ProfileModel:
+def fit_model(codes: np.ndarray, labels: Sequence[str], *, preprocessing: dict[str, Any] | None = None, source: str = "",
+              synthetic: bool = False) -> ProfileModel:
     """Marginals and correlations of complete codes (n, M) whose columns are table A.3 `labels`."""
     codes = np.asarray(codes)
     labels = tuple(labels)
@@ -296,7 +328,7 @@ def fit_model(codes: np.ndarray, labels: Sequence[str], *, preprocessing: dict[s
     pearson, spearman, constant = _correlations(codes)
     return ProfileModel(
         labels, tuple(marginals), pearson, spearman, int(codes.shape[0]),
-        tuple(labels[j] for j in constant), preprocessing or {}, source,
+        tuple(labels[j] for j in constant), preprocessing or {}, source, synthetic,
     )
 
 
@@ -309,6 +341,8 @@ class FitResult:
     def report_lines(self) -> list[str]:
         t, p = self.table, self.preprocessing
         lines = [f"{t.n} children, {len(t.labels)} features: {' '.join(t.labels)}"]
+        if t.synthetic:
+            lines.append(f"{SYNTHETIC_LABEL} (the CSV says so; the model is labelled synthetic)")
         if t.ignored_columns:
             lines.append(f"ignored columns (not stored): {', '.join(t.ignored_columns)}")
         if p.replaced:
@@ -335,7 +369,7 @@ def fit_csv(path: str | Path, *, seed: int | None = 0) -> FitResult:
     """Read a clinic CSV, apply §4.2.1's handling, and fit the model (marginals + correlations)."""
     table = read_clinic_csv(path)
     codes, prep = replace_missing(table, seed)
-    model = fit_model(codes, table.labels, preprocessing=prep.as_json(), source=Path(path).name)
+    model = fit_model(codes, table.labels, preprocessing=prep.as_json(), source=Path(path).name, synthetic=table.synthetic)
     return FitResult(model, table, prep)
 
 
@@ -386,10 +420,20 @@ def load_model(path: str | Path) -> ProfileModel:
     correlation = _matrix(data.get("correlation"), m, path, "correlation")
     spearman = _matrix(data.get("spearman", np.eye(m).tolist()), m, path, "spearman")
     n = data.get("n_children")
+    source, synthetic = _read_provenance(data.get("provenance"), path)
     return ProfileModel(
         tuple(labels), tuple(marginals), correlation, spearman, int(n) if isinstance(n, int) else 0,
-        tuple(data.get("constant_features", [])), data.get("preprocessing", {}), path.name,
+        tuple(data.get("constant_features", [])), data.get("preprocessing", {}), source, synthetic,
     )
+
+
+def _read_provenance(value: Any, path: Path) -> tuple[str, bool]:
+    """(source CSV name, synthetic) of a model's provenance note; models written before it have none."""
+    if value is None:
+        return "", False
+    if not isinstance(value, dict) or not isinstance(value.get("source", ""), str) or not isinstance(value.get("synthetic", False), bool):
+        raise UserError('provenance must be {"source": "CSV name", "synthetic": true|false}', file=path, where="provenance")
+    return value.get("source", ""), value.get("synthetic", False)
 
 
 # =========================================================================== mean mapping
@@ -893,6 +937,7 @@ def receiver_profile_from_sample(
         "acceptance_rate": result.acceptance_rate,
         "marginals": marginals,
         "model": str(model_path),
+        "provenance": model.provenance,
     }
 
 
@@ -900,4 +945,5 @@ def format_receiver_profile(profile: Mapping[str, Any]) -> str:
     """One line for the operator: 'RNA=1 RJA=3 LANG=2 PNT=0 (sampled from m.json, total 14 (some))'."""
     core = " ".join(f"{k}={profile[k]}" for k in RECEIVER_FEATURES)
     extra = f", total {profile['total']} ({profile['language']})" if "total" in profile else ""
-    return f"{core} (sampled from {Path(str(profile.get('model', ''))).name}{extra})"
+    synthetic = ", SYNTHETIC data" if profile.get("provenance", {}).get("synthetic") else ""
+    return f"{core} (sampled from {Path(str(profile.get('model', ''))).name}{extra}{synthetic})"

@@ -152,8 +152,8 @@ def _constraint(args: argparse.Namespace) -> tuple[Any, str | None]:
     return profiles.TotalRange(args.language, lo, hi), note
 
 
-def _summary(result: Any, note: str | None) -> list[str]:
-    lines = []
+def _summary(result: Any, note: str | None, model: Any) -> list[str]:
+    lines = [f"model: {model.provenance_line()}"]
     if note:
         lines.append(note)
     psi = result.constraint or "none (unconstrained)"
@@ -195,7 +195,7 @@ def _sample(args: argparse.Namespace) -> int:
             for row, s in zip(samples, scores):
                 row.update({"total": int(s[0]), "Comm.": int(s[1]), "Soc.": int(s[2]), "RRB": int(s[3])})
         payload = {
-            "model": str(args.model), "n": len(samples), "labels": list(result.labels), "marginals": result.marginals,
+            "model": str(args.model), "provenance": model.provenance, "n": len(samples), "labels": list(result.labels), "marginals": result.marginals,
             "constraint": result.constraint, "conversion": note, "scored_with": lang,
             "acceptance_rate": result.acceptance_rate, "drawn": result.drawn, "accepted_in_draws": result.accepted_in_draws,
             "seed": args.seed, "mean_mapping": result.params.summary(), "samples": samples,
@@ -210,18 +210,18 @@ def _sample(args: argparse.Namespace) -> int:
         writer.writerows(result.codes.tolist())
         if args.csv == "-":
             sys.stdout.write(buffer.getvalue())
-            for line in _summary(result, note):
+            for line in _summary(result, note, model):
                 print(line, file=sys.stderr)
             return 0
         try:
             Path(args.csv).write_text(buffer.getvalue(), encoding="utf-8")
         except OSError as exc:
             raise UserError(f"cannot write samples: {exc.strerror}", file=args.csv) from None
-        for line in _summary(result, note):
+        for line in _summary(result, note, model):
             print(line)
         print(f"wrote {len(result.codes)} samples to {args.csv}")
         return 0
-    for line in _summary(result, note):
+    for line in _summary(result, note, model):
         print(line)
     extra = ["total", "Comm.", "Soc.", "RRB"] if scores is not None else []
     header = [*result.labels, *extra]
@@ -247,12 +247,14 @@ def _classes(args: argparse.Namespace) -> int:
         model = profiles.load_model(args.source)
         result = profiles.db_mms(model, args.n, None, marginals=args.marginals, seed=args.seed)
         codes, labels = result.codes, result.labels
-        origin = f"{len(codes)} vectors sampled by DB-MMS from {args.source} (marginals {args.marginals}, seed {args.seed})"
+        origin = (f"{len(codes)} vectors sampled by DB-MMS from {args.source} (marginals {args.marginals}, seed {args.seed}; "
+                  f"{model.provenance_line()})")
     else:
         table = profiles.read_clinic_csv(args.source)
         codes, prep = profiles.replace_missing(table, args.seed)
         labels = table.labels
         origin = f"{len(codes)} children of {args.source}" + (f" ({prep.replaced} blanks/special codes replaced, §4.2.1)" if prep.replaced else "")
+        origin += f" - {profiles.SYNTHETIC_LABEL}" if table.synthetic else ""
     if args.space == "subtotals":
         points = profiles.subtotal_points(codes, labels, args.language)
         axes = list(ados.SUBTOTALS)

@@ -233,13 +233,44 @@ def test_model_stores_aggregates_only(tmp_path: Path) -> None:
     a.model.save(tmp_path / "a.json")
     b.model.save(tmp_path / "b.json")
     text_a = (tmp_path / "a.json").read_text()
-    assert text_a == (tmp_path / "b.json").read_text()  # row order and IDs leave no trace
-    data = json.loads(text_a)
+    data, data_b = json.loads(text_a), json.loads((tmp_path / "b.json").read_text())
+    assert data.pop("provenance") == {"source": "a.csv", "synthetic": False}
+    assert data_b.pop("provenance") == {"source": "b.csv", "synthetic": False}
+    assert data == data_b  # row order and IDs leave no trace
     assert set(data) == {"format", "version", "instrument", "note", "n_children", "features", "correlation",
                          "spearman", "constant_features", "preprocessing"}
     assert "kid-id" not in text_a
     loaded = profiles.load_model(tmp_path / "a.json")
     assert loaded.labels == labels and np.allclose(loaded.correlation, a.model.correlation)
+
+
+def test_synthetic_data_is_labelled_in_the_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    labels = ("LANG", "PNT", "GES", "RNA")
+    rows = good_rows(12, labels)
+    by_comment = write_csv(tmp_path / "clinic.csv", list(labels), rows, comments=("# Synthetic data, made up",))
+    by_name = write_csv(tmp_path / "my_SYNTHETIC_set.csv", list(labels), rows)
+    real = write_csv(tmp_path / "real.csv", list(labels), rows, comments=("# clinic 2020",))
+    for path, synthetic in [(by_comment, True), (by_name, True), (real, False)]:
+        assert cli_main(["profiles", "fit", str(path), "--out", str(tmp_path / "m.json")]) == 0
+        fit_out = capsys.readouterr().out
+        text = (tmp_path / "m.json").read_text()
+        note = json.loads(text)["provenance"]
+        assert note["source"] == path.name and note["synthetic"] is synthetic
+        assert ("SYNTHETIC DATA" in text) is synthetic and ("SYNTHETIC DATA" in fit_out) is synthetic
+        assert profiles.load_model(tmp_path / "m.json").synthetic is synthetic
+        assert cli_main(["profiles", "sample", str(tmp_path / "m.json"), "--n", "2", "--seed", "1"]) == 0
+        first = capsys.readouterr().out.splitlines()[0]
+        assert first.startswith(f"model: fitted on {path.name} (12 children)")
+        assert ("SYNTHETIC DATA - not real children" in first) is synthetic
+    assert "made up" not in text and "clinic 2020" not in text  # comments themselves are not stored
+    data = json.loads(text)
+    del data["provenance"]  # a model written before the provenance note still loads
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    assert profiles.load_model(tmp_path / "old.json").source == ""
+    data["provenance"] = "x"
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    with pytest.raises(UserError, match="provenance"):
+        profiles.load_model(tmp_path / "old.json")
 
 
 def test_bad_model_files(tmp_path: Path, model_file: Path) -> None:
@@ -434,6 +465,7 @@ def test_receiver_profile_from_sample(model_file: Path) -> None:
     assert any(p["vector"]["LANG"] == 4 for p in unconstrained)  # LANG is 0-4 in Module 1 ...
     assert all(p["LANG"] == min(p["vector"]["LANG"], 3) <= 3 for p in unconstrained)  # ... capped at 3
     assert "RNA=" in profiles.format_receiver_profile(profile)
+    assert profile["provenance"]["synthetic"] is True and "SYNTHETIC" in profiles.format_receiver_profile(profile)
 
 
 def test_receiver_profile_errors_and_spec(tmp_path: Path) -> None:
@@ -460,10 +492,13 @@ def test_cli_fit_sample_real_process(tmp_path: Path) -> None:
     fit = run_cli("profiles", "fit", str(EXAMPLE), "--out", str(out))
     assert fit.returncode == 0, fit.stderr
     assert "IN: 8 blank, 4 special code 8" in fit.stdout and out.exists()
+    assert json.loads(out.read_text())["provenance"] == {
+        "source": "synthetic_clinic.csv", "synthetic": True, "label": "SYNTHETIC DATA - not real children"}
     sample = run_cli("profiles", "sample", str(out), "--n", "50", "--language", "none", "--total", "10-12", "--seed", "1", "--json")
     assert sample.returncode == 0, sample.stderr
     data = json.loads(sample.stdout)
     assert len(data["samples"]) == 50 and 0 < data["acceptance_rate"] < 1
+    assert data["provenance"]["synthetic"] is True
     assert all(10 <= s["total"] <= 12 for s in data["samples"])
 
 
