@@ -164,15 +164,10 @@ def fit_rows(contents: "LogContents", *, modes: Iterable[str], costs: Mapping[st
     if profile is None:
         return []
     wanted = set(modes)
-    instance_mode = {(i.get("task"), i.get("phase"), i.get("index")): i.get("mode")
-                     for i in contents.topic(TASK_INSTANCE)}
     history: dict[tuple[Any, ...], list[int]] = {}
     rows = []
-    for trial in contents.topic(TASK_TRIAL):
-        key = (trial.get("task"), trial.get("phase"), trial.get("index"))
-        if trial.get("outcome") not in FIT_OUTCOMES or trial.get("task") not in FEATURE_OF_TASK:
-            continue
-        if trial.get("mode", instance_mode.get(key)) not in wanted:
+    for key, mode, trial in _answered_trials(contents):
+        if mode not in wanted:
             continue
         task, level = str(trial["task"]), trial.get("level")
         task_costs = costs[task]
@@ -185,6 +180,38 @@ def fit_rows(contents: "LogContents", *, modes: Iterable[str], costs: Mapping[st
                      "repetitions_before": earlier.count(level), "success": trial["outcome"] == "success"})
         earlier.append(level)
     return rows
+
+
+def _answered_trials(contents: "LogContents") -> Iterable[tuple[tuple[Any, ...], Any, Mapping[str, Any]]]:
+    """(instance key, mode, trial) of every answered JATT/NAME trial (the trial's mode, else its instance's)."""
+    instance_mode = {(i.get("task"), i.get("phase"), i.get("index")): i.get("mode")
+                     for i in contents.topic(TASK_INSTANCE)}
+    for trial in contents.topic(TASK_TRIAL):
+        if trial.get("outcome") not in FIT_OUTCOMES or trial.get("task") not in FEATURE_OF_TASK:
+            continue
+        key = (trial.get("task"), trial.get("phase"), trial.get("index"))
+        yield key, trial.get("mode", instance_mode.get(key)), trial
+
+
+def _answered_by_mode(logs: Sequence["LogContents"], task: str | None = None) -> dict[str, int]:
+    """How many answered trials (of `task`, or of both tasks) each mode has in the logs."""
+    counts: dict[str, int] = {}
+    for contents in logs:
+        for key, mode, _ in _answered_trials(contents):
+            if task is None or key[0] == task:
+                name = str(mode) if mode else "no mode"
+                counts[name] = counts.get(name, 0) + 1
+    return counts
+
+
+def _mode_filter_note(logs: Sequence["LogContents"], modes: Sequence[str], kept: int, task: str | None = None) -> str:
+    """'--modes explore kept 4 of 17 answered JATT trials (assess 6, explore 4, therapy 7); try --modes …'."""
+    counts = _answered_by_mode(logs, task)
+    what = f"answered {task} trials" if task else "answered trials"
+    found = f" ({', '.join(f'{m} {n}' for m, n in sorted(counts.items()))})" if counts else ""
+    others = [m for m in ALL_MODES if m in counts and m not in modes]
+    hint = f"try --modes {','.join([*modes, *others])}" if others else "try other --modes or more logs"
+    return f"--modes {','.join(modes)} kept {kept} of {sum(counts.values())} {what}{found}; {hint}"
 
 
 def _models(text: str) -> tuple[str, ...]:
@@ -224,9 +251,11 @@ def fit_logs(logs: Sequence["LogContents"], *, models: Sequence[str], modes: Seq
             try:
                 fits[task][model] = fit_logistic(task_rows, model)
             except UserError as exc:
-                raise UserError(f"{task}, model {model}: {exc.problem}", where="fit") from None
+                note = _mode_filter_note(logs, modes, len(task_rows), task)
+                raise UserError(f"{task}, model {model}: {exc.problem}; {note}", where="fit") from None
     if not fits:
-        raise UserError(f"no usable trials of modes {', '.join(modes)} in these logs (try --modes)", where="fit")
+        note = _mode_filter_note(logs, modes, len(rows))
+        raise UserError(f"no usable trials of modes {', '.join(modes)} in these logs; {note}", where="fit")
     return fits
 
 

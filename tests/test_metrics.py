@@ -265,6 +265,20 @@ def test_bad_fit_options_are_user_errors(logs: list[Path], extra: list[str], mes
     assert message in capsys.readouterr().err
 
 
+def test_a_fit_failing_after_the_mode_filter_says_what_the_filter_kept() -> None:
+    profile = Event(PROFILE, 0.0, {"RJA": 2, "RNA": 2, "samples": {}, "assessed": True})
+    explore = [_trial(i, 1, 1 + i % 4, "success") for i in range(1, 6)]
+    therapy = [_trial(i, t, t, "timeout" if t < 3 else "success", mode="therapy") for i in range(6, 9) for t in (1, 2, 3)]
+    log = _log([profile, *explore, *therapy])
+    with pytest.raises(UserError) as info:
+        fit_logs([log], models=["basic"], modes=["explore"])
+    problem = info.value.problem
+    assert problem.startswith("JATT, model basic: every trial is a success")
+    assert "--modes explore kept 5 of 14 answered JATT trials (explore 5, therapy 9); try --modes explore,therapy" in problem
+    with pytest.raises(UserError, match="--modes optimal kept 0 of 14 answered trials .*try --modes optimal,therapy,explore"):
+        fit_logs([log], models=["basic"], modes=["optimal"])
+
+
 def test_too_few_trials_and_unwritable_outputs_are_user_errors(logs: list[Path], tmp_path: Path,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     few = _log([Event(PROFILE, 0.0, {"RJA": 2, "RNA": 2, "samples": {}, "assessed": True}),
