@@ -10,7 +10,14 @@ from typing import Any
 
 from runtime.analysis import TRIAL_COLUMNS, SessionFacts
 from runtime.errors import UserError
+from runtime.events import RECEIVER, TRAINING
 from runtime.recorder import LogContents, read_log
+
+
+
+def receiver_note(path: Path) -> str:
+    return ("a receiver-training session: the robot played the child, so there are no provider task instances "
+            f"or trials here; `nao-session report {path}` shows the trainee's codings and confusion matrices")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -31,8 +38,14 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
     return contents, SessionFacts.from_events(contents.events)
 
 
+def is_receiver_session(contents: LogContents, facts: SessionFacts) -> bool:
+    """A receiver-training log: receiver or training events and no provider task instances."""
+    return not facts.instances and any(e.topic in (RECEIVER, TRAINING) for e in contents.events)
+
+
 def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
-    return {"session": contents.session, "damaged": contents.damaged, "outcome": facts.outcome,
+    kind = "receiver" if is_receiver_session(contents, facts) else "storytelling"
+    return {"session": contents.session, "kind": kind, "damaged": contents.damaged, "outcome": facts.outcome,
             "phases": [{"phase": p, "t": t} for p, t in facts.phases], "profile": facts.profile,
             "instances": facts.instances, "trials": facts.trials}
 
@@ -53,8 +66,10 @@ def table(contents: LogContents, facts: SessionFacts) -> list[str]:
     session = contents.session
     lines = [f"session {session.get('session_id', '?')}  participant {session.get('participant', '?')}  "
              f"seed {session.get('seed', '?')}  clock {session.get('clock', '?')}  "
-             f"robot {session.get('robot_backend', '?')}", *facts.summary_lines(), "",
-             f"{'phase':<11}{'task':<6}{'#':>3}  {'mode':<8}{'screen':<7}{'plan':<14}{'executed':<14}success"]
+             f"robot {session.get('robot_backend', '?')}", *facts.summary_lines(), ""]
+    if is_receiver_session(contents, facts):
+        return [*lines, f"{receiver_note(contents.path)}."]
+    lines.append(f"{'phase':<11}{'task':<6}{'#':>3}  {'mode':<8}{'screen':<7}{'plan':<14}{'executed':<14}success")
     for inst in facts.instances:
         success = f"trial {inst['success_trial']} (level {inst['success_level']})" if inst["success_trial"] else "—"
         if inst.get("skipped"):
@@ -74,7 +89,8 @@ def _inspect_command(args: argparse.Namespace) -> int:
         print(json.dumps(as_json(contents, facts), indent=2))
     elif args.csv:
         n = write_csv(args.csv, contents, facts)
-        print(f"wrote {n} trials to {args.csv}")
+        why = f" (only the header: {receiver_note(args.log)})" if is_receiver_session(contents, facts) else ""
+        print(f"wrote {n} trials to {args.csv}{why}")
     else:
         print("\n".join(table(contents, facts)))
     return 0

@@ -547,6 +547,15 @@ def test_cli_runs_a_scripted_session_and_reports(tmp_path: Path) -> None:
     (path,) = (tmp_path / "logs").glob("*.mcap")
     robots = [d for d in read_log(path).topic("/receiver") if d["kind"] == "customisation"]
     assert robots[0]["profile"] == {"RNA": 1, "RJA": 2, "LANG": 0, "PNT": 3}
+    inspected = nao_session("inspect", str(path))
+    assert inspected.returncode == 0, inspected.stderr
+    assert "a receiver-training session" in inspected.stdout and f"`nao-session report {path}`" in inspected.stdout
+    assert "phase      task" not in inspected.stdout  # no empty storytelling table
+    as_csv = nao_session("inspect", str(path), "--csv", str(tmp_path / "t.csv"))
+    assert as_csv.returncode == 0, as_csv.stderr
+    assert as_csv.stdout.startswith(f"wrote 0 trials to {tmp_path / 't.csv'} (only the header: a receiver-training session")
+    assert len((tmp_path / "t.csv").read_text().splitlines()) == 1
+    assert json.loads(nao_session("inspect", str(path), "--json").stdout)["kind"] == "receiver"
 
 
 def test_cli_bad_perception_script_exits_2_naming_file_and_line(tmp_path: Path) -> None:
