@@ -33,6 +33,11 @@ class PrivacyFilter:
     """Replaces the child's name in every string of an event (case-insensitive, whole words)."""
 
     PLACEHOLDER = "[Name]"
+    # Identifiers from the scenario and story, never free text: a child named like a story
+    # character ("Pip") must not rewrite part ids or media paths, which analysis joins on.
+    STRUCTURAL_KEYS = frozenset({"part", "steps", "media", "still", "clip", "op", "kind", "target", "screen",
+                                 "task", "phase", "mode", "action", "source", "key", "imitation",
+                                 "answered_by", "behaviour", "feature", "place"})
 
     def __init__(self, child_name: str | None, *, keep_name: bool) -> None:
         name = (child_name or "").strip()
@@ -44,7 +49,7 @@ class PrivacyFilter:
         if isinstance(value, str):
             return self._pattern.sub(self.PLACEHOLDER, value)
         if isinstance(value, dict):
-            return {k: self.apply(v) for k, v in value.items()}
+            return {k: v if k in self.STRUCTURAL_KEYS else self.apply(v) for k, v in value.items()}
         if isinstance(value, (list, tuple)):
             return [self.apply(v) for v in value]
         return value

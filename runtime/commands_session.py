@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -35,6 +36,18 @@ def parse_sim_child(text: str) -> dict[str, int]:
 
 
 ROBOT_SCHEMES = ("fake", "fake+tcp://", "fake+ipc://", "naoqi://")
+
+
+def check_log_dir(path: Path) -> None:
+    """The log folder must exist or be creatable, and be writable, before anything starts."""
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} is a file, not a folder", where="--log-dir")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the log folder {path}: {exc.strerror or exc}", where="--log-dir") from None
+    if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):
+        raise UserError(f"the log folder {path} is not a writable folder", where="--log-dir")
 
 
 def check_robot_spec(spec: str) -> None:
@@ -85,6 +98,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     if args.participant < 1:
         raise UserError("must be a positive number", where="--participant")
     check_robot_spec(args.robot)
+    check_log_dir(args.log_dir)
     if args.rerun and args.rerun != "off":
         from runtime.rerun_view import parse_target
 
@@ -107,7 +121,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
                           sim_child=parse_sim_child(args.sim_child), child_name=args.child_name,
                           participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
                           log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
-                          console=not args.quiet, curve_keys=args.curve_keys)
+                          console=not args.quiet, curve_keys=args.curve_keys, auto_resume=True)
 
 
 def execute(options: SessionOptions) -> SessionResult:
@@ -142,6 +156,7 @@ def _run_command(args: argparse.Namespace) -> int:
 
 
 def _demo_command(args: argparse.Namespace) -> int:
+    check_log_dir(args.log_dir)
     scenario = load_scenario(DEMO_SCENARIO)
     options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
                              child_name="Alex", participant=1, seed=args.seed, clock="virtual",

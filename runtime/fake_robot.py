@@ -40,6 +40,28 @@ WATCHDOG_S = 1.0
 Sleep = Callable[[float], Awaitable[None]]
 
 
+COMPLETION_MARGIN_S = 5.0  # a primitive not done this long after it should have been: the robot is stuck
+
+
+def completion_deadline(op: str, args: dict[str, Any]) -> float:
+    """How long to wait for a primitive to finish before treating the robot as stuck."""
+    if op == "say":
+        expected = speech_duration(str(args.get("text", "")), _speed(args))
+    elif op == "leds":
+        expected = _float(args.get("duration_s"), 1.0)
+    else:
+        expected = DURATIONS_S.get(op, 0.0) + _float(args.get("hold_s"), 0.0)
+    return 2 * expected + COMPLETION_MARGIN_S
+
+
+def _float(value: Any, default: float) -> float:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else default
+
+
+def _speed(args: dict[str, Any]) -> float:
+    return _float(args.get("speed"), 100.0)
+
+
 def speech_duration(text: str, speed: float = 100.0) -> float:
     """Seconds NAO needs to say `text` (speed in percent, 100 = normal)."""
     return max(SPEECH_MIN_S, len(text) / SPEECH_CHARS_PER_S * 100.0 / max(speed, 10.0))
@@ -502,8 +524,15 @@ class ZmqFakeRobot:
         self._next_id += 1
         future: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
         self._pending[self._next_id] = future
-        await self._send({"type": "command", "id": self._next_id, "op": op, "args": args})
-        reply = await future
+        command_id = self._next_id
+        await self._send({"type": "command", "id": command_id, "op": op, "args": args})
+        deadline = completion_deadline(op, args)
+        try:
+            reply = await asyncio.wait_for(future, deadline)
+        except asyncio.TimeoutError:
+            self._pending.pop(command_id, None)
+            raise RobotLinkError(f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
+                                 f"(it answers heartbeats but not this command)") from None
         if reply.get("status") == "error":
             raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
         return {k: v for k, v in reply.items() if k not in ("type", "id")}

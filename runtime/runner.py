@@ -164,14 +164,18 @@ class SessionRunner:
         """Run every step; return "finished" or "aborted" (errors propagate)."""
         self.bus.publish(SESSION, {"kind": "start", "participant": self.participant,
                                    "steps": [s.name for s in self._steps]})
-        await self.robot.posture("Stand")
-        await self._show_still_both(self._first_part_still())
+        # Preparing the robot and screens is a step like the others: a robot fault there pauses too.
+        prepare = Step(self.phase, "prepare the robot and the screens", self._prepare)
         try:
-            for step in self._steps:
+            for step in (prepare, *self._steps):
                 await self._run_step(step)
         except SessionAborted:
             return "aborted"
         return "finished"
+
+    async def _prepare(self) -> None:
+        await self.robot.posture("Stand")
+        await self._show_still_both(self._first_part_still())
 
     def _first_part_still(self) -> str | None:
         parts = self.story.story.parts
@@ -229,6 +233,10 @@ class SessionRunner:
 
         self.bus.subscribe(SimulatedChild(self.bus, self.wizard_input, profile=parts.options.sim_child,
                                           rng=parts.child_rng, timeout_s=self.cfg.timing.trial_timeout_s))
+        if parts.options.auto_resume:
+            from runtime.simulated_child import SimulatedOperator
+
+            self.bus.subscribe(SimulatedOperator(self.wizard_input))
 
     # --- wizard input ----------------------------------------------------------------------------------
     def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
@@ -318,12 +326,19 @@ class SessionRunner:
         if self._step_task is not None and not self._step_task.done():
             self._step_task.cancel()
 
-    async def _wait_input(self, kind: str, timeout: float | None, **prompt: Any) -> Any:
-        """Ask the wizard for an input (name answer, imitation code, confirmation)."""
+    async def _wait_input(self, kind: str, timeout: float | None, *, while_saying: Awaitable[Any] | None = None,
+                          **prompt: Any) -> Any:
+        """Ask the wizard for an input (name answer, imitation code, confirmation).
+
+        The input is accepted from the moment the prompt is published: with `while_saying`, also
+        while the robot still says the question (a child may answer before it has finished).
+        """
         future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._waiting[kind] = future
         self.bus.publish(WIZARD_PROMPT, {"kind": prompt.pop("prompt", kind), **prompt})
         try:
+            if while_saying is not None:
+                await while_saying
             return await asyncio.wait_for(future, timeout) if timeout else await future
         except asyncio.TimeoutError:
             return None
@@ -345,9 +360,9 @@ class SessionRunner:
         asks = 0
         while True:
             asks += 1
-            await self._say(greeting.ask_name if asks == 1 or not greeting.ask_again else greeting.ask_again,
-                            "greeting", "greeting")
+            question = greeting.ask_name if asks == 1 or not greeting.ask_again else greeting.ask_again
             answer = await self._wait_input("answer", self.cfg.timing.ask_name_again_after_s,
+                                            while_saying=self._say(question, "greeting", "greeting"),
                                             prompt="ask_name", asks=asks)
             if answer is not None:
                 self.bus.publish(STORY, {"part": "greeting", "kind": "greeting", "text": f"answered by {answer}",
@@ -375,8 +390,8 @@ class SessionRunner:
 
     async def _imitation(self, part: StoryPart) -> None:
         assert part.imitation is not None
-        await self._say(part.imitation.prompt, part.id, "imitation")
         code = await self._wait_input("imitation", self.cfg.timing.imitation_coding_window_s,
+                                      while_saying=self._say(part.imitation.prompt, part.id, "imitation"),
                                       prompt="imitation", imitation=part.imitation.kind)
         self.bus.publish(STORY, {"part": part.id, "kind": "imitation", "imitation": part.imitation.kind,
                                  "coding": code, "text": "coded" if code else "not coded"})

@@ -14,6 +14,7 @@ import datetime as dt
 import secrets
 import signal
 import sys
+import tempfile
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,9 @@ class SessionOptions:
     curve_keys: str | None = None
     profile: str | None = None                # receiver scenarios: --profile
     perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
+    # The simulated wizard resumes after a fault pause once the link is back (the command line
+    # turns this on; tests that drive resume themselves leave it off).
+    auto_resume: bool = False
     # Called once the runner exists, before the session starts: scripted wizards in tests,
     # tools that watch a session in-process. Not used by the command line.
     on_start: Callable[[SessionParts, Runner], None] | None = None
@@ -370,8 +374,12 @@ def _write_crash_report(session: _Session, exc: BaseException) -> None:
     text = "".join(traceback.format_exception(exc))
     privacy = PrivacyFilter(session.options.child_name, keep_name=session.options.log_child_name)
     path = session.options.log_dir / f"{session.session_id}.crash.txt"
-    with contextlib.suppress(OSError):
+    try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(privacy.apply(text), encoding="utf-8")
+    except OSError:  # the log folder went away: keep the report anyway
+        path = Path(tempfile.gettempdir()) / path.name
+        with contextlib.suppress(OSError):
+            path.write_text(privacy.apply(text), encoding="utf-8")
     print(f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; "
           f"details in {path}", file=sys.stderr)

@@ -109,14 +109,46 @@ class LoadedStory:
         return durations
 
     def check_media(self) -> None:
-        """Every referenced media file must exist."""
-        refs: list[tuple[str, str]] = [("theme_clip", self.story.theme_clip)]
+        """Every referenced media file exists inside the story's folder and is what it claims to be."""
+        refs: list[tuple[str, str, str]] = [("theme_clip", self.story.theme_clip, "clip")]
         for i, part in enumerate(self.story.parts):
-            refs += [(f"parts[{i}].still", part.still), (f"parts[{i}].clip", part.clip)]
-        for where, relative in refs:
-            if file_at(self.root, relative) is None:
+            refs += [(f"parts[{i}].still", part.still, "still"), (f"parts[{i}].clip", part.clip, "clip")]
+        root = self.root.resolve()
+        for where, relative, kind in refs:
+            path = file_at(self.root, relative)
+            if path is None:
                 raise UserError(f"media file not found: {relative} (looked in {self.root})", file=self.path,
                                 where=where)
+            if not path.is_relative_to(root):
+                raise UserError(f"media must be inside the story's folder ({root}), not {relative}",
+                                file=self.path, where=where)
+            problem = media_problem(path, kind)
+            if problem:
+                raise UserError(f"{relative}: {problem}", file=self.path, where=where)
+
+
+# What the screens can show: stills and clips, recognised by their first bytes, not their names.
+STILL_SIGNATURES = {".png": (b"\x89PNG\r\n\x1a\n",), ".jpg": (b"\xff\xd8\xff",), ".jpeg": (b"\xff\xd8\xff",),
+                    ".webp": (b"RIFF",)}
+CLIP_SIGNATURES = {".webm": (b"\x1a\x45\xdf\xa3",), ".mkv": (b"\x1a\x45\xdf\xa3",), ".ogv": (b"OggS",),
+                   ".mp4": (b"ftyp",), ".m4v": (b"ftyp",)}
+
+
+def media_problem(path: Path, kind: str) -> str:
+    """Why `path` cannot be shown as a `kind` ("still" or "clip"), or "" when it can."""
+    signatures = STILL_SIGNATURES if kind == "still" else CLIP_SIGNATURES
+    expected = signatures.get(path.suffix.lower())
+    if expected is None:
+        return f"a {kind} must be one of {', '.join(sorted(signatures))}, not {path.suffix or 'a file without extension'}"
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(12)
+    except OSError as exc:
+        return f"cannot read it ({exc.strerror})"
+    found = head[4:8] if expected == (b"ftyp",) else head
+    if not any(found.startswith(sig) for sig in expected):
+        return f"is not a {path.suffix.lower().lstrip('.').upper()} file (its first bytes do not match)"
+    return ""
 
 
 def load_story(path: Path) -> LoadedStory:

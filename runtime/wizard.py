@@ -8,6 +8,8 @@ planned sequence with the current trial, the timeout countdown, the robot link a
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -61,7 +63,9 @@ class KeyboardWizard:
         bindings = KeyBindings()
         for key in self._keymap:
             bindings.add(key.key)(self._handler(key))
-        bindings.add("c-c")(lambda event: self._submit("abort", source="keyboard", key="ctrl-c"))
+        # The terminal is in raw mode, so Ctrl-C arrives as a key: make it the same immediate safe
+        # stop as a SIGINT from outside (robot still and silent, screens black, exit 130).
+        bindings.add("c-c")(lambda event: os.kill(os.getpid(), signal.SIGINT))
         body = Window(FormattedTextControl(self._render), wrap_lines=True)
         self.app: Application[Any] = Application(layout=Layout(HSplit([body])), key_bindings=bindings,
                                                  full_screen=False, refresh_interval=0.1)
@@ -77,7 +81,8 @@ class KeyboardWizard:
         return "\n".join(lines)
 
     async def run(self) -> None:
-        await self.app.run_async()
+        # SIGINT stays with the session (its safe-stop handler), not prompt_toolkit.
+        await self.app.run_async(handle_sigint=False)
 
     def stop(self) -> None:
         if self.app.is_running:

@@ -22,6 +22,8 @@ def make_scenario(tmp_path: Path, edit: Callable[[str], str] = lambda s: s,
         shutil.copytree(STORY_DIR, copy)
         story = copy / "story.toml"
         story.write_text(edit_story(story.read_text()))
+        (copy / "media" / "p01.png.webm").write_bytes((copy / "media" / "p01.png").read_bytes())
+        (copy / "media" / "notes.png").write_text("not a picture at all")
     text = (SCENARIOS / "smoke.toml").read_text().replace('"../stories/pip-learns-to-fly/story.toml"',
                                                           f'"{story.as_posix()}"')
     path = tmp_path / "scenario.toml"
@@ -62,6 +64,16 @@ STORY_CASES = {
                             "unknown placeholder"),
     "bad imitation kind": (lambda s: s.replace('kind = "fly"', 'kind = "swim"', 1), "imitation.kind", "fly"),
     "duplicate part id": (replace('id = "p02-rosa"', 'id = "p01-pip"'), "parts", "used twice"),
+    "media outside the story": (replace('clip = "media/p01.webm"', 'clip = "../../../../../../etc/passwd"'),
+                                "parts[0].clip", "inside the story's folder"),
+    "still as a clip": (replace('theme_clip = "media/theme.webm"', 'theme_clip = "media/p01.png"'), "theme_clip",
+                        "a clip must be one of"),
+    "text named like a picture": (replace('still = "media/p01.png"', 'still = "media/notes.png"'),
+                                  "parts[0].still", "is not a PNG file"),
+    "a still of the wrong type": (replace('still = "media/p01.png"', 'still = "media/p01.webm"'), "parts[0].still",
+                                  "a still must be one of"),
+    "clip that is not video": (replace('clip = "media/p01.webm"', 'clip = "media/p01.png.webm"'), "parts[0].clip",
+                               "is not a WEBM file"),
 }
 
 

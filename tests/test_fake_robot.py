@@ -156,3 +156,60 @@ def test_fake_robot_bad_bind_address(fake_robot: FakeRobotProcess) -> None:
     for address in ("tcp://127.0.0.1:port", fake_robot.address):  # not a port; already in use
         done = nao_session("fake-robot", "--bind", address, timeout=30)
         assert done.returncode == 2 and "cannot bind" in done.stderr and "Traceback" not in done.stderr
+
+
+def _stuck_robot(address: str, stop: "threading.Event") -> None:
+    """A robot that answers hello and heartbeats but never finishes a command."""
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.ROUTER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.bind(address)
+    poller = zmq.Poller()
+    poller.register(sock, zmq.POLLIN)
+    while not stop.is_set():
+        if not poller.poll(100):
+            continue
+        ident, body = sock.recv_multipart()
+        kind = json.loads(body).get("type")
+        if kind == "hello":
+            sock.send_multipart([ident, json.dumps({"type": "welcome", "robot": "fake", "protocol": 1,
+                                                    "boot": "stuck", "state": {}}).encode()])
+        elif kind == "heartbeat":
+            sock.send_multipart([ident, json.dumps({"type": "heartbeat_ack", "boot": "stuck"}).encode()])
+    sock.close(0)
+    ctx.term()
+
+
+def test_a_robot_that_never_finishes_pauses_the_session(tmp_path: Path) -> None:
+    import threading
+
+    from conftest import free_port
+    from runtime.commands_session import execute
+    from runtime.scenario import load_scenario
+    from runtime.session import SessionOptions
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    thread = threading.Thread(target=_stuck_robot, args=(address, stop), daemon=True)
+    thread.start()
+
+    def abort_on_pause(parts, runner):  # type: ignore[no-untyped-def]
+        class Wizard:
+            def on_event(self, event):  # type: ignore[no-untyped-def]
+                if event.topic == "/session" and event.data["kind"] == "pause":
+                    runner.wizard_input("abort")
+                    runner.wizard_input("confirm_abort")
+        parts.bus.subscribe(Wizard())
+
+    try:
+        options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{address}",
+                                 wizard="simulated", clock="real", log_dir=tmp_path, console=False, seed=1,
+                                 on_start=abort_on_pause)
+        result = execute(options)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert result.outcome == "aborted"
+    log = read_log(result.log_path)
+    (pause,) = [s for s in log.topic("/session") if s["kind"] == "pause"]
+    assert "did not finish posture" in pause["reason"]

@@ -74,3 +74,25 @@ def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:
     assert keys["success"] == "SPACE" and keys["child_answered"] == "c"
     assert log.topic("/session")[-1] == {"kind": "end", "outcome": "aborted"}
     assert "Quillon" not in str(log.events)
+
+
+def test_ctrl_c_in_the_console_stops_safely(tmp_path: Path) -> None:
+    """In raw mode Ctrl-C is a key: it must still be the immediate safe stop, not an abort request."""
+    exit_file = tmp_path / "exit"
+    python = Path(REPO / ".venv" / "bin" / "python")
+    python = python if python.exists() else Path(shutil.which("python3") or "python3")
+    command = (f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
+               f"--log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
+    tmux = Tmux(command)
+    try:
+        tmux.wait_for("did the child answer its name?")
+        tmux.press("C-c")
+        assert wait_until(exit_file.exists, 30), tmux.screen()
+        assert exit_file.read_text().strip() == "130"
+    finally:
+        tmux.kill()
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "interrupted"}
+    assert [c["op"] for c in log.topic("/robot/command")][-1] == "stop"
+    assert [c["op"] for c in log.topic("/screen/command")][-2:] == ["black", "black"]
