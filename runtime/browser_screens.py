@@ -4,6 +4,7 @@ The runtime serves (aiohttp, one port, 127.0.0.1 unless told otherwise):
 
   /screen/left, /screen/right     the screen page (runtime/screen_page/), full-screen in kiosk mode
   /ws/left, /ws/right             the page's WebSocket: commands in, presentation reports out
+                                  (?page=ID&conn=N: the page's random id and its attempt number)
   /media/<story-relative path>    the story's media files (only those the story names)
 
 Protocol (JSON text frames):
@@ -13,6 +14,7 @@ Protocol (JSON text frames):
                   {"type": "preload", "media": [...], "keep": [...]}
                   {"type": "pong", "page_ms", "server_ms"}            clock sync reply
                   {"type": "echo", "n"}                               bare round trip (benchmarks)
+                  {"type": "beat"}                                    every BEAT_S: the runtime is alive
   page → runtime  {"type": "ping", "page_ms"}
                   {"type": "report", "kind", "command_id", "presented_at", "latency_ms", ...}
                   {"type": "log", "level", "text", "media"?}
@@ -31,9 +33,13 @@ Sound (`jatt_sound`): with "screen_speakers" each page plays its clips' sound on
 sounding clips play centred (the second of two identical clips started together on both screens
 stays silent, so the theme song is not heard twice).
 
-A page that (re)connects gets the current state again: the still, black, or the clip at the
+Watchdog: a page that has heard nothing from the runtime for 1.5 s (three beats), or whose socket
+closed, blacks out at once (black, clips paused and muted, reports dropped) and keeps reconnecting,
+so a killed or hung runtime never leaves a still or a sounding clip on a screen. A page that
+(re)connects gets the current state again: the still, black, or the clip at the
 position it should have reached (held if it was stopped or has ended). One page per screen: a
-newer page for the same screen replaces the older one.
+newer page for the same screen replaces the older one; a page's own connection attempts that
+arrive late (queued while the runtime hung) are refused in favour of its newest.
 """
 from __future__ import annotations
 
@@ -63,6 +69,8 @@ DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 TOKEN_ENV = "NAO_SCREENS_TOKEN"
 CLOSE_REPLACED = 4001          # a newer page took this screen: the old page must not reconnect
+CLOSE_STALE = 4002             # an older connection attempt of the page already attached
+BEAT_S = 0.5                   # the runtime's heartbeat to each page (the page's watchdog: 1.5 s)
 HEARTBEAT_S = 2.0              # WebSocket ping interval; a page silent for ~1.5x this is dropped
 MAX_PAGE_VIDEOS = 6            # preloaded clips a page keeps decoded (least recently used go first)
 DUPLICATE_SOUND_WINDOW_S = 1.0
@@ -170,9 +178,24 @@ def _same_sound_just_started(args: dict[str, Any], other: ScreenState, now: floa
 class _Page:
     """One connected page."""
 
-    def __init__(self, ws: web.WebSocketResponse) -> None:
+    def __init__(self, ws: web.WebSocketResponse, page_id: str = "", conn: int = 0) -> None:
         self.ws = ws
+        self.page_id = page_id      # the page's random id ("" for clients that send none)
+        self.conn = conn            # its connection attempt number
         self.echo_waiters: dict[int, asyncio.Future[float]] = {}
+
+    def older_than(self, other: _Page) -> bool:
+        """Is this an earlier connection of the same page as `other` (so this one is stale)?"""
+        return bool(self.page_id) and self.page_id == other.page_id and other.conn > self.conn
+
+
+async def _beat(page: _Page) -> None:
+    """The heartbeat the page's watchdog waits for (it blacks out after three missed beats)."""
+    beat = json.dumps({"type": "beat"})
+    while not page.ws.closed:
+        with contextlib.suppress(ConnectionError, RuntimeError):
+            await page.ws.send_str(beat)
+        await asyncio.sleep(BEAT_S)
 
 
 class BrowserScreens:
@@ -422,29 +445,37 @@ class BrowserScreens:
             raise web.HTTPForbidden(text="cross-origin screen connection refused")
         ws = web.WebSocketResponse(heartbeat=HEARTBEAT_S, compress=False, max_msg_size=1 << 16)
         await ws.prepare(request)
-        page = _Page(ws)
+        page = _Page(ws, request.query.get("page", "")[:32], _int_or_zero(request.query.get("conn", "")))
+        beat = asyncio.ensure_future(_beat(page))
         try:
-            await self._attach(screen, page)
-            async for msg in ws:
-                if msg.type == WSMsgType.TEXT:
-                    self._on_message(screen, page, msg.data)
+            if await self._attach(screen, page):
+                async for msg in ws:
+                    if msg.type == WSMsgType.TEXT:
+                        self._on_message(screen, page, msg.data)
         except (ConnectionError, RuntimeError):
             pass  # the page went away while being greeted
         finally:
+            beat.cancel()
             self._detach(screen, page)
         return ws
 
-    async def _attach(self, screen: str, page: _Page) -> None:
+    async def _attach(self, screen: str, page: _Page) -> bool:
         async with self._locks[screen]:
             old = self._pages.get(screen)
+            if old is not None and page.older_than(old):
+                await page.ws.close(code=CLOSE_STALE, message=b"a newer connection of this page is attached")
+                return False
             self._pages[screen] = page
             await self._greet(screen, page)
         if old is not None:
+            own = old.page_id == page.page_id and bool(page.page_id)
             with contextlib.suppress(Exception):
-                await old.ws.close(code=CLOSE_REPLACED, message=b"replaced by a newer page")
+                await old.ws.close(code=CLOSE_STALE if own else CLOSE_REPLACED,
+                                   message=b"superseded" if own else b"replaced by a newer page")
         else:
             self._connected[screen].set()
             self._events.put_nowait({"screen": screen, "kind": "connected"})
+        return True
 
     def _detach(self, screen: str, page: _Page) -> None:
         for future in page.echo_waiters.values():
@@ -522,6 +553,10 @@ async def _no_content(request: web.Request) -> web.StreamResponse:
 async def _send_quietly(page: _Page, message: dict[str, Any]) -> None:
     with contextlib.suppress(Exception):
         await page.ws.send_str(json.dumps(message))
+
+
+def _int_or_zero(text: str) -> int:
+    return int(text) if text.isdigit() and len(text) < 10 else 0
 
 
 def _finite(value: Any) -> bool:

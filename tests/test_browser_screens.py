@@ -9,10 +9,13 @@ from __future__ import annotations
 import asyncio
 import importlib.util
 import io
+import os
 import shutil
+import signal
 import subprocess
-from collections.abc import AsyncIterator, Awaitable, Callable
-from contextlib import asynccontextmanager
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -325,14 +328,14 @@ def test_non_loopback_needs_the_token(story_path: Path) -> None:
     run(body)
 
 
-@browser_test
-def test_screens_check_command(story_path: Path) -> None:
+@contextmanager
+def screens_check_with_pages(story: Path, *options: str) -> Iterator[tuple[subprocess.Popen[str], list[Any]]]:
+    """`nao-session screens-check` in its own process with both pages open in headless Chromium."""
     from playwright.sync_api import sync_playwright
 
     port = free_port()
-    scenario = scenario_for(story_path)
-    proc = subprocess.Popen([*CLI, "screens-check", str(scenario), "--screens", f"browser:{port}",
-                             "--pattern-s", "0.3", "--still-s", "0.2", "--clip-max-s", "0.5", "--wait-s", "60"],
+    proc = subprocess.Popen([*CLI, "screens-check", str(scenario_for(story)), "--screens", f"browser:{port}",
+                             "--wait-s", "60", *options],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stderr is not None
@@ -342,17 +345,74 @@ def test_screens_check_command(story_path: Path) -> None:
             pages = [browser.new_page(viewport=VIEW) for _ in range(2)]
             for page, screen in zip(pages, ("left", "right")):
                 page.goto(f"http://127.0.0.1:{port}/screen/{screen}")
-            out, err = proc.communicate(timeout=60)
-            browser.close()
+            try:
+                yield proc, pages
+            finally:
+                browser.close()
     finally:
         if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
             proc.kill()
-            proc.wait()
+        proc.wait()
+
+
+@browser_test
+def test_screens_check_command(story_path: Path) -> None:
+    with screens_check_with_pages(story_path, "--pattern-s", "0.3", "--still-s", "0.2", "--clip-max-s", "0.5"
+                                  ) as (proc, _):
+        out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, out + err
     for label in ("test pattern", "media/a.png", "media/b.png", "media/a.webm (localised sound)",
                   "media/b.webm (localised sound)", "media/theme.webm (stereo sound)"):
         assert f"  {label}: " in out, out
     assert "NOT SHOWN" not in out and "screens check: ok" in out
+
+
+def wait_playing(page: Any, media: str) -> None:
+    page.wait_for_function("m => { const s = window.screenState(); return s.live && s.clip && s.clip.media === m"
+                           " && !s.clip.paused && s.clip.currentTime > 0; }", arg=media, timeout=30_000)
+
+
+def wait_blacked_out(page: Any, where: str) -> float:
+    """Seconds until the page's pixels are black with every clip paused and muted (fails after 10 s)."""
+    start = time.monotonic()
+    while time.monotonic() - start < 10:
+        state = page.evaluate("window.screenState()")
+        image = pixels_sync(page)
+        if not state["live"] and max(max(image.getpixel((x, y))) for x in (40, 160, 280) for y in (30, 90, 150)) <= 1:
+            assert state["shown"] == [] and state["clip"] is None, where
+            assert state["videos"] and all(v["paused"] and v["muted"] for v in state["videos"]), (where, state)
+            return time.monotonic() - start
+        time.sleep(0.1)
+    raise AssertionError(f"{where}: still lit 10 s later: {state}")
+
+
+@browser_test
+def test_pages_black_out_when_the_runtime_hangs_or_dies(story_path: Path) -> None:
+    """The page's watchdog: a hung runtime (SIGSTOP, socket open) or a killed one (kill -9) leaves no
+    still and no sounding clip on a screen; a runtime that comes back restores what should be shown."""
+    with screens_check_with_pages(story_path, "--pattern-s", "0", "--still-s", "0", "--clip-max-s", "5"
+                                  ) as (proc, (left, right)):
+        wait_playing(left, "media/a.webm")
+        assert max(pixels_sync(left).getpixel((160, 90))) > 10          # a lit video frame
+        os.kill(proc.pid, signal.SIGSTOP)
+        hung = wait_blacked_out(left, "left, runtime hung")
+        os.kill(proc.pid, signal.SIGCONT)
+        wait_playing(left, "media/a.webm")                                # reconnected and restored
+        assert max(pixels_sync(left).getpixel((160, 90))) > 10
+        wait_playing(right, "media/b.webm")                               # the check went on
+        proc.kill()
+        proc.wait(10)
+        killed = wait_blacked_out(right, "right, runtime killed")
+        wait_blacked_out(left, "left, runtime killed")
+    print(f"black after the runtime hung: {hung:.2f} s, after kill -9: {killed:.2f} s")
+    assert proc.returncode == -signal.SIGKILL
+
+
+def pixels_sync(page: Any) -> Any:
+    from PIL import Image
+
+    return Image.open(io.BytesIO(page.screenshot())).convert("RGB")
 
 
 def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:

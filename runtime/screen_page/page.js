@@ -8,6 +8,9 @@ const QUERY = TOKEN ? `?token=${encodeURIComponent(TOKEN)}` : "";
 const IMAGE_EXT = /\.(png|jpe?g|webp|gif)$/i;
 const SYNC_SAMPLES = 30;        // the fastest of the last 30 pings (about half a minute) sets the offset
 const NO_RECONNECT = new Set([4001]);   // replaced by a newer page for this screen
+const WATCHDOG_MS = 1500;       // the runtime beats every 0.5 s: silent this long = gone, go black
+const RECONNECT_MS = 1000;
+const PAGE_ID = Math.random().toString(36).slice(2, 10);   // tells the runtime which connections are ours
 
 const stage = document.getElementById("stage");
 const pattern = document.getElementById("pattern");
@@ -26,27 +29,84 @@ const page = {
   clip: null,         // { item, cmd } of the current clip
   audio: null,        // AudioContext, created when panning is first needed
   soundBlocked: false,
+  conn: 0,            // connection attempts so far (the runtime keeps only our newest)
+  heardAt: 0,         // performance.now() of the last message from the runtime (or of the attempt)
+  watchedAt: 0,       // the watchdog's previous tick
+  live: false,        // showing what the runtime commands (false: blacked out, waiting for it)
+  retired: false,     // replaced by a newer page: never reconnect
+  lost: null,         // why and when we blacked out, told to the runtime once it is back
 };
 
-// --- connection and clock sync ----------------------------------------------------------------
+// --- connection, watchdog and clock sync -------------------------------------------------------
+// The runtime must be heard at least every WATCHDOG_MS (it beats every 0.5 s). When the socket
+// closes or the runtime falls silent (killed, hung, cable out) the page blacks out at once —
+// black, every clip paused and muted, pending reports dropped — and keeps reconnecting; the
+// runtime restores the current state when it is back.
 function connect() {
+  if (page.retired) return;
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/ws/${SCREEN}${QUERY}`);
+  const query = `${QUERY ? `${QUERY}&` : "?"}page=${PAGE_ID}&conn=${++page.conn}`;
+  const ws = new WebSocket(`${proto}://${location.host}/ws/${SCREEN}${query}`);
   page.ws = ws;
+  page.heardAt = performance.now();   // an attempt that hangs counts as silence too
   ws.onopen = () => {
     page.sync = { samples: [], offset: null, rtt: null };
     for (let i = 0; i < 20; i++) setTimeout(ping, i * 50);   // a quick first estimate, then one a second
   };
   ws.onmessage = (ev) => {
     const now = performance.now();
+    page.heardAt = now;
     let msg;
     try { msg = JSON.parse(ev.data); } catch (e) { return; }
     handle(msg, now);
   };
   ws.onclose = (ev) => {
-    if (page.ws === ws) page.ws = null;
-    if (!NO_RECONNECT.has(ev.code)) setTimeout(connect, 1000);
+    if (page.ws !== ws) return;          // a socket we already gave up on
+    page.ws = null;
+    blackout(`the connection to the runtime closed (code ${ev.code})`);
+    if (ev.code === 1000 || ev.code === 1001) page.lost = null;   // an orderly end: nothing to tell
+    if (NO_RECONNECT.has(ev.code)) page.retired = true;
+    else setTimeout(connect, RECONNECT_MS);
   };
+}
+
+function abandon(ws, why) {
+  ws.onopen = ws.onmessage = ws.onclose = null;
+  try { ws.close(); } catch (e) { /* closing a socket that never opened */ }
+  page.ws = null;
+  blackout(why);
+  setTimeout(connect, RECONNECT_MS);
+}
+
+function watchdog() {
+  const now = performance.now();
+  const late = now - page.watchedAt > WATCHDOG_MS;   // this page itself was frozen: give the
+  page.watchedAt = now;                              // runtime's queued messages a chance first
+  if (late) { page.heardAt = Math.max(page.heardAt, now - WATCHDOG_MS / 2); return; }
+  if (page.ws && now - page.heardAt > WATCHDOG_MS) {
+    abandon(page.ws, `the runtime was silent for ${Math.round(now - page.heardAt)} ms`);
+  }
+}
+
+function blackout(why) {
+  if (!page.live) return;
+  page.live = false;
+  ++page.visualSeq;                    // commands still loading must not show anything
+  showOnly(null);
+  quietOtherVideos(null);
+  if (page.audio && page.audio.state === "running") page.audio.suspend().catch(() => {});
+  page.pending = [];                   // nobody is listening for these
+  page.lost = { why, at: Date.now() };
+}
+
+function back() {
+  page.live = true;
+  if (page.audio && page.audio.state === "suspended") page.audio.resume().catch(() => {});
+  if (page.lost) {
+    const s = ((Date.now() - page.lost.at) / 1000).toFixed(1);
+    log("warning", `the page went black for ${s} s: ${page.lost.why}`);
+    page.lost = null;
+  }
 }
 
 function send(msg) {
@@ -76,6 +136,7 @@ function log(level, text, media) {
 
 // report(kind, cmd, atPageMs, extra): what was presented, on the session clock.
 function report(kind, cmd, at, extra = {}) {
+  if (!page.live) return;              // blacked out: what was in flight is void
   if (page.sync.offset === null) { page.pending.push([kind, cmd, at, extra]); return; }
   const presentedMs = at + page.sync.offset;
   send({
@@ -105,6 +166,7 @@ function onHello(msg) {
   page.config = { ...page.config, ...msg };
   dim.style.opacity = String(Math.max(0, Math.min(1, 1 - Number(msg.brightness))));
   waiting.classList.add("gone");
+  back();
   document.title = `nao-session ${SCREEN} screen`;
   preload(msg.preload || [], msg.keep || []);
   keepAwake();
@@ -442,9 +504,13 @@ window.screenState = () => {
     clip: v ? { media: clip.item.media, paused: v.paused, muted: v.muted, loop: v.loop, ended: v.ended,
                 currentTime: v.currentTime, pan: v._panner ? v._panner.pan.value : null } : null,
     audio: page.audio ? page.audio.state : null, brightness: 1 - Number(dim.style.opacity || 0),
-    sync_rtt_ms: page.sync.rtt,
+    sync_rtt_ms: page.sync.rtt, live: page.live, retired: page.retired,
+    videos: [...page.cache.values()].filter((i) => i.kind === "video" && i.el)
+      .map((i) => ({ media: i.media, paused: i.el.paused, muted: i.el.muted })),
   };
 };
 
 setInterval(ping, 1000);
+setInterval(watchdog, 250);
+page.watchedAt = performance.now();
 connect();
