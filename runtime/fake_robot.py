@@ -462,7 +462,8 @@ class ZmqFakeRobot:
         except asyncio.TimeoutError:
             await self.close()
             raise RobotLinkError(f"cannot reach the fake robot at {self.address} "
-                                 f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running?)") from None
+                                 f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running "
+                                 f"there, with the same CURVE keys if it uses them?)") from None
         self._boot = self._welcome.result().get("boot")
         self.link_up = True
         self._last_ack = time.monotonic()
