@@ -30,9 +30,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 
 
 def load(path: Path) -> tuple[LogContents, SessionFacts]:
+    if path.is_dir():
+        raise UserError("is a directory; give one log file (e.g. DIR/NAME.mcap)", file=path)
     contents = read_log(path)
     if contents.damaged:
-        print(f"nao-session: warning: {path} is damaged ({contents.damage.strip('; ')}); "
+        print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
               f"read {len(contents.events)} intact events anyway (`nao-session recover` rewrites it)",
               file=sys.stderr)
     return contents, SessionFacts.from_events(contents.events)

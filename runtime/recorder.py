@@ -152,11 +152,11 @@ def read_log(path: Path) -> LogContents:
     contents = LogContents(path=path)
     try:
         _read_complete(io.BytesIO(data), contents)
-    except _decode_errors() as exc:
-        contents = LogContents(path=path, damaged=True, damage=f"{type(exc).__name__}: {exc}".strip())
+    except _decode_errors():
+        contents = LogContents(path=path, damaged=True, damage="not finished or corrupted")
         _salvage(data, contents)
         if not contents.events and not contents.metadata:
-            raise UserError(f"not a readable MCAP session log ({contents.damage})", file=path) from None
+            raise UserError("not a readable MCAP session log: no intact record (not an MCAP file, or damaged beyond repair)", file=path) from None
     contents.events.sort(key=lambda e: (e.t, e.seq))
     return contents
 
@@ -218,14 +218,14 @@ def intact_records(data: bytes, notes: list[str]) -> Iterator[Any]:
             if not isinstance(record, Chunk):
                 yield record
             elif record.uncompressed_size > _RECORD_LIMIT:
-                notes.append(f"skipped a chunk claiming {record.uncompressed_size} bytes")
+                notes.append("skipped a chunk of impossible size")
             else:
                 try:
                     yield from breakup_chunk(record, validate_crc=True)
-                except errors as exc:  # a torn or corrupted chunk
-                    notes.append(f"skipped a damaged chunk ({type(exc).__name__}: {exc})")
-    except errors as exc:
-        notes.append(f"stopped at a torn record ({type(exc).__name__}: {exc})")
+                except errors:  # a torn or corrupted chunk
+                    notes.append("skipped a damaged chunk")
+    except errors:
+        notes.append("stopped at a torn record")
 
 
 def _salvage(data: bytes, contents: LogContents) -> None:

@@ -86,9 +86,11 @@ def default_output(source: Path) -> Path:
 
 def recover(source: Path, output: Path | None = None, *, force: bool = False) -> Recovery:
     """Rewrite `source` into `output` (default: SOURCE.recovered.mcap) with every intact record."""
-    output = output or default_output(source)
+    if source.is_dir():
+        raise UserError("is a directory; give the damaged log file (e.g. DIR/NAME.mcap)", file=source)
     if not source.is_file():
         raise UserError("no such log file", file=source)
+    output = output or default_output(source)
     if output.resolve() == source.resolve():
         raise UserError("the output must be a new file (the damaged log is kept as it is)", where="-o")
     if output.exists() and not force:

@@ -104,7 +104,7 @@ def read_logs(paths: Sequence[Path]) -> list["LogContents"]:
             raise UserError("is a directory; give the log files (e.g. DIR/*.mcap)", file=path)
         contents = read_log(path)
         if contents.damaged:
-            print(f"nao-session: warning: {path} is damaged ({contents.damage.strip('; ')}); "
+            print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
                   f"reading its {len(contents.events)} intact events anyway", file=sys.stderr)
         logs.append(contents)
     return logs

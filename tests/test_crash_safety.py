@@ -183,21 +183,51 @@ def test_inspect_and_replay_say_when_they_read_a_damaged_log(tmp_path: Path) -> 
 
     inspected = subprocess.run([*CLI, "inspect", str(damaged)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert inspected.returncode == 0 and "damaged" in inspected.stderr and "nao-session recover" in inspected.stderr
+    assert f"{damaged} is damaged: not finished or corrupted; " in inspected.stderr
+    assert_plain(inspected.stderr)
     assert "session " in inspected.stdout
     replayed = subprocess.run([*CLI, "replay", str(damaged), "--save", str(tmp_path / "r.rrd")], cwd=REPO,
                               capture_output=True, text=True, timeout=120)
     assert replayed.returncode == 0, replayed.stderr
     assert "not closed properly" in replayed.stderr and f"{len(salvaged.events)} events" in replayed.stdout
+    assert_plain(replayed.stderr)
 
     fixed = tmp_path / "fixed.mcap"
     done = subprocess.run([*CLI, "recover", str(damaged), "-o", str(fixed)], cwd=REPO, capture_output=True, text=True,
                           timeout=60)
     assert done.returncode == 0 and f"wrote {len(salvaged.events)} messages" in done.stdout
+    assert_plain(done.stdout)
     clean = subprocess.run([*CLI, "inspect", str(fixed)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert clean.returncode == 0 and "damaged" not in clean.stderr
     again = subprocess.run([*CLI, "recover", str(damaged), "-o", str(fixed)], cwd=REPO, capture_output=True, text=True,
                            timeout=60)
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def assert_plain(message: str) -> None:
+    """A user-facing message about a damaged log: no exception class names, inner errors or huge numbers."""
+    for internal in ("Error", "Exceeded", "EndOfFile", "InvalidMagic", "unpack", "opcode", "limit"):
+        assert internal not in message, message
+    assert message.count("(") <= 2 and not any(len(w) > 12 and w.isdigit() for w in message.split()), message
+
+
+def test_unreadable_logs_and_directories_get_short_plain_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from runtime.cli import main as cli_main
+
+    forged = tmp_path / "forged.mcap"  # MCAP magic, then a record claiming an absurd length
+    forged.write_bytes(b"\x89MCAP0\r\n" + bytes([0x79]) + (6200683832749616).to_bytes(8, "little") + b"x" * 64)
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a log\n")
+    for command in ("inspect", "recover", "report"):
+        for path in (forged, text):
+            assert cli_main([command, str(path)]) == 2
+            err = capsys.readouterr().err.strip()
+            assert err == (f"nao-session: error: {path}: not a readable MCAP session log: no intact record "
+                           "(not an MCAP file, or damaged beyond repair)")
+        assert cli_main([command, str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert f"{tmp_path}: is a directory; give" in err and "no such" not in err and "Traceback" not in err
+    assert not list(tmp_path.glob("*.recovered.mcap*"))
 
 
 def test_recovered_log_reads_in_rerun_and_the_mcap_library(tmp_path: Path) -> None:
