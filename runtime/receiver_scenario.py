@@ -352,6 +352,9 @@ def receiver_session_options(program: Any, args: Any) -> dict[str, Any]:
     """Check `--profile` and `--perception-script` before the session starts (errors exit 2)."""
     profile = getattr(args, "profile", None)
     script = getattr(args, "perception_script", None)
+    if profile is not None and not str(profile).strip():
+        raise UserError("is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
+                        "or leave --profile out for the scenario's default", where="--profile")
     if getattr(program, "kind", "storytelling") != "receiver":
         if profile or script:
             raise UserError("only receiver scenarios (kind = \"receiver\") take this option",

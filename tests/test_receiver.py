@@ -586,6 +586,12 @@ def test_cli_bad_profile_exits_2(tmp_path: Path) -> None:
                        "--log-dir", str(tmp_path))
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "nao-session: error: --profile: missing RJA, LANG, PNT" in done.stderr
+    for scenario in (SCENARIO, SCENARIOS / "smoke.toml"):  # an empty --profile is refused, never the default
+        empty = nao_session("run", str(scenario), "--wizard", "simulated", "--clock", "virtual", "--profile", " ",
+                            "--log-dir", str(tmp_path))
+        assert empty.returncode == 2 and "Traceback" not in empty.stderr
+        assert empty.stderr.startswith("nao-session: error: --profile: is empty: give RNA=v,RJA=v,LANG=v,PNT=v")
+    assert not list(tmp_path.glob("*.mcap"))
 
 
 @pytest.mark.parametrize(("args", "problem"), [
