@@ -200,7 +200,7 @@ def load_scenario(path: Path) -> LoadedScenario:
 
         return load_receiver(path, raw)  # type: ignore[return-value]
     if kind != "storytelling":
-        raise UserError(f"this scenario kind is not runnable here: {kind!r} (expected 'storytelling')",
+        raise UserError(f"unknown scenario kind {kind!r}: expected 'storytelling' or 'receiver'",
                         file=path, where="kind")
     scenario = validate(Scenario, raw, path)
     story_path = file_at(path.parent, scenario.session.story)

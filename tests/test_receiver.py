@@ -644,6 +644,14 @@ def test_bad_scenarios_name_the_key(tmp_path: Path, replace: dict[str, str], whe
     assert info.value.file == str(path) and info.value.where == where
 
 
+def test_a_mistyped_kind_lists_both_kinds(tmp_path: Path) -> None:
+    path = scenario_copy(tmp_path, replace={'kind = "receiver"': 'kind = "receivr"'})
+    with pytest.raises(UserError) as info:
+        load_scenario(path)
+    assert info.value.where == "kind"
+    assert info.value.problem == "unknown scenario kind 'receivr': expected 'storytelling' or 'receiver'"
+
+
 @pytest.mark.parametrize(("change", "where"), [
     (('channels = "xppx"', 'channels = "xpqx"'), "behaviour[0].channels"),
     (('triggers = ["name_therapist", "name_familiar"]', 'triggers = ["look"]'), "behaviour[0].triggers[0]"),
