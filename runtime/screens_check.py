@@ -6,11 +6,17 @@ screens and every clip once — each part's clip on one screen, alternating, wit
 localised on that screen, and the theme on both — and ends on black. It prints what each page
 reported (and how long the page took to present it), so a missing display, a file the browser
 cannot decode or a blocked sound shows up here rather than in front of the child.
+
+Every exit path — the end, an error, Ctrl-C, SIGTERM — blanks both pages (and waits briefly for
+their black reports) before it closes them; Ctrl-C and SIGTERM exit 130 with a one-line message.
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import signal
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +24,8 @@ from typing import Any
 from runtime.errors import UserError
 
 DEFAULT_WAIT_S = 300.0
+BLANK_WAIT_S = 2.0          # how long the exit path waits for the pages' black reports
+EXIT_INTERRUPTED = 130
 
 
 @dataclass
@@ -34,6 +42,8 @@ class CheckOptions:
 class CheckResult:
     lines: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    interrupted: str | None = None          # the signal's name (SIGINT, SIGTERM) when one ended the check
+    unblanked: list[str] = field(default_factory=list)   # connected screens that did not confirm black
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -59,6 +69,10 @@ def _command(args: argparse.Namespace) -> int:
     from runtime.clock import run_with_clock
 
     result = run_with_clock(lambda: check_screens(options), virtual=False)
+    if result.interrupted:
+        print(f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
     for problem in result.problems:
         print(f"problem: {problem}", flush=True)
     print("screens check: " + ("ok" if not result.problems else f"{len(result.problems)} problem(s)"), flush=True)
@@ -79,16 +93,63 @@ async def check_screens(options: CheckOptions) -> CheckResult:
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
     backend = BrowserScreens(clock=clock, host=host, port=port, story=story, brightness=settings.brightness,
                              jatt_sound=settings.jatt_sound)
-    await backend.start()
-    events = EventCollector(backend).start()
-    check = _Check(backend, events, options)
-    try:
-        await check.wait_for_pages()
-        await check.run(story)
-    finally:
-        events.stop()
-        await backend.close()
+    with _StopOnSignals() as stop:
+        await backend.start()
+        events = EventCollector(backend).start()
+        check = _Check(backend, events, options)
+        work = stop.cancels(asyncio.ensure_future(check.wait_and_run(story)))
+        try:
+            await work
+        except asyncio.CancelledError:
+            if stop.fired is None or not work.cancelled():
+                raise
+            check.result.interrupted = stop.fired
+        finally:
+            await check.blank()
+            events.stop()
+            await backend.close()
     return check.result
+
+
+class _StopOnSignals:
+    """SIGINT/SIGTERM cancel the check's work once, so the exit path blanks the pages (a second is ignored)."""
+
+    def __init__(self) -> None:
+        self.fired: str | None = None
+        self._work: asyncio.Future[Any] | None = None
+        self._loop = asyncio.get_running_loop()
+        self._installed: list[signal.Signals] = []
+
+    def cancels(self, work: asyncio.Future[Any]) -> asyncio.Future[Any]:
+        self._work = work
+        if self.fired is not None:
+            work.cancel()
+        return work
+
+    def __enter__(self) -> _StopOnSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                self._loop.add_signal_handler(sig, self._on_signal, sig.name)
+                self._installed.append(sig)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig in self._installed:
+            self._loop.remove_signal_handler(sig)
+
+    def _on_signal(self, name: str) -> None:
+        if self.fired is not None:
+            return
+        self.fired = name
+        print(f"\nnao-session: {name}: blanking the screens…", file=sys.stderr, flush=True)
+        if self._work is not None:
+            self._work.cancel()
+
+
+def _blank_summary(result: CheckResult) -> str:
+    if result.unblanked:
+        return f"the {' and '.join(result.unblanked)} screen did not confirm black"
+    return "both screens black"
 
 
 class _Check:
@@ -98,6 +159,10 @@ class _Check:
         self.options = options
         self.result = CheckResult()
         self._id = 0
+
+    async def wait_and_run(self, story: Any) -> None:
+        await self.wait_for_pages()
+        await self.run(story)
 
     async def wait_for_pages(self) -> None:
         for screen in ("left", "right"):
@@ -122,23 +187,38 @@ class _Check:
         await self.clip(["left", "right"], story.story.theme_clip, "stereo", story.story.theme_duration_s)
         await self.both("black", {}, "black_shown", "black")
 
+    async def blank(self) -> None:
+        """Black on every connected page, waiting briefly for each page's report (never raising)."""
+        screens = [s for s in ("left", "right") if self.backend.connected(s)]
+        with contextlib.suppress(Exception):
+            reports = await asyncio.gather(*(self._present(s, "black", {}, "black_shown", BLANK_WAIT_S)
+                                             for s in screens))
+            self.result.unblanked = [s for s, r in zip(screens, reports) if r is None]
+
+    async def _present(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float
+                       ) -> dict[str, Any] | None:
+        """Send a command; the page's report of it, or None when none came in time."""
+        command_id = self.next_id()
+        await self.backend.send(screen, op, args, command_id)
+        try:
+            return await self.events.wait_for(timeout, screen=screen, command_id=command_id, kind=kind)
+        except asyncio.TimeoutError:
+            return None
+
     def next_id(self) -> int:
         self._id += 1
         return self._id
 
     async def show(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float = 10.0
                    ) -> dict[str, Any] | None:
-        command_id = self.next_id()
-        await self.backend.send(screen, op, args, command_id)
-        try:
-            return await self.events.wait_for(timeout, screen=screen, command_id=command_id, kind=kind)
-        except asyncio.TimeoutError:
+        report = await self._present(screen, op, args, kind, timeout)
+        if report is None:
             errors = [e.get("reason", "") for e in self.events.events
                       if e.get("screen") == screen and str(e.get("kind", "")).startswith("page_")
                       and e.get("media") == args.get("media")]
             detail = f": {errors[-1]}" if errors else ""
             self.result.problems.append(f"{screen}: {op} {args.get('media', '')} was not presented{detail}")
-            return None
+        return report
 
     async def both(self, op: str, args: dict[str, Any], kind: str, label: str | None, quiet: bool = False) -> None:
         reports = await asyncio.gather(*(self.show(s, op, args, kind) for s in ("left", "right")))

@@ -409,6 +409,32 @@ def test_pages_black_out_when_the_runtime_hangs_or_dies(story_path: Path) -> Non
     assert proc.returncode == -signal.SIGKILL
 
 
+@browser_test
+def test_screens_check_blanks_both_pages_on_sigterm(story_path: Path) -> None:
+    with screens_check_with_pages(story_path, "--pattern-s", "0", "--still-s", "0") as (proc, pages):
+        wait_playing(pages[0], "media/a.webm")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        for page, screen in zip(pages, ("left", "right")):
+            wait_blacked_out(page, screen)
+        commands = [page.evaluate("window.screenState()")["last_command"] for page in pages]
+    assert proc.returncode == 130, out + err
+    assert "nao-session: SIGTERM: screens check stopped; both screens black" in err, err
+    assert "Traceback" not in err
+    assert [c["op"] for c in commands] == ["black", "black"]     # blanked by the runtime, then closed
+
+
+def test_screens_check_ctrl_c_while_waiting_for_pages(story_path: Path) -> None:
+    proc = subprocess.Popen([*CLI, "screens-check", str(scenario_for(story_path)), "--screens",
+                             f"browser:{free_port()}"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout is not None and "waiting for the left screen page" in proc.stdout.readline()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "nao-session: SIGINT: screens check stopped" in err, out + err
+    assert "Traceback" not in err
+
+
 def pixels_sync(page: Any) -> Any:
     from PIL import Image
 

@@ -35,6 +35,7 @@ const page = {
   live: false,        // showing what the runtime commands (false: blacked out, waiting for it)
   retired: false,     // replaced by a newer page: never reconnect
   lost: null,         // why and when we blacked out, told to the runtime once it is back
+  lastCommand: null,  // { op, id } of the last command received
 };
 
 // --- connection, watchdog and clock sync -------------------------------------------------------
@@ -155,6 +156,7 @@ function handle(msg, now) {
     case "preload": return preload(msg.media, msg.keep);
     case "cmd":
       msg.received_ms = now;
+      page.lastCommand = { op: msg.op, id: msg.id };
       return command(msg).catch((e) => log("error", `${msg.op}: ${e && e.message ? e.message : e}`,
                                            msg.args && msg.args.media));
     default: return undefined;
@@ -504,7 +506,7 @@ window.screenState = () => {
     clip: v ? { media: clip.item.media, paused: v.paused, muted: v.muted, loop: v.loop, ended: v.ended,
                 currentTime: v.currentTime, pan: v._panner ? v._panner.pan.value : null } : null,
     audio: page.audio ? page.audio.state : null, brightness: 1 - Number(dim.style.opacity || 0),
-    sync_rtt_ms: page.sync.rtt, live: page.live, retired: page.retired,
+    sync_rtt_ms: page.sync.rtt, live: page.live, retired: page.retired, last_command: page.lastCommand,
     videos: [...page.cache.values()].filter((i) => i.kind === "video" && i.el)
       .map((i) => ({ media: i.media, paused: i.el.paused, muted: i.el.muted })),
   };
