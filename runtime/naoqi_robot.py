@@ -48,6 +48,7 @@ HEARTBEAT_MISSES = 2          # consecutive unanswered heartbeats that mean "fro
 BACKOFF_S = (0.2, 0.4, 0.8, 1.6, 3.0)
 CALL_MARGIN_S = 3.0           # a primitive may take this much longer than planned before it counts as lost
 SAFE_STOP_CALL_S = 1.0
+TASK_STOP_S = 2.0             # close() waits this long for the heartbeat and a reconnection to stop
 SUBSCRIBER = "nao_session"
 
 REQUIRED_SERVICES = ("ALTextToSpeech", "ALMotion", "ALRobotPosture", "ALLeds", "ALMemory", "ALAutonomousLife")
@@ -471,7 +472,7 @@ class NaoqiRobot:
     async def _heartbeat(self) -> None:
         """A frozen robot keeps its TCP connection open: only a call that stops answering shows it."""
         misses = 0
-        while True:
+        while not self._closed:
             await asyncio.sleep(self.heartbeat_s)
             link = self._link
             if link is None or not link.alive:
@@ -516,16 +517,25 @@ class NaoqiRobot:
         return future
 
     async def _await(self, qfuture: Any, timeout: float, what: str) -> Any:
+        """The qi future's value, bounded by `timeout`.
+
+        Not `asyncio.wait_for`: on Python 3.11 it returns the result, swallowing the
+        cancellation, when the task is cancelled in the loop iteration where the future settles.
+        The heartbeat then survived `close()`, which awaited it forever. Awaiting the future
+        itself never loses a cancellation; the timeout fails the future instead.
+        """
         future = self._bridge(qfuture)
         self._pending.add(future)
+        expiry = future.get_loop().call_later(timeout, _expire, future, timeout)
         try:
-            return await asyncio.wait_for(future, timeout)
+            return await future
         except asyncio.TimeoutError:
             raise RobotLinkError(f"{what} did not finish within {timeout:.1f} s on the NAO at {self.address}") \
                 from None
         except _QiError as exc:
             raise RobotLinkError(f"{what} failed on the NAO at {self.address}: {_first_line(exc)}") from None
         finally:
+            expiry.cancel()
             self._pending.discard(future)
 
     def _send(self, link: _Link | None, service: str, method: str, *args: Any) -> Any:
@@ -698,9 +708,11 @@ class NaoqiRobot:
         tasks = [t for t in (*self._tasks, self._reconnecting) if t is not None]
         for task in tasks:
             task.cancel()
+        if tasks:      # bounded: a task that ignored its cancellation must not hold the session open
+            await asyncio.wait(tasks, timeout=TASK_STOP_S)
         for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+            if task.done() and not task.cancelled():
+                task.exception()      # retrieved: a supervisor's failure at close is not news
         self._tasks.clear()
         link, self._link = self._link, None
         self.link_up = False
@@ -712,6 +724,11 @@ class NaoqiRobot:
             await asyncio.gather(*(self._call(link, *call, timeout=SAFE_STOP_CALL_S) for call in releases),
                                  return_exceptions=True)
         await _close_and_wait(link, 2.0)
+
+
+def _expire(future: asyncio.Future[Any], timeout: float) -> None:
+    if not future.done():
+        future.set_exception(asyncio.TimeoutError(f"no answer within {timeout:.1f} s"))
 
 
 def _first_line(exc: BaseException) -> str:

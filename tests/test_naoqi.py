@@ -448,6 +448,7 @@ def test_safe_stop_interrupts_speech_and_motion_and_keeps_stiffness(emulator: Em
     assert emulator.control("state")["posture"] == "Stand"
 
 
+@pytest.mark.timeout(90)
 def test_frozen_robot_is_detected_by_heartbeat_and_reconnected(emulator: Emulator) -> None:
     async def body(robot: NaoqiRobot) -> tuple[dict[str, Any], BaseException | None, dict[str, Any], dict[str, Any]]:
         say = asyncio.ensure_future(robot.execute("say", {"text": "I am telling you a long story now " * 2}))
@@ -469,6 +470,32 @@ def test_frozen_robot_is_detected_by_heartbeat_and_reconnected(emulator: Emulato
     assert lost["address"] == emulator.url and "heartbeat" in lost["reason"]
     assert isinstance(failure, RobotLinkError)
     assert restored["kind"] == "link_restored" and after["status"] == "done"
+
+
+@pytest.mark.timeout(30)
+def test_a_cancelled_call_stays_cancelled_when_its_answer_arrives_in_the_same_moment() -> None:
+    """close() cancels the heartbeat; a ping answered in that same loop iteration must not undo it.
+
+    `asyncio.wait_for` (Python 3.11) returned the answer instead of raising CancelledError, so the
+    heartbeat went on pinging and close() awaited it forever (the frozen-robot test hung 1 run in
+    N). A real libqi promise answers on a libqi thread; the loop is held until that answer is
+    queued, then the call is cancelled before the loop runs the queued answer.
+    """
+    async def main() -> tuple[bool, bool]:
+        robot = NaoqiRobot("127.0.0.1")
+        robot._loop = asyncio.get_running_loop()
+        promise = qi.Promise()
+        call = asyncio.ensure_future(robot._await(promise.future(), 5.0, "ALMemory.ping"))
+        await asyncio.sleep(0.05)          # the call waits for its answer
+        promise.setValue(True)
+        time.sleep(0.3)                    # blocking on purpose: libqi's thread queues the answer first
+        call.cancel()
+        await asyncio.wait({call}, timeout=5.0)
+        del promise
+        return call.done(), call.cancelled()
+
+    done, cancelled = run_with_clock(main, virtual=False)
+    assert done and cancelled
 
 
 def test_a_killed_robot_fails_the_running_command_and_safe_stop_does_not_raise(emulator: Emulator) -> None:
