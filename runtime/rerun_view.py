@@ -62,6 +62,7 @@ SESSION_TIME = "session_time"
 WALL_TIME = "wall_time"
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 SPAWN_PORT = 9876
+SPAWN_BIND = "127.0.0.1"        # the spawned viewer's gRPC server (the viewer's own default is 0.0.0.0)
 BUFFER_EVENTS = 20_000          # events held for a slow viewer before the oldest are dropped
 DRAIN_INTERVAL_S = 0.2          # how often the background thread sends what has arrived (fewer, bigger calls)
 BATCH_EVENTS = 256              # events converted per batch of send_columns calls
@@ -615,6 +616,34 @@ def _ensure_viewer_on_path() -> None:
         os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
+def viewer_spawn_options(port: int = SPAWN_PORT) -> dict[str, Any]:
+    """The arguments of `rerun_bindings.spawn`: `rr.spawn`'s own, plus `--bind 127.0.0.1` for the viewer.
+
+    `rr.spawn` cannot say where the viewer binds (rerun issue #5882), so the viewer would listen on
+    0.0.0.0: on every interface of the lab machine. The binding it calls takes extra viewer arguments.
+    """
+    return {"port": port, "memory_limit": "75%", "server_memory_limit": "1GiB", "hide_welcome_screen": False,
+            "detach_process": True, "executable_name": "rerun", "executable_path": None,
+            "extra_args": ["--bind", SPAWN_BIND], "extra_env": [("RERUN_APP_ONLY", "true")]}
+
+
+def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
+    """Start the `rerun` viewer listening on 127.0.0.1:`port` only; its pid (None: one was already there).
+
+    Like `rr.spawn(connect=False)`: no new viewer when something already listens on the port, and it
+    returns once the viewer accepts connections. Raises RuntimeError when it cannot be started.
+    """
+    import rerun_bindings
+
+    _ensure_viewer_on_path()
+    try:
+        pid: int | None = rerun_bindings.spawn(**viewer_spawn_options(port))
+    except TypeError as exc:   # a rerun whose binding takes no viewer arguments: never open 0.0.0.0
+        raise RuntimeError(f"this rerun cannot bind its viewer to {SPAWN_BIND} ({exc}); start "
+                           f"`rerun --bind {SPAWN_BIND}` yourself and use --rerun connect") from None
+    return pid
+
+
 def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
     """Attach the stream to every reachable target; return what could not be reached, and why.
 
@@ -637,9 +666,8 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
             sinks.append(rr.FileSink(str(target.path)))
             continue
         if target.kind == "spawn":
-            _ensure_viewer_on_path()
             try:
-                stream.spawn(port=SPAWN_PORT, connect=False)
+                spawn_viewer(SPAWN_PORT)
             except (RuntimeError, OSError) as exc:
                 problems.append(f"could not start the rerun viewer ({str(exc).strip().splitlines()[0]})")
                 continue

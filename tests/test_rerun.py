@@ -3,7 +3,9 @@ rerun's own `RrdReader` and compared with the MCAP log read back with `read_log`
 from __future__ import annotations
 
 import collections
+import contextlib
 import io
+import os
 import signal
 import socket
 import subprocess
@@ -357,3 +359,82 @@ def test_demo_writes_the_rrd_next_to_the_log(tmp_path: Path) -> None:
     rows = rrd_rows(mcap.with_suffix(".rrd"))
     assert len(timed(rows, "/tasks/JATT/trial", "Scalars:scalars")) == sum(
         1 for t in read_log(mcap).topic(TASK_TRIAL) if t["task"] == "JATT")
+
+
+# --- the spawned viewer listens on loopback only --------------------------------------------------------
+
+def listening_on(port: int) -> set[str]:
+    import psutil
+
+    return {c.laddr.ip for c in psutil.net_connections("inet") if c.status == psutil.CONN_LISTEN
+            and c.laddr.port == port}
+
+
+def stop_process_tree(pid: int) -> None:
+    import psutil
+
+    with contextlib.suppress(psutil.NoSuchProcess):
+        root = psutil.Process(pid)
+        procs = [*root.children(recursive=True), root]
+        for proc in procs:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                proc.terminate()
+        psutil.wait_procs(procs, timeout=5)
+
+
+def wait_listening(port: int, timeout_s: float = 20.0) -> set[str]:
+    deadline = time.monotonic() + timeout_s
+    while not (found := listening_on(port)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return found
+
+
+@pytest.fixture
+def viewer_shim(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A `rerun` first on PATH that notes its pid and arguments, then runs the real `rerun` with them
+    plus `--serve-grpc` (its gRPC server without the window: there is no display here; `--headless`
+    panics on this machine's software renderer). Returns the file with the notes."""
+    noted = tmp_path / "rerun-argv"
+    shim = tmp_path / "bin" / "rerun"
+    shim.parent.mkdir()
+    shim.write_text(f'#!/bin/sh\nprintf "%s\\n" "$$" "$@" > {noted}\n'
+                    f'exec {Path(sys.executable).parent / "rerun"} "$@" --serve-grpc >/dev/null 2>&1\n')
+    shim.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{shim.parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    return noted
+
+
+def noted_viewer(noted: Path) -> tuple[int, str]:
+    pid, *argv = noted.read_text().strip().split("\n")
+    return int(pid), " ".join(argv)
+
+
+def test_spawned_viewer_binds_loopback_only(viewer_shim: Path) -> None:
+    """`--rerun spawn`'s viewer, started the way the session starts it, listens on 127.0.0.1 only."""
+    from runtime.rerun_view import spawn_viewer
+
+    port = closed_port()
+    spawned = spawn_viewer(port)
+    pid, argv = noted_viewer(viewer_shim)
+    try:
+        assert spawned == pid
+        assert f"--port={port}" in argv and "--bind 127.0.0.1" in argv, argv
+        assert wait_listening(port) == {"127.0.0.1"}
+    finally:
+        stop_process_tree(pid)
+
+
+def test_replay_spawn_starts_a_loopback_viewer(recorded: Recorded, viewer_shim: Path) -> None:
+    """`replay --spawn` end to end: the viewer listens on 127.0.0.1:9876 only and takes the replay."""
+    from runtime.rerun_view import SPAWN_PORT
+
+    if listening_on(SPAWN_PORT):
+        pytest.skip(f"something already listens on the viewer's port {SPAWN_PORT}")
+    run = cli("replay", str(recorded.log.path), "--spawn")
+    pid, argv = noted_viewer(viewer_shim)
+    try:
+        assert run.returncode == 0 and "warning" not in run.stderr, run.stderr
+        assert "replayed session" in run.stdout and "--bind 127.0.0.1" in argv, argv
+        assert listening_on(SPAWN_PORT) == {"127.0.0.1"}
+    finally:
+        stop_process_tree(pid)
