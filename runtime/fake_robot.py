@@ -529,9 +529,16 @@ class ZmqFakeRobot:
         await self._send({"type": "command", "id": command_id, "op": op, "args": args})
         deadline = completion_deadline(op, args)
         try:
-            reply = await asyncio.wait_for(future, deadline)
-        except asyncio.TimeoutError:
-            self._pending.pop(command_id, None)
+            # asyncio.wait, not wait_for: Python 3.11's wait_for can drop a cancellation (pause,
+            # Ctrl-C) that arrives in the same loop pass as the reply.
+            done, _ = await asyncio.wait({future}, timeout=deadline)
+        finally:
+            if not future.done():
+                self._pending.pop(command_id, None)
+                future.cancel()
+        if done:
+            reply = future.result()
+        else:
             raise RobotLinkError(f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
                                  f"(it answers heartbeats but not this command)") from None
         if reply.get("status") == "error":

@@ -339,9 +339,10 @@ class SessionRunner:
         try:
             if while_saying is not None:
                 await while_saying
-            return await asyncio.wait_for(future, timeout) if timeout else await future
-        except asyncio.TimeoutError:
-            return None
+            # asyncio.wait, not wait_for: Python 3.11's wait_for can drop a cancellation (a pause)
+            # that arrives in the same loop pass as the input.
+            done, _ = await asyncio.wait({future}, timeout=timeout)
+            return future.result() if done else None
         finally:
             self._waiting.pop(kind, None)
 
