@@ -27,7 +27,7 @@ from pydantic import Field, field_validator, model_validator
 from behaviours.receiver import FEATURES, TASK_FEATURES, VALUES, BehaviourLibrary, load_behaviours
 from runtime.errors import UserError
 from runtime.gbs import covers, gbs
-from runtime.scenario import Calibration
+from runtime.scenario import Calibration, ScenarioFile
 from runtime.validation import Strict, read_toml, validate
 
 if TYPE_CHECKING:
@@ -229,7 +229,7 @@ def sample_profile(spec: ProfileSpec, seed: int) -> ReceiverProfile:
 
 # --- the loaded program ---------------------------------------------------------------------------------
 
-class ReceiverProgram:
+class ReceiverProgram(ScenarioFile):
     """A loaded receiver scenario (implements runtime.session's `Program` protocol)."""
 
     kind = "receiver"
@@ -238,14 +238,6 @@ class ReceiverProgram:
         self.scenario = scenario
         self.path = path
         self.library = library
-
-    @property
-    def title(self) -> str:
-        return self.scenario.session.title
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.scenario.calibration
 
     def attachments(self) -> dict[str, Path]:
         return {"scenario": self.path, "behaviours": self.library.path}

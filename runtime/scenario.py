@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -130,7 +130,22 @@ class Scenario(Strict):
     security: Security = Security()
 
 
-class LoadedScenario:
+class ScenarioFile:
+    """What every loaded scenario kind shares: its file, its session title, its calibration."""
+
+    scenario: "Scenario | Any"
+    path: Path
+
+    @property
+    def title(self) -> str:
+        return str(self.scenario.session.title)
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.scenario.calibration  # type: ignore[no-any-return]
+
+
+class LoadedScenario(ScenarioFile):
     def __init__(self, scenario: Scenario, path: Path, story: LoadedStory) -> None:
         self.scenario = scenario
         self.path = path
@@ -139,15 +154,7 @@ class LoadedScenario:
     def resolve(self, relative: str) -> Path:
         return (self.path.parent / relative).resolve()
 
-    # --- what runtime.session needs of any scenario kind (the `Program` protocol) ---------------
-    @property
-    def title(self) -> str:
-        return self.scenario.session.title
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.scenario.calibration
-
+    # --- the rest of what runtime.session needs of any scenario kind (the `Program` protocol) ----
     def attachments(self) -> dict[str, Path]:
         """Files stored in the log, by label (the metadata names them `<label>_path`)."""
         return {"scenario": self.path, "story": self.story.path}

@@ -35,13 +35,17 @@ class Tmux:
         subprocess.run(["tmux", "kill-session", "-t", self.name], capture_output=True)
 
 
-def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:
-    exit_file = tmp_path / "exit"
+def start_console(log_dir: Path, exit_file: Path, *extra: str) -> Tmux:
+    """The smoke session with the keyboard wizard in a tmux terminal; its exit code goes to `exit_file`."""
     python = Path(REPO / ".venv" / "bin" / "python")
     python = python if python.exists() else Path(shutil.which("python3") or "python3")
-    command = (f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
-               f"--child-name Quillon --log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
-    tmux = Tmux(command)
+    return Tmux(f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
+                f"{' '.join(extra)} --log-dir {log_dir}; echo $? > {exit_file}; sleep 30")
+
+
+def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:
+    exit_file = tmp_path / "exit"
+    tmux = start_console(tmp_path, exit_file, "--child-name", "Quillon")
     try:
         screen = tmux.wait_for("did the child answer its name?")
         assert "phase: greeting" in screen and "robot link: up" in screen and "SPACE=success" in screen
@@ -79,11 +83,7 @@ def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:
 def test_ctrl_c_in_the_console_stops_safely(tmp_path: Path) -> None:
     """In raw mode Ctrl-C is a key: it must still be the immediate safe stop, not an abort request."""
     exit_file = tmp_path / "exit"
-    python = Path(REPO / ".venv" / "bin" / "python")
-    python = python if python.exists() else Path(shutil.which("python3") or "python3")
-    command = (f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
-               f"--log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
-    tmux = Tmux(command)
+    tmux = start_console(tmp_path, exit_file)
     try:
         tmux.wait_for("did the child answer its name?")
         tmux.press("C-c")
