@@ -67,7 +67,7 @@ def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("real", "virtual"), default="real")
     p.add_argument("--log-dir", type=Path, default=Path("logs"))
     p.add_argument("--log-child-name", action="store_true", help="write the child's real name into the log")
-    p.add_argument("--screens", default=None, help="fake | browser[:PORT] (default: fake)")
+    p.add_argument("--screens", default=None, help="fake | browser[:[HOST:]PORT] (default: fake)")
     p.add_argument("--rerun", default=None, help="off | spawn | connect[=ADDR] | save=PATH (default off)")
     p.add_argument("--curve-keys", metavar="DIR", default=None, help="CURVE keys for ZeroMQ links")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
@@ -105,7 +105,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
     screens = args.screens or "fake"
     if screens != "fake" and screens != "browser" and not screens.startswith("browser:"):
-        raise UserError(f"unknown screens {screens!r}: expected fake or browser[:PORT]", where="--screens")
+        raise UserError(f"unknown screens {screens!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
     if args.clock == "virtual" and (args.wizard != "simulated" or args.robot != "fake"):
         raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
                         "a person or an outside process cannot keep up with a clock that jumps", where="--clock")

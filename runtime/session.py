@@ -51,7 +51,7 @@ class SessionOptions:
     log_dir: Path = Path("logs")
     log_child_name: bool = False
     record: bool = True
-    screens: str = "fake"                     # fake | browser[:PORT]
+    screens: str = "fake"                     # fake | browser[:[HOST:]PORT]
     rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
@@ -148,7 +148,7 @@ def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions)
         return BrowserScreens(clock=clock, host=host, port=port, story=options.scenario.story,
                               brightness=options.scenario.scenario.screens.brightness,
                               jatt_sound=options.scenario.scenario.screens.jatt_sound)
-    raise UserError(f"unknown screens {spec!r}: expected fake or browser[:PORT]", where="--screens")
+    raise UserError(f"unknown screens {spec!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
 
 
 class _Session:
