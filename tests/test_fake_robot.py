@@ -213,3 +213,31 @@ def test_a_robot_that_never_finishes_pauses_the_session(tmp_path: Path) -> None:
     log = read_log(result.log_path)
     (pause,) = [s for s in log.topic("/session") if s["kind"] == "pause"]
     assert "did not finish posture" in pause["reason"]
+
+
+def test_simulated_wizard_resumes_after_the_robot_comes_back(tmp_path: Path) -> None:
+    """`run --wizard simulated`: the robot process dies mid-session and is restarted; the session
+    pauses, the simulated wizard resumes once the link is back (as a person would), and it ends."""
+    from conftest import free_port
+
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    proc = subprocess.Popen(_session_cmd(robot, tmp_path), cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(6.0)
+        robot.proc.kill()  # type: ignore[union-attr]
+        robot.proc.wait(5)  # type: ignore[union-attr]
+        time.sleep(2.0)
+        robot.start()
+        out, err = proc.communicate(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        robot.stop()
+    assert proc.returncode == 0, err
+    assert "outcome: finished" in out
+    (log_path,) = tmp_path.glob("*.mcap")
+    kinds = [s["kind"] for s in read_log(log_path).topic("/session")]
+    assert "link_lost" in kinds and "link_restored" in kinds and "pause" in kinds and "resume" in kinds
+    resumes = [w for w in read_log(log_path).topic("/wizard") if w["action"] == "resume" and w["accepted"]]
+    assert resumes and resumes[0]["source"] == "simulated"
