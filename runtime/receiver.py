@@ -42,6 +42,7 @@ from runtime.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZA
 from runtime.receiver_scenario import (ReceiverProfile, ReceiverProgram, normalise_phrase, profile_spec_for,
                                        resolve_profiles)
 from runtime.training import FEATURE_NAMES, TrainingLog, feedback_text
+from runtime.wizard import input_record
 
 PERCEPTION_KINDS = ("word", "touch", "sound")
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort",
@@ -662,13 +663,9 @@ class ReceiverRunner:
     def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
                      value: int | None = None) -> bool:
         accepted, reason = self._handle(action, value)
-        data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
-        for k, v in (("key", key), ("value", value), ("reason", reason)):
-            if v is not None and v != "":
-                data[k] = v
-        if self.current is not None:
-            data["customisation"] = self.current.index
-        self.bus.publish(WIZARD, data)
+        context = {"customisation": self.current.index} if self.current is not None else {}
+        self.bus.publish(WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason,
+                                              **context))
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:

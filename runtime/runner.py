@@ -40,6 +40,7 @@ from runtime.robot import Robot, RobotLinkError
 from runtime.scenario import LoadedScenario
 from runtime.screens import Screens
 from runtime.story import StoryPart
+from runtime.wizard import input_record
 
 FEATURE_OF_TASK = {"JATT": "RJA", "NAME": "RNA"}
 WIZARD_ACTIONS = ("success", "pause", "resume", "skip", "abort", "confirm_abort", "cancel_abort",
@@ -243,16 +244,9 @@ class SessionRunner:
                      value: int | None = None) -> bool:
         """Every wizard input arrives here; it is logged with whether it was accepted."""
         accepted, reason = self._handle(action, value)
-        data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
-        if key is not None:
-            data["key"] = key
-        if value is not None:
-            data["value"] = value
-        if reason:
-            data["reason"] = reason
-        if self.trial is not None:
-            data.update(task=self.trial.instance.task, trial=self.trial.trial)
-        self.bus.publish(WIZARD, data)
+        context = {"task": self.trial.instance.task, "trial": self.trial.trial} if self.trial is not None else {}
+        self.bus.publish(WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason,
+                                              **context))
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:

@@ -43,6 +43,17 @@ KEYMAP: tuple[Key, ...] = (
     Key("enter", "ENTER", "confirm", "confirm a precondition (child looks at robot / screen)"),
 )
 
+def input_record(action: str, accepted: bool, *, source: str, key: str | None = None, value: int | None = None,
+                 reason: str = "", **context: Any) -> dict[str, Any]:
+    """The `/wizard` message for one input: what was pressed, by whom, and whether it counted."""
+    data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
+    for name, item in (("key", key), ("value", value), ("reason", reason or None)):
+        if item is not None:
+            data[name] = item
+    data.update(context)
+    return data
+
+
 Submit = Callable[..., bool]  # submit(action, *, source, key, value) -> accepted
 
 
