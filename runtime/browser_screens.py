@@ -308,7 +308,8 @@ class BrowserScreens:
         sent = self.clock.now()
         await page.ws.send_str(json.dumps({"type": "echo", "n": n}))
         try:
-            received = await asyncio.wait_for(future, timeout)
+            async with asyncio.timeout(timeout):
+                received = await future
         finally:
             page.echo_waiters.pop(n, None)
         return (received - sent) * 1000.0
@@ -627,7 +628,8 @@ class EventCollector:
                 self._changed.clear()
                 await self._changed.wait()
 
-        return await asyncio.wait_for(find(), timeout)
+        async with asyncio.timeout(timeout):
+            return await find()
 
     def stop(self) -> None:
         if self._task is not None:

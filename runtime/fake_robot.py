@@ -458,7 +458,8 @@ class ZmqFakeRobot:
         self._tasks.append(asyncio.create_task(self._receive()))
         await self._send({"type": "hello", "role": self._role})
         try:
-            await asyncio.wait_for(asyncio.shield(self._welcome), self._connect_timeout)
+            async with asyncio.timeout(self._connect_timeout):
+                await asyncio.shield(self._welcome)
         except asyncio.TimeoutError:
             await self.close()
             raise RobotLinkError(f"cannot reach the fake robot at {self.address} "
@@ -550,13 +551,15 @@ class ZmqFakeRobot:
         future: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
         self._replies[expect] = future
         await self._send(message)
-        return await asyncio.wait_for(future, timeout_s)
+        async with asyncio.timeout(timeout_s):
+            return await future
 
     async def safe_stop(self) -> None:
         if not getattr(self, "_sock", None):
             return
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.execute("stop", {}), 1.0)
+            async with asyncio.timeout(1.0):
+                await self.execute("stop", {})
 
     async def events(self) -> AsyncIterator[dict[str, Any]]:
         while True:
@@ -571,7 +574,8 @@ class ZmqFakeRobot:
         self._tasks.clear()
         if getattr(self, "_sock", None) is not None:
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._send({"type": "bye"}), 0.2)
+                async with asyncio.timeout(0.2):
+                    await self._send({"type": "bye"})
             self._sock.close(0)
             self._ctx.term()
             self._sock = None

@@ -103,8 +103,8 @@ async def check_screens(options: CheckOptions) -> CheckResult:
         except asyncio.CancelledError:
             if stop.fired is None or not work.cancelled():
                 raise
-            check.result.interrupted = stop.fired
         finally:
+            check.result.interrupted = stop.fired   # a signal ends the check even if its work had just finished
             await check.blank()
             events.stop()
             await backend.close()
@@ -169,7 +169,8 @@ class _Check:
             if not self.backend.connected(screen):
                 print(f"waiting for the {screen} screen page: {self.backend.url(screen)}", flush=True)
             try:
-                await asyncio.wait_for(self.backend.wait_connected(screen), self.options.wait_s)
+                async with asyncio.timeout(self.options.wait_s):
+                    await self.backend.wait_connected(screen)
             except asyncio.TimeoutError:
                 raise UserError(f"the {screen} screen page did not connect within {self.options.wait_s:g} s "
                                 f"(open {self.backend.url(screen)})", where="screens-check") from None

@@ -247,10 +247,12 @@ async def run_session(options: SessionOptions) -> SessionResult:
             return await _run_connected(session, backend, screen_backend)
         finally:
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(screen_backend.close(), 2.0)
+                async with asyncio.timeout(2.0):
+                    await screen_backend.close()
     finally:
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(backend.close(), 2.0)
+            async with asyncio.timeout(2.0):
+                await backend.close()
 
 
 async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: Any) -> SessionResult:
@@ -324,11 +326,14 @@ def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, bac
 async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
     """Robot still and silent, screens black — on every exit path, never raising."""
     with contextlib.suppress(Exception, asyncio.CancelledError):
-        await asyncio.wait_for(robot.stop(), SAFE_STOP_TIMEOUT_S)
+        async with asyncio.timeout(SAFE_STOP_TIMEOUT_S):
+            await robot.stop()
     with contextlib.suppress(Exception, asyncio.CancelledError):
-        await asyncio.wait_for(screens.both("black"), SAFE_STOP_TIMEOUT_S)
+        async with asyncio.timeout(SAFE_STOP_TIMEOUT_S):
+            await screens.both("black")
     with contextlib.suppress(Exception, asyncio.CancelledError):
-        await asyncio.wait_for(_black_reported(screens, session), BLACK_REPORT_WAIT_S)
+        async with asyncio.timeout(BLACK_REPORT_WAIT_S):
+            await _black_reported(screens, session)
 
 
 async def _black_reported(screens: Screens, session: _Session) -> None:
