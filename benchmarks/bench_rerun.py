@@ -11,11 +11,16 @@
   fake robot's reply to that command, in ms. Configs: `off` (no RerunView), `save` (RerunView
   writing an .rrd), `grpc` (RerunView streaming to a headless `rerun --serve-grpc` viewer server).
   The loop publishes ~10 events every ~10 ms, far more than a real session (~2 events/s). The
-  three configs alternate in blocks of 30 presses (50 blocks each, order rotated).
+  three configs alternate in blocks of 60 presses (25 blocks each, order rotated). Each block
+  starts its own view (`RerunView.start` returns once the view's process has imported rerun).
 * `rerun_session_success_to_first_command.<config>` — real storytelling-like sessions (the
   runner, bench_session's scenario and timer) with and without the live view streaming to the
   headless viewer server; fewer samples, the real path.
 * `rerun_added_p99` — p99(with the view) − p99(without), per config. Goal < 1 ms.
+* `rerun_view_handoff_per_event` — what the live view's feeder thread costs the session's process
+  per event, in µs: encoding as logged (JSON) and pickling, in chunks of `CHUNK_EVENTS` (the
+  burst's events). `on_event` itself only appends to a deque; all rerun work is in the view's
+  own process.
 * `zmq_roundtrip_baseline_rerun` — a bare pyzmq DEALER/ROUTER round trip in the same run.
 """
 from __future__ import annotations
@@ -33,8 +38,8 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 STORY = REPO / "stories" / "pip-learns-to-fly" / "story.toml"
-ROUNDS = 50             # configurations interleaved in short blocks, so the VM's load bursts hit all alike
-PRESSES_PER_ROUND = 30
+ROUNDS = 25             # configurations interleaved in short blocks, so the VM's load bursts hit all alike
+PRESSES_PER_ROUND = 60
 
 
 def _emit(name: str, unit: str, samples: list[float] | None = None, value: float | None = None, **extra: Any) -> None:
@@ -240,6 +245,33 @@ def _session_samples(robot_port: int, grpc_port: int, folder: Path, rounds: int)
     return samples
 
 
+def bench_handoff(repeats: int = 200) -> None:
+    """µs per event of the feeder thread (the session's process): encode as logged + pickle, per chunk."""
+    import pickle
+
+    from runtime.bus import EventBus
+    from runtime.clock import SessionClock
+    from runtime.rerun_view import CHUNK_EVENTS, encode_logged
+
+    class Capture(list[Any]):
+        def on_event(self, event: Any) -> None:
+            self.append(event)
+
+    loop = asyncio.new_event_loop()
+    bus, captured = EventBus(SessionClock(loop, virtual=True)), Capture()
+    bus.subscribe(captured)
+    for i in range(CHUNK_EVENTS // 8 + 1):
+        _burst(bus, i)
+    loop.close()
+    chunk = captured[:CHUNK_EVENTS]
+    samples = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        pickle.dumps([encode_logged(e) for e in chunk], protocol=5)
+        samples.append((time.perf_counter() - started) / len(chunk) * 1e6)
+    _emit("rerun_view_handoff_per_event", "us", samples, chunk=len(chunk))
+
+
 def _report(prefix: str, samples: dict[str, list[float]], **extra: Any) -> None:
     import numpy as np
 
@@ -263,6 +295,7 @@ def run(session_rounds: int = 2, replay: bool = True) -> None:
         robot, viewer = _fake_robot(robot_port), _viewer_server(grpc_port)
         try:
             _emit("zmq_roundtrip_baseline_rerun", "ms", zmq_baseline())
+            bench_handoff()
             loop_samples = asyncio.run(_success_loop(robot_port, grpc_port, folder))
             _report("rerun_success_to_command", loop_samples, path="wizard success -> fake robot reply",
                     robot="fake robot process over loopback zmq")

@@ -3,9 +3,9 @@
 One converter, `EventConverter`, turns session events into rerun rows; `RerunWriter` sends them
 with `send_columns` on a dedicated `rr.RecordingStream` (application id "nao_session",
 recording id = the session id, the session metadata as recording properties). Live sessions and
-`nao-session replay` use the very same two classes, and the live view first re-reads each event
-exactly as the MCAP recorder writes it (`as_logged`), so a live recording and the replay of its
-log hold the same rows.
+`nao-session replay` use the very same two classes, and the live view hands each event over
+exactly as the MCAP recorder writes it (`encode_logged`) and reads it back as `read_log` does
+(`decode_logged`), so a live recording and the replay of its log hold the same rows.
 
 Entities (timelines `session_time`, a duration since the session started, and `wall_time`):
 
@@ -27,11 +27,12 @@ Entities (timelines `session_time`, a duration since the session started, and `w
   profile                  TextDocument (the assessed profile) and profile/RJA, profile/RNA scalars
   events/<topic>           TextLog of any other topic (receiver tasks, training), as JSON
 
-Live streaming never slows the session: `on_event` only appends to a bounded deque; a background
-thread converts and sends batches every `DRAIN_INTERVAL_S`, and the oldest events are dropped
-(and counted) if the viewer cannot keep up. Connecting to a viewer happens in that thread; a
-viewer that does not answer gives a warning (on stderr and in the session log) and the session
-goes on with its MCAP log complete.
+Live streaming never slows the session: `on_event` only appends to a bounded deque; the oldest
+events are dropped (and counted) if the viewer cannot keep up. A feeder thread encodes what has
+arrived every `DRAIN_INTERVAL_S` exactly as the MCAP recorder does and pipes it to a child process
+(`child_main`), which does all the rerun work, so none of it holds the session process's GIL.
+Connecting to a viewer happens in the child; a viewer that does not answer gives a warning (on
+stderr and in the session log) and the session goes on with its MCAP log complete.
 """
 from __future__ import annotations
 
@@ -101,16 +102,6 @@ def _wall_ns(event: Event, at: float | None = None) -> int:
     """Wall-clock ns of session time `at` (default: the event's own time)."""
     shift = 0.0 if at is None else at - event.t
     return int(round((event.wall + shift) * 1e9))
-
-
-def as_logged(event: Event) -> Event:
-    """The event exactly as `read_log` will read it back from the MCAP log (JSON, ns times)."""
-    from runtime.recorder import _decode, _ns
-
-    payload = {"t": event.t, "seq": event.seq, **event.data}
-    raw = json.dumps(payload, separators=(",", ":"), default=str).encode()
-    decoded = _decode(event.topic, _ns(event.t), _ns(event.wall), raw)
-    return decoded if decoded is not None else event
 
 
 # --- what the screens show --------------------------------------------------------------------------
@@ -469,11 +460,10 @@ def default_blueprint() -> Any:
 class RerunWriter:
     """Sends rows to a recording stream, one `send_columns` call per entity and archetype."""
 
-    def __init__(self, stream: Any, *, between_calls: Callable[[], None] | None = None) -> None:
+    def __init__(self, stream: Any) -> None:
         self.stream = stream
         self.rows = 0
         self._started = False
-        self._between_calls = between_calls or (lambda: None)
 
     def begin(self, metadata: dict[str, str], static_rows: list[Row], *, blueprint: bool = True) -> None:
         import rerun as rr
@@ -499,7 +489,6 @@ class RerunWriter:
             groups.setdefault((row.path, row.kind), []).append(row)
         for (path, kind), group in groups.items():
             self._send(path, kind, group)
-            self._between_calls()
         self.rows += len(rows)
 
     def _send(self, path: str, kind: str, rows: list[Row]) -> None:
@@ -680,11 +669,42 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
     return problems
 
 
-# --- the live view -----------------------------------------------------------------------------------
+# --- the live view: a child process fed through a pipe ------------------------------------------------
+#
+# The session's process only appends events to a deque (on the bus) and, in a feeder thread,
+# encodes them exactly as the MCAP recorder does (one json.dumps each) and writes them to the
+# child's stdin in small pickled chunks. The child, `python -c "…child_main()"`, does all the
+# rerun work: decoding the story's pictures, converting events to rows, rerun's Python-side
+# column building and its sinks. None of that holds the session process's GIL any more: in a
+# thread it did, 60 µs an event plus 0.4-4 ms a send_columns call, and the session's thread
+# waited for it (CPython hands the GIL over only after 5 ms unless the holder lets go).
+# The child reports on its stdout, one line each: ready, a problem, a warning, done.
 
-def _yield_gil() -> None:
-    """Let the session's thread run if it is waiting: the view holds the GIL one call at a time."""
-    time.sleep(0)
+REPORT_PREFIX = "nao-session-rerun-view "
+CHUNK_EVENTS = 16               # events encoded per pipe write (the feeder lets go of the GIL in between)
+READY_TIMEOUT_S = 20.0          # start() waits this long for the child's imports and pictures
+CHILD_NICE = 5                  # the child yields the CPU to the session and the robot processes
+_END_OF_DRAIN = None            # a pipe message: the chunks of one drain are complete, send them
+
+
+def encode_logged(event: Event) -> tuple[str, int, int, bytes]:
+    """The event as the MCAP recorder writes it: topic, log time ns, publish time ns, JSON bytes."""
+    from runtime.recorder import _ns
+
+    payload = {"t": event.t, "seq": event.seq, **event.data}
+    return event.topic, _ns(event.t), _ns(event.wall), json.dumps(payload, separators=(",", ":"), default=str).encode()
+
+
+def decode_logged(record: tuple[str, int, int, bytes]) -> Event | None:
+    """What `read_log` reads back from such a record."""
+    from runtime.recorder import _decode
+
+    return _decode(*record)
+
+
+def as_logged(event: Event) -> Event:
+    """The event exactly as `read_log` will read it back from the MCAP log (JSON, ns times)."""
+    return decode_logged(encode_logged(event)) or event
 
 
 def _warn(text: str) -> None:
@@ -697,11 +717,24 @@ class _Buffer:
     dropped: int = 0
 
 
+def _child_argv() -> list[str]:
+    return [sys.executable, "-c", "from runtime.rerun_view import child_main; raise SystemExit(child_main())"]
+
+
+def _child_env() -> dict[str, str]:
+    root = str(Path(__file__).resolve().parent.parent)
+    path = os.environ.get("PYTHONPATH", "")
+    return {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{path}" if path else root}
+
+
 class RerunView:
-    """A bus subscriber that streams the session to rerun from a background thread."""
+    """A bus subscriber that streams the session to rerun through a child process."""
 
     def __init__(self, target: Target, metadata: dict[str, str], *, bus: Any = None,
                  loop: asyncio.AbstractEventLoop | None = None, buffer_events: int = BUFFER_EVENTS) -> None:
+        import pickle
+        import subprocess
+
         self.target = target
         self.metadata = dict(metadata)
         self._bus = bus
@@ -709,21 +742,28 @@ class RerunView:
         self._buffer = _Buffer(collections.deque(maxlen=buffer_events))
         self._open = True
         self._closing = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
+        self._ready = threading.Event()
+        self._finished = threading.Event()
         self.failure: str | None = None
-        self.sent_events = 0
-        # Everything that costs GIL time happens here, before the session starts: decoding the
-        # story's pictures, building and sending the blueprint and properties (rerun buffers
-        # them until the thread attaches the sink). The thread then only converts and sends.
-        self.frames = ScreenFrames.from_metadata(self.metadata)
-        self.frames.preload()
-        self._stream = new_stream(self.metadata.get("session_id") or "session")
-        self._converter = EventConverter(self.frames)
-        self._writer = RerunWriter(self._stream, between_calls=_yield_gil)
-        self._writer.begin(self.metadata, self._converter.static_rows())
+        self.sent_events = 0      # events handed to the child
+        self.rows = 0             # rows the child sent to rerun (known once it is done)
+        # start_new_session: a Ctrl-C at the terminal reaches the session, which closes the view;
+        # the child ends when its stdin closes, also when the session's process is killed.
+        self._child = subprocess.Popen(_child_argv(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                       env=_child_env(), start_new_session=True)
+        assert self._child.stdin is not None
+        self._pipe = self._child.stdin.fileno()
+        config = {"target": (target.kind, target.address, str(target.path) if target.path else None),
+                  "metadata": self.metadata}
+        self._write(pickle.dumps(config, protocol=5))
+        self._reader = threading.Thread(target=self._read_reports, name="rerun-view-reports", daemon=True)
+        self._reader.start()
+        self._thread = threading.Thread(target=self._feed, name="rerun-view", daemon=True)
 
     @classmethod
     def start(cls, spec: str, bus: Any, metadata: dict[str, str], log_path: Path | None = None) -> "RerunView":
+        """Start the child and wait (bounded) until it has imported rerun and read the pictures, so
+        that work is done before the session starts rather than during it."""
         target = parse_target(spec, log_path)
         try:
             loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
@@ -732,15 +772,12 @@ class RerunView:
         view = cls(target, metadata, bus=bus, loop=loop)
         bus.subscribe(view)
         view._thread.start()
+        view._ready.wait(READY_TIMEOUT_S)
         return view
 
     @property
     def dropped(self) -> int:
         return self._buffer.dropped
-
-    @property
-    def rows(self) -> int:
-        return self._writer.rows
 
     # -- the session side: never blocks
     def on_event(self, event: Event) -> None:
@@ -752,55 +789,104 @@ class RerunView:
         events.append(event)
 
     def close(self) -> None:
-        """Stop taking events, let the thread send what is left (bounded wait), report drops."""
+        """Stop taking events, let the child send what is left (bounded wait), report drops."""
         if self._bus is not None:
             self._bus.unsubscribe(self)
         self._closing.set()
         timeout = CLOSE_TIMEOUT_NETWORK_S if self.target.network else CLOSE_TIMEOUT_FILE_S
+        deadline = time.monotonic() + timeout
         if self._thread.is_alive():
             self._thread.join(timeout)
+        in_time = self._wait_child(max(0.0, deadline - time.monotonic()))
         self._open = False
-        if self._thread.is_alive():
+        if not in_time:
             _warn(f"the viewer did not take the last events within {timeout:g} s; "
                   f"the MCAP log is complete (replay it with `nao-session replay`)")
         if self.dropped:
             _warn(f"the live view dropped {self.dropped} events (the viewer was too slow); "
                   f"the MCAP log has them all (replay it with `nao-session replay`)")
 
-    # -- the background thread
-    def _run(self) -> None:
-        try:
-            problems = attach_sinks(self._stream, [self.target])
-            if problems:
-                self._give_up("; ".join(problems))
-                return
-            self._pump(self._converter, self._writer)
-            self._finish(self._stream)
-        except Exception as exc:  # a broken view must never stop a session
-            self._give_up(f"live view stopped ({type(exc).__name__}: {exc})")
+    def _wait_child(self, timeout: float) -> bool:
+        """Wait for the child to exit; kill it after `timeout`. Whether it ended by itself."""
+        import subprocess
 
-    def _pump(self, converter: EventConverter, writer: RerunWriter) -> None:
+        if not self._thread.is_alive():   # else the feeder closes the pipe (never under its feet)
+            self._close_pipe()
+        try:
+            self._child.wait(timeout)
+            in_time = True
+        except subprocess.TimeoutExpired:
+            self._child.kill()
+            self._child.wait()
+            in_time = False
+        self._reader.join(1.0)
+        if self._child.stdout is not None:
+            self._child.stdout.close()
+        return in_time
+
+    # -- the feeder thread
+    def _feed(self) -> None:
+        try:
+            while not self._ready.wait(0.05):
+                if self.failure is not None or self._finished.is_set():
+                    return
+            self._pump()
+        except OSError:                       # the child went away: its report or exit says why
+            pass
+        finally:
+            self._close_pipe()
+
+    def _pump(self) -> None:
+        import pickle
+
         events = self._buffer.events
-        while True:
+        while self._open:
             closing = self._closing.wait(DRAIN_INTERVAL_S)
-            while events:
-                batch = [events.popleft() for _ in range(min(len(events), BATCH_EVENTS))]
-                rows: list[Row] = []
-                for event in batch:
-                    rows += converter.convert(as_logged(event))
-                    _yield_gil()
-                writer.write(rows)
-                self.sent_events += len(batch)
+            sent = False
+            while events and self._open:
+                chunk = [encode_logged(events.popleft()) for _ in range(min(len(events), CHUNK_EVENTS))]
+                self._write(pickle.dumps(chunk, protocol=5))   # the write lets go of the GIL
+                self.sent_events += len(chunk)
+                sent = True
+            if sent:
+                self._write(pickle.dumps(_END_OF_DRAIN, protocol=5))
             if closing:
                 return
 
-    def _finish(self, stream: Any) -> None:
-        timeout = CLOSE_TIMEOUT_NETWORK_S - 0.5 if self.target.network else CLOSE_TIMEOUT_FILE_S
-        try:
-            stream.flush(timeout_sec=timeout)
-        except RuntimeError as exc:
-            _warn(f"the viewer did not take every event ({exc}); the MCAP log is complete")
-        stream.disconnect()
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._pipe, view):]
+
+    def _close_pipe(self) -> None:
+        stdin = self._child.stdin
+        if stdin is not None and not stdin.closed:
+            with contextlib.suppress(OSError):
+                stdin.close()
+
+    # -- the child's reports
+    def _read_reports(self) -> None:
+        stdout = self._child.stdout
+        assert stdout is not None
+        with contextlib.suppress(OSError, ValueError):
+            for line in stdout:
+                text = line.decode(errors="replace")
+                if text.startswith(REPORT_PREFIX):
+                    self._on_report(json.loads(text[len(REPORT_PREFIX):]))
+        if not self._finished.is_set() and not self._closing.is_set() and self.failure is None:
+            self._give_up(f"live view stopped (its process exited with {self._child.wait()})")
+        self._ready.set()
+
+    def _on_report(self, report: dict[str, Any]) -> None:
+        if "ready" in report:
+            self._ready.set()
+        if "problem" in report:
+            self._give_up(str(report["problem"]))
+        if "warning" in report:
+            _warn(str(report["warning"]))
+        if "done" in report:
+            self.rows = int(report.get("rows", 0))
+            self._finished.set()
 
     def _give_up(self, why: str) -> None:
         self._open = False
@@ -814,3 +900,73 @@ class RerunView:
             with contextlib.suppress(RuntimeError):
                 self._loop.call_soon_threadsafe(self._bus.publish, topic, {"kind": "warning",
                                                                            "reason": f"rerun: {message}"})
+
+
+# --- the child process --------------------------------------------------------------------------------
+
+def _report(**fields: Any) -> None:
+    sys.stdout.write(REPORT_PREFIX + json.dumps(fields) + "\n")
+    sys.stdout.flush()
+
+
+def child_main() -> int:
+    """The live view's process: config, then chunks of logged events on stdin until it closes."""
+    import pickle
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the session decides when the view ends
+    source = sys.stdin.buffer
+    try:
+        config = pickle.load(source)
+        kind, address, path = config["target"]
+        target = Target(kind, address, Path(path) if path else None)
+        _child_stream(target, config["metadata"], source)
+    except EOFError:
+        return 0
+    except Exception as exc:  # a broken view must never stop a session: say why and leave
+        _report(problem=f"live view stopped ({type(exc).__name__}: {exc})")
+    return 0
+
+
+def _child_stream(target: Target, metadata: dict[str, str], source: Any) -> None:
+    import pickle
+
+    frames = ScreenFrames.from_metadata(metadata)
+    frames.preload()
+    stream = new_stream(metadata.get("session_id") or "session")
+    converter = EventConverter(frames)
+    writer = RerunWriter(stream)
+    writer.begin(metadata, converter.static_rows())   # rerun buffers it until a sink is attached
+    _report(ready=True)
+    with contextlib.suppress(OSError):
+        os.nice(CHILD_NICE)
+    problems = attach_sinks(stream, [target])
+    if problems:
+        _report(problem="; ".join(problems))
+        return
+    rows: list[Row] = []
+    while True:
+        try:
+            chunk = pickle.load(source)
+        except EOFError:
+            break
+        if chunk is _END_OF_DRAIN:
+            writer.write(rows)
+            rows = []
+            continue
+        for record in chunk:
+            event = decode_logged(record)
+            if event is not None:
+                rows += converter.convert(event)
+    writer.write(rows)
+    _child_finish(stream, target, writer.rows)
+
+
+def _child_finish(stream: Any, target: Target, rows: int) -> None:
+    timeout = CLOSE_TIMEOUT_NETWORK_S - 0.5 if target.network else CLOSE_TIMEOUT_FILE_S
+    try:
+        stream.flush(timeout_sec=timeout)
+    except RuntimeError as exc:
+        _report(warning=f"the viewer did not take every event ({exc}); the MCAP log is complete")
+    _report(done=True, rows=rows)
+    stream.disconnect()
