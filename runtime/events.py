@@ -67,7 +67,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                    "samples": {"type": "object"}}),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
-    ROBOT_EVENT: _obj({"kind": _STR}, op=_STR, id={"type": "integer"}),
+    # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:
+    # link down, no answer, cancelled first; `reason` says which) for a command `id`; touch | word |
+    # sound | link_lost | link_restored | warning from the backend.
+    ROBOT_EVENT: _obj({"kind": _STR}, op=_STR, id={"type": "integer"}, reason=_STR),
     SCREEN_COMMAND: _obj({"screen": {"enum": ["left", "right"]}, "op": _STR, "id": {"type": "integer"}},
                          args={"type": "object"}),
     SCREEN_EVENT: _obj({"screen": {"enum": ["left", "right"]}, "kind": _STR},

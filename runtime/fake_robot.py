@@ -554,12 +554,18 @@ class ZmqFakeRobot:
         async with asyncio.timeout(timeout_s):
             return await future
 
-    async def safe_stop(self) -> None:
+    async def safe_stop(self) -> dict[str, Any]:
+        """The stop command, waited for up to 1 s; says whether the robot confirmed it (never raises)."""
         if not getattr(self, "_sock", None):
-            return
-        with contextlib.suppress(Exception):
+            return {"status": "unconfirmed", "reason": f"not connected to the fake robot at {self.address}"}
+        try:
             async with asyncio.timeout(1.0):
                 await self.execute("stop", {})
+        except TimeoutError:
+            return {"status": "unconfirmed", "reason": f"no answer from the fake robot at {self.address} within 1 s"}
+        except Exception as exc:  # RobotLinkError: the link is down or dropped while waiting
+            return {"status": "unconfirmed", "reason": str(exc)}
+        return {"status": "done"}
 
     async def events(self) -> AsyncIterator[dict[str, Any]]:
         while True:

@@ -501,9 +501,16 @@ class ALSpeechRecognition(_Service):
 
     @recorded
     def setVocabulary(self, words: Any, word_spotting: bool) -> None:
+        """Stricter than documented NAOqi on purpose: an empty list, a non-text entry or a repeated
+        entry is refused, so a backend that sends one fails its tests."""
         if self.nao.asr_subscribers and not self.nao.asr_paused:
             raise RuntimeError("ALSpeechRecognition: the engine is running: pause it before changing the vocabulary")
-        self.nao.vocabulary = [str(w).lower() for w in words]
+        if not isinstance(words, (list, tuple)) or not words or not all(isinstance(w, str) and w.strip() for w in words):
+            raise RuntimeError(f"ALSpeechRecognition: setVocabulary needs a non-empty list of words, got {words!r}")
+        vocabulary = [w.lower() for w in words]
+        if len(set(vocabulary)) != len(vocabulary):
+            raise RuntimeError(f"ALSpeechRecognition: repeated entries in the vocabulary {words!r}")
+        self.nao.vocabulary = vocabulary
 
     @recorded
     def setAudioExpression(self, enabled: bool) -> None:

@@ -13,6 +13,10 @@ to perception. Each primitive of `runtime.robot` maps onto NAOqi calls (docs/nao
   breathing  ALMotion.setBreathEnabled("Legs", ...) (weight shift, 30 per minute)
   posture    ALRobotPosture.goToPosture
   stop       ALTextToSpeech.stopAll + ALMotion.killTasksUsingResources(head, arms) + ...
+             (returns "unconfirmed" with the reason unless the robot answered every stop call)
+
+Speech recognition listens for the scenario's phrases (`scenario_vocabulary`: a receiver
+scenario's `[phrases]`, else table 5.1's defaults), checked when the backend is built.
 
 Every call uses `_async=True`; the qi future is bridged into asyncio with
 `call_soon_threadsafe` and guarded by a timeout, so a primitive completes when the robot has
@@ -76,7 +80,13 @@ TOUCH_KEYS = {"FrontTactilTouched": "head_front", "MiddleTactilTouched": "head_m
               "RearTactilTouched": "head_rear"}
 WORD_KEY = "WordRecognized"
 SOUND_KEY = "ALSoundLocalization/SoundLocated"
-VOCABULARY = ("nao", "look", "look at that", "which snack do you like")
+# The speech-recognition vocabulary is built from the scenario: a receiver scenario's `[phrases]`
+# (what the therapist says, table 5.1). Scenarios without phrases (storytelling: the wizard, not
+# the robot, hears the child) get table 5.1's default phrases, so the engine always has words.
+FALLBACK_VOCABULARY = ("nao", "look", "look at that", "which snack do you like")
+MAX_PHRASE_WORDS = 8          # word spotting is for short phrases; longer ones are never matched whole
+MAX_PHRASE_CHARS = 60
+MAX_VOCABULARY = 50           # a handful of actions; hundreds of entries would be a mistake in the file
 SOUND_FOR_WORD_S = 2.0        # a word takes the azimuth of a sound located this recently
 
 # --- arm motions as keyframes ----------------------------------------------------------------------
@@ -163,6 +173,60 @@ def speech_text(text: str, speed: float) -> str:
     clean = text.replace("\\", " ")
     percent = int(round(_clamp(speed, (50.0, 200.0))))
     return clean if percent == 100 else f"\\rspd={percent}\\{clean}"
+
+
+# --- the speech-recognition vocabulary -------------------------------------------------------------
+
+def recogniser_phrase(text: str) -> str:
+    """A phrase as ALSpeechRecognition gets it: lower case, punctuation gone, single spaces
+    (apostrophes and hyphens inside a word stay: "don't", "ice-cream")."""
+    words = (w.strip("'-") for w in re.sub(r"[^\w\s'-]", " ", text.lower()).split())
+    return " ".join(w for w in words if w)
+
+
+def _phrase_problem(text: Any) -> str:
+    """Why a phrase cannot go into the recogniser's vocabulary ('' when it can)."""
+    if not isinstance(text, str):
+        return f"a phrase is text, got {text!r}"
+    phrase = recogniser_phrase(text)
+    if not phrase:
+        return f"{text!r} has no words for the speech recogniser"
+    if re.search(r"[\d_]", phrase):
+        return f"{text!r}: write numbers and symbols as the words people say (the recogniser matches words)"
+    words = len(phrase.split())
+    if words > MAX_PHRASE_WORDS or len(phrase) > MAX_PHRASE_CHARS:
+        return (f"{text!r} is too long for word spotting ({words} words; at most {MAX_PHRASE_WORDS} words "
+                f"and {MAX_PHRASE_CHARS} characters)")
+    return ""
+
+
+def check_vocabulary(entries: Sequence[tuple[str, Any]], *, file: Any = None, where: str = "phrases") -> list[str]:
+    """(place, phrase) pairs → the vocabulary for setVocabulary, in order, without repeats.
+
+    An empty or absurd vocabulary is the user's mistake, named by file and place."""
+    if not entries:
+        raise UserError("the speech-recognition vocabulary is empty: list at least one phrase", file=file, where=where)
+    vocabulary: list[str] = []
+    for place, text in entries:
+        problem = _phrase_problem(text)
+        if problem:
+            raise UserError(problem, file=file, where=place)
+        if recogniser_phrase(text) not in vocabulary:
+            vocabulary.append(recogniser_phrase(text))
+    if len(vocabulary) > MAX_VOCABULARY:
+        raise UserError(f"{len(vocabulary)} different phrases for the speech recogniser: at most {MAX_VOCABULARY}",
+                        file=file, where=where)
+    return vocabulary
+
+
+def scenario_vocabulary(program: Any) -> list[str]:
+    """What the scenario expects people to say: its `[phrases]`, or FALLBACK_VOCABULARY without them."""
+    phrases = getattr(getattr(program, "scenario", None), "phrases", None)
+    by_action = getattr(phrases, "by_action", None)
+    if by_action is None:
+        return list(FALLBACK_VOCABULARY)
+    entries = [(f"phrases.{action}[{i}]", text) for action, texts in by_action().items() for i, text in enumerate(texts)]
+    return check_vocabulary(entries, file=getattr(program, "path", None))
 
 
 # --- perception values ----------------------------------------------------------------------------
@@ -274,7 +338,7 @@ class NaoqiRobot:
                  connect_timeout_s: float = CONNECT_TIMEOUT_S, heartbeat_s: float = HEARTBEAT_S,
                  heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, heartbeat_misses: int = HEARTBEAT_MISSES,
                  backoff_s: Sequence[float] = BACKOFF_S,
-                 vocabulary: Sequence[str] = VOCABULARY, perception: bool = True) -> None:
+                 vocabulary: Sequence[str] = FALLBACK_VOCABULARY, perception: bool = True) -> None:
         from runtime.scenario import Calibration
 
         self.host, self.port = host, port
@@ -287,7 +351,8 @@ class NaoqiRobot:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.heartbeat_misses = max(1, heartbeat_misses)
         self.backoff_s = tuple(backoff_s) or BACKOFF_S
-        self.vocabulary = list(vocabulary)
+        self.vocabulary = check_vocabulary([(f"vocabulary[{i}]", w) for i, w in enumerate(vocabulary)],
+                                           where="vocabulary")
         self.perception = perception
         self.link_up = False
         self.reconnects = 0
@@ -305,11 +370,14 @@ class NaoqiRobot:
 
     @classmethod
     def from_url(cls, url: str, *, calibration: Any = None, program: Any = None, **options: Any) -> "NaoqiRobot":
-        """Build from `naoqi://HOST[:PORT]`; the speech language comes from the scenario (`program`)."""
+        """Build from `naoqi://HOST[:PORT]`; the speech language and the speech-recognition
+        vocabulary come from the scenario (`program`), checked before any connection."""
         host, port = parse_url(url)
         language = getattr(getattr(getattr(program, "scenario", None), "session", None), "language", None)
         if isinstance(language, str) and "language" not in options:
             options["language"] = language
+        if program is not None and "vocabulary" not in options:
+            options["vocabulary"] = scenario_vocabulary(program)
         return cls(host, port, calibration=calibration, **options)
 
     # --- connection ------------------------------------------------------------------------------
@@ -562,8 +630,7 @@ class NaoqiRobot:
     # --- primitives ---------------------------------------------------------------------------------
     async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
         if op == "stop":
-            await self.safe_stop()
-            return {"status": "done"}
+            return await self.safe_stop()
         handler = self._HANDLERS.get(op)
         if handler is None:
             raise ValueError(f"unknown op {op!r}")
@@ -679,8 +746,9 @@ class NaoqiRobot:
         "leds": _leds, "breathing": _breathing, "posture": _posture}
 
     # --- stopping and closing --------------------------------------------------------------------
-    async def safe_stop(self) -> None:
-        """Speech and head/arm motion stopped, breathing off, LEDs neutral. Never raises.
+    async def safe_stop(self) -> dict[str, Any]:
+        """Speech and head/arm motion stopped, breathing off, LEDs neutral. Never raises (except
+        CancelledError); says whether the robot answered every stop call (runtime.robot.StopOutcome).
 
         Stiffness stays on (the robot may stand on a table) and a posture transition already
         under way is left to finish, because stopping it half-way could unbalance the robot.
@@ -688,15 +756,25 @@ class NaoqiRobot:
         self._stop_epoch += 1
         link = self._link
         if link is None or not link.alive:
-            return
+            return {"status": "unconfirmed", "reason": f"link to the NAO at {self.address} is down"}
         stops = [("ALTextToSpeech", "stopAll"),
                  ("ALMotion", "killTasksUsingResources", list(HEAD) + [p + j for p in "LR" for j in ARM_JOINTS]),
                  ("ALMotion", "setBreathEnabled", BREATH_CHAIN, False),
                  ("ALMotion", "stopMove"),
                  ("ALLeds", "reset", "AllLeds")]
-        with contextlib.suppress(Exception, asyncio.CancelledError):
-            await asyncio.gather(*(self._call(link, *call, timeout=SAFE_STOP_CALL_S) for call in stops),
-                                 return_exceptions=True)
+        results = await asyncio.gather(*(self._stop_call(link, call) for call in stops))
+        failures = [r for r in results if r]
+        if failures:
+            return {"status": "unconfirmed", "reason": "; ".join(failures)}
+        return {"status": "done"}
+
+    async def _stop_call(self, link: _Link, call: tuple[Any, ...]) -> str:
+        """One call of the safe stop: '' when the robot answered, else why not."""
+        try:
+            await self._call(link, *call, timeout=SAFE_STOP_CALL_S)
+        except Exception as exc:   # RobotLinkError, or a proxy broken by the disconnection
+            return _first_line(exc)
+        return ""
 
     async def events(self) -> AsyncIterator[dict[str, Any]]:
         while True:

@@ -9,6 +9,9 @@ background task the session owns and cancels.
 `Robot` is the facade the behaviours use. Every command goes through `Robot.run()`, which
 records `/robot/command` before sending and `/robot/event` (done, interrupted, failed) after,
 so logging is structured and in one place rather than sprinkled through behaviour code.
+`Robot.stop()` logs `done` only when the robot confirmed the stop; otherwise `unconfirmed`
+with the reason (link down, no answer, cancelled first) and a `/session` warning for the
+wizard console, because the robot may still be finishing what it was doing.
 
 Primitives (op → args):
   say(text, [speed])                   speak; completes when spoken
@@ -29,11 +32,15 @@ from collections.abc import AsyncIterator
 from typing import Any, Protocol
 
 from runtime.bus import EventBus
-from runtime.events import ROBOT_COMMAND, ROBOT_EVENT
+from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION
 
 PRIMITIVES = ("say", "look_at", "point", "wave", "leds", "gesture", "breathing", "posture", "stop")
 PLACES = ("screen_left", "screen_right", "child", "familiar", "therapist", "object", "snack_left",
           "snack_right", "front")
+
+
+StopOutcome = dict[str, Any]   # {"status": "done"} | {"status": "unconfirmed", "reason": str}
+STOP_CANCELLED = "cancelled before the robot confirmed the stop"
 
 
 class RobotLinkError(RuntimeError):
@@ -49,8 +56,14 @@ class RobotBackend(Protocol):
         """Run one primitive; return {"status": "done"|"interrupted", ...} when finished."""
         ...
 
-    async def safe_stop(self) -> None:
-        """Stop speech and motion, hold a safe standing posture, LEDs neutral. Never raises."""
+    async def safe_stop(self) -> "StopOutcome | None":
+        """Stop speech and motion, hold a safe standing posture, LEDs neutral. Never raises
+        (except CancelledError).
+
+        Returns {"status": "done"} once the robot confirmed the stop, or {"status":
+        "unconfirmed", "reason": …} when it could not be delivered or was not answered. A
+        backend that returns None is taken at its `link_up` attribute (done if it has none).
+        """
         ...
 
     def events(self) -> AsyncIterator[dict[str, Any]]:
@@ -109,9 +122,47 @@ class Robot:
     async def posture(self, name: str) -> dict[str, Any]:
         return await self.run("posture", name=name)
 
-    async def stop(self) -> None:
-        """Safe stop: logged, then the backend's own safe stop (which never raises)."""
+    async def stop(self) -> StopOutcome:
+        """Safe stop: logged, then the backend's own safe stop; never raises (except CancelledError).
+
+        The `/robot/event` says what is known: `done` when the robot confirmed it, `unconfirmed`
+        with the reason when the link was down, the robot did not answer, or the stop was
+        cancelled first (then the event is logged before the cancellation goes on).
+        """
         self._next_id += 1
-        self.bus.publish(ROBOT_COMMAND, {"op": "stop", "id": self._next_id, "args": {}})
-        await self.backend.safe_stop()
-        self.bus.publish(ROBOT_EVENT, {"kind": "done", "op": "stop", "id": self._next_id})
+        command_id = self._next_id
+        self.bus.publish(ROBOT_COMMAND, {"op": "stop", "id": command_id, "args": {}})
+        try:
+            outcome = stop_outcome(self.backend, await self.backend.safe_stop())
+        except asyncio.CancelledError:
+            self._log_stop(command_id, unconfirmed(STOP_CANCELLED))
+            raise
+        except Exception as exc:  # a backend broke its promise never to raise: still say so
+            outcome = unconfirmed(f"{type(exc).__name__}: {exc}")
+        self._log_stop(command_id, outcome)
+        return outcome
+
+    def _log_stop(self, command_id: int, outcome: StopOutcome) -> None:
+        status = outcome["status"]
+        extra = {"reason": outcome["reason"]} if status != "done" else {}
+        self.bus.publish(ROBOT_EVENT, {"kind": status, "op": "stop", "id": command_id, **extra})
+        if status != "done":
+            self.bus.publish(SESSION, {"kind": "warning", "reason": f"robot stop not confirmed ({outcome['reason']}): "
+                                                                    "it may still be moving or speaking"})
+
+
+def unconfirmed(reason: str) -> StopOutcome:
+    return {"status": "unconfirmed", "reason": reason or "no reason given"}
+
+
+def stop_outcome(backend: Any, result: Any) -> StopOutcome:
+    """A backend's safe_stop() answer as a StopOutcome (None: judged by the backend's link flag)."""
+    if isinstance(result, dict) and result.get("status") == "done":
+        return {"status": "done"}
+    if isinstance(result, dict) and result.get("status") == "unconfirmed":
+        return unconfirmed(str(result.get("reason", "")))
+    if result is None and getattr(backend, "link_up", True) is not False:
+        return {"status": "done"}
+    if result is None:
+        return unconfirmed("link down")
+    return unconfirmed(f"unexpected safe-stop answer {result!r}")

@@ -28,7 +28,8 @@ from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, TASK_PROGRESS, T
 from runtime.fake_robot import validate_perception  # noqa: E402
 from runtime.errors import UserError  # noqa: E402
 from runtime.naoqi_emulator import read_calls, serve  # noqa: E402
-from runtime.naoqi_robot import NaoqiRobot, sound_event, speech_text, word_event  # noqa: E402
+from runtime.naoqi_robot import (FALLBACK_VOCABULARY, NaoqiRobot, check_vocabulary, sound_event,  # noqa: E402
+                                 speech_text, word_event)
 from runtime.recorder import LogContents, read_log  # noqa: E402
 from runtime.robot import RobotLinkError  # noqa: E402
 from runtime.scenario import load_scenario  # noqa: E402
@@ -38,6 +39,7 @@ from tests.conftest import CLI, REPO, SCENARIOS, free_port, nao_session  # noqa:
 
 pytestmark = pytest.mark.naoqi
 SMOKE = SCENARIOS / "smoke.toml"
+RECEIVER = SCENARIOS / "receiver_training.toml"
 # With this seed and simulated child the assessment alone runs every level of both tasks (checked
 # against virtual-time runs), all before the outage, which comes in the last task instance.
 SEED, SIM_CHILD = 9, {"JATT": 4, "NAME": 2}
@@ -429,17 +431,18 @@ def test_perception_events_have_the_fake_robot_shapes(emulator: Emulator) -> Non
 
 
 def test_safe_stop_interrupts_speech_and_motion_and_keeps_stiffness(emulator: Emulator) -> None:
-    async def body(robot: NaoqiRobot) -> tuple[list[dict[str, Any]], float]:
+    async def body(robot: NaoqiRobot) -> tuple[list[dict[str, Any]], float, dict[str, Any]]:
         await robot.execute("posture", {"name": "Stand"})
         say = asyncio.ensure_future(robot.execute("say", {"text": "Once upon a time there was a very long story " * 3}))
         point = asyncio.ensure_future(robot.execute("point", {"target": "screen_right", "hold_s": 5.0}))
         await asyncio.sleep(0.4)
         started = time.monotonic()
-        await robot.safe_stop()
+        stopped = await robot.safe_stop()
         results = await asyncio.wait_for(asyncio.gather(say, point), 3.0)
-        return list(results), time.monotonic() - started
+        return list(results), time.monotonic() - started, stopped
 
-    results, took = _with_robot(emulator.url, body)
+    results, took, stopped = _with_robot(emulator.url, body)
+    assert stopped == {"status": "done"}        # the robot answered every stop call
     assert [r["status"] for r in results] == ["interrupted", "interrupted"]
     assert took < 2.0       # the say alone was planned for about 10 s, the point for 6 s
     methods = [(c["service"], c["method"]) for c in emulator.calls()]
@@ -499,20 +502,123 @@ def test_a_cancelled_call_stays_cancelled_when_its_answer_arrives_in_the_same_mo
 
 
 def test_a_killed_robot_fails_the_running_command_and_safe_stop_does_not_raise(emulator: Emulator) -> None:
-    async def body(robot: NaoqiRobot) -> tuple[BaseException | None, float]:
+    async def body(robot: NaoqiRobot) -> tuple[BaseException | None, float, dict[str, Any]]:
         say = asyncio.ensure_future(robot.execute("say", {"text": "This sentence will never be finished " * 2}))
         await asyncio.sleep(0.3)
         emulator.kill()
         failure = (await asyncio.gather(say, return_exceptions=True))[0]
         started = time.monotonic()
-        await robot.safe_stop()
+        stopped = await robot.safe_stop()
         with pytest.raises(RobotLinkError, match="down"):
             await robot.execute("say", {"text": "hello"})
-        return failure if isinstance(failure, BaseException) else None, time.monotonic() - started
+        return failure if isinstance(failure, BaseException) else None, time.monotonic() - started, stopped
 
-    failure, took = _with_robot(emulator.url, body)
+    failure, took, stopped = _with_robot(emulator.url, body)
     assert isinstance(failure, RobotLinkError) and "naoqi://127.0.0.1" in str(failure)
     assert took < 0.5
+    # The stop could not reach the robot, and the backend says so (the facade logs it as such).
+    assert stopped == {"status": "unconfirmed", "reason": f"link to the NAO at {emulator.url} is down"}
+
+
+# --- the speech-recognition vocabulary comes from the scenario -------------------------------------------
+
+RECEIVER_PHRASES = """
+name = ["NAO!", "Hey, robot!"]
+look = ["Look over there!"]
+look_at_that = ["Look at THAT!"]
+snack = ["Which treat do you want?", "Don't you want a treat?"]
+"""
+RECEIVER_VOCABULARY = ["nao", "hey robot", "look over there", "look at that", "which treat do you want",
+                       "don't you want a treat"]
+
+
+def receiver_scenario(tmp_path: Path, phrases: str, name: str = "receiver.toml") -> Path:
+    path = tmp_path / name
+    path.write_text('kind = "receiver"\n[session]\ntitle = "vocabulary check"\n[phrases]\n' + phrases,
+                    encoding="utf-8")
+    return path
+
+
+def test_the_recogniser_listens_for_the_scenario_phrases(emulator: Emulator, tmp_path: Path) -> None:
+    """Built the way a session builds it, the backend sets the scenario's phrases on the emulated
+    NAO through libqi; a phrase said there comes back as the scenario's action of table 5.1."""
+    from runtime.receiver import Recogniser
+    from runtime.session import make_robot_backend
+
+    program = load_scenario(receiver_scenario(tmp_path, RECEIVER_PHRASES))
+    backend = make_robot_backend(emulator.url, SessionOptions(scenario=program))
+    assert isinstance(backend, NaoqiRobot)
+
+    async def main() -> tuple[dict[str, Any], dict[str, Any], bool, bool]:
+        await backend.connect()
+        try:
+            state = await asyncio.to_thread(emulator.control, "state")
+            waiting = asyncio.ensure_future(_next_event(backend, "word"))
+            await asyncio.sleep(0)
+            assert await asyncio.to_thread(emulator.control, "word", "don't you want a treat", 0.8)
+            word = await waiting
+            # The study's default phrase is not in this scenario, so the engine does not spot it.
+            default_heard = await asyncio.to_thread(emulator.control, "word", "which snack do you like", 0.9)
+            hey_heard = await asyncio.to_thread(emulator.control, "word", "hey robot", 0.9)
+            return state, word, default_heard, hey_heard
+        finally:
+            await backend.close()
+
+    state, word, default_heard, hey_heard = run_with_clock(main, virtual=False)
+    asr = [(c["method"], c["args"]) for c in emulator.calls() if c["service"] == "ALSpeechRecognition"]
+    assert ("setVocabulary", [RECEIVER_VOCABULARY, True]) in asr
+    methods = [m for m, _ in asr]
+    assert methods.index("pause") < methods.index("setVocabulary") < methods.index("subscribe")
+    assert asr[methods.index("setVocabulary") + 1:][-1] != ("pause", [True])      # left listening
+    assert state["vocabulary"] == RECEIVER_VOCABULARY and state["asr_subscribers"] == ["nao_session"]
+    assert word["text"] == "don't you want a treat" and not default_heard and hey_heard
+    perceived, _ = Recogniser(program).recognise(word)
+    assert perceived is not None and (perceived.action, perceived.task) == ("snack", "SNACK")
+
+
+def test_scenarios_without_phrases_use_the_fallback_vocabulary(smoke_run: SessionRun) -> None:
+    from runtime.session import make_robot_backend
+
+    backend = make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(SMOKE)))
+    assert backend.vocabulary == list(FALLBACK_VOCABULARY)      # type: ignore[attr-defined]
+    sent = [c["args"] for c in smoke_run.calls_before if (c["service"], c["method"]) ==
+            ("ALSpeechRecognition", "setVocabulary")]
+    assert sent == [[list(FALLBACK_VOCABULARY), True]]
+    trained = make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(RECEIVER)))
+    assert trained.vocabulary == list(FALLBACK_VOCABULARY)      # type: ignore[attr-defined]  # its phrases are table 5.1's
+
+
+@pytest.mark.parametrize("phrases, where, problem", [
+    ('name = ["NAO!"]\nlook = ["Look!", "look 42"]\n', "phrases.look[1]", "numbers"),
+    ('snack = ["Which of these lovely little snacks on the table would you like?"]\n', "phrases.snack[0]",
+     "too long"),
+    ('look_at_that = ["Look at that!", "snake_case"]\n', "phrases.look_at_that[1]", "symbols"),
+])
+def test_an_absurd_vocabulary_is_a_user_error_naming_file_and_place(tmp_path: Path, phrases: str, where: str,
+                                                                    problem: str) -> None:
+    from runtime.session import make_robot_backend
+
+    path = receiver_scenario(tmp_path, phrases)
+    with pytest.raises(UserError, match=problem) as error:
+        make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(path)))
+    assert (error.value.file, error.value.where) == (str(path), where)
+
+
+def test_an_empty_or_absurd_vocabulary_stops_the_run_before_connecting(tmp_path: Path) -> None:
+    port = free_port()        # nothing listens there: the vocabulary is refused before any connection
+    bad = receiver_scenario(tmp_path, 'name = ["NAO!"]\nlook = ["Look!", "look 42"]\n', "bad.toml")
+    proc = nao_session("run", str(bad), "--wizard", "simulated", "--robot", f"naoqi://127.0.0.1:{port}",
+                       "--log-dir", str(tmp_path), timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert f"{bad}: phrases.look[1]:" in proc.stderr and "Traceback" not in proc.stderr
+    assert "cannot reach" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    empty = receiver_scenario(tmp_path, 'name = []\n', "empty.toml")
+    with pytest.raises(UserError) as error:
+        load_scenario(empty)
+    assert error.value.file == str(empty) and error.value.where is not None and "name" in error.value.where
+    with pytest.raises(UserError, match="empty") as nothing:
+        check_vocabulary([], file=empty)
+    assert nothing.value.file == str(empty) and nothing.value.where == "phrases"
 
 
 # --- errors the user sees --------------------------------------------------------------------------------
