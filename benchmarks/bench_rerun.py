@@ -18,9 +18,9 @@
   headless viewer server; fewer samples, the real path.
 * `rerun_added_p99` — p99(with the view) − p99(without), per config. Goal < 1 ms.
 * `rerun_view_handoff_per_event` — what the live view's feeder thread costs the session's process
-  per event, in µs: encoding as logged (JSON) and pickling, in chunks of `CHUNK_EVENTS` (the
-  burst's events). `on_event` itself only appends to a deque; all rerun work is in the view's
-  own process.
+  per event, in µs of CPU: encoding as logged (JSON) and pickling, in chunks of `CHUNK_EVENTS`
+  (the burst's events; the feeder's yields excluded). `on_event` itself only appends to a deque;
+  all rerun work is in the view's own process.
 * `zmq_roundtrip_baseline_rerun` — a bare pyzmq DEALER/ROUTER round trip in the same run.
 """
 from __future__ import annotations
@@ -251,7 +251,7 @@ def bench_handoff(repeats: int = 200) -> None:
 
     from runtime.bus import EventBus
     from runtime.clock import SessionClock
-    from runtime.rerun_view import CHUNK_EVENTS, encode_logged
+    from runtime.rerun_view import CHUNK_EVENTS, encode_logged, logged_json
 
     class Capture(list[Any]):
         def on_event(self, event: Any) -> None:
@@ -263,11 +263,11 @@ def bench_handoff(repeats: int = 200) -> None:
     for i in range(CHUNK_EVENTS // 8 + 1):
         _burst(bus, i)
     loop.close()
-    chunk = captured[:CHUNK_EVENTS]
+    chunk, encoder = captured[:CHUNK_EVENTS], logged_json()
     samples = []
     for _ in range(repeats):
         started = time.perf_counter()
-        pickle.dumps([encode_logged(e) for e in chunk], protocol=5)
+        pickle.dumps([encode_logged(e, encoder) for e in chunk], protocol=5)
         samples.append((time.perf_counter() - started) / len(chunk) * 1e6)
     _emit("rerun_view_handoff_per_event", "us", samples, chunk=len(chunk))
 

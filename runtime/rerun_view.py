@@ -55,6 +55,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from runtime.errors import UserError
+from runtime.recorder import _decode, _ns
 from runtime.events import (PHASE, PROFILE, ROBOT_COMMAND, ROBOT_EVENT, SCREEN_COMMAND, SCREEN_EVENT, SESSION,
                             STORY, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, WIZARD, WIZARD_PROMPT, Event)
 
@@ -671,9 +672,11 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
 
 # --- the live view: a child process fed through a pipe ------------------------------------------------
 #
-# The session's process only appends events to a deque (on the bus) and, in a feeder thread,
-# encodes them exactly as the MCAP recorder does (one json.dumps each) and writes them to the
-# child's stdin in small pickled chunks. The child, `python -c "…child_main()"`, does all the
+# The session's process only appends events to a bounded deque (on the bus) and, in a feeder
+# thread, encodes them exactly as the MCAP recorder does (one json.dumps, ~10 µs each) and writes
+# them to the child's stdin in pickled chunks. The feeder sleeps briefly after every few events:
+# a thread that merely calls into C releases the GIL for microseconds and usually takes it back
+# before a waiting thread wakes, and CPython only forces the hand-over after 5 ms. The child, `python -c "…child_main()"`, does all the
 # rerun work: decoding the story's pictures, converting events to rows, rerun's Python-side
 # column building and its sinks. None of that holds the session process's GIL any more: in a
 # thread it did, 60 µs an event plus 0.4-4 ms a send_columns call, and the session's thread
@@ -681,24 +684,31 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
 # The child reports on its stdout, one line each: ready, a problem, a warning, done.
 
 REPORT_PREFIX = "nao-session-rerun-view "
-CHUNK_EVENTS = 16               # events encoded per pipe write (the feeder lets go of the GIL in between)
+CHUNK_EVENTS = 64               # records pickled per pipe write
+YIELD_EVERY = 4                 # events the feeder encodes (~40 µs holding the GIL) before it sleeps
+YIELD_S = 50e-6                 # that sleep: long enough for the session's thread to take the GIL
 READY_TIMEOUT_S = 20.0          # start() waits this long for the child's imports and pictures
 CHILD_NICE = 5                  # the child yields the CPU to the session and the robot processes
 _END_OF_DRAIN = None            # a pipe message: the chunks of one drain are complete, send them
 
 
-def encode_logged(event: Event) -> tuple[str, int, int, bytes]:
+LoggedRecord = tuple[str, int, int, bytes]
+
+
+def logged_json() -> json.JSONEncoder:
+    """The recorder's JSON (compact; `str` of anything JSON has no type for). Make one and reuse it:
+    `json.dumps` with arguments builds a new encoder on every call."""
+    return json.JSONEncoder(separators=(",", ":"), default=str)
+
+
+def encode_logged(event: Event, encoder: json.JSONEncoder | None = None) -> LoggedRecord:
     """The event as the MCAP recorder writes it: topic, log time ns, publish time ns, JSON bytes."""
-    from runtime.recorder import _ns
-
     payload = {"t": event.t, "seq": event.seq, **event.data}
-    return event.topic, _ns(event.t), _ns(event.wall), json.dumps(payload, separators=(",", ":"), default=str).encode()
+    return event.topic, _ns(event.t), _ns(event.wall), (encoder or logged_json()).encode(payload).encode()
 
 
-def decode_logged(record: tuple[str, int, int, bytes]) -> Event | None:
+def decode_logged(record: LoggedRecord) -> Event | None:
     """What `read_log` reads back from such a record."""
-    from runtime.recorder import _decode
-
     return _decode(*record)
 
 
@@ -839,19 +849,29 @@ class RerunView:
     def _pump(self) -> None:
         import pickle
 
-        events = self._buffer.events
+        events, encoder = self._buffer.events, logged_json()
         while self._open:
             closing = self._closing.wait(DRAIN_INTERVAL_S)
             sent = False
             while events and self._open:
-                chunk = [encode_logged(events.popleft()) for _ in range(min(len(events), CHUNK_EVENTS))]
-                self._write(pickle.dumps(chunk, protocol=5))   # the write lets go of the GIL
+                chunk = self._encode_chunk(events, encoder)
+                self._write(pickle.dumps(chunk, protocol=5))
                 self.sent_events += len(chunk)
                 sent = True
             if sent:
                 self._write(pickle.dumps(_END_OF_DRAIN, protocol=5))
             if closing:
                 return
+
+    @staticmethod
+    def _encode_chunk(events: collections.deque[Event], encoder: json.JSONEncoder) -> list[LoggedRecord]:
+        """Up to CHUNK_EVENTS records, sleeping after every YIELD_EVERY so the session's thread,
+        if it waits for the GIL, gets it within ~40 µs."""
+        chunk: list[LoggedRecord] = []
+        while events and len(chunk) < CHUNK_EVENTS:
+            chunk += [encode_logged(events.popleft(), encoder) for _ in range(min(len(events), YIELD_EVERY))]
+            time.sleep(YIELD_S)
+        return chunk
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -915,6 +935,8 @@ def child_main() -> int:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the session decides when the view ends
+    with contextlib.suppress(OSError):             # first, so that rerun's own threads inherit it
+        os.nice(CHILD_NICE)
     source = sys.stdin.buffer
     try:
         config = pickle.load(source)
@@ -938,8 +960,6 @@ def _child_stream(target: Target, metadata: dict[str, str], source: Any) -> None
     writer = RerunWriter(stream)
     writer.begin(metadata, converter.static_rows())   # rerun buffers it until a sink is attached
     _report(ready=True)
-    with contextlib.suppress(OSError):
-        os.nice(CHILD_NICE)
     problems = attach_sinks(stream, [target])
     if problems:
         _report(problem="; ".join(problems))
