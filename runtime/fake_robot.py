@@ -537,6 +537,8 @@ class ZmqFakeRobot:
             if not future.done():
                 self._pending.pop(command_id, None)
                 future.cancel()
+            elif not future.cancelled():
+                future.exception()  # seen: a link loss in the same pass as a pause must not surface later
         if done:
             reply = future.result()
         else:
