@@ -76,6 +76,9 @@ class ActionScale:
 
 async def run_together(awaitables: list[Any]) -> None:
     """Run robot/screen commands at the same time; if one fails or we are cancelled, cancel the rest."""
+    if len(awaitables) == 1:
+        await awaitables[0]  # nothing to run beside it: no task, no gather (a third of the calls)
+        return
     tasks = [asyncio.ensure_future(a) for a in awaitables]
     try:
         await asyncio.gather(*tasks)
