@@ -258,9 +258,10 @@ def test_unreachable_viewer_warns_and_the_session_runs_to_the_end(tmp_path: Path
 
 
 def test_a_viewer_that_accepts_but_never_answers_drops_the_oldest_events(tmp_path: Path) -> None:
-    """A viewer that accepts TCP but never speaks gRPC. Events arrive faster than the thread drains them
-    (every 50 ms): the buffer stays bounded, the oldest are dropped and counted, and close() returns
-    within its bound although rerun's disconnect from such a viewer hangs for seconds."""
+    """A viewer that accepts TCP but never speaks gRPC. Events arrive faster than the feeder drains them
+    (every 0.2 s): the buffer stays bounded, the oldest are dropped and counted, and close() returns
+    within its bound (the view's process is killed) although rerun's disconnect from such a viewer
+    hangs for seconds."""
     script = textwrap.dedent("""
         import socket, sys, time
         from runtime.events import Event
@@ -308,6 +309,35 @@ def test_replay_of_a_log_whose_writer_was_killed(tmp_path: Path) -> None:
     trials = log.topic(TASK_TRIAL)
     got = [k for task in ("JATT", "NAME") for k in timed(rows, f"/tasks/{task}/trial", "Scalars:scalars")]
     assert sorted(got) == sorted((_rerun_ns(t["t_start"]), float(t["level"])) for t in trials)
+
+
+def test_a_killed_session_leaves_a_readable_rrd_and_no_view_process(tmp_path: Path) -> None:
+    """The view's own process ends when the session's process is killed (its stdin closes) and
+    finishes the .rrd with what it had received."""
+    import psutil
+
+    live = tmp_path / "live.rrd"
+    proc = subprocess.Popen([*CLI, "run", "scenarios/smoke.toml", "--wizard", "simulated", "--robot", "fake",
+                             "--clock", "real", "--log-dir", str(tmp_path), "--quiet", "--rerun", f"save={live}"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None and not _trials_written(tmp_path):
+            time.sleep(0.5)
+        views = [c for c in psutil.Process(proc.pid).children(recursive=True) if "child_main" in " ".join(c.cmdline())]
+        time.sleep(1.0)                                # a few drains of the feeder
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    assert len(views) == 1
+    _, alive = psutil.wait_procs(views, timeout=30)
+    assert not alive
+    rows = rrd_rows(live)
+    texts = [str(v) for _, v in timed(rows, "/session/events", "TextLog:text")]
+    assert texts and texts[0].startswith("start")
+    trials = read_log(next(tmp_path.glob("*.mcap"))).topic(TASK_TRIAL)
+    got = set(timed(rows, "/tasks/JATT/trial", "Scalars:scalars"))
+    assert got <= {(_rerun_ns(t["t_start"]), float(t["level"])) for t in trials if t["task"] == "JATT"}
 
 
 def _trials_written(folder: Path) -> bool:
