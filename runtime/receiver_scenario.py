@@ -292,8 +292,18 @@ def load_receiver(path: Path, raw: dict[str, Any] | None = None) -> ReceiverProg
         if pinned not in library.ids:
             raise UserError(f"no behaviour {pinned!r} in {library.path.name}", file=path, where=f"behaviours.pinned[{i}]")
     program = ReceiverProgram(scenario, path, library)
+    _check_phrases(program)
     _check_every_blend(program, path)
     return program
+
+
+def _check_phrases(program: ReceiverProgram) -> None:
+    """The `[phrases]` as the NAOqi speech recogniser would get them: refused at load time with the
+    very check the NAOqi backend runs (`naoqi_robot.scenario_vocabulary`), whatever the robot, so
+    `validate` and a fake-robot run catch what a NAO session would refuse."""
+    from runtime.naoqi_robot import scenario_vocabulary   # no qi there: libqi is imported on connecting
+
+    scenario_vocabulary(program)
 
 
 def _with_familiar_side(scenario: ReceiverScenario, raw: dict[str, Any], path: Path) -> ReceiverScenario:

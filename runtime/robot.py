@@ -13,6 +13,13 @@ so logging is structured and in one place rather than sprinkled through behaviou
 with the reason (link down, no answer, cancelled first) and a `/session` warning for the
 wizard console, because the robot may still be finishing what it was doing.
 
+The facade also follows the robot's link (`Robot.events()`, the one place the session reads the
+backend's events): while the link is down the robot may go on speaking or moving out of reach
+(NAOqi has no robot-side watchdog), so once it is back the safe stop is sent again, logged like
+any stop, before the event is handed on and before any other command. Until a stop is confirmed
+after a link loss, every command first sends the stop again and is refused (`RobotLinkError`)
+if the robot still does not confirm it.
+
 Primitives (op → args):
   say(text, [speed])                   speak; completes when spoken
   look_at(target)                      gaze shift; target = a named place or {"yaw","pitch"} degrees
@@ -81,8 +88,42 @@ class Robot:
         self.bus = bus
         self._next_id = 0
         self.link_up = True
+        self._restop_due = False            # the link was lost: no stop confirmed since
+        self._restop_lock = asyncio.Lock()
+
+    async def events(self) -> AsyncIterator[dict[str, Any]]:
+        """The backend's events, each logged on `/robot/event`, with the link followed.
+
+        A `link_restored` is handed on only after the safe stop was sent again (and answered or
+        given up on), so whoever resumes on it finds the robot told to be still and silent.
+        """
+        async for event in self.backend.events():
+            self.bus.publish(ROBOT_EVENT, dict(event))
+            kind = event.get("kind")
+            if kind in ("link_lost", "link_restored"):
+                self.link_up = kind == "link_restored"
+                self._restop_due = True
+            if kind == "link_restored":
+                await self._restop()
+            yield event
+
+    async def _restop(self) -> StopOutcome | None:
+        """The safe stop again, if no stop was confirmed since the link was lost (None: none due)."""
+        async with self._restop_lock:       # concurrent callers: one stop, the others see its outcome
+            if not self._restop_due:
+                return None
+            return await self.stop()
+
+    async def _stopped_before(self, op: str) -> None:
+        """Refuse `op` while the robot has not confirmed a stop since the link was lost."""
+        outcome = await self._restop()
+        if outcome is not None and outcome["status"] != "done":
+            raise RobotLinkError(f"{op} not sent: the robot did not confirm the safe stop after the link "
+                                 f"was lost ({outcome['reason']})")
 
     async def run(self, op: str, **args: Any) -> dict[str, Any]:
+        if self._restop_due:
+            await self._stopped_before(op)
         self._next_id += 1
         command_id = self._next_id
         self.bus.publish(ROBOT_COMMAND, {"op": op, "id": command_id, "args": args})
@@ -140,6 +181,8 @@ class Robot:
         except Exception as exc:  # a backend broke its promise never to raise: still say so
             outcome = unconfirmed(f"{type(exc).__name__}: {exc}")
         self._log_stop(command_id, outcome)
+        if outcome["status"] == "done":
+            self._restop_due = False
         return outcome
 
     def _log_stop(self, command_id: int, outcome: StopOutcome) -> None:

@@ -45,14 +45,21 @@ def warnings(log: LogContents) -> list[str]:
 
 def with_facade(tmp_path: Path, robot: FakeRobotProcess,
                 body: Callable[[Robot, ZmqFakeRobot], Awaitable[Any]]) -> tuple[Any, LogContents]:
-    """Run `body` with a Robot facade on a real-clock bus recorded to MCAP; return its result and the log."""
+    """Run `body` with a Robot facade over the fake robot process; return its result and the log."""
+    return with_backend(tmp_path, lambda: ZmqFakeRobot(robot.address), body)
+
+
+def with_backend(tmp_path: Path, make: Callable[[], Any],
+                 body: Callable[[Robot, Any], Awaitable[Any]]) -> tuple[Any, LogContents]:
+    """Run `body` with a Robot facade over `make()`'s connected backend, on a real-clock bus
+    recorded to MCAP; return its result and the log read back."""
     path = tmp_path / "stop.mcap"
 
     async def main() -> Any:
         bus = EventBus(SessionClock(asyncio.get_running_loop(), virtual=False))
         recorder = McapRecorder(path, metadata={"session_id": "stop-test"})
         bus.subscribe(recorder)
-        backend = ZmqFakeRobot(robot.address)
+        backend = make()
         await backend.connect()
         try:
             return await body(Robot(backend, bus), backend)
