@@ -47,6 +47,22 @@ class ScreenBackend(Protocol):
     async def close(self) -> None: ...
 
 
+def waiting_text(backend: ScreenBackend, screen: str) -> str:
+    """'waiting for the left screen to connect; not connected: left screen http://…, right screen http://…'.
+
+    A URL's token (pages on a non-loopback address) is left out: the text goes into the log.
+    """
+    url = getattr(backend, "url", None)
+    missing = [f"{s} screen" + (f" {_without_token(url(s))}" if url else "")
+               for s in SCREEN_NAMES if not backend.connected(s)]
+    return f"waiting for the {screen} screen to connect; not connected: " + ", ".join(missing)
+
+
+def _without_token(url: str) -> str:
+    base, sep, _ = url.partition("?")
+    return f"{base}?token=… (printed at start)" if sep else base
+
+
 class Screens:
     """The facade the behaviours call; every command is logged on `/screen/command`."""
 
@@ -76,9 +92,8 @@ class Screens:
         """Before a task that needs `screen`: wait for its page, telling the wizard why."""
         if self.backend.connected(screen):
             return
-        self.bus.publish(SESSION, {"kind": "warning", "reason": f"waiting for the {screen} screen to connect"})
-        await self.backend.wait_connected(screen)
-        self.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
+        self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, screen)})
+        await self.backend.wait_connected(screen)   # the session logs the connection (runtime/session.py)
 
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))

@@ -32,7 +32,7 @@ from runtime.errors import UserError
 from runtime.events import SCREEN_EVENT, SESSION
 from runtime.recorder import McapRecorder, sha256_of
 from runtime.robot import Robot, RobotBackend, RobotLinkError
-from runtime.screens import Screens
+from runtime.screens import SCREEN_NAMES, Screens
 
 SAFE_STOP_TIMEOUT_S = 3.0
 BLACK_REPORT_WAIT_S = 0.5  # how long the end of a session waits for the pages' last report
@@ -223,13 +223,22 @@ async def _follow_robot(robot: Robot, runner: Runner) -> None:
 
 
 async def _follow_screens(backend: Any, session: _Session) -> None:
+    """Log the pages' reports; `screen_lost` when a page drops, `screen_restored` only when a lost one is back.
+
+    A page's first connection is not a restoration: it is logged as its `/screen/event` `connected` only.
+    """
+    for screen in SCREEN_NAMES:   # the console's screens line starts from the truth, not "connected"
+        session.status.screens[screen] = "connected" if backend.connected(screen) else "not connected"
+    lost: set[str] = set()
     async for event in backend.events():
-        kind = event.get("kind")
+        kind, screen = event.get("kind"), str(event.get("screen"))
         session.bus.publish(SCREEN_EVENT, dict(event))
         if kind == "disconnected":
-            session.bus.publish(SESSION, {"kind": "screen_lost", "reason": f"{event.get('screen')} screen"})
-        elif kind == "connected":
-            session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{event.get('screen')} screen"})
+            lost.add(screen)
+            session.bus.publish(SESSION, {"kind": "screen_lost", "reason": f"{screen} screen"})
+        elif kind == "connected" and screen in lost:
+            lost.discard(screen)
+            session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
 
 
 async def run_session(options: SessionOptions) -> SessionResult:

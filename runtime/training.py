@@ -76,12 +76,20 @@ def summarise(codings: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
             "confusion_axes": "rows: configured value 0-3, columns: coded value 0-3"}
 
 
+def coding_cell(feature: str, coded: Any, played: Any, *, coder: str = "you coded") -> str:
+    """One feature's coding against what the robot played: 'RNA 1 ✓' or 'RJA: you coded 2, the robot played 3'.
+
+    Both values are named: a bare 'RJA 2 (was 3)' read as if the value had changed during the session.
+    """
+    if int(coded) == int(played):
+        return f"{feature} {coded} ✓"
+    return f"{feature}: {coder} {coded}, the robot played {played}"
+
+
 def feedback_text(result: Mapping[str, Any]) -> str:
-    """'robot 2: 3 of 4 right — RNA 1 ✓, RJA 2 (was 3), LANG 0 ✓, PNT 3 ✓'."""
-    cells = []
-    for feature, f in result["features"].items():
-        cells.append(f"{feature} {f['coded']} ✓" if f["correct"] else f"{feature} {f['coded']} (was {f['expected']})")
-    return f"robot {result['customisation']}: {result['correct']} of {result['total']} right — " + ", ".join(cells)
+    """'robot 2: 3 of 4 right — RNA 1 ✓; RJA: you coded 2, the robot played 3; LANG 0 ✓; PNT 3 ✓'."""
+    cells = [coding_cell(feature, f["coded"], f["expected"]) for feature, f in result["features"].items()]
+    return f"robot {result['customisation']}: {result['correct']} of {result['total']} right — " + "; ".join(cells)
 
 
 def training_report(events: Iterable[Event], *, as_json: bool = False) -> str | dict[str, Any]:
@@ -113,9 +121,8 @@ def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> l
     lines = [f"training: {summary['customisations']} robot(s), {summary['codings']} codings, accuracy "
              f"{_percent(summary['accuracy'])} ({summary['correct']}/{summary['codings']})"]
     for robot in robots:
-        cells = " ".join(f"{f}={robot['coded'][f]}" + ("" if robot['coded'][f] == robot['profile'][f]
-                                                       else f"(was {robot['profile'][f]})")
-                         for f in FEATURES if f in robot["coded"])
+        cells = "; ".join(coding_cell(f, robot["coded"][f], robot["profile"][f], coder="coded")
+                          for f in FEATURES if f in robot["coded"])
         lines.append(f"  robot {robot['customisation']}: {robot['correct']}/{robot['total']} right: {cells}")
     lines.append("  per feature: " + ", ".join(f"{f} {_percent(summary['per_feature'][f]['accuracy'])}"
                                               for f in FEATURES))

@@ -499,6 +499,13 @@ def test_trainee_codings_accuracy_and_confusion_matrices(tmp_path: Path) -> None
     assert isinstance(text, str) and f"accuracy {100 * summary['accuracy']:.0f}%" in text and "confusion" in text
     feedback = [p["text"] for p in log.topic("/wizard/prompt") if p["kind"] == "feedback"]
     assert len(feedback) == 5 and feedback[0].startswith("robot 1:")
+    for c in codings:   # each feature named with both values, never a bare "(was N)" that reads as a change
+        said = (f"{c['feature']} {c['coded']} ✓" if c["correct"] else
+                f"{c['feature']}: you coded {c['coded']}, the robot played {c['expected']}")
+        assert said in feedback[c["customisation"] - 1]
+        if not c["correct"]:
+            assert f"{c['feature']}: coded {c['coded']}, the robot played {c['expected']}" in text
+    assert all("(was" not in line for line in [*feedback, text])
 
 
 def test_training_report_of_a_log_without_codings_is_empty() -> None:
