@@ -55,7 +55,6 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from runtime.errors import UserError
-from runtime.recorder import _decode, _ns
 from runtime.events import (PHASE, PROFILE, ROBOT_COMMAND, ROBOT_EVENT, SCREEN_COMMAND, SCREEN_EVENT, SESSION,
                             STORY, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, WIZARD, WIZARD_PROMPT, Event)
 
@@ -701,15 +700,32 @@ def logged_json() -> json.JSONEncoder:
     return json.JSONEncoder(separators=(",", ":"), default=str)
 
 
+def _log_ns(seconds: float) -> int:
+    return max(0, int(round(seconds * 1e9)))      # the recorder's log and publish times
+
+
 def encode_logged(event: Event, encoder: json.JSONEncoder | None = None) -> LoggedRecord:
     """The event as the MCAP recorder writes it: topic, log time ns, publish time ns, JSON bytes."""
     payload = {"t": event.t, "seq": event.seq, **event.data}
-    return event.topic, _ns(event.t), _ns(event.wall), (encoder or logged_json()).encode(payload).encode()
+    return event.topic, _log_ns(event.t), _log_ns(event.wall), (encoder or logged_json()).encode(payload).encode()
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
 
 
 def decode_logged(record: LoggedRecord) -> Event | None:
-    """What `read_log` reads back from such a record."""
-    return _decode(*record)
+    """The event as `read_log` reads such a record back (None where it would skip it: NaN,
+    Infinity, not a JSON object). Kept here rather than calling the recorder's private decoder."""
+    topic, log_time, publish_time, raw = record
+    try:
+        payload = json.loads(raw, parse_constant=_no_constant)
+        if not isinstance(payload, dict):
+            return None
+        t, seq = float(payload.pop("t", log_time / 1e9)), int(payload.pop("seq", 0))
+    except (ValueError, TypeError, OverflowError, RecursionError):
+        return None
+    return Event(topic=topic, t=t, data=payload, seq=seq, wall=publish_time / 1e9)
 
 
 def as_logged(event: Event) -> Event:
