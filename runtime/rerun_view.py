@@ -773,10 +773,13 @@ class RerunView:
         self.failure: str | None = None
         self.sent_events = 0      # events handed to the child
         self.rows = 0             # rows the child sent to rerun (known once it is done)
-        # start_new_session: a Ctrl-C at the terminal reaches the session, which closes the view;
-        # the child ends when its stdin closes, also when the session's process is killed.
+        # Its own process group: a Ctrl-C at the terminal reaches the session only, which closes
+        # the view; the child ends when its stdin closes, also when the session's process is
+        # killed. Not its own session: with the kernel's autogroup scheduling, a new session is
+        # a new group with a CPU share equal to the session's whole process, and `nice` would
+        # count only inside it.
         self._child = subprocess.Popen(_child_argv(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                       env=_child_env(), start_new_session=True)
+                                       env=_child_env(), process_group=0)
         assert self._child.stdin is not None
         self._pipe = self._child.stdin.fileno()
         config = {"target": (target.kind, target.address, str(target.path) if target.path else None),
