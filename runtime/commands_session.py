@@ -14,6 +14,7 @@ from runtime.session import SessionOptions, SessionResult, run_session
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
 SIM_TASKS = ("JATT", "NAME")
+DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
 DEMO_RERUN = "save=auto"
 
 
@@ -33,6 +34,25 @@ def parse_sim_child(text: str) -> dict[str, int]:
     if missing:
         raise UserError(f"missing {', '.join(missing)} (example: JATT=2,NAME=3)", where="--sim-child")
     return profile
+
+
+def sim_child_for(scenario: object, option: str | None) -> dict[str, int]:
+    """`--sim-child`, checked; only storytelling scenarios have a simulated child (in a receiver
+    scenario the robot plays the child: its profile is `--profile`)."""
+    if getattr(scenario, "kind", "storytelling") == "receiver" and option is not None:
+        raise UserError("only storytelling scenarios have a simulated child; in a receiver scenario the robot "
+                        "plays the child (give its profile with --profile)", where="--sim-child")
+    return parse_sim_child(option if option is not None else DEFAULT_SIM_CHILD)
+
+
+def check_child_name(name: str | None) -> str | None:
+    """`--child-name`: left out means 'friend'; given, it must have letters the robot can say."""
+    if name is None:
+        return None
+    if not name.strip():
+        raise UserError("is empty: give the child's first name, or leave --child-name out for "
+                        "'friend'", where="--child-name")
+    return name.strip()
 
 
 ROBOT_SCHEMES = ("fake", "fake+tcp://", "fake+ipc://", "naoqi://")
@@ -59,8 +79,9 @@ def check_robot_spec(spec: str) -> None:
 def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
     p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
-    p.add_argument("--sim-child", default="JATT=2,NAME=2", metavar="JATT=L,NAME=L",
-                   help="the simulated child's true response profile, 1-4 per task")
+    p.add_argument("--sim-child", default=None, metavar="JATT=L,NAME=L",
+                   help=f"storytelling scenarios: the simulated child's true response profile, 1-4 per task "
+                        f"(default {DEFAULT_SIM_CHILD})")
     p.add_argument("--child-name", default=None, help="the name the robot uses (kept out of logs); default 'friend'")
     p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
     p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
@@ -118,7 +139,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
 
     receiver = receiver_session_options(scenario, args)  # --profile, --perception-script (checked)
     return SessionOptions(**receiver, scenario=scenario, robot=args.robot, wizard=args.wizard,
-                          sim_child=parse_sim_child(args.sim_child), child_name=args.child_name,
+                          sim_child=sim_child_for(scenario, args.sim_child), child_name=check_child_name(args.child_name),
                           participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
                           log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
                           console=not args.quiet, curve_keys=args.curve_keys, auto_resume=True)

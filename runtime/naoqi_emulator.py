@@ -601,6 +601,29 @@ def _check_listen(url: str) -> None:
         raise UserError(f"expected tcp://HOST:PORT (port 0 picks a free one), got {url!r}", where="--listen")
 
 
+def _listen_problem(url: str, qi_message: str) -> str:
+    """Why libqi could not listen, as a sentence: libqi says only "an error occurred when listening
+    to one of the requested endpoints:", so the address is tried with a plain socket for the reason."""
+    import errno
+    import socket
+
+    host, _, port = url.removeprefix("tcp://").rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+            probe.bind((host, int(port)))
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            return f"port {port} is already in use (another program listens there); pick another port, or 0 for a free one"
+        if exc.errno == errno.EADDRNOTAVAIL or isinstance(exc, socket.gaierror):
+            return f"{host} is not an address of this computer; use 127.0.0.1, 0.0.0.0 or one of its addresses"
+        if exc.errno == errno.EACCES:
+            return f"not allowed to listen on port {port} (ports below 1024 need privileges); pick a port above 1023"
+        return f"{exc.strerror or exc}."
+    first = qi_message.strip().splitlines()[0].rstrip(":") if qi_message.strip() else "libqi refused the address"
+    return f"{first} (libqi gave no reason)"
+
+
 def _open_record(path: Path | None) -> TextIO | None:
     if path is None:
         return None
@@ -625,7 +648,7 @@ def serve(listen: str, record: Path | None, *, time_scale: float = 1.0, ready: C
         session.listenStandalone(listen)
     except RuntimeError as exc:
         log.close()
-        raise UserError(f"cannot listen on {listen}: {str(exc).splitlines()[0]}", where="--listen") from None
+        raise UserError(f"cannot listen on {listen}: {_listen_problem(listen, str(exc))}", where="--listen") from None
     for name, service in nao.services.items():
         session.registerService(name, service)
     endpoint = next((e for e in session.endpoints() if e.startswith("tcp://")), listen)

@@ -703,11 +703,12 @@ def parse_total_range(text: str | int | tuple[int, int] | Sequence[int]) -> tupl
         values = [int(p) for p in parts]
     except ValueError:
         raise UserError(f"total range must look like A-B or A (whole numbers 0-28), not {text!r}") from None
-    if len(values) == 1:
-        return values[0], values[0]
-    if len(values) != 2:
+    if len(values) not in (1, 2):
         raise UserError(f"total range must look like A-B, not {text!r}")
-    return values[0], values[1]
+    lo, hi = values[0], values[-1]
+    if not 0 <= lo <= hi <= 28:  # checked here too, so a --profile names the option (TotalRange checks again)
+        raise UserError(f"total range {text.strip()!r} must lie within 0-28 with min ≤ max")
+    return lo, hi
 
 
 # =========================================================================== DB-MMS

@@ -48,6 +48,11 @@ PERCEPTION_KINDS = ("word", "touch", "sound")
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort",
                   "mark")
 POLL_S = 0.1
+SCRIPT_MAX_S = 24 * 3600   # the last time a perception script line may have
+# The keys of a perception script line besides "t" and "event" ("kind" is taken for "event"), by
+# event kind: what runtime.fake_robot.validate_perception reads.
+SCRIPT_KEYS: dict[str, tuple[str, ...]] = {"word": ("text", "confidence", "azimuth_deg"), "touch": ("sensor",),
+                                           "sound": ("azimuth_deg", "energy")}
 # What the simulated therapist does in each task: the levels of table 5.1, lowest first.
 THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("NAME", ("name_therapist", "name_familiar", "touch")),
@@ -95,14 +100,29 @@ def _script_line(text: str, path: Path, number: int, validate: Callable[[Any], d
     if not isinstance(item, dict):
         raise UserError("each line is a JSON object", file=path, where=where)
     t = item.get("t")
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t <= 24 * 3600:
-        raise UserError("'t' (seconds from the start) must be a number from 0", file=path, where=where)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t <= SCRIPT_MAX_S:
+        got = "it is missing" if t is None else f"got {json.dumps(t)[:40]}"
+        raise UserError(f"'t' (seconds from the start) must be a number from 0 to {SCRIPT_MAX_S} (24 h), {got}",
+                        file=path, where=where)
     raw = {k: v for k, v in item.items() if k != "t"}
+    _refuse_unknown_keys(raw, path, where)
     try:
         validate(raw)
     except ValueError as exc:
         raise UserError(str(exc), file=path, where=where) from None
     return ScriptEvent(t=float(t), event=raw, line=number)
+
+
+def _refuse_unknown_keys(raw: dict[str, Any], path: Path, where: str) -> None:
+    """A misspelt key ("azimuth" for "azimuth_deg") would be dropped silently: refuse it."""
+    kind = raw.get("event", raw.get("kind"))
+    if not isinstance(kind, str) or kind not in SCRIPT_KEYS:
+        return  # validate_perception names the kinds
+    known = ["t", "event", *SCRIPT_KEYS[kind]]
+    for key in raw:
+        if key not in known and key != "kind":
+            raise UserError(f"unknown key {json.dumps(key)} for a \"{kind}\" event (known: {', '.join(known)})",
+                            file=path, where=where)
 
 
 # --- recognition (table 5.1) -------------------------------------------------------------------------------

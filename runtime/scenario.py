@@ -209,6 +209,7 @@ def load_scenario(path: Path) -> LoadedScenario:
     if kind != "storytelling":
         raise UserError(f"unknown scenario kind {kind!r}: expected 'storytelling' or 'receiver'",
                         file=path, where="kind")
+    _refuse_a_story(raw, path)
     scenario = validate(Scenario, raw, path)
     story_path = file_at(path.parent, scenario.session.story)
     if story_path is None:
@@ -219,6 +220,49 @@ def load_scenario(path: Path) -> LoadedScenario:
     if needed > len(story.story.parts):
         raise UserError(f"the phases need {needed} story parts (assessment.parts + main.parts) "
                         f"but the story has {len(story.story.parts)}", file=path, where="main.parts")
-    if scenario.main.params is not None and file_at(path.parent, scenario.main.params) is None:
-        raise UserError(f"parameter file not found: {scenario.main.params}", file=path, where="main.params")
-    return LoadedScenario(scenario, path, story)
+    loaded = LoadedScenario(scenario, path, story)
+    _check_params(loaded)
+    return loaded
+
+
+STORY_KEYS = ("theme_clip", "greeting", "farewell", "parts")
+
+
+def _refuse_a_story(raw: dict[str, Any], path: Path) -> None:
+    """A story file given where a scenario is expected gets told so, not eleven unknown keys."""
+    if "session" in raw:
+        return
+    found = [key for key in STORY_KEYS if key in raw]
+    if len(found) >= 2:
+        listed = ", ".join(f"[[{k}]]" if k == "parts" else f"[{k}]" if isinstance(raw[k], dict) else k
+                           for k in found)
+        raise UserError(f"this is a story file, not a scenario (it has {listed}); give a scenario, whose "
+                        "[session] story = \"…\" names this story", file=path)
+
+
+def _check_params(loaded: LoadedScenario) -> None:
+    """`[main] params` is loaded exactly as a session loads it (and planned with once per task), so
+    `validate` catches what `run` would only find at the first task in mode 'optimal'."""
+    relative = loaded.scenario.main.params
+    if relative is None:
+        return
+    params_path = file_at(loaded.path.parent, relative)
+    if params_path is None:
+        raise UserError(f"parameter file not found: {relative}", file=loaded.path, where="main.params")
+    from runtime import planning
+
+    try:
+        planner = loaded._optimal_planner
+        if planner is None:  # mode 'optimal' is not used, but the file it names must still be right
+            planning.load_params(params_path)
+            return
+        for task in PLANNED_TASKS:
+            planner(task, 1, loaded.scenario.timing.horizon)
+    except UserError as exc:
+        if exc.file is not None:
+            raise
+        raise UserError(f"{exc.problem} (mode 'optimal' plans {' and '.join(PLANNED_TASKS)} with the "
+                        "'basic' model)", file=params_path) from None
+
+
+PLANNED_TASKS = ("JATT", "NAME")

@@ -16,7 +16,8 @@ Profile distributions (`--profiles`), per task, tasks separated by `,` or `;`:
 
 * `uniform` — levels 1-4 equally likely (the default for a task that is not named);
 * `JATT=2` — always level 2;
-* `JATT=1:0.5,2:0.3,3:0.2` — level:weight pairs (weights need not sum to 1).
+* `JATT=1:0.5,2:0.3,3:0.2` — level:probability pairs (they must add up to 1; levels left out
+  have probability 0).
 
 e.g. `uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform`.
 """
@@ -64,6 +65,7 @@ class ProfileDistribution:
 
 _UNIFORM = tuple(1.0 / len(LEVELS) for _ in LEVELS)
 _WHERE = "--profiles"
+PROBABILITY_TOLERANCE = 1e-6
 
 
 def parse_profiles(text: str | None) -> ProfileDistribution:
@@ -95,19 +97,20 @@ def _task_weights(task: str, value: str) -> tuple[float, ...]:
     for pair in (p.strip() for p in value.split(",")):
         level_text, sep, weight_text = pair.partition(":")
         if not sep:
-            raise UserError(f"{task}: expected LEVEL:WEIGHT pairs, got {pair!r}", where=_WHERE)
+            raise UserError(f"{task}: expected LEVEL:PROBABILITY pairs, got {pair!r}", where=_WHERE)
         level = _level(task, level_text)
         try:
             weight = float(weight_text)
         except ValueError:
-            raise UserError(f"{task}: the weight of level {level} is not a number: {weight_text.strip()!r}",
+            raise UserError(f"{task}: the probability of level {level} is not a number: {weight_text.strip()!r}",
                             where=_WHERE) from None
         if not math.isfinite(weight) or weight < 0:
-            raise UserError(f"{task}: weights must be numbers ≥ 0, got {weight_text.strip()!r}", where=_WHERE)
+            raise UserError(f"{task}: probabilities must be numbers ≥ 0, got {weight_text.strip()!r}", where=_WHERE)
         raw[level] += weight
     total = sum(raw.values())
-    if total <= 0:
-        raise UserError(f"{task}: the weights add up to 0", where=_WHERE)
+    if abs(total - 1.0) > PROBABILITY_TOLERANCE:
+        raise UserError(f"{task}: the probabilities of the levels must add up to 1, but they add up to {total:.6g} "
+                        f"(in {value!r})", where=_WHERE)
     return tuple(raw[level] / total for level in LEVELS)
 
 

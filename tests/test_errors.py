@@ -43,7 +43,7 @@ SCENARIO_CASES = {
     "unknown key": (replace("horizon = 4", "horizont = 4"), "timing.horizont", "unknown key"),
     "negative timeout": (replace("trial_timeout_s = 1.0", "trial_timeout_s = -1"), "timing.trial_timeout_s",
                          "greater than 0"),
-    "horizon not a number": (replace("horizon = 4", 'horizon = "four"'), "timing.horizon", "integer"),
+    "horizon not a number": (replace("horizon = 4", 'horizon = "four"'), "timing.horizon", "whole number"),
     "unknown mode": (replace('modes = ["therapy", "explore"]', 'modes = ["therapy", "random"]'), "main.modes[1]",
                      "therapy"),
     "first mode not listed": (replace('first_mode = "therapy"', 'first_mode = "optimal"'), "main",

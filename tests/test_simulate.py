@@ -76,8 +76,8 @@ def test_profiles_are_drawn_from_the_distribution() -> None:
     ("uniform", (0.25,) * 4, (0.25,) * 4),
     ("JATT=2,NAME=3", (0, 1, 0, 0), (0, 0, 1, 0)),
     ("name=4", (0.25,) * 4, (0, 0, 0, 1)),
-    ("JATT=1:1,2:3;NAME=uniform", (0.25, 0.75, 0, 0), (0.25,) * 4),
-    ("JATT=1:0.5,2:0.5,NAME=2:2,4:2", (0.5, 0.5, 0, 0), (0, 0.5, 0, 0.5)),
+    ("JATT=1:0.25,2:0.75;NAME=uniform", (0.25, 0.75, 0, 0), (0.25,) * 4),
+    ("JATT=1:0.5,2:0.5,NAME=2:0.5,4:0.5", (0.5, 0.5, 0, 0), (0, 0.5, 0, 0.5)),
 ])
 def test_profile_distribution_syntax(text: str, jatt: tuple[float, ...], name: tuple[float, ...]) -> None:
     dist = parse_profiles(text)
