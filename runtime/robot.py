@@ -48,6 +48,7 @@ PLACES = ("screen_left", "screen_right", "child", "familiar", "therapist", "obje
 
 StopOutcome = dict[str, Any]   # {"status": "done"} | {"status": "unconfirmed", "reason": str}
 STOP_CANCELLED = "cancelled before the robot confirmed the stop"
+RESTOP_TIMEOUT_S = 3.0   # a backend's stop that hangs must not hold up the robot's events for longer
 
 
 class RobotLinkError(RuntimeError):
@@ -112,7 +113,11 @@ class Robot:
         async with self._restop_lock:       # concurrent callers: one stop, the others see its outcome
             if not self._restop_due:
                 return None
-            return await self.stop()
+            try:
+                async with asyncio.timeout(RESTOP_TIMEOUT_S):
+                    return await self.stop()
+            except TimeoutError:                # logged by stop() as cancelled: unconfirmed
+                return unconfirmed(STOP_CANCELLED)
 
     async def _stopped_before(self, op: str) -> None:
         """Refuse `op` while the robot has not confirmed a stop since the link was lost."""
