@@ -11,8 +11,7 @@ from typing import Any
 from runtime.analysis import TRIAL_COLUMNS, SessionFacts
 from runtime.errors import UserError
 from runtime.events import RECEIVER, TRAINING
-from runtime.recorder import LogContents, read_log
-
+from runtime.recorder import LogContents, printable, read_log
 
 
 def receiver_note(path: Path) -> str:
@@ -37,7 +36,14 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
         print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
               f"read {len(contents.events)} intact events anyway (`nao-session recover` rewrites it)",
               file=sys.stderr)
+    print_warnings(contents)
     return contents, SessionFacts.from_events(contents.events)
+
+
+def print_warnings(contents: LogContents) -> None:
+    """One stderr line per kind of bad message (runtime.recorder.LogContents.warning_lines)."""
+    for line in contents.warning_lines():
+        print(f"nao-session: warning: {line}", file=sys.stderr)
 
 
 def is_receiver_session(contents: LogContents, facts: SessionFacts) -> bool:
@@ -49,7 +55,8 @@ def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
     kind = "receiver" if is_receiver_session(contents, facts) else "storytelling"
     return {"session": contents.session, "kind": kind, "damaged": contents.damaged, "outcome": facts.outcome,
             "phases": [{"phase": p, "t": t} for p, t in facts.phases], "profile": facts.profile,
-            "instances": facts.instances, "trials": facts.trials}
+            "instances": facts.instances, "trials": facts.trials,
+            "problems": [p.as_json() for p in contents.problems]}
 
 
 def write_csv(path: Path, contents: LogContents, facts: SessionFacts) -> int:
@@ -94,5 +101,5 @@ def _inspect_command(args: argparse.Namespace) -> int:
         why = f" (only the header: {receiver_note(args.log)})" if is_receiver_session(contents, facts) else ""
         print(f"wrote {n} trials to {args.csv}{why}")
     else:
-        print("\n".join(table(contents, facts)))
+        print("\n".join(printable(line) for line in table(contents, facts)))
     return 0

@@ -35,6 +35,8 @@ def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect:
 
     started = time.perf_counter()
     contents = read_log(log)
+    for line in contents.warning_lines():  # bad messages, left out (runtime.recorder)
+        print(f"nao-session: warning: {line}", file=sys.stderr)
     targets: list[Target] = [Target("save", path=save)] if save is not None else []
     if spawn:
         targets.append(parse_target("spawn", None))

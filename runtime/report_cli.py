@@ -95,7 +95,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 # --- reading logs -----------------------------------------------------------------------------
 
 def read_logs(paths: Sequence[Path]) -> list["LogContents"]:
-    """Read each log (tolerantly); say on stderr when one is damaged, and use what is intact."""
+    """Read each log (tolerantly); say on stderr when one is damaged or has bad messages, use the valid rest."""
+    from runtime.inspect_log import print_warnings
     from runtime.recorder import read_log
 
     logs = []
@@ -106,6 +107,7 @@ def read_logs(paths: Sequence[Path]) -> list["LogContents"]:
         if contents.damaged:
             print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
                   f"reading its {len(contents.events)} intact events anyway", file=sys.stderr)
+        print_warnings(contents)
         logs.append(contents)
     return logs
 
@@ -359,6 +361,8 @@ def _training_lines(logs: Sequence["LogContents"]) -> list[str]:
 
 
 def _report_command(args: argparse.Namespace) -> int:
+    from runtime.recorder import printable
+
     logs = read_logs(args.logs)
     table = MetricsTable()
     for contents in logs:
@@ -366,6 +370,9 @@ def _report_command(args: argparse.Namespace) -> int:
     rows = table.rows()
     if args.json:
         document: dict[str, Any] = {"logs": [str(c.path) for c in logs], "metrics": [r.as_dict() for r in rows]}
+        problems = {str(c.path): [p.as_json() for p in c.problems] for c in logs if c.problems}
+        if problems:
+            document["problems"] = problems
         training = _training_reports(logs)
         if training:
             document["training"] = training
@@ -379,7 +386,7 @@ def _report_command(args: argparse.Namespace) -> int:
     print("\n".join(format_table(rows)))
     training_lines = _training_lines(logs)
     if training_lines:
-        print("\n".join(training_lines))
+        print("\n".join(printable(line) for line in training_lines))
     return 0
 
 
