@@ -271,7 +271,18 @@ def compile_schema(schema: Any) -> Check | None:
               _object_check(schema)]
     if any(c is False for c in checks):
         return None
-    parts = [c for c in checks if c is not None and c is not False]
+    return _all_of([c for c in checks if c is not None and c is not False])  # type: ignore[misc]
+
+
+def _all_of(parts: list[Check]) -> Check:
+    """One check doing all of `parts` (unrolled for the usual one or two: this runs per message)."""
+    if not parts:
+        return lambda value: True
+    if len(parts) == 1:
+        return parts[0]
+    if len(parts) == 2:
+        first, second = parts
+        return lambda value: first(value) and second(value)
     return lambda value: all(check(value) for check in parts)
 
 
@@ -486,12 +497,15 @@ class _LogReader:
 _COMPILED: dict[str, Check | None] = {topic: compile_schema(schema) for topic, schema in SCHEMAS.items()}
 
 
+_STRICT_JSON = json.JSONDecoder(parse_constant=_reject_constant)  # NaN and Infinity are not JSON
+
+
 def _decode(channel: _Channel, log_time: int, publish_time: int, sequence: int, raw: bytes) -> Event:
     """One message as an Event (times from the MCAP record when the payload lacks them)."""
     if channel.encoding != "json":
         raise _Undecodable(f"message encoding {printable(channel.encoding, 40)!r}, expected 'json'")
     try:
-        payload = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        payload = _STRICT_JSON.decode(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise _Undecodable("not UTF-8 text") from None
     except RecursionError:

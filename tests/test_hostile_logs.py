@@ -411,3 +411,20 @@ def test_schemas_outside_the_subset_are_left_to_jsonschema() -> None:
     assert compile_schema({"type": "object", "additionalProperties": False}) is None
     assert compile_schema({"enum": [1, 2]}) is None
     assert compile_schema({"type": "object", "properties": {"a": {"oneOf": []}}}) is None
+
+
+def test_a_schema_outside_the_subset_is_checked_by_jsonschema_itself(tmp_path: Path) -> None:
+    from mcap.records import Schema
+
+    from runtime.recorder import LogContents, _LogReader
+
+    reader = _LogReader(LogContents(path=tmp_path / "x.mcap"))
+    reader.channel(1, PHASE, "json", Schema(id=1, data=b"{}", encoding="jsonschema", name="nao_session.phase"))
+    reader.channels[1].check = None  # as for a schema compile_schema leaves to jsonschema
+    reader.message(1, 10**9, 0, 1, payload(1.0, 1, phase="main"))
+    reader.message(1, 2 * 10**9, 0, 2, payload(2.0, 2, phase=3))
+    reader.message(1, 3 * 10**9, 0, 3, payload(3.0, 3, mode="x"))
+    assert [e.data["phase"] for e in reader.contents.events] == ["main"]
+    assert [(p.count, p.sequence, p.detail) for p in reader._problems.values()] == [(2, 2, "")]
+    (problem,) = reader.finish().problems
+    assert problem.detail == "phase: 3 is not of type 'string'"
