@@ -11,6 +11,7 @@ one is expected.
 """
 from __future__ import annotations
 
+import contextlib
 import re
 import tomllib
 import types
@@ -131,7 +132,8 @@ def describe_error(model: type[BaseModel], error: dict[str, Any]) -> str:
         return f"must be one of {', '.join(_expected_values(error))}{_got(error)}"
     plain = _PLAIN.get(kind)
     if plain is not None:
-        return plain.format(**ctx) + _got(error)
+        with contextlib.suppress(KeyError, IndexError, ValueError):
+            return plain.format(**{k: f"{v:g}" if isinstance(v, float) else v for k, v in ctx.items()}) + _got(error)
     message = str(error["msg"]).replace("Input should be", "must be")
     return message + _got(error)
 
