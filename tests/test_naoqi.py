@@ -331,7 +331,9 @@ def test_link_loss_pauses_and_resumes_at_the_interrupted_trial(smoke_run: Sessio
     kinds = [(e["kind"], e.get("reason", "")) for e in log.topic(SESSION)]
     names = [k for k, _ in kinds]
     lost, pause, restored, resume = (names.index(k) for k in ("link_lost", "pause", "link_restored", "resume"))
-    assert lost < pause < restored < resume
+    # Either detection may come first: the heartbeat's link_lost (which pauses), or a command that
+    # failed on the dead link (RobotLinkError pauses at once, link_lost follows); both precede the rest.
+    assert max(lost, pause) < restored < resume
     assert "link" in kinds[pause][1] and "naoqi://127.0.0.1" in kinds[pause][1]
     assert not smoke_run.resume_while_down and smoke_run.resume_after
     refused = [w for w in log.topic(WIZARD) if w["action"] == "resume" and not w["accepted"]]
