@@ -944,8 +944,14 @@ class RerunView:
 # --- the child process --------------------------------------------------------------------------------
 
 def _report(**fields: Any) -> None:
-    sys.stdout.write(REPORT_PREFIX + json.dumps(fields) + "\n")
-    sys.stdout.flush()
+    """One line to the session's process; if it is gone, nobody listens (and nothing is printed)."""
+    try:
+        sys.stdout.write(REPORT_PREFIX + json.dumps(fields) + "\n")
+        sys.stdout.flush()
+    except OSError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())    # so that the exit-time flush has nowhere to fail
+        os.close(devnull)
 
 
 def child_main() -> int:
