@@ -32,7 +32,13 @@ PROTOCOL_VERSION = 1
 SPEECH_CHARS_PER_S = 14.0      # NAO's TTS at normal speed speaks about 14 characters a second
 SPEECH_MIN_S = 0.4
 DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
-PERCEPTION_KINDS = ("touch", "word", "sound")
+# The keys a perception event of each kind may have besides its kind ("event", or "kind"): what
+# validate_perception reads. Any other key is refused (a misspelt "azimuth" would be dropped
+# silently); perception scripts (runtime.receiver) use the same table.
+PERCEPTION_KEYS: dict[str, tuple[str, ...]] = {"touch": ("sensor",), "word": ("text", "confidence", "azimuth_deg"),
+                                               "sound": ("azimuth_deg", "energy")}
+PERCEPTION_KINDS = tuple(PERCEPTION_KEYS)
+KEY_SHOWN_MAX = 60  # characters of an unknown key quoted in an error
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
 WATCHDOG_S = 1.0
@@ -218,6 +224,7 @@ def validate_perception(event: Any) -> dict[str, Any]:
     kind = event.get("event", event.get("kind"))
     if kind not in PERCEPTION_KINDS:
         raise ValueError(f"perception event kind must be one of {', '.join(PERCEPTION_KINDS)}, not {kind!r}")
+    _refuse_unknown_keys(event, kind)
     clean: dict[str, Any] = {"kind": kind}
     if kind == "word":
         if not isinstance(event.get("text"), str) or not event["text"].strip():
@@ -235,6 +242,18 @@ def validate_perception(event: Any) -> dict[str, Any]:
         clean["azimuth_deg"] = _number(event, "azimuth_deg", 0.0, -180.0, 180.0)
         clean["energy"] = _number(event, "energy", 1.0, 0.0, 1e6)
     return clean
+
+
+def _refuse_unknown_keys(event: dict[Any, Any], kind: str) -> None:
+    known = ("event", *PERCEPTION_KEYS[kind])
+    for key in event:
+        if key not in known and key != "kind":
+            raise ValueError(f'unknown key {_shown_key(key)} for a "{kind}" event (known: {", ".join(known)})')
+
+
+def _shown_key(key: Any) -> str:
+    text = json.dumps(key) if isinstance(key, str) else repr(key)
+    return text if len(text) <= KEY_SHOWN_MAX else text[:KEY_SHOWN_MAX - 1] + "…"
 
 
 def _finite(value: float) -> bool:

@@ -39,6 +39,7 @@ from behaviours.receiver import (ACTIONS, FEATURES, TASK_FEATURES, ReceiverBehav
                                  draw_random_gazes, perform_blend)
 from runtime.errors import UserError
 from runtime.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZARD, WIZARD_PROMPT, Event
+from runtime.fake_robot import PERCEPTION_KEYS
 from runtime.receiver_scenario import (ReceiverProfile, ReceiverProgram, normalise_phrase, profile_spec_for,
                                        resolve_profiles)
 from runtime.training import FEATURE_NAMES, TrainingLog, feedback_text
@@ -50,9 +51,8 @@ WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "co
 POLL_S = 0.1
 SCRIPT_MAX_S = 24 * 3600   # the last time a perception script line may have
 # The keys of a perception script line besides "t" and "event" ("kind" is taken for "event"), by
-# event kind: what runtime.fake_robot.validate_perception reads.
-SCRIPT_KEYS: dict[str, tuple[str, ...]] = {"word": ("text", "confidence", "azimuth_deg"), "touch": ("sensor",),
-                                           "sound": ("azimuth_deg", "energy")}
+# event kind: the fake robot's own table, so a script and a ZeroMQ inject accept the same keys.
+SCRIPT_KEYS: dict[str, tuple[str, ...]] = PERCEPTION_KEYS
 # What the simulated therapist does in each task: the levels of table 5.1, lowest first.
 THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("NAME", ("name_therapist", "name_familiar", "touch")),
