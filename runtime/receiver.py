@@ -20,6 +20,14 @@ Per robot customisation (one profile) the runner
 
 Task episodes: the attempts of a task are counted from its first action; a response, an action
 of another task or `perception.episode_reset_s` without an action of the task start a new count.
+
+Robot link faults (docs/receiver.md, "When the robot link fails"): a lost link, or a robot command
+failing with `RobotLinkError` (whichever comes first), pauses the session with the reason; the
+response under way is logged `response_interrupted` with its reason, never `response_done`, and
+the worker lives on. While paused, perceived actions are logged as ignored. Once the link is back
+(the Robot facade has stopped the robot again) the operator resumes (the simulated operator in
+simulated runs); the robot goes back to its idle and responds to the next actions. A cut
+response is not replayed.
 """
 from __future__ import annotations
 
@@ -42,6 +50,7 @@ from runtime.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZA
 from runtime.fake_robot import PERCEPTION_KEYS
 from runtime.receiver_scenario import (ReceiverProfile, ReceiverProgram, normalise_phrase, profile_spec_for,
                                        resolve_profiles)
+from runtime.robot import RobotLinkError
 from runtime.training import FEATURE_NAMES, TrainingLog, feedback_text
 from runtime.wizard import input_record
 
@@ -348,6 +357,10 @@ class ReceiverRunner:
         self._stop = asyncio.Event()       # abort confirmed: leave now
         self._abort_pending = False
         self._paused = False
+        self._pause_reason = ""
+        self._resumed = asyncio.Event()    # set while not paused
+        self._resumed.set()
+        self._resuming: asyncio.Task[None] | None = None   # the idle after a resume
         self._last_activity = 0.0
         self._tasks: set[asyncio.Task[Any]] = set()
         self.bus.subscribe(self)
@@ -361,7 +374,7 @@ class ReceiverRunner:
         if self.script is not None:
             self.bus.publish(RECEIVER, {"kind": "script", "path": str(self.script_path), "events": len(self.script)})
         try:
-            await self.robot.posture("Stand")
+            await self._robot_step(lambda: self.robot.posture("Stand"))
             profiles = resolve_profiles(self.spec, self.cfg, self.rng)
             for index, profile in enumerate(profiles, 1):
                 await self._customisation(index, len(profiles), profile)
@@ -382,19 +395,19 @@ class ReceiverRunner:
         self.bus.publish(SESSION, {"kind": "customisation", "reason": announcement})
         self.bus.publish(WIZARD_PROMPT, {"kind": "customisation", "customisation": index,
                                          "text": f"{announcement} — NAME, JATT, SNACK in any order; e = done"})
-        await self._idle()
+        await self._robot_step(self._idle)
         worker = self._spawn(self._worker())
         # Script times count from the session's start for the first robot, from each later robot's start.
         driver = self._spawn(self._drive(0.0 if index == 1 else started))
         ended = self._spawn(self._end.wait())
         try:
-            await self._until(driver, ended)
+            await self._until(driver, ended, worker)   # a worker that died of a bug ends the session
         finally:
             driver.cancel()
             ended.cancel()
             await self._wait_responses_or_stop(worker)
             self.current = None
-        await self._idle()
+        await self._settle()
         if self.cfg.training.codings:
             self.bus.publish(PHASE, {"phase": f"coding robot {index}"})
             await self._collect_codings(index, profile)
@@ -439,6 +452,35 @@ class ReceiverRunner:
             if not future.cancelled() and future.exception() is not None:
                 raise future.exception()  # type: ignore[misc]
 
+    async def _until_resumed(self) -> None:
+        """Return at once unless paused; else when the operator resumes (_Aborted on an abort)."""
+        while self._paused:
+            resumed = self._spawn(self._resumed.wait())
+            try:
+                await self._until(resumed)
+            finally:
+                resumed.cancel()
+
+    async def _robot_step(self, step: Callable[[], Any]) -> None:
+        """A robot step of the session's own flow (stand up, idle before a robot): not while paused;
+        a link problem pauses the session and the step is tried again after the resume."""
+        while True:
+            await self._until_resumed()
+            try:
+                await step()
+                return
+            except RobotLinkError as exc:
+                self.request_pause(f"robot link problem: {exc}")
+
+    async def _settle(self, *, leds: bool = False) -> None:
+        """Back to the idle, unless paused (the robot was stopped; the next robot's start waits)."""
+        if self._paused:
+            return
+        try:
+            await self._idle(leds=leds)
+        except RobotLinkError as exc:
+            self.request_pause(f"robot link problem: {exc}")
+
     async def _wait_responses_or_stop(self, worker: asyncio.Task[None]) -> None:
         """Let the response under way finish (unless aborting), then stop the worker."""
         if not self._stop.is_set():
@@ -473,6 +515,11 @@ class ReceiverRunner:
     async def _worker(self) -> None:
         while True:
             response = await self._queue.get()
+            if self._resuming is not None:   # the idle after a resume first, then the response
+                with contextlib.suppress(Exception):
+                    await asyncio.shield(self._resuming)
+            if self._paused:                 # paused while waiting: the queue was cleared, drop it too
+                continue
             self._response_task = asyncio.create_task(self._respond(response))
             try:
                 await self._response_task
@@ -480,6 +527,8 @@ class ReceiverRunner:
                 if (task := asyncio.current_task()) is not None and task.cancelling():
                     self._response_task.cancel()
                     raise
+            except RobotLinkError as exc:   # a command failed before (or without) a link_lost event
+                self.request_pause(f"robot link problem: {exc}")
             finally:
                 self._response_task = None
                 self._last_activity = self.clock.now()
@@ -503,9 +552,26 @@ class ReceiverRunner:
             await perform_blend(decision.behaviours, ctx)
             await self._idle(leds=any(b.uses_leds for b in decision.behaviours))
         except asyncio.CancelledError:
-            self.bus.publish(RECEIVER, {"kind": "response_interrupted", **info})
+            self._cut(info, self._cut_reason())
+            raise
+        except RobotLinkError as exc:
+            self._cut(info, f"robot link problem: {exc}")
             raise
         self.bus.publish(RECEIVER, {"kind": "response_done", **info})
+
+    def _cut_reason(self) -> str:
+        if self._stop.is_set():
+            return "session aborted"
+        if self._paused:
+            return f"paused: {self._pause_reason}"
+        return "session ended"
+
+    def _cut(self, info: dict[str, Any], reason: str) -> None:
+        """Log a response that did not run to its end; on a fault, tell the operator it does not count."""
+        self.bus.publish(RECEIVER, {"kind": "response_interrupted", **info, "reason": reason})
+        if "link" in reason:
+            self.bus.publish(SESSION, {"kind": "warning", "reason": f"response {info['response']} ({info['task']}) "
+                                       f"was cut ({reason}); after the resume, perform the action again"})
 
     @property
     def busy(self) -> bool:
@@ -589,13 +655,24 @@ class ReceiverRunner:
         """Hand a perception event to the fake robot (in-process, or over ZeroMQ)."""
         backend = self.robot.backend
         self._last_activity = self.clock.now()
+        if not self.link_up or getattr(backend, "link_up", True) is False:
+            self._not_delivered(event, "the robot link is down: not injected")
+            return
         self.bus.publish(RECEIVER, {"kind": "injected", "event": event})
         if hasattr(backend, "inject"):
             backend.inject(event)
         elif hasattr(backend, "request"):
-            await backend.request({"type": "inject", "event": event}, expect="injected")
+            try:
+                await backend.request({"type": "inject", "event": event}, expect="injected")
+            except (TimeoutError, RobotLinkError) as exc:   # the robot froze or went away meanwhile
+                self._not_delivered(event, f"the robot did not confirm the injection ({exc or 'no answer'})")
         else:
             raise RuntimeError(f"the {backend.name} robot cannot take injected perception events")
+
+    def _not_delivered(self, event: dict[str, Any], reason: str) -> None:
+        source = _source({"kind": event.get("event", event.get("kind")), **event})
+        self.bus.publish(RECEIVER, {"kind": "ignored", "perceived": source, "reason": reason,
+                                    "t_perceived": self.clock.now()})
 
     async def _play_script(self, start: float) -> None:
         assert self.script is not None
@@ -610,6 +687,7 @@ class ReceiverRunner:
             responded = False
             for action in actions:
                 for _ in range(reps):
+                    await self._until_resumed()      # a therapist waits for the operator's resume too
                     before = self.responses
                     await self.inject(self.perception_for(action))
                     await self.clock.sleep(gap)
@@ -735,14 +813,18 @@ class ReceiverRunner:
         if not self.link_up:
             return False, "the robot link is down: wait for it to come back"
         self._paused = False
+        self._resumed.set()
         self.bus.publish(SESSION, {"kind": "resume"})
-        self._spawn(self._idle())
+        if self.current is not None:
+            self._resuming = self._spawn(self._settle())
         return True, ""
 
     def request_pause(self, reason: str) -> None:
         if self._paused:
             return
         self._paused = True
+        self._pause_reason = reason
+        self._resumed.clear()
         self.bus.publish(SESSION, {"kind": "pause", "reason": reason})
         while not self._queue.empty():
             self._queue.get_nowait()
@@ -764,9 +846,14 @@ class ReceiverRunner:
             self.request_pause(f"robot link lost {detail}".strip())
 
     def attach_simulated_wizard(self, parts: Any) -> None:
-        """`--wizard simulated`: a simulated therapist acts (without a script) and a simulated trainee codes."""
+        """`--wizard simulated`: a simulated therapist acts (without a script) and a simulated trainee codes;
+        with `auto_resume` (the command line), a simulated operator resumes after a fault once the link is back."""
         self.simulated = True
         self.bus.subscribe(SimulatedTrainee(self, parts.child_rng))
+        if getattr(parts.options, "auto_resume", False):
+            from runtime.simulated_child import SimulatedOperator
+
+            self.bus.subscribe(SimulatedOperator(self.wizard_input))
 
 
 class SimulatedTrainee:
