@@ -221,7 +221,7 @@ def load_scenario(path: Path) -> LoadedScenario:
         raise UserError(f"the phases need {needed} story parts (assessment.parts + main.parts) "
                         f"but the story has {len(story.story.parts)}", file=path, where="main.parts")
     loaded = LoadedScenario(scenario, path, story)
-    _check_params(loaded)
+    check_params(loaded)
     return loaded
 
 
@@ -240,7 +240,7 @@ def _refuse_a_story(raw: dict[str, Any], path: Path) -> None:
                         "[session] story = \"…\" names this story", file=path)
 
 
-def _check_params(loaded: LoadedScenario) -> None:
+def check_params(loaded: LoadedScenario) -> None:
     """`[main] params` is loaded exactly as a session loads it (and planned with once per task), so
     `validate` catches what `run` would only find at the first task in mode 'optimal'."""
     relative = loaded.scenario.main.params

@@ -145,21 +145,25 @@ def parse_modes(text: str | None) -> tuple[str, ...] | None:
 
 @functools.lru_cache(maxsize=4)
 def load_spec(spec: SimulationSpec) -> "LoadedScenario":
-    """The scenario with `--modes` and `--params` applied (loaded once per process)."""
-    from runtime.scenario import LoadedScenario, load_scenario
+    """The scenario with `--modes` and `--params` applied (loaded once per process), its `[main]
+    params` checked (and planned with, warming the planner) as `load_scenario` checks the file's."""
+    from runtime.scenario import LoadedScenario, check_params, load_scenario
 
     loaded = load_scenario(spec.scenario)
     if not isinstance(loaded, LoadedScenario):
         raise UserError("simulate runs storytelling scenarios (this one is a receiver scenario)", file=spec.scenario)
     if spec.modes is None and spec.params is None:
         return loaded
-    return LoadedScenario(_with_main(loaded, spec), loaded.path, loaded.story)
+    overridden = LoadedScenario(_with_main(loaded, spec), loaded.path, loaded.story)
+    check_params(overridden)
+    return overridden
 
 
 def _with_main(loaded: "LoadedScenario", spec: SimulationSpec) -> Any:
     from pydantic import ValidationError
 
     from runtime.scenario import Main
+    from runtime.validation import describe_errors
 
     main = loaded.scenario.main.model_dump()
     if spec.modes is not None:
@@ -172,8 +176,10 @@ def _with_main(loaded: "LoadedScenario", spec: SimulationSpec) -> Any:
         main["params"] = str(spec.params.resolve())
     try:
         new_main = Main.model_validate(main)
-    except ValidationError as exc:
-        raise UserError(exc.errors()[0].get("msg", "invalid"), where="--modes") from None
+    except ValidationError as exc:  # what the options made of the scenario's [main]
+        problems = [(f"main.{place}", text) for place, text in describe_errors(Main, exc)]
+        (where, problem), *others = problems
+        raise UserError(f"{where}: {problem}", where="--modes", also=others) from None
     return loaded.scenario.model_copy(update={"main": new_main})
 
 
@@ -274,7 +280,7 @@ def run_simulation(spec: SimulationSpec, n: int, *, profiles: ProfileDistributio
     if jobs < 1:
         raise UserError("must be at least 1", where="--jobs")
     seed = secrets.randbits(32) if seed is None else seed
-    _check_planner(load_spec(spec))  # check the scenario (and warm this process) before any worker starts
+    load_spec(spec)  # check the scenario and its params (and warm this process) before any worker starts
     import runtime.session  # noqa: F401 - imported before forking, so workers start warm
 
     started = time.perf_counter()
@@ -288,14 +294,6 @@ def run_simulation(spec: SimulationSpec, n: int, *, profiles: ProfileDistributio
     for child in children:
         result.metrics.add_all(child.instances)
     return result
-
-
-def _check_planner(loaded: "LoadedScenario") -> None:
-    """Mode optimal: plan once per task here, so a bad parameter file is one clear error."""
-    planner = loaded._optimal_planner
-    if planner is not None:
-        for task in TASKS:
-            planner(task, 1, loaded.scenario.timing.horizon)
 
 
 def _in_processes(spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int,

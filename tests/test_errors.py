@@ -77,13 +77,26 @@ STORY_CASES = {
 }
 
 
+MORE_BELOW = re.compile(r" \(and (\d+) more problems?, below\)$")
+
+
 def assert_clear_error(done, *needles: str) -> None:  # type: ignore[no-untyped-def]
+    """Exit 2, no traceback, and the error as the CLI prints it: a first line `nao-session: error: …`
+    that stands on its own (it names the first needle, the file or option), then, when a file has
+    several problems, one indented line each, as many as the first line announces. Every needle is
+    somewhere in the message (a "place: problem" needle on one line)."""
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert "Traceback" not in done.stderr and "Traceback" not in done.stdout
-    message = done.stderr.strip().splitlines()[-1]
-    assert message.startswith("nao-session: error:"), done.stderr
+    head, *rest = done.stderr.strip().splitlines() or [""]
+    assert head.startswith("nao-session: error: "), done.stderr
+    if needles:
+        assert needles[0] in head, (needles[0], head)
+    announced = MORE_BELOW.search(head)
+    assert len(rest) == (int(announced.group(1)) if announced else 0), done.stderr
+    assert all(line.startswith("  ") and line.strip() for line in rest), done.stderr
+    lines = [head, *rest]
     for needle in needles:
-        assert needle in message, (needle, message)
+        assert any(needle in line for line in lines), (needle, lines)
 
 
 @pytest.mark.parametrize("case", sorted(SCENARIO_CASES))
@@ -91,6 +104,22 @@ def test_malformed_scenario(tmp_path: Path, case: str) -> None:
     edit, where, problem = SCENARIO_CASES[case]
     path = make_scenario(tmp_path, edit)
     assert_clear_error(nao_session("validate", str(path)), "scenario.toml", where, problem)
+
+
+def test_several_problems_are_all_named(tmp_path: Path) -> None:
+    """Short problems share the first line; long ones (or a long file path) follow it, one line each."""
+    edit = replace("horizon = 4", 'horizon = 0\nclip_end = "fade"')
+    done = nao_session("validate", str(make_scenario(tmp_path, edit)))
+    assert_clear_error(done, "scenario.toml", "timing.horizon: must be at least 1, got 0",
+                       "timing.clip_end: must be one of 'hold', 'loop', got 'fade'")
+    timing, lines = (replace("horizon = 4\n", 'horizon = 0\nclip_end = "fade"\nhorizont = 4\n'),
+                     replace("narration_lines = 1 ", 'narration_lines = "two" '))
+    done = nao_session("validate", str(make_scenario(tmp_path, lambda text: lines(timing(text)))))
+    assert_clear_error(done, "scenario.toml", "timing.horizon: must be at least 1, got 0",
+                       "  timing.narration_lines: must be a whole number, got 'two'",
+                       "  timing.clip_end: must be one of 'hold', 'loop', got 'fade'",
+                       '  timing.horizont: unknown key "horizont" (known: trial_timeout_s, horizon')
+    assert done.stderr.splitlines()[0].endswith("(and 3 more problems, below)"), done.stderr
 
 
 @pytest.mark.parametrize("case", sorted(STORY_CASES))

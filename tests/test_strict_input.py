@@ -201,15 +201,18 @@ def test_perception_script_lines_are_checked(tmp_path: Path, line: str, expected
 
 
 def test_the_script_keys_are_what_the_fake_robot_reads() -> None:
-    from runtime.fake_robot import validate_perception
+    from runtime.fake_robot import PERCEPTION_KEYS, validate_perception
     from runtime.receiver import PERCEPTION_KINDS, SCRIPT_KEYS
 
+    assert SCRIPT_KEYS is PERCEPTION_KEYS  # one table: a script line and a ZeroMQ inject accept the same keys
     assert set(SCRIPT_KEYS) == set(PERCEPTION_KINDS)
     full = {"word": {"text": "NAO!", "confidence": 0.9, "azimuth_deg": 10}, "touch": {"sensor": "head_rear"},
             "sound": {"azimuth_deg": 5, "energy": 2.0}}
     for kind, keys in SCRIPT_KEYS.items():
         assert set(full[kind]) == set(keys)
         assert set(validate_perception({"event": kind, **full[kind]})) == {"kind", *keys}
+        with pytest.raises(ValueError, match=f'unknown key "t" for a "{kind}" event \\(known: event, '):
+            validate_perception({"kind": kind, **full[kind], "t": 1})  # the script's own "t" is not an event key
 
 
 # --- 4. validate loads [main] params as run does ---------------------------------------------------------
@@ -244,6 +247,47 @@ def test_validate_checks_the_params(tmp_path: Path, case: str) -> None:
 def test_good_params_validate(tmp_path: Path) -> None:
     done = nao_session("validate", str(with_params(tmp_path, study_params())))
     assert done.returncode == 0 and ": ok" in done.stdout, done.stderr
+
+
+@pytest.mark.parametrize("modes", [None, "therapy,optimal"])
+def test_simulate_checks_its_params_file_as_validate_checks_the_scenarios(tmp_path: Path, modes: str | None) -> None:
+    """`simulate --params` gets the very error `[main] params` gets, before any session (and worker) starts,
+    also when no mode plans with it."""
+    path = with_params(tmp_path, {"x": 1}, '["therapy", "optimal"]' if modes else '["therapy", "explore"]')
+    expected = assert_one_line(nao_session("validate", str(path)), f"{tmp_path / 'p.json'}: tasks: missing")
+    record = tmp_path / "logs"
+    done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "4", "--jobs", "2",
+                       "--params", str(tmp_path / "p.json"), "--record", str(record), *(["--modes", modes] if modes else []))
+    assert assert_one_line(done) == expected
+    assert not list(record.glob("*")), "no session ran"
+
+
+def test_simulate_runs_with_good_params(tmp_path: Path) -> None:
+    (tmp_path / "p.json").write_text(json.dumps(study_params()), encoding="utf-8")
+    done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "1", "--modes", "optimal",
+                       "--params", str(tmp_path / "p.json"), "--seed", "3")
+    assert done.returncode == 0 and "outcomes: finished 1" in done.stdout, done.stderr
+
+
+@pytest.mark.parametrize("modes, expected", [
+    (("random",), "--modes: main.modes[0]: must be one of 'therapy', 'explore', 'optimal', got 'random'"),
+    (("therapy", "assess"), "--modes: main.modes[1]: must be one of 'therapy', 'explore', 'optimal', got 'assess'"),
+    ((), "--modes: main.modes: must have at least 1 item(s)"),
+])
+def test_simulate_modes_the_scenario_refuses_are_named_in_plain_words(modes: tuple[str, ...], expected: str) -> None:
+    """What `--modes` makes of the scenario's [main] is checked by its model; `parse_modes` refuses these
+    first on the command line, so this is the programmatic path (a SimulationSpec built by code)."""
+    from runtime.simulation import SimulationSpec, load_spec
+
+    with pytest.raises(UserError) as caught:
+        load_spec(SimulationSpec(scenario=(SCENARIOS / "smoke.toml").resolve(), modes=modes))
+    assert caught.value.format() == expected
+    assert not any(word in expected for word in JARGON)
+
+
+def test_simulate_modes_option_names_the_allowed_values() -> None:
+    done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "1", "--modes", "therapy,random")
+    assert_one_line(done, "--modes: expected a comma-separated list of therapy, explore, optimal, got 'therapy,random'")
 
 
 # --- 5. options that are refused -------------------------------------------------------------------------
