@@ -96,6 +96,31 @@ def test_perception_injection_reaches_the_controller(fake_robot: FakeRobotProces
         tester.close()
 
 
+def test_an_inject_with_an_unknown_key_is_refused_by_name(fake_robot: FakeRobotProcess, client: RawClient) -> None:
+    """The keys perception scripts accept, no more: an unknown one gets the protocol's `error` naming it,
+    the event is not delivered, and the robot keeps serving."""
+    client.send({"type": "hello"})
+    client.expect("welcome")
+    tester = RawClient(fake_robot.address)
+    try:
+        for event, expected in (
+                ({"event": "word", "text": "NAO!", "azimuth": 60},
+                 'unknown key "azimuth" for a "word" event (known: event, text, confidence, azimuth_deg)'),
+                ({"kind": "sound", "azimuth_deg": 10, "energy": 0.5, "t": 3},
+                 'unknown key "t" for a "sound" event (known: event, azimuth_deg, energy)')):
+            tester.send({"type": "inject", "event": event})
+            assert tester.expect("error")["error"] == expected
+        tester.send({"type": "inject", "event": {"event": "touch", "sensor": "head_rear"}})
+        assert tester.expect("injected")["event"] == {"kind": "touch", "sensor": "head_rear"}
+        # Events reach the controller in order: the first it gets is the touch, so the refused ones never came.
+        assert client.expect("event")["event"] == {"kind": "touch", "sensor": "head_rear"}
+        tester.send({"type": "state"})
+        assert tester.expect("state")["state"]["posture"] == "Stand"
+        assert fake_robot.proc is not None and fake_robot.proc.poll() is None
+    finally:
+        tester.close()
+
+
 def test_bad_messages_are_rejected_and_the_robot_keeps_serving(client: RawClient) -> None:
     for bad in (b"not json", b"[1,2]", json.dumps({"type": "dance"}).encode(), b"\xff\xfe"):
         client.send(bad)
