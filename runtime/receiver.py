@@ -36,7 +36,7 @@ import contextlib
 import json
 import sys
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -360,7 +360,8 @@ class ReceiverRunner:
         self._pause_reason = ""
         self._resumed = asyncio.Event()    # set while not paused
         self._resumed.set()
-        self._resuming: asyncio.Task[None] | None = None   # the idle after a resume
+        self._robot_task: asyncio.Task[bool] | None = None   # stand/idle of the session's own flow
+        self._responding = False           # a robot's responses are being taken (its worker runs)
         self._last_activity = 0.0
         self._tasks: set[asyncio.Task[Any]] = set()
         self.bus.subscribe(self)
@@ -397,6 +398,7 @@ class ReceiverRunner:
                                          "text": f"{announcement} — NAME, JATT, SNACK in any order; e = done"})
         await self._robot_step(self._idle)
         worker = self._spawn(self._worker())
+        self._responding = True
         # Script times count from the session's start for the first robot, from each later robot's start.
         driver = self._spawn(self._drive(0.0 if index == 1 else started))
         ended = self._spawn(self._end.wait())
@@ -405,6 +407,7 @@ class ReceiverRunner:
         finally:
             driver.cancel()
             ended.cancel()
+            self._responding = False
             await self._wait_responses_or_stop(worker)
             self.current = None
         await self._settle()
@@ -461,25 +464,34 @@ class ReceiverRunner:
             finally:
                 resumed.cancel()
 
-    async def _robot_step(self, step: Callable[[], Any]) -> None:
-        """A robot step of the session's own flow (stand up, idle before a robot): not while paused;
-        a link problem pauses the session and the step is tried again after the resume."""
-        while True:
-            await self._until_resumed()
+    def _start_robot_task(self, step: Callable[[], Awaitable[Any]]) -> "asyncio.Task[bool]":
+        """A robot step of the session's own flow (stand up, idle) as a task a pause cancels, so the
+        robot does not go on to breathe while paused. True if it ran to its end; a link problem
+        pauses the session (False)."""
+        async def guarded() -> bool:
             try:
                 await step()
-                return
+                return True
             except RobotLinkError as exc:
                 self.request_pause(f"robot link problem: {exc}")
+                return False
 
-    async def _settle(self, *, leds: bool = False) -> None:
-        """Back to the idle, unless paused (the robot was stopped; the next robot's start waits)."""
-        if self._paused:
-            return
-        try:
-            await self._idle(leds=leds)
-        except RobotLinkError as exc:
-            self.request_pause(f"robot link problem: {exc}")
+        self._robot_task = self._spawn(guarded())
+        return self._robot_task
+
+    async def _robot_step(self, step: Callable[[], Awaitable[Any]]) -> None:
+        """Run `step` when not paused; tried again after the resume if a pause or link problem cut it."""
+        while True:
+            await self._until_resumed()
+            task = self._start_robot_task(step)
+            await asyncio.wait({task})
+            if not task.cancelled() and task.result() and not self._paused:
+                return
+
+    async def _settle(self) -> None:
+        """Back to the idle after a robot, unless paused (the next robot's start waits for the resume)."""
+        if not self._paused:
+            await asyncio.wait({self._start_robot_task(self._idle)})
 
     async def _wait_responses_or_stop(self, worker: asyncio.Task[None]) -> None:
         """Let the response under way finish (unless aborting), then stop the worker."""
@@ -515,9 +527,8 @@ class ReceiverRunner:
     async def _worker(self) -> None:
         while True:
             response = await self._queue.get()
-            if self._resuming is not None:   # the idle after a resume first, then the response
-                with contextlib.suppress(Exception):
-                    await asyncio.shield(self._resuming)
+            if self._robot_task is not None:   # the idle after a resume first, then the response
+                await asyncio.wait({self._robot_task})
             if self._paused:                 # paused while waiting: the queue was cleared, drop it too
                 continue
             self._response_task = asyncio.create_task(self._respond(response))
@@ -815,8 +826,8 @@ class ReceiverRunner:
         self._paused = False
         self._resumed.set()
         self.bus.publish(SESSION, {"kind": "resume"})
-        if self.current is not None:
-            self._resuming = self._spawn(self._settle())
+        if self._responding:     # else the next robot's start goes to the idle itself
+            self._start_robot_task(self._idle)
         return True, ""
 
     def request_pause(self, reason: str) -> None:
@@ -826,6 +837,8 @@ class ReceiverRunner:
         self._pause_reason = reason
         self._resumed.clear()
         self.bus.publish(SESSION, {"kind": "pause", "reason": reason})
+        if self._robot_task is not None:
+            self._robot_task.cancel()
         while not self._queue.empty():
             self._queue.get_nowait()
         if self._response_task is not None:

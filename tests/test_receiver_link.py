@@ -307,3 +307,56 @@ def test_a_response_command_failing_on_the_link_pauses_instead_of_killing_the_wo
     resume_at = first(log, session("resume"))
     assert cut_at < resume_at < first(log, receiver("response_started", response=2))
     assert log.topic(ROBOT_COMMAND)[-1]["op"] == "stop"
+
+
+def test_a_robot_ended_during_a_fault_pause_leaves_the_robot_still_until_the_operator_resumes(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Two robots; robot 1's response fails on the link; the operator ends robot 1 while paused (the
+    trainee codes), then resumes once robot 2 has started: nothing but stops is commanded while
+    paused, and robot 2 responds after the resume."""
+    caplog.set_level(logging.ERROR)
+    watch = Watch()
+
+    def on_start(parts: Any, runner: Any) -> None:
+        parts.bus.subscribe(watch)
+        FailingLink(parts.robot.backend)
+        loop = asyncio.get_running_loop()
+
+        class Operator:
+            def on_event(self, event: Event) -> None:
+                if event.topic == SESSION and event.data["kind"] == "pause":
+                    loop.call_later(2.0, lambda: runner.wizard_input("end", source="test"))
+                elif event.topic == RECEIVER and event.data["kind"] == "customisation" and \
+                        event.data["customisation"] == 2:
+                    loop.call_later(0.5, lambda: runner.wizard_input("resume", source="test"))
+
+        parts.bus.subscribe(Operator())
+
+    script = [{"t": 1.0, **SNACK}, {"t": 6.0, **CALL}, {"t": 7.0, **CALL}]
+    options = options_for(tmp_path, "fake", "virtual", script, on_start)
+    options.profile = f"{PROFILE};{PROFILE}"
+    options.auto_resume = False                 # the operator is the test
+
+    async def main() -> SessionResult:
+        return await run_session(options)
+
+    result = run_with_clock(main, virtual=True)
+    assert result.outcome == "finished" and result.log_path is not None
+    no_leftover_errors(caplog, tmp_path / "logs")
+    log = read_log(result.log_path)
+    events = log.events
+    pause, resume = first(log, session("pause")), first(log, session("resume"))
+    robot2 = first(log, receiver("customisation", customisation=2))
+    assert pause < robot2 < resume
+    held = [e.data["op"] for e in events[pause:resume] if e.topic == ROBOT_COMMAND]
+    assert held and set(held) == {"stop"}, held       # still and silent while paused, across the robots
+    ended = [e.data for e in events[pause:resume] if e.topic == "/wizard" and e.data["action"] == "end"]
+    assert ended and ended[0]["accepted"]
+    codings = [e for e in events[pause:resume] if e.topic == "/training" and e.data.get("kind") == "coding"]
+    assert codings, "the trainee could not code robot 1 while the robot was paused"
+    after_resume = [e.data["op"] for e in events[resume:] if e.topic == ROBOT_COMMAND]
+    assert after_resume[:2] == ["look_at", "breathing"]          # the idle first
+    done = [d for d in log.topic(RECEIVER) if d["kind"] == "response_done"]
+    assert [d["customisation"] for d in done] and {d["customisation"] for d in done} == {2}
+    assert {d["task"] for d in done} >= {"SNACK", "NAME"}
+    assert log.topic(ROBOT_COMMAND)[-1]["op"] == "stop"
