@@ -48,8 +48,11 @@ class Lines:
         threading.Thread(target=self._read, args=(stream,), daemon=True).start()
 
     def _read(self, stream: IO[str]) -> None:
-        for line in stream:
-            self._queue.put(line)
+        try:
+            for line in stream:
+                self._queue.put(line)
+        except ValueError:  # the test closed the pipe (process ended) while this thread was reading
+            pass
 
     def wait_for(self, text: str) -> str:
         while True:
