@@ -162,6 +162,17 @@ def receiver_kinds(log: LogContents, number: int) -> list[str]:
     return [d["kind"] for d in log.topic(RECEIVER) if d.get("response") == number]
 
 
+def finished_virtual_log(options: Any, caplog: pytest.LogCaptureFixture, tmp_path: Path) -> Any:
+    """Run the session in virtual time; it must finish cleanly; its log read back."""
+    async def main() -> SessionResult:
+        return await run_session(options)
+
+    result = run_with_clock(main, virtual=True)
+    assert result.outcome == "finished" and result.log_path is not None
+    no_leftover_errors(caplog, tmp_path / "logs")
+    return read_log(result.log_path)
+
+
 def no_leftover_errors(caplog: pytest.LogCaptureFixture, logs: Path) -> None:
     gc.collect()        # a task that died with an unretrieved exception is reported when collected
     loud = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
@@ -286,13 +297,7 @@ def test_a_response_command_failing_on_the_link_pauses_instead_of_killing_the_wo
     script = [{"t": 1.0, **SNACK}, {"t": 10.0, **SNACK}, {"t": 20.0, **CALL}, {"t": 21.0, **CALL}]
     options = options_for(tmp_path, "fake", "virtual", script, on_start)
 
-    async def main() -> SessionResult:
-        return await run_session(options)
-
-    result = run_with_clock(main, virtual=True)
-    assert result.outcome == "finished" and result.log_path is not None
-    no_leftover_errors(caplog, tmp_path / "logs")
-    log = read_log(result.log_path)
+    log = finished_virtual_log(options, caplog, tmp_path)
     kinds = [(d["kind"], d.get("response")) for d in log.topic(RECEIVER) if d["kind"].startswith("response")]
     assert kinds[:2] == [("response_started", 1), ("response_interrupted", 1)]
     assert ("response_done", 1) not in kinds
@@ -337,13 +342,7 @@ def test_a_robot_ended_during_a_fault_pause_leaves_the_robot_still_until_the_ope
     options.profile = f"{PROFILE};{PROFILE}"
     options.auto_resume = False                 # the operator is the test
 
-    async def main() -> SessionResult:
-        return await run_session(options)
-
-    result = run_with_clock(main, virtual=True)
-    assert result.outcome == "finished" and result.log_path is not None
-    no_leftover_errors(caplog, tmp_path / "logs")
-    log = read_log(result.log_path)
+    log = finished_virtual_log(options, caplog, tmp_path)
     events = log.events
     pause, resume = first(log, session("pause")), first(log, session("resume"))
     robot2 = first(log, receiver("customisation", customisation=2))
