@@ -7,9 +7,11 @@ module exposes ``add_commands(subparsers)``, which adds its sub-parsers and sets
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 from runtime import __version__
 from runtime.errors import EXIT_USER_ERROR, UserError
@@ -55,7 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USER_ERROR
     try:
-        return int(args.handler(args) or 0)
+        with _sigterm_as_ctrl_c():
+            return int(args.handler(args) or 0)
     except UserError as exc:
         print(f"nao-session: error: {exc.format()}", file=sys.stderr)
         return EXIT_USER_ERROR
@@ -65,6 +68,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("nao-session: interrupted", file=sys.stderr)
         return 130
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM ends any command as Ctrl-C does (exit 130, "interrupted", through every `finally`).
+
+    Commands that drive a robot or screens install their own asyncio handlers for both signals
+    while they run (the safe-stop path); this covers the rest, e.g. a virtual-clock session.
+    """
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, interrupt)
+    except ValueError:  # not the main thread (the CLI called from a test's worker thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

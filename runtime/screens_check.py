@@ -165,9 +165,10 @@ class _Check:
         await self.run(story)
 
     async def wait_for_pages(self) -> None:
-        for screen in ("left", "right"):
+        for screen in ("left", "right"):  # every missing page named up front, with the URL to open
             if not self.backend.connected(screen):
                 print(f"waiting for the {screen} screen page: {self.backend.url(screen)}", flush=True)
+        for screen in ("left", "right"):
             try:
                 async with asyncio.timeout(self.options.wait_s):
                     await self.backend.wait_connected(screen)

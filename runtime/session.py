@@ -19,7 +19,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -33,6 +33,8 @@ from runtime.events import SCREEN_EVENT, SESSION
 from runtime.recorder import McapRecorder, sha256_of
 from runtime.robot import Robot, RobotBackend, RobotLinkError
 from runtime.screens import SCREEN_NAMES, Screens
+
+T = TypeVar("T")
 
 SAFE_STOP_TIMEOUT_S = 3.0
 BLACK_REPORT_WAIT_S = 0.5  # how long the end of a session waits for the pages' last report
@@ -279,8 +281,11 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
         if options.rerun != "off":
             from runtime.rerun_view import RerunView
 
-            session.rerun = RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
-                                            log_path=session.recorder.path if session.recorder else None)
+            log_path = session.recorder.path if session.recorder else None
+            session.rerun = await _off_the_loop(
+                session, lambda: RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
+                                                 log_path=log_path),
+                abandoned=lambda view: view.close())
         parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
                              options=options)
         runner = options.scenario.build_runner(parts)
@@ -292,6 +297,9 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
         outcome = "interrupted"
         if main_task is not None:
             main_task.uncancel()
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM where no asyncio handler is installed (virtual clock)
+        outcome = "interrupted"
+        raise
     except UserError:
         outcome = "refused"
         raise
@@ -306,11 +314,30 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
         await session.cancel_tasks()
         restore()
         if session.rerun is not None:
-            session.rerun.close()
+            await _off_the_loop(session, session.rerun.close)
         if session.recorder is not None:
             session.recorder.close()
     return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
                          session.facts, session.seed, session_s=loop.time() - started)
+
+
+async def _off_the_loop(session: _Session, work: Callable[[], T],
+                        abandoned: Callable[[T], object] | None = None) -> T:
+    """Blocking work (the rerun view's start and close wait for its process) in a thread on the
+    real clock, so the robot link's heartbeat keeps beating meanwhile (the fake robot's watchdog
+    fired on clean exits otherwise); inline on the virtual clock, which has no link to keep alive.
+    If the session is cancelled meanwhile, the work is let finish and `abandoned` gets its result."""
+    if session.clock.virtual:
+        return work()
+    future = asyncio.ensure_future(asyncio.to_thread(work))
+    try:
+        return await asyncio.shield(future)
+    except asyncio.CancelledError:
+        await asyncio.wait({future})
+        if abandoned is not None and not future.cancelled() and future.exception() is None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(abandoned, future.result())
+        raise
 
 
 def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend,

@@ -233,6 +233,7 @@ def _worker_init() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the pool ends a worker with SIGTERM: no KeyboardInterrupt
 
 
 def _chunks(n: int, jobs: int) -> Iterator[range]:

@@ -429,6 +429,7 @@ def test_screens_check_ctrl_c_while_waiting_for_pages(story_path: Path) -> None:
                              f"browser:{free_port()}"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     assert proc.stdout is not None and "waiting for the left screen page" in proc.stdout.readline()
+    assert "waiting for the right screen page: http://127.0.0.1:" in proc.stdout.readline()  # both named at once
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "nao-session: SIGINT: screens check stopped" in err, out + err
