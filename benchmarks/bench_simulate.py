@@ -73,7 +73,56 @@ def _cached_call_ms(spec: SimulationSpec, repeats: int = 2000) -> float:
     return (time.perf_counter() - t0) * 1e3 / repeats
 
 
+def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
+    """What the virtual-time loop's building blocks cost (CPU µs each), to read the session's CPU
+    time against: an awaited virtual sleep, a task created and awaited, a two-way gather, a bus
+    publish with three subscribers."""
+    import asyncio
+
+    from runtime.bus import EventBus
+    from runtime.clock import SessionClock, VirtualTimeLoop
+
+    async def nothing() -> None:
+        return None
+
+    async def sleeps() -> None:
+        for _ in range(n):
+            await asyncio.sleep(0.1)
+
+    async def tasks() -> None:
+        for _ in range(n):
+            await asyncio.ensure_future(nothing())
+
+    async def gathers() -> None:
+        for _ in range(n):
+            await asyncio.gather(nothing(), nothing())
+
+    class Quiet:
+        def on_event(self, event: object) -> None:
+            return None
+
+    async def publishes() -> None:
+        bus = EventBus(SessionClock(asyncio.get_running_loop(), virtual=True))
+        for _ in range(3):
+            bus.subscribe(Quiet())
+        for i in range(n):
+            bus.publish("/robot/command", {"op": "say", "id": i})
+
+    costs = {}
+    for name, body in (("virtual_sleep", sleeps), ("task", tasks), ("gather2", gathers), ("publish", publishes)):
+        loop = VirtualTimeLoop()
+        try:
+            t0 = time.process_time()
+            loop.run_until_complete(body())
+            costs[name] = (time.process_time() - t0) / n * 1e6
+        finally:
+            loop.close()
+    return costs
+
+
 def run() -> None:
+    for name, cost in _asyncio_costs_us().items():
+        _value(f"simulate.asyncio_cost.{name}", "us", cost)
     spec = SimulationSpec(scenario=SCENARIO)
     _throughput(spec, 4, 1)  # warm up: imports, scenario, caches
     _spread("simulate.session_cpu_ms", "ms", _session_cpu_ms(spec, 30))
