@@ -1,7 +1,8 @@
 """`simulate` throughput (issue 3): whole storytelling sessions per second in virtual time,
 recording off, with 1 and 2 worker processes (goal: ≥ 200 per second with --jobs 2 on the
-2-core machine); the CPU time of one session; and what planning costs a session in mode
-"optimal" with and without the per-scenario plan cache.
+2-core machine); the CPU time of one session; what the virtual loop's building blocks cost (an
+awaited sleep, a task, a gather, a publish: `simulate.asyncio_cost.*`); and what planning costs
+a session in mode "optimal" with and without the per-scenario plan cache.
 
 Prints JSON lines ``{"name", "unit", "value"}`` / ``{"name", "unit", "p50", "p99", "n"}``.
 The machine is shared: sessions per second depend on what else runs (the CPU-time line does
