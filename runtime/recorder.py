@@ -19,6 +19,7 @@ UserError (docs/safety.md, "Logs with bad content").
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -244,107 +245,28 @@ def _decode_errors() -> tuple[type[BaseException], ...]:
 # --- the log contract, checked per message ---------------------------------------------------------
 
 Check = Callable[[Any], bool]
-_JSON_TYPES: dict[str, Check] = {
-    "object": lambda v: isinstance(v, dict),
-    "array": lambda v: isinstance(v, list),
-    "string": lambda v: isinstance(v, str),
-    "boolean": lambda v: isinstance(v, bool),
-    "null": lambda v: v is None,
-    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
-    "integer": lambda v: (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, float) and v.is_integer()),
-}
 
 
 def compile_schema(schema: Any) -> Check | None:
-    """A fast check of the jsonschema subset runtime.events uses, or None if `schema` needs more.
+    """A yes/no check of one topic's schema, compiled by fastjsonschema (~4 µs a message, where
+    jsonschema takes ~70), or None if it cannot compile `schema` (jsonschema then checks it).
 
-    On that subset it says exactly what jsonschema says (tests/test_hostile_logs.py compares
-    them), at a few microseconds a message instead of ~70 and without importing jsonschema;
-    jsonschema itself explains the first rejected message of each topic.
+    Defaults in a schema are never filled in: the log is read as written. jsonschema itself
+    explains the first rejected message of each topic (`schema_problem`); tests/test_hostile_logs.py
+    checks that both agree on every topic's schema.
     """
-    if not isinstance(schema, dict) or set(schema) - {"type", "enum", "properties", "required",
-                                                      "additionalProperties", "items", "minimum"}:
+    import fastjsonschema
+
+    try:
+        validate = fastjsonschema.compile(schema, use_default=False, use_formats=False)
+    except (fastjsonschema.JsonSchemaDefinitionException, TypeError, ValueError):
         return None
-    if schema.get("additionalProperties", True) is not True:
-        return None
-    checks = [_type_check(schema), _enum_check(schema), _minimum_check(schema), _items_check(schema),
-              _object_check(schema)]
-    if any(c is False for c in checks):
-        return None
-    return _all_of([c for c in checks if c is not None and c is not False])  # type: ignore[misc]
 
-
-def _all_of(parts: list[Check]) -> Check:
-    """One check doing all of `parts` (unrolled for the usual one or two: this runs per message)."""
-    if not parts:
-        return lambda value: True
-    if len(parts) == 1:
-        return parts[0]
-    if len(parts) == 2:
-        first, second = parts
-        return lambda value: first(value) and second(value)
-    return lambda value: all(check(value) for check in parts)
-
-
-def _type_check(schema: dict[str, Any]) -> Check | None | bool:
-    if "type" not in schema:
-        return None
-    names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
-    if not all(isinstance(n, str) and n in _JSON_TYPES for n in names):
-        return False
-    preds = [_JSON_TYPES[n] for n in names]
-    return preds[0] if len(preds) == 1 else (lambda v: any(p(v) for p in preds))
-
-
-def _enum_check(schema: dict[str, Any]) -> Check | None | bool:
-    if "enum" not in schema:
-        return None
-    if not isinstance(schema["enum"], list) or not all(isinstance(x, str) for x in schema["enum"]):
-        return False
-    allowed = frozenset(schema["enum"])
-    return lambda v: isinstance(v, str) and v in allowed
-
-
-def _minimum_check(schema: dict[str, Any]) -> Check | None | bool:
-    if "minimum" not in schema:
-        return None
-    low = schema["minimum"]
-    if not _JSON_TYPES["number"](low):
-        return False
-    number = _JSON_TYPES["number"]
-    return lambda v: not number(v) or v >= low
-
-
-def _items_check(schema: dict[str, Any]) -> Check | None | bool:
-    if "items" not in schema:
-        return None
-    item = compile_schema(schema["items"])
-    if item is None:
-        return False
-    return lambda v: not isinstance(v, list) or all(item(x) for x in v)
-
-
-def _object_check(schema: dict[str, Any]) -> Check | None | bool:
-    properties, required = schema.get("properties", {}), schema.get("required", [])
-    if not properties and not required:
-        return None
-    if not isinstance(properties, dict) or not isinstance(required, list):
-        return False
-    compiled = {name: compile_schema(sub) for name, sub in properties.items()}
-    if any(c is None for c in compiled.values()) or not all(isinstance(r, str) for r in required):
-        return False
-    pairs = tuple(compiled.items())
-    needed = tuple(required)
-
-    def check(v: Any) -> bool:
-        if not isinstance(v, dict):
-            return True
-        for name in needed:
-            if name not in v:
-                return False
-        for name, sub in pairs:
-            if name in v and not sub(v[name]):  # type: ignore[misc]
-                return False
+    def check(value: Any) -> bool:
+        try:
+            validate(value)
+        except fastjsonschema.JsonSchemaValueException:
+            return False
         return True
     return check
 
@@ -418,7 +340,7 @@ class _LogReader:
         ours = topic in SCHEMAS and name == SCHEMA_PREFIX + topic.replace("/", ".")
         described = printable(f"{topic} [{name or 'no schema'}{f', {encoding}' if encoding else ''}; "
                               f"{message_encoding or 'no encoding'}]", 100)
-        self.channels[channel_id] = _Channel(topic, message_encoding, ours, described, _COMPILED.get(topic))
+        self.channels[channel_id] = _Channel(topic, message_encoding, ours, described, _topic_check(topic))
 
     def message(self, channel_id: int, log_time: int, publish_time: int, sequence: int, raw: bytes) -> None:
         channel = self.channels.get(channel_id)
@@ -445,7 +367,7 @@ class _LogReader:
         if channel.check is not None:
             return channel.check(data)
         validator = self._validators.get(channel.topic)
-        if validator is None:  # a schema outside the compiled subset: jsonschema, built once per topic
+        if validator is None:  # a schema fastjsonschema could not compile: jsonschema, built once per topic
             from jsonschema import validators
 
             schema = SCHEMAS[channel.topic]
@@ -494,7 +416,10 @@ class _LogReader:
         return "; ".join(parts)
 
 
-_COMPILED: dict[str, Check | None] = {topic: compile_schema(schema) for topic, schema in SCHEMAS.items()}
+@functools.cache
+def _topic_check(topic: str) -> Check | None:
+    """The compiled check of a contract topic, made on first use (compiling all costs ~25 ms)."""
+    return compile_schema(SCHEMAS[topic]) if topic in SCHEMAS else None
 
 
 _STRICT_JSON = json.JSONDecoder(parse_constant=_reject_constant)  # NaN and Infinity are not JSON
@@ -524,7 +449,7 @@ def _decode(channel: _Channel, log_time: int, publish_time: int, sequence: int, 
 
 def _finite_number(value: Any) -> bool:
     try:
-        return _JSON_TYPES["number"](value) and math.isfinite(value)
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     except OverflowError:  # an integer too large for a float
         return False
 

@@ -350,7 +350,7 @@ _VALUES = st.recursive(_SCALARS, lambda inner: st.one_of(st.lists(inner, max_siz
 
 
 def _valid(schema: dict[str, Any]) -> st.SearchStrategy[Any]:
-    """Values a schema of the compiled subset accepts (drawn from its keywords)."""
+    """Values a schema accepts, drawn from the keywords our schemas use."""
     if "enum" in schema:
         return st.sampled_from(schema["enum"])
     kinds = schema.get("type", "object")
@@ -392,7 +392,7 @@ def test_the_compiled_check_agrees_with_jsonschema(topic: str) -> None:
 
     schema = SCHEMAS[topic]
     check, reference = compile_schema(schema), validators.validator_for(schema)(schema)
-    assert check is not None  # every topic's schema is in the fast subset
+    assert check is not None  # every topic's schema compiles
     seen: set[bool] = set()
 
     @settings(max_examples=120, deadline=None, database=None)
@@ -406,14 +406,18 @@ def test_the_compiled_check_agrees_with_jsonschema(topic: str) -> None:
     assert seen == {True, False}
 
 
-def test_schemas_outside_the_subset_are_left_to_jsonschema() -> None:
-    assert compile_schema({"type": "string", "pattern": "^a"}) is None
-    assert compile_schema({"type": "object", "additionalProperties": False}) is None
-    assert compile_schema({"enum": [1, 2]}) is None
-    assert compile_schema({"type": "object", "properties": {"a": {"oneOf": []}}}) is None
+def test_the_compiled_check_covers_more_than_our_schemas_use_and_never_fills_defaults() -> None:
+    pattern = compile_schema({"type": "string", "pattern": "^a"})
+    closed = compile_schema({"type": "object", "additionalProperties": False})
+    assert pattern is not None and pattern("abc") and not pattern("bc")
+    assert closed is not None and closed({}) and not closed({"x": 1})
+    with_default = compile_schema({"type": "object", "properties": {"a": {"type": "integer", "default": 3}}})
+    value: dict[str, Any] = {}
+    assert with_default is not None and with_default(value) and value == {}   # read as written
+    assert compile_schema({"type": "no such type"}) is None                    # left to jsonschema
 
 
-def test_a_schema_outside_the_subset_is_checked_by_jsonschema_itself(tmp_path: Path) -> None:
+def test_a_schema_that_does_not_compile_is_checked_by_jsonschema_itself(tmp_path: Path) -> None:
     from mcap.records import Schema
 
     from runtime.recorder import LogContents, _LogReader
