@@ -186,6 +186,9 @@ def _demo_command(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     result = execute(options)
     _print_result(result, time.perf_counter() - started)
+    timeline = result.log_path.with_suffix(".rrd") if result.log_path is not None else None
+    if options.rerun == DEMO_RERUN and timeline is not None and timeline.exists():
+        print(f"rerun timeline: {timeline} (open it with `rerun {timeline}`)")
     return _exit_code(result)
 
 

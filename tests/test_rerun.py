@@ -386,6 +386,7 @@ def test_demo_writes_the_rrd_next_to_the_log(tmp_path: Path) -> None:
     run = cli("demo", "--log-dir", str(tmp_path))
     assert run.returncode == 0, run.stderr
     (mcap,) = tmp_path.glob("*.mcap")
+    assert f"rerun timeline: {mcap.with_suffix('.rrd')}" in run.stdout   # the summary says where it is
     rows = rrd_rows(mcap.with_suffix(".rrd"))
     assert len(timed(rows, "/tasks/JATT/trial", "Scalars:scalars")) == sum(
         1 for t in read_log(mcap).topic(TASK_TRIAL) if t["task"] == "JATT")
