@@ -105,7 +105,8 @@ class SessionStatus:
         if self.profile:
             out.append(f"profile: RJA {self.profile.get('RJA')}  RNA {self.profile.get('RNA')}")
         if self.paused is not None:
-            out.append(f"PAUSED ({self.paused}) — press r to resume at the start of the interrupted trial")
+            where = " at the start of the interrupted trial" if task and self.trial else ""  # receiver tasks have none
+            out.append(f"PAUSED ({self.paused}) — press r to resume{where}")
         if self.prompt:
             out.append(f"waiting for you: {self.prompt}")
         out.append(f"robot says: {self.last_said}")
