@@ -127,7 +127,7 @@ class Process:
 def _viewer_server(port: int) -> Process:
     viewer = Path(sys.executable).parent / "rerun"
     server = Process([str(viewer), "--serve-grpc", "--port", str(port)])
-    from runtime.rerun_view import viewer_answers
+    from runtime.rerun_convert import viewer_answers
 
     deadline = time.monotonic() + 20
     while not viewer_answers(f"rerun+http://127.0.0.1:{port}/proxy", 0.2):

@@ -121,7 +121,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     check_robot_spec(args.robot)
     check_log_dir(args.log_dir)
     if args.rerun and args.rerun != "off":
-        from runtime.rerun_view import parse_target
+        from runtime.rerun_convert import parse_target
 
         parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
     screens = args.screens or "fake"

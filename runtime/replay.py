@@ -1,4 +1,5 @@
-"""`nao-session replay LOG.mcap`: a logged session in rerun, through the live view's own code.
+"""`nao-session replay LOG.mcap`: a logged session in rerun, through the live view's own code
+(`runtime/rerun_convert.py`).
 
 The events are read back with `runtime.recorder.read_log` (which salvages what it can from a
 log whose writer was killed) and fed to the same `EventConverter` and `RerunWriter` as the live
@@ -30,8 +31,8 @@ class ReplayResult:
 def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect: str | None = None) -> ReplayResult:
     """Replay `log` into an .rrd file and/or a viewer. Raises UserError if nothing can receive it."""
     from runtime.recorder import read_log
-    from runtime.rerun_view import (EventConverter, RerunWriter, ScreenFrames, Target, attach_sinks, new_stream,
-                                    parse_target)
+    from runtime.rerun_convert import (EventConverter, RerunWriter, ScreenFrames, Target, attach_sinks,
+                                       new_stream, parse_target)
 
     started = time.perf_counter()
     contents = read_log(log)

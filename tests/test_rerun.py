@@ -442,7 +442,7 @@ def noted_viewer(noted: Path) -> tuple[int, str]:
 
 def test_spawned_viewer_binds_loopback_only(viewer_shim: Path) -> None:
     """`--rerun spawn`'s viewer, started the way the session starts it, listens on 127.0.0.1 only."""
-    from runtime.rerun_view import spawn_viewer
+    from runtime.rerun_convert import spawn_viewer
 
     port = closed_port()
     spawned = spawn_viewer(port)
@@ -457,7 +457,7 @@ def test_spawned_viewer_binds_loopback_only(viewer_shim: Path) -> None:
 
 def test_replay_spawn_starts_a_loopback_viewer(recorded: Recorded, viewer_shim: Path) -> None:
     """`replay --spawn` end to end: the viewer listens on 127.0.0.1:9876 only and takes the replay."""
-    from runtime.rerun_view import SPAWN_PORT
+    from runtime.rerun_convert import SPAWN_PORT
 
     if listening_on(SPAWN_PORT):
         pytest.skip(f"something already listens on the viewer's port {SPAWN_PORT}")

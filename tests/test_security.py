@@ -245,7 +245,7 @@ def _all_options(parser: argparse.ArgumentParser, prefix: str = "") -> list[tupl
 
 
 def test_every_network_endpoint_defaults_to_loopback() -> None:
-    from runtime import browser_screens, rerun_view
+    from runtime import browser_screens, rerun_convert
     from runtime.cli import build_parser
 
     audited = []
@@ -255,7 +255,7 @@ def test_every_network_endpoint_defaults_to_loopback() -> None:
             assert is_loopback(action.default), f"{where} defaults to {action.default}"
     assert any("fake-robot --bind" in a for a in audited)
     assert browser_screens.DEFAULT_HOST == "127.0.0.1"
-    assert is_loopback(rerun_view.DEFAULT_VIEWER.replace("rerun+http", "tcp").removesuffix("/proxy"))
+    assert is_loopback(rerun_convert.DEFAULT_VIEWER.replace("rerun+http", "tcp").removesuffix("/proxy"))
 
 
 @pytest.mark.parametrize("address,loopback", [
