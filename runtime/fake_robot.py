@@ -217,14 +217,16 @@ def _angles(target: Any) -> tuple[float, float]:
     return DEFAULT_PLACES_DEG.get(str(target), (0.0, 0.0))
 
 
-def validate_perception(event: Any) -> dict[str, Any]:
-    """Check an injected perception event; raise ValueError naming the problem."""
+def validate_perception(event: Any, also_known: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Check an injected perception event; raise ValueError naming the problem.
+
+    `also_known`: keys the caller strips before (a perception script's "t"), named among the known."""
     if not isinstance(event, dict):
         raise ValueError("a perception event must be a JSON object")
     kind = event.get("event", event.get("kind"))
     if kind not in PERCEPTION_KINDS:
         raise ValueError(f"perception event kind must be one of {', '.join(PERCEPTION_KINDS)}, not {kind!r}")
-    _refuse_unknown_keys(event, kind)
+    _refuse_unknown_keys(event, kind, also_known)
     clean: dict[str, Any] = {"kind": kind}
     if kind == "word":
         if not isinstance(event.get("text"), str) or not event["text"].strip():
@@ -244,8 +246,9 @@ def validate_perception(event: Any) -> dict[str, Any]:
     return clean
 
 
-def _refuse_unknown_keys(event: dict[Any, Any], kind: str) -> None:
-    known = ("event", *PERCEPTION_KEYS[kind])
+def _refuse_unknown_keys(event: dict[Any, Any], kind: str, also_known: tuple[str, ...] = ()) -> None:
+    """A misspelt key ("azimuth" for "azimuth_deg") would be dropped silently: refuse it."""
+    known = (*also_known, "event", *PERCEPTION_KEYS[kind])
     for key in event:
         if key not in known and key != "kind":
             raise ValueError(f'unknown key {_shown_key(key)} for a "{kind}" event (known: {", ".join(known)})')

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import sys
 from collections import Counter
@@ -94,7 +95,7 @@ def load_perception_script(path: Path) -> list[ScriptEvent]:
     for number, text in enumerate(lines, 1):
         if not text.strip() or text.lstrip().startswith("#"):
             continue
-        events.append(_script_line(text, path, number, validate_perception))
+        events.append(_script_line(text, path, number, functools.partial(validate_perception, also_known=("t",))))
     if not events:
         raise UserError("the perception script has no events", file=path)
     return sorted(events, key=lambda e: (e.t, e.line))
@@ -114,24 +115,11 @@ def _script_line(text: str, path: Path, number: int, validate: Callable[[Any], d
         raise UserError(f"'t' (seconds from the start) must be a number from 0 to {SCRIPT_MAX_S} (24 h), {got}",
                         file=path, where=where)
     raw = {k: v for k, v in item.items() if k != "t"}
-    _refuse_unknown_keys(raw, path, where)
     try:
         validate(raw)
     except ValueError as exc:
         raise UserError(str(exc), file=path, where=where) from None
     return ScriptEvent(t=float(t), event=raw, line=number)
-
-
-def _refuse_unknown_keys(raw: dict[str, Any], path: Path, where: str) -> None:
-    """A misspelt key ("azimuth" for "azimuth_deg") would be dropped silently: refuse it."""
-    kind = raw.get("event", raw.get("kind"))
-    if not isinstance(kind, str) or kind not in SCRIPT_KEYS:
-        return  # validate_perception names the kinds
-    known = ["t", "event", *SCRIPT_KEYS[kind]]
-    for key in raw:
-        if key not in known and key != "kind":
-            raise UserError(f"unknown key {json.dumps(key)} for a \"{kind}\" event (known: {', '.join(known)})",
-                            file=path, where=where)
 
 
 # --- recognition (table 5.1) -------------------------------------------------------------------------------
