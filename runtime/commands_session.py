@@ -8,12 +8,13 @@ import time
 from pathlib import Path
 from runtime.clock import run_with_clock
 from runtime.errors import UserError
+from runtime.events import TASKS
 from runtime.scenario import load_scenario
 from runtime.session import SessionOptions, SessionResult, run_session
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
-SIM_TASKS = ("JATT", "NAME")
+SIM_TASKS = TASKS
 DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
 DEMO_RERUN = "save=auto"
 

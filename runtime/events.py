@@ -39,7 +39,11 @@ def _obj(required: dict[str, Any], **optional: Any) -> dict[str, Any]:
     return {"type": "object", "properties": props, "required": sorted(required), "additionalProperties": True}
 
 
-TASK_KEYS = {"task": {"enum": ["JATT", "NAME"]}, "phase": {"enum": ["assessment", "main"]},
+# The provider session's two tasks (thesis ch. 2) and the child feature each one assesses.
+TASKS: tuple[str, ...] = ("JATT", "NAME")
+FEATURE_OF_TASK: dict[str, str] = {"JATT": "RJA", "NAME": "RNA"}
+
+TASK_KEYS = {"task": {"enum": list(TASKS)}, "phase": {"enum": ["assessment", "main"]},
              "index": {"type": "integer", "minimum": 1}}
 
 SCHEMAS: dict[str, dict[str, Any]] = {

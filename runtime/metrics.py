@@ -20,8 +20,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from runtime.events import TASKS
+
 MODE_ORDER = ("assess", "therapy", "explore", "optimal")
-TASK_ORDER = ("JATT", "NAME")
+TASK_ORDER = TASKS
 WITHIN_EARLY = 2  # "within-2"
 
 #: Columns of `--csv` and keys of `--json`, in order.

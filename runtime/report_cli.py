@@ -22,14 +22,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.errors import UserError
-from runtime.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, TRAINING
+from runtime.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TRIAL, TRAINING
 from runtime.metrics import COLUMNS, Metrics, MetricsTable, format_table
 
 if TYPE_CHECKING:
     from runtime.fitting import FitResult
     from runtime.recorder import LogContents
 
-FEATURE_OF_TASK = {"JATT": "RJA", "NAME": "RNA"}
 FIT_OUTCOMES = ("success", "timeout")  # aborted trials were interrupted, not answered
 DEFAULT_FIT_MODES = ("explore",)       # the thesis fitted on Explore-mode trials (§3.5.2)
 ALL_MODES = ("assess", "therapy", "explore", "optimal")

@@ -32,8 +32,8 @@ from behaviours.action_scales import ActionContext, ActionScale
 from behaviours.storytelling import tell_line
 from runtime.bus import EventBus
 from runtime.counterbalance import assessment_screens, first_screen, main_screens, mode_order
-from runtime.events import (PHASE, PROFILE, SESSION, STORY, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, WIZARD,
-                            WIZARD_PROMPT)
+from runtime.events import (FEATURE_OF_TASK, PHASE, PROFILE, SESSION, STORY, TASK_INSTANCE, TASK_PROGRESS,
+                            TASK_TRIAL, WIZARD, WIZARD_PROMPT)
 from runtime.modes import OptimalPlanner, plan_for
 from runtime.profile import NO_SUCCESS, estimate_feature
 from runtime.robot import Robot, RobotLinkError
@@ -42,7 +42,6 @@ from runtime.screens import Screens
 from runtime.story import StoryPart
 from runtime.wizard import input_record
 
-FEATURE_OF_TASK = {"JATT": "RJA", "NAME": "RNA"}
 WIZARD_ACTIONS = ("success", "pause", "resume", "skip", "abort", "confirm_abort", "cancel_abort",
                   "child_answered", "parent_answered", "imitation", "mark", "confirm")
 

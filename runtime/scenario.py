@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import Field, model_validator
 
 from runtime.errors import UserError
+from runtime.events import TASKS
 from runtime.story import LoadedStory, load_story
 from runtime.validation import Strict, file_at, read_toml, validate
 
@@ -265,4 +266,4 @@ def check_params(loaded: LoadedScenario) -> None:
                         "'basic' model)", file=params_path) from None
 
 
-PLANNED_TASKS = ("JATT", "NAME")
+PLANNED_TASKS = TASKS

@@ -36,14 +36,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.errors import UserError
+from runtime.events import FEATURE_OF_TASK, TASKS
 from runtime.metrics import MetricsTable
 
 if TYPE_CHECKING:
     from runtime.scenario import LoadedScenario
 
-TASKS = ("JATT", "NAME")
 LEVELS = (1, 2, 3, 4)
-FEATURE_OF_TASK = {"JATT": "RJA", "NAME": "RNA"}
 MAIN_MODES = ("therapy", "explore", "optimal")
 _INSTANCE_KEYS = ("task", "phase", "mode", "plan", "executed", "success_trial", "success_level", "skipped")
 _CHUNK_MAX = 50  # sessions a worker runs per task: small enough that Ctrl-C waits ~2 s at most
