@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Literal
 
-from runtime.robot import Robot
-from runtime.screens import Screens
+from runtime.robots.port import Robot
+from runtime.screens.port import Screens
 
 TaskName = Literal["JATT", "NAME"]
 

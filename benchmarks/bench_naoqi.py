@@ -64,7 +64,7 @@ class SuccessPresser:
         self.runner: Any = None
 
     def attach(self, parts: Any, runner: Any) -> None:
-        from runtime.events import TASK_PROGRESS
+        from runtime.core.events import TASK_PROGRESS
 
         self._progress = TASK_PROGRESS
         self.runner = runner
@@ -87,7 +87,7 @@ def _imitations_only(parts: Any, runner: Any) -> None:
 
 
 def _start_emulator(record: Path) -> tuple[subprocess.Popen[str], int]:
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "naoqi-emulator", "--listen", "tcp://127.0.0.1:0",
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli.main", "naoqi-emulator", "--listen", "tcp://127.0.0.1:0",
                              "--record", str(record), "--time-scale", TIME_SCALE], cwd=REPO, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     assert proc.stdout is not None
@@ -118,10 +118,10 @@ def qi_baseline(port: int, n: int = 2000) -> list[float]:
 
 def success_latencies(port: int, record: Path, tmp: Path) -> tuple[list[float], int]:
     """Run the sessions; pair each press with the first call the emulator recorded after it."""
-    from runtime.commands_session import execute
-    from runtime.naoqi_emulator import read_calls
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.robots.naoqi_emulator import read_calls
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     story = (REPO / "stories" / "pip-learns-to-fly" / "story.toml").as_posix()
     path = tmp / "bench.toml"

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from runtime import planning
+from runtime.planning import oassistme as planning
 
 # A realistic N = 4 scale: the JATT costs (table 3.2) and the study's weights with a history term.
 _JATT_COSTS = (57.92, 62.23, 65.77, 74.85)

@@ -37,7 +37,7 @@ def _stats(name: str, times: list[float]) -> None:
 
 
 def run() -> None:
-    from runtime import profiles
+    from runtime.adossim import dbmms as profiles
 
     model = profiles.fit_csv(EXAMPLE).model
     psi = profiles.TotalRange("none", TOTAL, TOTAL)

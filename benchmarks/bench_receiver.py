@@ -52,7 +52,7 @@ def _script(tmp: Path) -> Path:
 
 
 def _latencies(log_path: Path) -> tuple[list[float], list[float]]:
-    from runtime.recorder import read_log
+    from runtime.log.recorder import read_log
 
     events = read_log(log_path).events
     injected: list[float] = []
@@ -75,16 +75,16 @@ def _latencies(log_path: Path) -> tuple[list[float], list[float]]:
 def _run_cli(args: list[str]) -> tuple[list[float], list[float]]:
     """Run a scripted session with the real command line; the latencies read back from its log."""
     with tempfile.TemporaryDirectory(prefix="bench-receiver-") as logs:
-        subprocess.run([sys.executable, "-m", "runtime.cli", "run", *args, "--log-dir", logs, "--quiet"],
+        subprocess.run([sys.executable, "-m", "runtime.cli.main", "run", *args, "--log-dir", logs, "--quiet"],
                        cwd=REPO, check=True, capture_output=True, timeout=300)
         (path,) = Path(logs).glob("*.mcap")
         return _latencies(path)
 
 
 def _virtual_wall(n: int = 5) -> list[float]:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     program = load_scenario(SCENARIO)
     samples = []
@@ -99,7 +99,7 @@ def _virtual_wall(n: int = 5) -> list[float]:
 
 
 def _fake_robot_process(port: int) -> Any:
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "fake-robot", "--bind", f"tcp://127.0.0.1:{port}"],
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli.main", "fake-robot", "--bind", f"tcp://127.0.0.1:{port}"],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None and "listening" in proc.stdout.readline()
     return proc

@@ -57,9 +57,9 @@ def _free_port() -> int:
 # --- replay ----------------------------------------------------------------------------------------
 
 def _storytelling_log(folder: Path) -> Path:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     options = SessionOptions(scenario=load_scenario(REPO / "scenarios" / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=folder, console=False, seed=3,
@@ -70,13 +70,13 @@ def _storytelling_log(folder: Path) -> Path:
 
 
 def bench_replay(folder: Path, repeats: int = 5) -> None:
-    from runtime.replay import replay
+    from runtime.viewer.replay import replay
 
     log = _storytelling_log(folder)
     walls = []
     for i in range(repeats):
         started = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "runtime.cli", "replay", str(log), "--save", str(folder / f"c{i}.rrd")],
+        subprocess.run([sys.executable, "-m", "runtime.cli.main", "replay", str(log), "--save", str(folder / f"c{i}.rrd")],
                        cwd=REPO, check=True, capture_output=True)
         walls.append(time.perf_counter() - started)
     _emit("rerun_replay_cli_wall", "s", walls, goal="< 2", events=_count_events(log))
@@ -91,7 +91,7 @@ def bench_replay(folder: Path, repeats: int = 5) -> None:
 
 
 def _count_events(log: Path) -> int:
-    from runtime.recorder import read_log
+    from runtime.log.recorder import read_log
 
     return len(read_log(log).events)
 
@@ -127,7 +127,7 @@ class Process:
 def _viewer_server(port: int) -> Process:
     viewer = Path(sys.executable).parent / "rerun"
     server = Process([str(viewer), "--serve-grpc", "--port", str(port)])
-    from runtime.rerun_convert import viewer_answers
+    from runtime.viewer.convert import viewer_answers
 
     deadline = time.monotonic() + 20
     while not viewer_answers(f"rerun+http://127.0.0.1:{port}/proxy", 0.2):
@@ -139,7 +139,7 @@ def _viewer_server(port: int) -> Process:
 
 
 def _fake_robot(port: int) -> Process:
-    return Process([sys.executable, "-m", "runtime.cli", "fake-robot", "--bind", f"tcp://127.0.0.1:{port}",
+    return Process([sys.executable, "-m", "runtime.cli.main", "fake-robot", "--bind", f"tcp://127.0.0.1:{port}",
                     "--time-scale", "0.2"],
                    ready="listening")
 
@@ -152,7 +152,7 @@ def _metadata(session_id: str) -> dict[str, str]:
 
 def _burst(bus: Any, i: int) -> None:
     """About the events of one trial of a real session (names from the log contract)."""
-    from runtime import events as ev
+    from runtime.core import events as ev
 
     keys = {"task": "JATT", "phase": "main", "index": i, "trial": 1, "level": 2}
     media = f"media/p{1 + i % 12:02d}.png"
@@ -170,7 +170,7 @@ def _burst(bus: Any, i: int) -> None:
 
 
 async def _presses(bus: Any, robot: Any, n: int) -> list[float]:
-    from runtime.events import WIZARD
+    from runtime.core.events import WIZARD
 
     loop = asyncio.get_running_loop()
     samples: list[float] = []
@@ -194,11 +194,11 @@ async def _presses(bus: Any, robot: Any, n: int) -> list[float]:
 
 
 async def _success_loop(robot_port: int, grpc_port: int, folder: Path) -> dict[str, list[float]]:
-    from runtime.bus import EventBus
-    from runtime.clock import SessionClock
-    from runtime.fake_robot import ZmqFakeRobot
-    from runtime.rerun_view import RerunView
-    from runtime.robot import Robot
+    from runtime.core.bus import EventBus
+    from runtime.core.clock import SessionClock
+    from runtime.robots.fake import ZmqFakeRobot
+    from runtime.viewer.live import RerunView
+    from runtime.robots.port import Robot
 
     bus = EventBus(SessionClock(asyncio.get_running_loop(), virtual=False))
     backend = ZmqFakeRobot(f"tcp://127.0.0.1:{robot_port}")
@@ -226,9 +226,9 @@ async def _success_loop(robot_port: int, grpc_port: int, folder: Path) -> dict[s
 
 def _session_samples(robot_port: int, grpc_port: int, folder: Path, rounds: int) -> dict[str, list[float]]:
     from benchmarks.bench_session import BENCH_SCENARIO, SuccessTimer
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     path = folder / "bench.toml"
     path.write_text(BENCH_SCENARIO.format(story=STORY.as_posix()))
@@ -249,9 +249,9 @@ def bench_handoff(repeats: int = 200) -> None:
     """µs per event of the feeder thread (the session's process): encode as logged + pickle, per chunk."""
     import pickle
 
-    from runtime.bus import EventBus
-    from runtime.clock import SessionClock
-    from runtime.rerun_view import CHUNK_EVENTS, encode_logged, logged_json
+    from runtime.core.bus import EventBus
+    from runtime.core.clock import SessionClock
+    from runtime.viewer.live import CHUNK_EVENTS, encode_logged, logged_json
 
     class Capture(list[Any]):
         def on_event(self, event: Any) -> None:

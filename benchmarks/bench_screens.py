@@ -76,9 +76,9 @@ class _Bench:
 async def _main(chromium: str) -> None:
     from playwright.async_api import async_playwright
 
-    from runtime.browser_screens import HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector
-    from runtime.clock import SessionClock
-    from runtime.story import load_story
+    from runtime.screens.browser import HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector
+    from runtime.core.clock import SessionClock
+    from runtime.provider.story import load_story
 
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
     backend = BrowserScreens(clock=clock, port=0, story=load_story(STORY), brightness=0.4, announce=False)
@@ -110,7 +110,7 @@ async def _main(chromium: str) -> None:
 
 
 def run() -> None:
-    from runtime.browser_screens import find_chromium
+    from runtime.screens.browser import find_chromium
 
     chromium = find_chromium()
     if chromium is None:

@@ -57,9 +57,9 @@ def emit(name: str, unit: str, samples: list[float] | None = None, value: float 
 
 
 def bench_virtual_session(repeats: int = 10) -> None:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     scenario = load_scenario(SCENARIOS / "storytelling.toml")
     walls = []
@@ -103,7 +103,7 @@ class SuccessTimer:
         self.runner: Any = None
 
     def attach(self, parts: Any, runner: Any) -> None:
-        from runtime.events import SCREEN_COMMAND, ROBOT_COMMAND, TASK_PROGRESS
+        from runtime.core.events import SCREEN_COMMAND, ROBOT_COMMAND, TASK_PROGRESS
 
         self.runner = runner
         self._topics = (SCREEN_COMMAND, ROBOT_COMMAND)
@@ -134,16 +134,16 @@ class SuccessTimer:
 
 
 def bench_success_latency(sessions: int = 5) -> list[float]:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     with tempfile.TemporaryDirectory() as tmp:
         story = (REPO / "stories" / "pip-learns-to-fly" / "story.toml").as_posix()
         path = Path(tmp) / "bench.toml"
         path.write_text(BENCH_SCENARIO.format(story=story))
         port = _free_port()
-        robot = subprocess.Popen([sys.executable, "-m", "runtime.cli", "fake-robot", "--bind",
+        robot = subprocess.Popen([sys.executable, "-m", "runtime.cli.main", "fake-robot", "--bind",
                                   f"tcp://127.0.0.1:{port}", "--time-scale", "0.2"], cwd=REPO,
                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         assert robot.stdout is not None and "listening" in robot.stdout.readline()

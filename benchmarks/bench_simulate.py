@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.simulation import SimulationSpec, parse_profiles, run_simulation
+from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "storytelling.toml"
 GOAL_PER_S = 200.0
@@ -38,7 +38,7 @@ def _throughput(spec: SimulationSpec, n: int, jobs: int) -> float:
 
 
 def _session_cpu_ms(spec: SimulationSpec, n: int) -> list[float]:
-    from runtime.simulation import simulate_child
+    from runtime.sim.batch import simulate_child
 
     samples = []
     for i in range(n):
@@ -49,7 +49,7 @@ def _session_cpu_ms(spec: SimulationSpec, n: int) -> list[float]:
 
 
 def _planning_ms_per_call(repeats: int = 100) -> list[float]:
-    from runtime import planning
+    from runtime.planning import oassistme as planning
 
     params = planning.load_params(None)
     samples = []
@@ -63,7 +63,7 @@ def _planning_ms_per_call(repeats: int = 100) -> list[float]:
 
 def _cached_call_ms(spec: SimulationSpec, repeats: int = 2000) -> float:
     """One call of the scenario's optimal planner once its plans are cached (what sessions pay)."""
-    from runtime.simulation import load_spec
+    from runtime.sim.batch import load_spec
 
     planner = load_spec(spec)._optimal_planner
     assert planner is not None
@@ -80,8 +80,8 @@ def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
     publish with three subscribers."""
     import asyncio
 
-    from runtime.bus import EventBus
-    from runtime.clock import SessionClock, VirtualTimeLoop
+    from runtime.core.bus import EventBus
+    from runtime.core.clock import SessionClock, VirtualTimeLoop
 
     async def nothing() -> None:
         return None

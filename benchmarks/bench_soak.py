@@ -29,9 +29,9 @@ def _rss_kb() -> int:
 
 
 def run() -> None:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     scenario = load_scenario(SCENARIO)
     times: list[float] = []

@@ -36,7 +36,7 @@ from scipy.stats import norm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime import ados  # noqa: E402
+from runtime.adossim import ados_items as ados  # noqa: E402
 
 LEFT_OUT = ("SOVE", "SOVP", "QSR", "ENG", "QRAP")
 LABELS = tuple(label for label in ados.LABELS if label not in LEFT_OUT)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from runtime import bus as bus_module  # noqa: E402
-from runtime.cli import main  # noqa: E402
-from runtime.events import Event  # noqa: E402
+from runtime.core import bus as bus_module  # noqa: E402
+from runtime.cli.main import main  # noqa: E402
+from runtime.core.events import Event  # noqa: E402
 
 
 class Witness:

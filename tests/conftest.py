@@ -14,7 +14,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "scenarios"
 STORY = REPO / "stories" / "pip-learns-to-fly" / "story.toml"
-CLI = [sys.executable, "-m", "runtime.cli"]
+CLI = [sys.executable, "-m", "runtime.cli.main"]
 
 
 def free_port() -> int:
@@ -25,7 +25,8 @@ def free_port() -> int:
 
 def nao_session(*args: str, timeout: float = 120, **kw: object) -> subprocess.CompletedProcess[str]:
     """Run the real command line in a subprocess."""
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, **kw)  # type: ignore[call-overload]
+    kw.setdefault("cwd", REPO)
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, **kw)  # type: ignore[call-overload]
 
 
 class FakeRobotProcess:

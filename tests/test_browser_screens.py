@@ -22,9 +22,9 @@ from typing import Any
 
 import pytest
 
-from runtime.browser_screens import (HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector, ScreenState,
+from runtime.screens.browser import (HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector, ScreenState,
                                      audio_for, find_chromium, is_loopback, parse_screens_address)
-from runtime.errors import UserError
+from runtime.core.errors import UserError
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
 
 STORY_MEDIA = REPO / "stories" / "pip-learns-to-fly" / "media"
@@ -116,8 +116,8 @@ class Rig:
 async def rig(story: Path, **options: Any) -> AsyncIterator[Rig]:
     from playwright.async_api import async_playwright
 
-    from runtime.clock import SessionClock
-    from runtime.story import load_story
+    from runtime.core.clock import SessionClock
+    from runtime.provider.story import load_story
 
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
     options.setdefault("brightness", BRIGHTNESS)
@@ -456,7 +456,7 @@ def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:
 def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 
-    from runtime.recorder import read_log
+    from runtime.log.recorder import read_log
 
     port = free_port()
     robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()

@@ -8,7 +8,7 @@ from typing import Any, AsyncIterator
 
 import pytest
 
-from runtime.browser_screens import EventCollector
+from runtime.screens.browser import EventCollector
 
 
 class _ReportSource:

@@ -1,8 +1,8 @@
 """The wizard console's status lines, fed real events (the console's model, no terminal)."""
 from __future__ import annotations
 
-from runtime.console import SessionStatus
-from runtime.events import SESSION, TASK_PROGRESS, Event
+from runtime.session.console import SessionStatus
+from runtime.core.events import SESSION, TASK_PROGRESS, Event
 
 
 def status_after(*events: tuple[str, dict]) -> list[str]:

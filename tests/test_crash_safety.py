@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port, wait_until
-from runtime.recorder import FLUSH_INTERVAL_S, intact_records, read_log
+from runtime.log.recorder import FLUSH_INTERVAL_S, intact_records, read_log
 
 WITNESS = REPO / "tests" / "_witness_run.py"
 KILLS = 20
@@ -160,9 +160,9 @@ def damaged_copy(tmp_path: Path, seed: int) -> tuple[Path, int]:
     leaves it: no footer, no summary, a torn last record. Returns it and the complete event count."""
     from mcap.reader import make_reader
 
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "storytelling.toml"), robot="fake",
                                     wizard="simulated", clock="virtual", log_dir=tmp_path, console=False, seed=seed))
@@ -212,7 +212,7 @@ def assert_plain(message: str) -> None:
 
 
 def test_unreadable_logs_and_directories_get_short_plain_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from runtime.cli import main as cli_main
+    from runtime.cli.main import main as cli_main
 
     forged = tmp_path / "forged.mcap"  # MCAP magic, then a record claiming an absurd length
     forged.write_bytes(b"\x89MCAP0\r\n" + bytes([0x79]) + (6200683832749616).to_bytes(8, "little") + b"x" * 64)
@@ -233,7 +233,7 @@ def test_unreadable_logs_and_directories_get_short_plain_errors(tmp_path: Path, 
 def test_recovered_log_reads_in_rerun_and_the_mcap_library(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    from runtime.recover import recover
+    from runtime.log.recover import recover
 
     damaged, _ = damaged_copy(tmp_path, seed=2)
     recovery = recover(damaged)

@@ -11,8 +11,8 @@ import pytest
 import zmq
 
 from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, nao_session, wait_until
-from runtime.fake_robot import speech_duration
-from runtime.recorder import read_log
+from runtime.robots.fake import speech_duration
+from runtime.log.recorder import read_log
 
 
 class RawClient:
@@ -209,9 +209,9 @@ def test_a_robot_that_never_finishes_pauses_the_session(tmp_path: Path) -> None:
     import threading
 
     from conftest import free_port
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     address = f"tcp://127.0.0.1:{free_port()}"
     stop = threading.Event()

@@ -20,14 +20,14 @@ from typing import Any
 import pytest
 
 from conftest import REPO, SCENARIOS, FakeRobotProcess, free_port
-from runtime.bus import BoundedQueue, EventBus
-from runtime.clock import SessionClock, run_with_clock
-from runtime import simulated_child
-from runtime.console import LineConsole
-from runtime.events import SESSION, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, Event
-from runtime.recorder import LogContents, read_log
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions, SessionParts, run_session
+from runtime.core.bus import BoundedQueue, EventBus
+from runtime.core.clock import SessionClock, run_with_clock
+from runtime.provider import simulated_child
+from runtime.session.console import LineConsole
+from runtime.core.events import SESSION, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, Event
+from runtime.log.recorder import LogContents, read_log
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, SessionParts, run_session
 
 FAULTS = 3
 CHILD = "Quillon"
@@ -36,11 +36,11 @@ FREEZE_S = 2.5  # longer than the link timeout (1 s): the session must notice an
 # A fake robot process with everything imported, that binds the moment it reads a line: a robot
 # restarted faster than the runtime's link timeout (1 s) — no heartbeat is ever missed.
 SPARE = """
-import sys, zmq, zmq.asyncio, runtime.fake_robot, runtime.cli
-runtime.cli.build_parser()  # imports every command module now
+import sys, zmq, zmq.asyncio, runtime.robots.fake, runtime.cli.main
+runtime.cli.main.build_parser()  # imports every command module now
 print("ready", flush=True)
 sys.stdin.readline()
-sys.exit(runtime.cli.main(["fake-robot", "--bind", sys.argv[1], "--time-scale", "0.25"]))
+sys.exit(runtime.cli.main.main(["fake-robot", "--bind", sys.argv[1], "--time-scale", "0.25"]))
 """
 
 
@@ -221,7 +221,7 @@ def test_nothing_lost_or_duplicated(faulty_session: Any) -> None:
 
 def test_the_name_stays_out_of_a_faulty_sessions_log_and_console(faulty_session: Any) -> None:
     result, _, _, console = faulty_session
-    from runtime.recorder import intact_records
+    from runtime.log.recorder import intact_records
 
     data = result.log_path.read_bytes()
     records = [repr(vars(r)) for r in intact_records(data, [])]
@@ -252,7 +252,7 @@ def soak(n: int, log_dir: Path, warmup: int = 50) -> dict[str, float]:
     """Run `n` simulated smoke sessions back to back in this process; live objects and RSS after the
     warm-up and at the end."""
     from benchmarks.bench_soak import _rss_kb
-    from runtime.commands_session import execute
+    from runtime.cli.session_commands import execute
 
     scenario = load_scenario(SCENARIOS / "smoke.toml")
     marks: list[tuple[int, int]] = []

@@ -28,9 +28,9 @@ from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
 from conftest import SCENARIOS, STORY, FakeRobotProcess, free_port
-from runtime.errors import UserError
-from runtime.fake_robot import PERCEPTION_KINDS, validate_perception
-from runtime.robot import PRIMITIVES
+from runtime.core.errors import UserError
+from runtime.robots.fake import PERCEPTION_KINDS, validate_perception
+from runtime.robots.port import PRIMITIVES
 
 SLOW_OK = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large]
 HANG_S = 10.0  # any single decode taking longer than this counts as a hang
@@ -100,7 +100,7 @@ def _script_lines() -> st.SearchStrategy[str]:
 
 
 def test_perception_scripts_raise_only_user_error(tmp_path: Path) -> None:
-    from runtime.receiver import load_perception_script
+    from runtime.receiver.runner import load_perception_script
 
     path, count = tmp_path / "perception.jsonl", 0
 
@@ -305,7 +305,7 @@ def _base_scenario() -> dict[str, Any]:
 
 
 def _load_only_user_error(path: Path) -> None:
-    from runtime.scenario import load_scenario
+    from runtime.provider.scenario import load_scenario
 
     try:
         with time_limit(HANG_S):
@@ -358,9 +358,9 @@ def test_scenario_text_mutations_raise_only_user_error(story_dir: Path) -> None:
 
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     out = tmp_path_factory.mktemp("log")
     result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot="fake", wizard="simulated",
@@ -389,8 +389,8 @@ def apply_mutation(data: bytes, mutation: tuple[str, int, int, bytes]) -> bytes:
 
 
 def test_read_log_on_mutated_logs_raises_only_user_error(small_log: bytes, tmp_path: Path) -> None:
-    from runtime.recorder import read_log
-    from runtime.recover import recover
+    from runtime.log.recorder import read_log
+    from runtime.log.recover import recover
 
     path, count = tmp_path / "mutated.mcap", 0
 

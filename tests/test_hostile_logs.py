@@ -23,8 +23,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import SCENARIOS, nao_session
-from runtime.events import PHASE, PROFILE, SCHEMAS, SESSION, TASK_INSTANCE, TASK_TRIAL
-from runtime.recorder import INVALID, UNDECODABLE, UNKNOWN_TOPIC, compile_schema, read_log
+from runtime.core.events import PHASE, PROFILE, SCHEMAS, SESSION, TASK_INSTANCE, TASK_TRIAL
+from runtime.log.recorder import INVALID, UNDECODABLE, UNKNOWN_TOPIC, compile_schema, read_log
 
 WARNING = "nao-session: warning: "
 
@@ -125,9 +125,9 @@ def foreign_mcap(out: Path, channels: Iterable[tuple[str, str, str]], *, metadat
 # --- the real logs the hostile ones are made from ------------------------------------------------------
 
 def session_log(folder: Path, seed: int, child: dict[str, int]) -> Path:
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     options = SessionOptions(scenario=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=folder, console=False, seed=seed, sim_child=child)
@@ -295,7 +295,7 @@ def test_a_foreign_mcap_is_a_user_error_for_every_command(command: str, tmp_path
 
 
 def test_other_non_session_mcaps_are_refused_and_say_what_they_hold(tmp_path: Path) -> None:
-    from runtime.errors import UserError
+    from runtime.core.errors import UserError
 
     cases = {
         "empty": (foreign_mcap(tmp_path / "empty.mcap", []), "no 'session' metadata record; no channels"),
@@ -420,7 +420,7 @@ def test_the_compiled_check_covers_more_than_our_schemas_use_and_never_fills_def
 def test_a_schema_that_does_not_compile_is_checked_by_jsonschema_itself(tmp_path: Path) -> None:
     from mcap.records import Schema
 
-    from runtime.recorder import LogContents, _LogReader
+    from runtime.log.recorder import LogContents, _LogReader
 
     reader = _LogReader(LogContents(path=tmp_path / "x.mcap"))
     reader.channel(1, PHASE, "json", Schema(id=1, data=b"{}", encoding="jsonschema", name="nao_session.phase"))

@@ -8,7 +8,7 @@ from typing import Any
 
 from conftest import FakeRobotProcess
 
-from runtime.fake_robot import ZmqFakeRobot
+from runtime.robots.fake import ZmqFakeRobot
 
 
 def test_link_loss_during_a_cancelled_command_is_not_reported_as_unretrieved(fake_robot: FakeRobotProcess) -> None:

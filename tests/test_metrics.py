@@ -9,15 +9,15 @@ from pathlib import Path
 import pytest
 
 from conftest import SCENARIOS, nao_session
-from runtime import planning
-from runtime.cli import main as cli_main
-from runtime.errors import UserError
-from runtime.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
-from runtime.metrics import MetricsTable, compute_metrics, format_table
-from runtime.recorder import LogContents, read_log
-from runtime.report_cli import fit_logs, fit_rows, read_logs
-from runtime.simulated_child import study_weights
-from runtime.simulation import SimulationSpec, parse_profiles, run_simulation
+from runtime.planning import oassistme as planning
+from runtime.cli.main import main as cli_main
+from runtime.core.errors import UserError
+from runtime.core.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
+from runtime.analysis.metrics import MetricsTable, compute_metrics, format_table
+from runtime.log.recorder import LogContents, read_log
+from runtime.cli.report_commands import fit_logs, fit_rows, read_logs
+from runtime.provider.simulated_child import study_weights
+from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
 
 STORYTELLING = SCENARIOS / "storytelling.toml"
 COSTS = {t: planning.load_params(None).task(t).costs for t in ("JATT", "NAME")}

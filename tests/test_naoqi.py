@@ -23,17 +23,17 @@ import pytest
 qi = pytest.importorskip("qi")
 
 from behaviours.action_scales import ActionLevel, load_action_scales  # noqa: E402
-from runtime.clock import run_with_clock  # noqa: E402
-from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, TASK_PROGRESS, TASK_TRIAL, WIZARD, Event  # noqa: E402
-from runtime.fake_robot import validate_perception  # noqa: E402
-from runtime.errors import UserError  # noqa: E402
-from runtime.naoqi_emulator import read_calls, serve  # noqa: E402
-from runtime.naoqi_robot import (FALLBACK_VOCABULARY, NaoqiRobot, check_vocabulary, sound_event,  # noqa: E402
+from runtime.core.clock import run_with_clock  # noqa: E402
+from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, TASK_PROGRESS, TASK_TRIAL, WIZARD, Event  # noqa: E402
+from runtime.robots.fake import validate_perception  # noqa: E402
+from runtime.core.errors import UserError  # noqa: E402
+from runtime.robots.naoqi_emulator import read_calls, serve  # noqa: E402
+from runtime.robots.naoqi import (FALLBACK_VOCABULARY, NaoqiRobot, check_vocabulary, sound_event,  # noqa: E402
                                  speech_text, word_event)
-from runtime.recorder import LogContents, read_log  # noqa: E402
-from runtime.robot import RobotLinkError  # noqa: E402
-from runtime.scenario import load_scenario  # noqa: E402
-from runtime.session import SessionOptions, SessionResult, run_session  # noqa: E402
+from runtime.log.recorder import LogContents, read_log  # noqa: E402
+from runtime.robots.port import RobotLinkError  # noqa: E402
+from runtime.provider.scenario import load_scenario  # noqa: E402
+from runtime.session.run import SessionOptions, SessionResult, run_session  # noqa: E402
 
 from tests.conftest import CLI, REPO, SCENARIOS, free_port, nao_session  # noqa: E402
 
@@ -544,8 +544,8 @@ def receiver_scenario(tmp_path: Path, phrases: str, name: str = "receiver.toml")
 def test_the_recogniser_listens_for_the_scenario_phrases(emulator: Emulator, tmp_path: Path) -> None:
     """Built the way a session builds it, the backend sets the scenario's phrases on the emulated
     NAO through libqi; a phrase said there comes back as the scenario's action of table 5.1."""
-    from runtime.receiver import Recogniser
-    from runtime.session import make_robot_backend
+    from runtime.receiver.runner import Recogniser
+    from runtime.session.run import make_robot_backend
 
     program = load_scenario(receiver_scenario(tmp_path, RECEIVER_PHRASES))
     backend = make_robot_backend(emulator.url, SessionOptions(scenario=program))
@@ -579,7 +579,7 @@ def test_the_recogniser_listens_for_the_scenario_phrases(emulator: Emulator, tmp
 
 
 def test_scenarios_without_phrases_use_the_fallback_vocabulary(smoke_run: SessionRun) -> None:
-    from runtime.session import make_robot_backend
+    from runtime.session.run import make_robot_backend
 
     backend = make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(SMOKE)))
     assert backend.vocabulary == list(FALLBACK_VOCABULARY)      # type: ignore[attr-defined]
@@ -598,7 +598,7 @@ def test_scenarios_without_phrases_use_the_fallback_vocabulary(smoke_run: Sessio
 ])
 def test_an_absurd_vocabulary_is_a_user_error_naming_file_and_place(tmp_path: Path, phrases: str, where: str,
                                                                     problem: str) -> None:
-    from runtime.session import make_robot_backend
+    from runtime.session.run import make_robot_backend
 
     path = receiver_scenario(tmp_path, phrases)
     with pytest.raises(UserError, match=problem) as error:

@@ -2,7 +2,7 @@
 properties of §3.3.3, the study's parameters, choosing R from a failure tolerance, the `plan`
 command, and the logistic fit.
 
-The reference here is independent of runtime.planning: eq. 3.5 exactly as printed (with
+The reference here is independent of runtime.planning.oassistme: eq. 3.5 exactly as printed (with
 1 − Σ P_t), the logistic function written out, and all N^T sequences enumerated.
 """
 from __future__ import annotations
@@ -19,9 +19,11 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from runtime import cli, planning
-from runtime.errors import UserError
-from runtime.fitting import fit_logistic, model_predictors
+from runtime.cli import main as cli
+
+from runtime.planning import oassistme as planning
+from runtime.core.errors import UserError
+from runtime.analysis.fitting import fit_logistic, model_predictors
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -505,7 +507,7 @@ def test_success_probability_is_eq_3_14():
 
 
 def test_user_parameter_file_and_its_errors(tmp_path):
-    data = json.loads(Path(planning.__file__).with_name("params").joinpath("study.json").read_text())
+    data = json.loads(Path(planning.__file__).with_name("study.json").read_text())
     data["tasks"]["JATT"]["costs"] = [1.0, 2.0, 3.0, 4.0, 5.0]
     data["reward"] = 100
     good = tmp_path / "mine.json"
@@ -617,14 +619,14 @@ def test_plan_command_errors_exit_2_with_one_line(capsys, args, option):
 def test_plan_command_in_a_real_process(tmp_path):
     bad = tmp_path / "p.json"
     bad.write_text('{"tasks": {"JATT": {"costs": [1, 2], "models": {}}}}')
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "plan", "--task", "JATT", "--profile", "1",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli.main", "plan", "--task", "JATT", "--profile", "1",
                            "--params", str(bad)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert f"{bad}: tasks.JATT.models:" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "plan", "--task", "JATT", "--profile", "1",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli.main", "plan", "--task", "JATT", "--profile", "1",
                            "--reward", "5", "--max-failure", "0.1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--max-failure" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "plan", "--task", "NAME", "--profile", "4",
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli.main", "plan", "--task", "NAME", "--profile", "4",
                            "--json"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and json.loads(proc.stdout)["sequence"] == [4, 4, 4, 4]
 

@@ -13,9 +13,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from runtime import ados, profiles
-from runtime.cli import main as cli_main
-from runtime.errors import UserError
+from runtime.adossim import ados_items as ados
+
+from runtime.adossim import dbmms as profiles
+from runtime.cli.main import main as cli_main
+from runtime.core.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "synthetic_clinic.csv"
@@ -484,7 +486,7 @@ def test_receiver_profile_errors_and_spec(tmp_path: Path) -> None:
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "runtime.cli", *args], capture_output=True, text=True, env=env, timeout=60)
+    return subprocess.run([sys.executable, "-m", "runtime.cli.main", *args], capture_output=True, text=True, env=env, timeout=60)
 
 
 def test_cli_fit_sample_real_process(tmp_path: Path) -> None:

@@ -19,18 +19,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from behaviours.receiver import FEATURES, load_behaviours
+from behaviours.receiver_behaviours import FEATURES, load_behaviours
 from conftest import SCENARIOS, nao_session
-from runtime.commands_session import execute
-from runtime.errors import UserError
-from runtime.events import SCHEMAS, Event
-from runtime.gbs import channels_compatible, covers, gbs, maximum_cliques
-from runtime.receiver import load_perception_script
-from runtime.receiver_scenario import customisations, load_receiver, parse_profile_spec, receiver_session_options
-from runtime.recorder import LogContents, read_log
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions
-from runtime.training import training_report
+from runtime.cli.session_commands import execute
+from runtime.core.errors import UserError
+from runtime.core.events import SCHEMAS, Event
+from runtime.adossim.gbs import channels_compatible, covers, gbs, maximum_cliques
+from runtime.receiver.runner import load_perception_script
+from runtime.receiver.scenario import customisations, load_receiver, parse_profile_spec, receiver_session_options
+from runtime.log.recorder import LogContents, read_log
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions
+from runtime.receiver.training import training_report
 
 SCENARIO = SCENARIOS / "receiver_training.toml"
 THERAPIST, FAMILIAR = -55.0, 55.0          # the shipped calibration: familiar on the robot's left
@@ -746,7 +746,7 @@ def test_operator_ends_a_robot_and_the_trainee_codes_with_keys_in_a_terminal(tmp
 
     exit_file = tmp_path / "exit"
     python = REPO / ".venv" / "bin" / "python"
-    command = (f"{python if python.exists() else 'python3'} -m runtime.cli run {SCENARIO} --wizard keyboard "
+    command = (f"{python if python.exists() else 'python3'} -m runtime.cli.main run {SCENARIO} --wizard keyboard "
                f"--profile RNA=1,RJA=2,LANG=0,PNT=3 --seed 1 --log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
     tmux = Tmux(command)
     try:

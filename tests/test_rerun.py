@@ -17,11 +17,11 @@ from typing import Any
 
 import pytest
 
-from runtime.events import PHASE, ROBOT_COMMAND, SCREEN_EVENT, SESSION, TASK_TRIAL, WIZARD
-from runtime.recorder import LogContents, read_log
+from runtime.core.events import PHASE, ROBOT_COMMAND, SCREEN_EVENT, SESSION, TASK_TRIAL, WIZARD
+from runtime.log.recorder import LogContents, read_log
 
 REPO = Path(__file__).resolve().parent.parent
-CLI = [sys.executable, "-m", "runtime.cli"]
+CLI = [sys.executable, "-m", "runtime.cli.main"]
 CHILD = "Zephyrine"
 SHOWN = ("image_shown", "black_shown", "clip_started")
 SKIP_COLUMNS = {"rerun.controls.RowId", "log_time", "log_tick"}
@@ -264,8 +264,8 @@ def test_a_viewer_that_accepts_but_never_answers_drops_the_oldest_events(tmp_pat
     hangs for seconds."""
     script = textwrap.dedent("""
         import socket, sys, time
-        from runtime.events import Event
-        from runtime.rerun_view import RerunView, parse_target
+        from runtime.core.events import Event
+        from runtime.viewer.live import RerunView, parse_target
         listener = socket.socket(); listener.bind(("127.0.0.1", 0)); listener.listen(8)
         port = listener.getsockname()[1]
         view = RerunView(parse_target(f"connect=127.0.0.1:{port}", None), {"session_id": "stuck"}, buffer_events=100)
@@ -442,7 +442,7 @@ def noted_viewer(noted: Path) -> tuple[int, str]:
 
 def test_spawned_viewer_binds_loopback_only(viewer_shim: Path) -> None:
     """`--rerun spawn`'s viewer, started the way the session starts it, listens on 127.0.0.1 only."""
-    from runtime.rerun_convert import spawn_viewer
+    from runtime.viewer.convert import spawn_viewer
 
     port = closed_port()
     spawned = spawn_viewer(port)
@@ -457,7 +457,7 @@ def test_spawned_viewer_binds_loopback_only(viewer_shim: Path) -> None:
 
 def test_replay_spawn_starts_a_loopback_viewer(recorded: Recorded, viewer_shim: Path) -> None:
     """`replay --spawn` end to end: the viewer listens on 127.0.0.1:9876 only and takes the replay."""
-    from runtime.rerun_convert import SPAWN_PORT
+    from runtime.viewer.convert import SPAWN_PORT
 
     if listening_on(SPAWN_PORT):
         pytest.skip(f"something already listens on the viewer's port {SPAWN_PORT}")

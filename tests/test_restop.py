@@ -6,7 +6,7 @@ robot-side watchdog, so the fake robot process runs here with its watchdog out o
 a sentence of about 40 s, the heartbeat declares the link lost, SIGCONT brings it back, and a
 follower that commands the robot the moment it hears `link_restored` (as a runner resuming at
 once would) must find the stop sent first. Every check reads the MCAP log back with
-`runtime.recorder.read_log` and asks the robot itself (fake robot `state`, emulator state) whether
+`runtime.log.recorder.read_log` and asks the robot itself (fake robot `state`, emulator state) whether
 it is silent. The same through libqi against the NAOqi emulator, and through a whole session.
 
 Also here (the other follow-up of the unconfirmed-stop work): a receiver scenario's `[phrases]`
@@ -27,13 +27,13 @@ from typing import Any
 import pytest
 
 from conftest import SCENARIOS, FakeRobotProcess, free_port, nao_session
-from runtime.clock import run_with_clock
-from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
-from runtime.fake_robot import ZmqFakeRobot
-from runtime.recorder import LogContents, read_log
-from runtime.robot import Robot, RobotLinkError
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions, SessionResult, run_session
+from runtime.core.clock import run_with_clock
+from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
+from runtime.robots.fake import ZmqFakeRobot
+from runtime.log.recorder import LogContents, read_log
+from runtime.robots.port import Robot, RobotLinkError
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, SessionResult, run_session
 from test_robot_stop import Watch, with_backend
 
 pytestmark = pytest.mark.timeout(150)
@@ -259,7 +259,7 @@ def test_a_session_stops_the_robot_before_it_resumes_after_a_frozen_link(
 
 def test_a_nao_that_kept_speaking_through_an_outage_is_stopped_when_the_link_is_back(tmp_path: Path) -> None:
     pytest.importorskip("qi")
-    from runtime.naoqi_robot import NaoqiRobot
+    from runtime.robots.naoqi import NaoqiRobot
     from tests.test_naoqi import Emulator
 
     emulator = Emulator(tmp_path / "calls.jsonl").start()

@@ -3,7 +3,7 @@
 Against the real fake robot process (`nao-session fake-robot`): a stop it answers is logged
 `done`; a stop sent to a killed process (before or after the heartbeat notices) or cut short by
 the caller is logged `unconfirmed` with the reason, plus a `/session` warning for the wizard
-console. Every check reads the MCAP log back with `runtime.recorder.read_log`.
+console. Every check reads the MCAP log back with `runtime.log.recorder.read_log`.
 """
 from __future__ import annotations
 
@@ -18,14 +18,14 @@ from typing import Any
 import pytest
 
 from conftest import SCENARIOS, FakeRobotProcess, free_port
-from runtime.bus import EventBus
-from runtime.clock import SessionClock, run_with_clock
-from runtime.events import ROBOT_COMMAND, ROBOT_EVENT, SCHEMAS, SESSION, TASK_PROGRESS, Event
-from runtime.fake_robot import ZmqFakeRobot
-from runtime.recorder import LogContents, McapRecorder, read_log
-from runtime.robot import STOP_CANCELLED, Robot
-from runtime.scenario import load_scenario
-from runtime.session import SAFE_STOP_TIMEOUT_S, SessionOptions, SessionResult, run_session
+from runtime.core.bus import EventBus
+from runtime.core.clock import SessionClock, run_with_clock
+from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SCHEMAS, SESSION, TASK_PROGRESS, Event
+from runtime.robots.fake import ZmqFakeRobot
+from runtime.log.recorder import LogContents, McapRecorder, read_log
+from runtime.robots.port import STOP_CANCELLED, Robot
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SAFE_STOP_TIMEOUT_S, SessionOptions, SessionResult, run_session
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -13,9 +13,9 @@ import threading
 from pathlib import Path
 from typing import IO, Any
 
-from runtime.clock import SessionClock
-from runtime.recorder import read_log
-from runtime.screens import waiting_text
+from runtime.core.clock import SessionClock
+from runtime.log.recorder import read_log
+from runtime.screens.port import waiting_text
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
 from tests.test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, VIEW, browser_test
 
@@ -23,8 +23,8 @@ LINE_TIMEOUT_S = 90.0   # generous: a busy 2-core machine
 
 
 def test_waiting_text_names_every_missing_screen_without_the_token() -> None:
-    from runtime.browser_screens import BrowserScreens
-    from runtime.story import load_story
+    from runtime.screens.browser import BrowserScreens
+    from runtime.provider.story import load_story
 
     async def body() -> str:
         clock = SessionClock(asyncio.get_running_loop(), virtual=False)

@@ -15,8 +15,8 @@ from typing import Any
 import pytest
 
 from conftest import SCENARIOS, STORY, FakeRobotProcess, free_port, nao_session
-from runtime.errors import UserError
-from runtime.security import AUTHORIZED_DIR, README_NAME, CurveKeys, generate, is_loopback
+from runtime.core.errors import UserError
+from runtime.core.security import AUTHORIZED_DIR, README_NAME, CurveKeys, generate, is_loopback
 
 CHILD = "Quillon"  # a name that appears nowhere in the story or the code
 
@@ -137,7 +137,7 @@ def curve_state(address: str, keys: Path) -> dict[str, Any]:
 
 
 async def _authorised_client(address: str, keys: Path) -> Any:
-    from runtime.fake_robot import ZmqFakeRobot
+    from runtime.robots.fake import ZmqFakeRobot
 
     client = ZmqFakeRobot(address, curve=CurveKeys.load(keys))
     await client.connect()
@@ -192,8 +192,8 @@ def test_control_without_curve_the_same_stranger_is_heard() -> None:
 
 
 def test_a_plain_client_cannot_even_connect_to_a_curve_robot(curve_robot: FakeRobotProcess) -> None:
-    from runtime.fake_robot import ZmqFakeRobot
-    from runtime.robot import RobotLinkError
+    from runtime.robots.fake import ZmqFakeRobot
+    from runtime.robots.port import RobotLinkError
 
     async def main() -> None:
         await ZmqFakeRobot(curve_robot.address, connect_timeout_s=1.5).connect()
@@ -245,8 +245,9 @@ def _all_options(parser: argparse.ArgumentParser, prefix: str = "") -> list[tupl
 
 
 def test_every_network_endpoint_defaults_to_loopback() -> None:
-    from runtime import browser_screens, rerun_convert
-    from runtime.cli import build_parser
+    from runtime.screens import browser as browser_screens
+    from runtime.viewer import convert as rerun_convert
+    from runtime.cli.main import build_parser
 
     audited = []
     for where, action in _all_options(build_parser()):
@@ -292,7 +293,7 @@ def test_the_fake_robot_listens_on_loopback_only() -> None:
 
 def everything_in(log_path: Path) -> bytes:
     """The log's bytes on disk plus every record decompressed (chunks are zstd)."""
-    from runtime.recorder import intact_records
+    from runtime.log.recorder import intact_records
 
     data = log_path.read_bytes()
     parts = [data]
@@ -321,9 +322,9 @@ def test_the_name_is_logged_when_asked(tmp_path: Path) -> None:
 
 def test_the_name_stays_out_of_a_crash_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A bug deep in a robot driver whose message carries the spoken text (with the name)."""
-    from runtime.commands_session import execute
-    from runtime.scenario import load_scenario
-    from runtime.session import SessionOptions
+    from runtime.cli.session_commands import execute
+    from runtime.provider.scenario import load_scenario
+    from runtime.session.run import SessionOptions
 
     def break_the_driver(parts: Any, runner: Any) -> None:
         backend = parts.robot.backend

@@ -10,13 +10,13 @@ import jsonschema
 import pytest
 
 from conftest import SCENARIOS, nao_session
-from runtime.commands_session import execute
-from runtime.events import SCHEMAS
-from runtime.modes import therapy_plan
-from runtime.profile import NO_SUCCESS, estimate_feature
-from runtime.recorder import LogContents, read_log
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions, SessionResult
+from runtime.cli.session_commands import execute
+from runtime.core.events import SCHEMAS
+from runtime.provider.modes import therapy_plan
+from runtime.provider.assessment import NO_SUCCESS, estimate_feature
+from runtime.log.recorder import LogContents, read_log
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, SessionResult
 
 CHILD = "Zorblax"
 
@@ -216,7 +216,7 @@ def test_greeting_asks_until_answered(session: tuple[SessionResult, LogContents]
 
 
 def test_optimal_mode_uses_oassistme(tmp_path: Path) -> None:
-    from runtime import planning
+    from runtime.planning import oassistme as planning
 
     text = (SCENARIOS / "storytelling.toml").read_text().replace('modes = ["therapy", "explore"]',
                                                                  'modes = ["optimal", "explore"]')

@@ -11,8 +11,8 @@ from types import SimpleNamespace
 
 from conftest import CLI, REPO, SCENARIOS, wait_until
 
-from runtime.recorder import read_log
-from runtime.session import _off_the_loop
+from runtime.log.recorder import read_log
+from runtime.session.run import _off_the_loop
 
 
 def test_sigterm_ends_a_virtual_clock_session_like_ctrl_c(tmp_path: Path) -> None:

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from conftest import SCENARIOS, nao_session
-from runtime.cli import main as cli_main
-from runtime.clock import VirtualTimeLoop
-from runtime.errors import UserError
-from runtime.recorder import read_log
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions, run_session
-from runtime.simulation import SimulationSpec, child_seeds, parse_profiles, run_simulation
+from runtime.cli.main import main as cli_main
+from runtime.core.clock import VirtualTimeLoop
+from runtime.core.errors import UserError
+from runtime.log.recorder import read_log
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, run_session
+from runtime.sim.batch import SimulationSpec, child_seeds, parse_profiles, run_simulation
 
 STORYTELLING = (SCENARIOS / "storytelling.toml").resolve()
 UNIFORM = parse_profiles("uniform")
@@ -115,7 +115,7 @@ def test_simulate_command_with_modes_and_records(tmp_path: Path) -> None:
 
 
 def test_optimal_plans_follow_the_assessed_profile() -> None:
-    from runtime import planning
+    from runtime.planning import oassistme as planning
 
     spec = SimulationSpec(scenario=STORYTELLING, modes=("optimal",))
     result = run_simulation(spec, 3, profiles=UNIFORM, seed=9)

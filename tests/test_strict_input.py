@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from conftest import SCENARIOS, STORY, nao_session
-from runtime.errors import UserError
+from runtime.core.errors import UserError
 
 RECEIVER = SCENARIOS / "receiver_training.toml"
 SIM = ("--wizard", "simulated", "--clock", "virtual", "--quiet")
@@ -112,7 +112,9 @@ def test_booleans_are_not_numbers_in_receiver_scenarios(tmp_path: Path, extra: s
 
 def test_every_problem_is_named_on_one_line_when_short(tmp_path: Path) -> None:
     path = storytelling(tmp_path, "[timing]\nhorizon = 0\n", session='[session]\nstory = "s.toml"\n')
-    line = assert_one_line(nao_session("validate", str(path)))
+    # Run from the scenario's folder: the one-line form depends on the message's length, and the
+    # temporary folder's path is longer under pytest-xdist.
+    line = assert_one_line(nao_session("validate", path.name, cwd=tmp_path))
     assert "session.title: required key is missing" in line and "timing.horizon: must be at least 1, got 0" in line
 
 
@@ -201,8 +203,8 @@ def test_perception_script_lines_are_checked(tmp_path: Path, line: str, expected
 
 
 def test_the_script_keys_are_what_the_fake_robot_reads() -> None:
-    from runtime.fake_robot import PERCEPTION_KEYS, validate_perception
-    from runtime.receiver import PERCEPTION_KINDS, SCRIPT_KEYS
+    from runtime.robots.fake import PERCEPTION_KEYS, validate_perception
+    from runtime.receiver.runner import PERCEPTION_KINDS, SCRIPT_KEYS
 
     assert SCRIPT_KEYS is PERCEPTION_KEYS  # one table: a script line and a ZeroMQ inject accept the same keys
     assert set(SCRIPT_KEYS) == set(PERCEPTION_KINDS)
@@ -223,7 +225,7 @@ def with_params(tmp_path: Path, params: object, modes: str = '["therapy", "optim
 
 
 def study_params() -> dict:
-    return json.loads((Path(__file__).resolve().parents[1] / "runtime" / "params" / "study.json").read_text())
+    return json.loads((Path(__file__).resolve().parents[1] / "runtime" / "planning" / "study.json").read_text())
 
 
 @pytest.mark.parametrize("case", ["no tasks", "no NAME task", "reward true", "unused but broken"])
@@ -277,7 +279,7 @@ def test_simulate_runs_with_good_params(tmp_path: Path) -> None:
 def test_simulate_modes_the_scenario_refuses_are_named_in_plain_words(modes: tuple[str, ...], expected: str) -> None:
     """What `--modes` makes of the scenario's [main] is checked by its model; `parse_modes` refuses these
     first on the command line, so this is the programmatic path (a SimulationSpec built by code)."""
-    from runtime.simulation import SimulationSpec, load_spec
+    from runtime.sim.batch import SimulationSpec, load_spec
 
     with pytest.raises(UserError) as caught:
         load_spec(SimulationSpec(scenario=(SCENARIOS / "smoke.toml").resolve(), modes=modes))
@@ -311,7 +313,7 @@ def test_simulate_profiles_must_add_up_to_one() -> None:
 @pytest.mark.parametrize("text, ok", [("JATT=1:0.1,2:0.2,3:0.7", True), ("JATT=1:0.3333333,2:0.6666667", True),
                                       ("JATT=1:0.5,2:0.4999", False), ("JATT=1:0.5,2:0.6", False)])
 def test_profile_probability_tolerance(text: str, ok: bool) -> None:
-    from runtime.simulation import parse_profiles
+    from runtime.sim.batch import parse_profiles
 
     if ok:
         assert abs(sum(parse_profiles(text).weights["JATT"]) - 1) < 1e-9

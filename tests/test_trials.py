@@ -13,11 +13,11 @@ from typing import Any
 import pytest
 
 from conftest import SCENARIOS
-from runtime.commands_session import execute
-from runtime.events import TASK_PROGRESS, Event
-from runtime.recorder import LogContents, read_log
-from runtime.scenario import load_scenario
-from runtime.session import SessionOptions, SessionParts
+from runtime.cli.session_commands import execute
+from runtime.core.events import TASK_PROGRESS, Event
+from runtime.log.recorder import LogContents, read_log
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, SessionParts
 
 TIMEOUT = 1.0  # smoke.toml's trial timeout
 
@@ -69,7 +69,7 @@ def _quiet_child(parts: SessionParts, runner: Any, wizard: ScriptedWizard) -> No
 
 
 def _greeting_only(parts: SessionParts, runner: Any) -> None:
-    from runtime.events import WIZARD_PROMPT
+    from runtime.core.events import WIZARD_PROMPT
 
     class Greeter:
         def on_event(self, event: Event) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO, SCENARIOS, wait_until
-from runtime.recorder import read_log
+from runtime.log.recorder import read_log
 
 pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 
@@ -39,7 +39,7 @@ def start_console(log_dir: Path, exit_file: Path, *extra: str) -> Tmux:
     """The smoke session with the keyboard wizard in a tmux terminal; its exit code goes to `exit_file`."""
     python = Path(REPO / ".venv" / "bin" / "python")
     python = python if python.exists() else Path(shutil.which("python3") or "python3")
-    return Tmux(f"{python} -m runtime.cli run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
+    return Tmux(f"{python} -m runtime.cli.main run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
                 f"{' '.join(extra)} --log-dir {log_dir}; echo $? > {exit_file}; sleep 30")
 
 

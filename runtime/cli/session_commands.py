@@ -1,0 +1,207 @@
+"""Commands that run sessions: `run`, `demo`, `validate`."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from runtime.core.clock import run_with_clock
+from runtime.core.errors import UserError
+from runtime.core.events import TASKS
+from runtime.provider.scenario import load_scenario
+from runtime.session.run import SessionOptions, SessionResult, run_session
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
+SIM_TASKS = TASKS
+DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
+DEMO_RERUN = "save=auto"
+
+
+def parse_sim_child(text: str) -> dict[str, int]:
+    """'JATT=2,NAME=3' → {"JATT": 2, "NAME": 3}; each 1–4, both tasks required."""
+    profile: dict[str, int] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        task, sep, value = item.partition("=")
+        task = task.strip().upper()
+        if not sep or task not in SIM_TASKS:
+            raise UserError(f"expected TASK=LEVEL items with TASK in {', '.join(SIM_TASKS)}, got {item!r}",
+                            where="--sim-child")
+        if not value.strip().isdigit() or not 1 <= int(value) <= 4:
+            raise UserError(f"the level of {task} must be 1, 2, 3 or 4, got {value.strip()!r}", where="--sim-child")
+        profile[task] = int(value)
+    missing = [t for t in SIM_TASKS if t not in profile]
+    if missing:
+        raise UserError(f"missing {', '.join(missing)} (example: JATT=2,NAME=3)", where="--sim-child")
+    return profile
+
+
+def sim_child_for(scenario: object, option: str | None) -> dict[str, int]:
+    """`--sim-child`, checked; only storytelling scenarios have a simulated child (in a receiver
+    scenario the robot plays the child: its profile is `--profile`)."""
+    if getattr(scenario, "kind", "storytelling") == "receiver" and option is not None:
+        raise UserError("only storytelling scenarios have a simulated child; in a receiver scenario the robot "
+                        "plays the child (give its profile with --profile)", where="--sim-child")
+    return parse_sim_child(option if option is not None else DEFAULT_SIM_CHILD)
+
+
+def check_child_name(name: str | None) -> str | None:
+    """`--child-name`: left out means 'friend'; given, it must have letters the robot can say."""
+    if name is None:
+        return None
+    if not name.strip():
+        raise UserError("is empty: give the child's first name, or leave --child-name out for "
+                        "'friend'", where="--child-name")
+    return name.strip()
+
+
+ROBOT_SCHEMES = ("fake", "fake+tcp://", "fake+ipc://", "naoqi://")
+
+
+def check_log_dir(path: Path) -> None:
+    """The log folder must exist or be creatable, and be writable, before anything starts."""
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} is a file, not a folder", where="--log-dir")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the log folder {path}: {exc.strerror or exc}", where="--log-dir") from None
+    if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):
+        raise UserError(f"the log folder {path} is not a writable folder", where="--log-dir")
+
+
+def check_robot_spec(spec: str) -> None:
+    if spec != "fake" and not spec.startswith(ROBOT_SCHEMES[1:]):
+        raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
+                        where="--robot")
+
+
+def _add_session_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
+    p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
+    p.add_argument("--sim-child", default=None, metavar="JATT=L,NAME=L",
+                   help=f"storytelling scenarios: the simulated child's true response profile, 1-4 per task "
+                        f"(default {DEFAULT_SIM_CHILD})")
+    p.add_argument("--child-name", default=None, help="the name the robot uses (kept out of logs); default 'friend'")
+    p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
+    p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
+    p.add_argument("--clock", choices=("real", "virtual"), default="real")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"))
+    p.add_argument("--log-child-name", action="store_true", help="write the child's real name into the log")
+    p.add_argument("--screens", default=None, help="fake | browser[:[HOST:]PORT] (default: fake)")
+    p.add_argument("--rerun", default=None, help="off | spawn | connect[=ADDR] | save=PATH (default off)")
+    p.add_argument("--curve-keys", metavar="DIR", default=None, help="CURVE keys for ZeroMQ links")
+    p.add_argument("--quiet", action="store_true", help="print only the summary")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    run = sub.add_parser("run", help="run a session from a scenario file")
+    run.add_argument("scenario", type=Path)
+    _add_session_options(run)
+    run.add_argument("--profile", default=None, metavar="RNA=v,RJA=v,LANG=v,PNT=v|random|customisations|sampled:MODEL.json",
+                     help="receiver scenarios: the robot's simulated-child profile (default: the scenario's)")
+    run.add_argument("--perception-script", type=Path, default=None, metavar="FILE",
+                     help="receiver scenarios: timed perception events (JSON lines) fed to the fake robot")
+    run.set_defaults(handler=_run_command)
+
+    demo = sub.add_parser("demo", help="the bundled storytelling session: fake robot, simulated child, virtual time")
+    demo.add_argument("--seed", type=int, default=1)
+    demo.add_argument("--log-dir", type=Path, default=Path("logs"))
+    demo.add_argument("--rerun", default=None, help="default: save=<log>.rrd next to the MCAP")
+    demo.set_defaults(handler=_demo_command)
+
+    validate = sub.add_parser("validate", help="check a scenario and its story and media")
+    validate.add_argument("scenario", type=Path)
+    validate.set_defaults(handler=_validate_command)
+
+
+def options_from_args(args: argparse.Namespace) -> SessionOptions:
+    if args.participant < 1:
+        raise UserError("must be a positive number", where="--participant")
+    check_robot_spec(args.robot)
+    check_log_dir(args.log_dir)
+    if args.rerun and args.rerun != "off":
+        from runtime.viewer.convert import parse_target
+
+        parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
+    screens = args.screens or "fake"
+    if screens != "fake" and screens != "browser" and not screens.startswith("browser:"):
+        raise UserError(f"unknown screens {screens!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
+    if args.clock == "virtual" and (args.wizard != "simulated" or args.robot != "fake"):
+        raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
+                        "a person or an outside process cannot keep up with a clock that jumps", where="--clock")
+    scenario = load_scenario(args.scenario)
+    if args.clock == "virtual" and screens != "fake":
+        raise UserError("virtual time needs --screens fake", where="--screens")
+    if args.wizard == "keyboard" and not sys.stdin.isatty():
+        raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
+    from runtime.receiver.scenario import receiver_session_options
+
+    receiver = receiver_session_options(scenario, args)  # --profile, --perception-script (checked)
+    return SessionOptions(**receiver, scenario=scenario, robot=args.robot, wizard=args.wizard,
+                          sim_child=sim_child_for(scenario, args.sim_child), child_name=check_child_name(args.child_name),
+                          participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
+                          log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
+                          console=not args.quiet, curve_keys=args.curve_keys, auto_resume=True)
+
+
+def execute(options: SessionOptions) -> SessionResult:
+    async def main() -> SessionResult:
+        return await run_session(options)
+
+    return run_with_clock(main, virtual=options.clock == "virtual")
+
+
+def _print_result(result: SessionResult, wall_s: float) -> None:
+    print(f"session {result.session_id} ({result.outcome}, {wall_s:.2f} s wall time, seed {result.seed})")
+    for line in result.facts.summary_lines():
+        print(f"  {line}")
+    if result.log_path is not None:
+        print(f"log: {result.log_path}")
+
+
+EXIT_CODES = {"finished": 0, "aborted": 0, "interrupted": 130, "error": 1}
+
+
+def _exit_code(result: SessionResult) -> int:
+    """0 when the session finished or the wizard aborted it; 130 for Ctrl-C/SIGTERM; 1 for an error."""
+    return EXIT_CODES.get(result.outcome, 1)
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    options = options_from_args(args)
+    started = time.perf_counter()
+    result = execute(options)
+    _print_result(result, time.perf_counter() - started)
+    return _exit_code(result)
+
+
+def _demo_command(args: argparse.Namespace) -> int:
+    check_log_dir(args.log_dir)
+    scenario = load_scenario(DEMO_SCENARIO)
+    options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
+                             child_name="Alex", participant=1, seed=args.seed, clock="virtual",
+                             log_dir=args.log_dir, screens="fake", console=False,
+                             rerun=args.rerun or DEMO_RERUN)
+    started = time.perf_counter()
+    result = execute(options)
+    _print_result(result, time.perf_counter() - started)
+    timeline = result.log_path.with_suffix(".rrd") if result.log_path is not None else None
+    if options.rerun == DEMO_RERUN and timeline is not None and timeline.exists():
+        print(f"rerun timeline: {timeline} (open it with `rerun {timeline}`)")
+    return _exit_code(result)
+
+
+def _validate_command(args: argparse.Namespace) -> int:
+    loaded = load_scenario(args.scenario)
+    if getattr(loaded, "kind", "") == "receiver":
+        print("\n".join(loaded.describe_lines()))  # type: ignore[attr-defined]
+        return 0
+    story = loaded.story.story
+    cfg = loaded.scenario
+    print(f"{args.scenario}: ok — {cfg.session.title}")
+    print(f"  story: {loaded.story.path} ({len(story.parts)} parts, all media present)")
+    print(f"  assessment: {cfg.assessment.parts} parts; main: {cfg.main.parts} parts, modes {cfg.main.modes}")
+    print(f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}")
+    return 0

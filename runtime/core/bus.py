@@ -1,0 +1,155 @@
+"""The event bus: the one place every event goes through.
+
+`publish()` stamps an event with the session clock and a sequence number, applies the privacy
+filter (the child's name becomes "[Name]" unless the operator asked otherwise) and hands it to
+every subscriber in subscription order, synchronously. Subscribers must be quick and must not
+block: the recorder appends to a buffer, the console updates its model. A slow consumer (the
+rerun viewer, a screen page) subscribes through `BoundedQueue`, which drops the oldest events
+instead of growing memory or blocking the session.
+
+Waiting for events (a wizard success, a robot completion) is done with `bus.wait_for()` or
+`bus.subscribe_queue()`; both are plain asyncio and are cancelled with their task.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import re
+import sys
+from collections.abc import Callable, Iterable
+from typing import Any, Protocol
+
+from runtime.core.clock import SessionClock
+from runtime.core.events import Event
+
+Predicate = Callable[[Event], bool]
+
+
+class Subscriber(Protocol):
+    def on_event(self, event: Event) -> None: ...
+
+
+class PrivacyFilter:
+    """Replaces the child's name in every string of an event (case-insensitive, whole words)."""
+
+    PLACEHOLDER = "[Name]"
+    # Identifiers from the scenario and story, never free text: a child named like a story
+    # character ("Pip") must not rewrite part ids or media paths, which analysis joins on.
+    STRUCTURAL_KEYS = frozenset({"part", "steps", "media", "still", "clip", "op", "kind", "target", "screen",
+                                 "task", "phase", "mode", "action", "source", "key", "imitation",
+                                 "answered_by", "behaviour", "feature", "place"})
+
+    def __init__(self, child_name: str | None, *, keep_name: bool) -> None:
+        name = (child_name or "").strip()
+        self._pattern = re.compile(rf"\b{re.escape(name)}\b", re.IGNORECASE) if name and not keep_name else None
+
+    def apply(self, value: Any) -> Any:
+        if self._pattern is None:
+            return value
+        if isinstance(value, str):
+            return self._pattern.sub(self.PLACEHOLDER, value)
+        if isinstance(value, dict):
+            return {k: v if k in self.STRUCTURAL_KEYS else self.apply(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [self.apply(v) for v in value]
+        return value
+
+
+class EventBus:
+    def __init__(self, clock: SessionClock, privacy: PrivacyFilter | None = None) -> None:
+        self.clock = clock
+        self._privacy = privacy or PrivacyFilter(None, keep_name=False)
+        self._subscribers: list[Subscriber] = []
+        self._delivery: tuple[Subscriber, ...] = ()  # a snapshot: subscribing while delivering is safe
+        self._waiters: list[tuple[Predicate, asyncio.Future[Event]]] = []
+        self._seq = 0
+        self.subscriber_errors = 0
+
+    def subscribe(self, subscriber: Subscriber) -> None:
+        self._subscribers.append(subscriber)
+        self._delivery = tuple(self._subscribers)
+
+    def unsubscribe(self, subscriber: Subscriber) -> None:
+        if subscriber in self._subscribers:
+            self._subscribers.remove(subscriber)
+            self._delivery = tuple(self._subscribers)
+
+    def publish(self, topic: str, data: dict[str, Any] | None = None, *, t: float | None = None) -> Event:
+        # The hot path of every session (about a thousand events in a simulated one): positional
+        # fields make a frozen Event in half the time keywords take.
+        self._seq += 1
+        clock = self.clock
+        event = Event(topic, clock.now() if t is None else t, self._privacy.apply(data or {}), self._seq,
+                      clock.wall())
+        self.deliver(event)
+        return event
+
+    def deliver(self, event: Event) -> None:
+        """Hand an already-built event to subscribers and waiters (used by replay too)."""
+        for subscriber in self._delivery:
+            try:
+                subscriber.on_event(event)
+            except Exception as exc:  # a broken view must never stop a session
+                self.subscriber_errors += 1
+                print(f"nao-session: warning: subscriber {type(subscriber).__name__} failed: {exc!r}",
+                      file=sys.stderr)
+        if self._waiters:
+            self._wake_waiters(event)
+
+    def _wake_waiters(self, event: Event) -> None:
+        still: list[tuple[Predicate, asyncio.Future[Event]]] = []
+        for predicate, future in self._waiters:
+            if future.done():
+                continue
+            if predicate(event):
+                future.set_result(event)
+            else:
+                still.append((predicate, future))
+        self._waiters = still
+
+    async def wait_for(self, predicate: Predicate) -> Event:
+        """The next event matching `predicate` (cancel the awaiting task to stop waiting)."""
+        future: asyncio.Future[Event] = asyncio.get_running_loop().create_future()
+        self._waiters.append((predicate, future))
+        return await future
+
+    def subscribe_queue(self, topics: Iterable[str] | None = None, maxlen: int = 10_000) -> "BoundedQueue":
+        queue = BoundedQueue(topics, maxlen)
+        self.subscribe(queue)
+        return queue
+
+
+class BoundedQueue:
+    """A bus subscriber that buffers events for a slow consumer, dropping the oldest when full."""
+
+    def __init__(self, topics: Iterable[str] | None, maxlen: int) -> None:
+        self._topics = frozenset(topics) if topics is not None else None
+        self._items: collections.deque[Event] = collections.deque(maxlen=maxlen)
+        self._ready = asyncio.Event()
+        self.dropped = 0
+
+    def on_event(self, event: Event) -> None:
+        if self._topics is not None and event.topic not in self._topics:
+            return
+        if len(self._items) == self._items.maxlen:
+            self.dropped += 1
+        self._items.append(event)
+        self._ready.set()
+
+    def drain(self) -> list[Event]:
+        items = list(self._items)
+        self._items.clear()
+        self._ready.clear()
+        return items
+
+    async def get(self) -> Event:
+        while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        event = self._items.popleft()
+        if not self._items:
+            self._ready.clear()
+        return event
+
+    def __len__(self) -> int:
+        return len(self._items)

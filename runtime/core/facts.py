@@ -1,0 +1,93 @@
+"""What a session's events say: phases, task instances, trials, profile, summary.
+
+Works on events from a live bus or read back from an MCAP log, so `run`'s summary, `inspect`
+and `report` all read the same contract.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import Any
+
+from runtime.core.events import PHASE, PROFILE, SESSION, TASK_INSTANCE, TASK_TRIAL, Event
+
+TRIAL_COLUMNS = ("session_id", "participant", "phase", "task", "index", "mode", "screen", "trial", "level",
+                 "outcome", "t_start", "t_end", "profile_RJA", "profile_RNA")
+
+
+class SessionFacts:
+    """Collects the facts of a session; usable as a bus subscriber or fed from a log."""
+
+    def __init__(self) -> None:
+        self.phases: list[tuple[str, float]] = []
+        self.instances: list[dict[str, Any]] = []
+        self.trials: list[dict[str, Any]] = []
+        self.profile: dict[str, Any] | None = None
+        self.session_events: list[dict[str, Any]] = []
+        self.end_t = 0.0
+
+    def on_event(self, event: Event) -> None:
+        topic = event.topic
+        if topic == PHASE:
+            self.phases.append((event.data["phase"], event.t))
+        elif topic == TASK_INSTANCE:
+            self.instances.append(event.data)
+        elif topic == TASK_TRIAL:
+            self.trials.append(event.data)
+        elif topic == PROFILE:
+            self.profile = event.data
+        elif topic == SESSION:
+            self.session_events.append({"t": event.t, **event.data})
+        if event.t > self.end_t:  # (not max(): this runs for every event of a session)
+            self.end_t = event.t
+
+    @classmethod
+    def from_events(cls, events: Iterable[Event]) -> "SessionFacts":
+        facts = cls()
+        for event in events:
+            facts.on_event(event)
+        return facts
+
+    @property
+    def outcome(self) -> str:
+        for item in reversed(self.session_events):
+            if item.get("kind") == "end":
+                return str(item.get("outcome", "finished"))
+        return "unfinished"
+
+    def successes_per_mode(self) -> dict[str, dict[str, tuple[int, int]]]:
+        """mode → task → (instances with a success, instances)."""
+        table: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0]))
+        for inst in self.instances:
+            if inst.get("skipped"):
+                continue
+            cell = table[inst["mode"]][inst["task"]]
+            cell[1] += 1
+            cell[0] += inst.get("success_trial") is not None
+        return {m: {t: (c[0], c[1]) for t, c in tasks.items()} for m, tasks in table.items()}
+
+    def trial_rows(self, session: dict[str, str]) -> list[dict[str, Any]]:
+        profile = self.profile or {}
+        return [{"session_id": session.get("session_id", ""), "participant": session.get("participant", ""),
+                 **{k: trial.get(k) for k in TRIAL_COLUMNS if k in trial},
+                 "profile_RJA": profile.get("RJA"), "profile_RNA": profile.get("RNA")} for trial in self.trials]
+
+    def summary_lines(self) -> list[str]:
+        lines = [f"phases: {' → '.join(p for p, _ in self.phases)}  ({self.end_t:.1f} s on the session clock)"]
+        if not self.instances and self.profile is None:  # not a provider session (e.g. receiver training)
+            return [*lines, f"outcome: {self.outcome}"]
+        per_phase: dict[str, int] = defaultdict(int)
+        for inst in self.instances:
+            per_phase[inst["phase"]] += 1
+        lines.append("task instances: " + ", ".join(f"{phase} {n}" for phase, n in per_phase.items()))
+        for mode, tasks in sorted(self.successes_per_mode().items()):
+            cells = ", ".join(f"{task} {ok}/{n}" for task, (ok, n) in sorted(tasks.items()))
+            lines.append(f"successes in {mode}: {cells}")
+        if self.profile:
+            samples = self.profile.get("samples", {})
+            lines.append(f"assessed profile: RJA={self.profile.get('RJA')} (samples {samples.get('RJA')}), "
+                         f"RNA={self.profile.get('RNA')} (samples {samples.get('RNA')})")
+        else:
+            lines.append("assessed profile: none (assessment not completed)")
+        lines.append(f"outcome: {self.outcome}")
+        return lines

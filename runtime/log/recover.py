@@ -1,0 +1,137 @@
+"""`nao-session recover DAMAGED.mcap [-o FIXED.mcap]`: rewrite a killed writer's log as a valid MCAP.
+
+A recorder killed mid-session leaves a file with no footer, no summary and perhaps a torn last
+record. The salvage path of `runtime.log.recorder` (`intact_records`) reads every intact record;
+this command writes them again, byte for byte (schemas, channels, every message with its
+times, sequence number and data, the metadata, the attachments), into a new, finished MCAP
+with a summary and indexes, then adds a `recovery` metadata record saying what happened. The
+damaged file is never modified.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from runtime import __version__
+from runtime.core.errors import UserError
+from runtime.log.recorder import intact_records, read_log
+
+RECOVERED_SUFFIX = ".recovered.mcap"
+
+
+@dataclass
+class Recovery:
+    source: Path
+    output: Path
+    messages: int = 0
+    metadata: int = 0
+    attachments: int = 0
+    notes: list[str] = field(default_factory=list)
+    was_damaged: bool = True
+
+
+class _Rewriter:
+    """Copies salvaged records into a fresh `mcap.writer.Writer`, renumbering schema and channel ids."""
+
+    def __init__(self, stream: BinaryIO, result: Recovery) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.writer = Writer(stream, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library=f"nao-session {__version__} (recovered)")
+        self.result = result
+        self._schemas: dict[int, int] = {0: 0}
+        self._channels: dict[int, int] = {}
+
+    def take(self, record: Any) -> None:
+        from mcap.records import Attachment, Channel, Message, Metadata, Schema
+
+        w = self.writer
+        if isinstance(record, Schema) and record.id not in self._schemas:
+            self._schemas[record.id] = w.register_schema(record.name, record.encoding, record.data)
+        elif isinstance(record, Channel) and record.id not in self._channels:
+            schema = self._schemas.get(record.schema_id)
+            if schema is None:
+                self.result.notes.append(f"channel {record.topic} lost its schema; kept it schemaless")
+                schema = 0
+            self._channels[record.id] = w.register_channel(record.topic, record.message_encoding, schema,
+                                                           dict(record.metadata))
+        elif isinstance(record, Message) and record.channel_id in self._channels:
+            w.add_message(self._channels[record.channel_id], log_time=record.log_time, data=record.data,
+                          publish_time=record.publish_time, sequence=record.sequence)
+            self.result.messages += 1
+        elif isinstance(record, Metadata):
+            w.add_metadata(record.name, dict(record.metadata))
+            self.result.metadata += 1
+        elif isinstance(record, Attachment):
+            w.add_attachment(create_time=record.create_time, log_time=record.log_time, name=record.name,
+                             media_type=record.media_type, data=bytes(record.data))
+            self.result.attachments += 1
+
+    def finish(self) -> None:
+        r = self.result
+        self.writer.add_metadata("recovery", {
+            "source": str(r.source), "was_damaged": str(r.was_damaged).lower(), "messages": str(r.messages),
+            "notes": "; ".join(r.notes), "recovered_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "tool": f"nao-session {__version__}"})
+        self.writer.finish()
+
+
+def default_output(source: Path) -> Path:
+    name = source.name.removesuffix(".mcap")
+    return source.with_name(name + RECOVERED_SUFFIX)
+
+
+def recover(source: Path, output: Path | None = None, *, force: bool = False) -> Recovery:
+    """Rewrite `source` into `output` (default: SOURCE.recovered.mcap) with every intact record."""
+    if source.is_dir():
+        raise UserError("is a directory; give the damaged log file (e.g. DIR/NAME.mcap)", file=source)
+    if not source.is_file():
+        raise UserError("no such log file", file=source)
+    output = output or default_output(source)
+    if output.resolve() == source.resolve():
+        raise UserError("the output must be a new file (the damaged log is kept as it is)", where="-o")
+    if output.exists() and not force:
+        raise UserError("already exists (use --force to replace it)", file=output)
+    before = read_log(source)  # UserError if nothing at all can be read
+    result = Recovery(source=source, output=output, was_damaged=before.damaged)
+    data = source.read_bytes()
+    tmp = output.with_name(output.name + ".part")
+    try:
+        with tmp.open("wb") as stream:
+            rewriter = _Rewriter(stream, result)
+            for record in intact_records(data, result.notes):
+                rewriter.take(record)
+            rewriter.finish()
+        tmp.replace(output)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise UserError(f"cannot write: {exc.strerror or exc}", file=output) from None
+    after = read_log(output)
+    if after.damaged or len(after.events) < len(before.events):
+        raise UserError(f"recovery check failed: wrote {len(after.events)} events, read {len(before.events)}"
+                        f" ({after.damage})", file=output)
+    return result
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("recover", help="rewrite a damaged log (writer killed) into a valid MCAP")
+    p.add_argument("log", type=Path, metavar="DAMAGED.mcap")
+    p.add_argument("-o", "--output", type=Path, metavar="FIXED.mcap", default=None,
+                   help=f"where to write (default: next to it, *{RECOVERED_SUFFIX})")
+    p.add_argument("--force", action="store_true", help="replace the output file if it exists")
+    p.set_defaults(handler=_recover_command)
+
+
+def _recover_command(args: argparse.Namespace) -> int:
+    result = recover(args.log, args.output, force=args.force)
+    state = "was damaged" if result.was_damaged else "was complete (rewritten anyway)"
+    print(f"{result.source} {state}: wrote {result.messages} messages, {result.metadata} metadata records, "
+          f"{result.attachments} attachments to {result.output}")
+    for note in result.notes:
+        print(f"  {note}")
+    return 0

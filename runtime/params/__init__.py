@@ -1,1 +1,0 @@
-"""Shipped model parameters (thesis tables 3.2 and 3.3)."""

@@ -1,0 +1,155 @@
+"""The simulated child, acting as the wizard would (`--wizard simulated`).
+
+For each executed action it succeeds with probability p(level | profile) from the logistic
+model of table 3.3 (predictors: constant, profile 1–4, action level), at a plausible response
+time: sometimes while the robot is still acting, usually within the timeout after it. It answers
+its name in the greeting, codes imitation prompts at random, confirms preconditions, and it does
+all of this by pressing the same wizard inputs a person would.
+"""
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+import math
+from collections.abc import Callable
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from runtime.core.bus import EventBus
+from runtime.core.events import SESSION, TASK_PROGRESS, WIZARD_PROMPT, Event
+
+Press = Callable[..., Any]  # press(action, *, source, value=None)
+
+DURING_ACTION_SHARE = 0.25   # share of successes that come while the robot still acts
+MIN_RESPONSE_S = 0.3
+
+
+def study_weights(model: str = "basic") -> dict[str, list[float]]:
+    """The table-3.3 weights per task from the shipped parameter file."""
+    return {task: list(weights) for task, weights in _study_weights(model)}
+
+
+@functools.cache
+def _study_weights(model: str) -> tuple[tuple[str, tuple[float, ...]], ...]:
+    # Read once per process (immutable): every simulated session needs them.
+    data = json.loads(resources.files("runtime.planning").joinpath("study.json").read_text("utf-8"))
+    return tuple((task, tuple(spec["models"][model]["weights"])) for task, spec in data["tasks"].items())
+
+
+def logistic(weights: list[float], profile: int, level: int) -> float:
+    z = weights[0] + weights[1] * profile + weights[2] * level
+    return 1.0 / (1.0 + math.exp(-z))
+
+
+class SimulatedChild:
+    """Subscribes to task progress and presses wizard inputs with the child's response model."""
+
+    def __init__(self, bus: EventBus, press: Press, *, profile: dict[str, int], rng: np.random.Generator,
+                 timeout_s: float, weights: dict[str, list[float]] | None = None) -> None:
+        self.bus = bus
+        self._press = press
+        self.profile = profile
+        self._rng = rng
+        self._timeout = timeout_s
+        self._weights = weights or study_weights()
+        self._pending: asyncio.TimerHandle | None = None
+        self._trial: tuple[Any, ...] | None = None
+        self._will_succeed = False
+
+    def on_event(self, event: Event) -> None:
+        if event.topic == TASK_PROGRESS:
+            self._on_progress(event.data)
+        elif event.topic == WIZARD_PROMPT:
+            self._on_prompt(event.data)
+
+    def _on_progress(self, data: dict[str, Any]) -> None:
+        kind = data.get("kind")
+        key = (data.get("task"), data.get("phase"), data.get("index"), data.get("trial"))
+        if kind == "trial_started":
+            self._cancel()
+            self._trial = key
+            p = logistic(self._weights[data["task"]], self.profile[data["task"]], int(data["level"]))
+            self._will_succeed = bool(self._rng.random() < p)
+            if self._will_succeed and self._rng.random() < DURING_ACTION_SHARE:
+                # Respond while the robot still speaks (a success counts from the action's start).
+                self._schedule(MIN_RESPONSE_S + self._rng.random() * 0.7)
+                self._will_succeed = False
+        elif kind == "action_done" and key == self._trial and self._will_succeed:
+            self._will_succeed = False
+            self._schedule(MIN_RESPONSE_S + self._rng.random() * max(0.0, self._timeout - 2 * MIN_RESPONSE_S))
+        elif kind in ("trial_ended", "paused"):
+            self._cancel()
+
+    def _on_prompt(self, data: dict[str, Any]) -> None:
+        kind = data.get("kind")
+        if kind == "ask_name":
+            asks = int(data.get("asks", 1))
+            # Children usually answer by the second ask; after three the parent answers for them.
+            if asks >= 3:
+                self._later(1.0, "parent_answered")
+            elif self._rng.random() < 0.6:
+                self._later(0.8 + self._rng.random() * 1.5, "child_answered")
+        elif kind == "imitation":
+            self._later(1.0 + self._rng.random() * 2.0, "imitation", int(self._rng.integers(1, 4)))
+        elif kind == "precondition":
+            self._later(0.3 + self._rng.random() * 0.5, "confirm")
+
+    def _schedule(self, delay: float) -> None:
+        self._cancel()
+        self._pending = asyncio.get_running_loop().call_later(delay, self._press_success)
+
+    def _press_success(self) -> None:
+        self._pending = None
+        self._press("success", source="simulated")
+
+    def _later(self, delay: float, action: str, value: int | None = None) -> None:
+        asyncio.get_running_loop().call_later(delay, lambda: self._press(action, source="simulated", value=value))
+
+    def _cancel(self) -> None:
+        if self._pending is not None:
+            self._pending.cancel()
+            self._pending = None
+
+
+
+class SimulatedOperator:
+    """What a persistent wizard does after a fault pause (robot link lost, robot stuck): once the
+    link is up again, press resume; after `MAX_FAULT_RESUMES` faults in a row without a finished
+    trial in between, give up and abort (with the confirmation), as a person would."""
+
+    RETRY_S = 1.0
+    MAX_FAULT_RESUMES = 5
+
+    def __init__(self, press: Press) -> None:
+        self._press = press
+        self._retry: asyncio.TimerHandle | None = None
+        self._faults_in_a_row = 0
+
+    def on_event(self, event: Event) -> None:
+        if event.topic == SESSION:
+            kind, reason = event.data.get("kind"), event.data.get("reason", "")
+            if kind == "pause" and reason != "wizard":
+                self._faults_in_a_row += 1
+                self._schedule()
+            elif kind in ("resume", "end") and self._retry is not None:
+                self._retry.cancel()
+                self._retry = None
+        elif event.topic == TASK_PROGRESS and event.data.get("kind") == "trial_ended" and \
+                event.data.get("outcome") != "aborted":
+            self._faults_in_a_row = 0
+
+    def _schedule(self) -> None:
+        if self._retry is not None:
+            self._retry.cancel()
+        self._retry = asyncio.get_running_loop().call_later(self.RETRY_S, self._try_resume)
+
+    def _try_resume(self) -> None:
+        self._retry = None
+        if self._faults_in_a_row > self.MAX_FAULT_RESUMES:
+            self._press("abort", source="simulated")
+            self._press("confirm_abort", source="simulated")
+        elif not self._press("resume", source="simulated"):  # refused while the link is down
+            self._schedule()

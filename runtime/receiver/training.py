@@ -1,0 +1,140 @@
+"""Training feedback for the receiver tasks (beyond the thesis; its §5.4.1 asks for it).
+
+After each robot customisation the trainee codes the four features they observed. The runtime
+compares the codings with the configured profile and logs on `/training`:
+
+  {"kind": "coding",   "customisation": i, "feature": f, "coded": c, "expected": e, "correct": bool}
+  {"kind": "accuracy", "customisation": i, "correct": n, "total": 4, "accuracy": n/4, "features": {...}}
+  {"kind": "summary",  ...summarise(codings)}        at the end of the session
+
+`summarise()` keeps a confusion matrix per feature across customisations, rows = configured
+value, columns = coded value (like the thesis' fig. 5.5: expected on the y-axis, responses on
+the x-axis). `training_report(events)` rebuilds all of it from a log's events (the `coding`
+events are the source of truth, so an aborted session still reports what was coded).
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from runtime.core.bus import EventBus
+from runtime.core.events import TRAINING, Event
+
+FEATURES = ("RNA", "RJA", "LANG", "PNT")
+FEATURE_NAMES = {"RNA": "response to name", "RJA": "response to joint attention",
+                 "LANG": "non-echoed language", "PNT": "pointing"}
+VALUES = range(4)
+
+
+class TrainingLog:
+    """Records the trainee's codings on the bus and keeps them for the summary."""
+
+    def __init__(self, bus: EventBus) -> None:
+        self.bus = bus
+        self.codings: list[dict[str, Any]] = []
+
+    def record(self, customisation: int, expected: Mapping[str, int], coded: Mapping[str, int]) -> dict[str, Any]:
+        features: dict[str, dict[str, Any]] = {}
+        for feature in FEATURES:
+            coding = {"kind": "coding", "customisation": customisation, "feature": feature,
+                      "coded": int(coded[feature]), "expected": int(expected[feature]),
+                      "correct": int(coded[feature]) == int(expected[feature])}
+            self.codings.append(coding)
+            self.bus.publish(TRAINING, coding)
+            features[feature] = {k: coding[k] for k in ("coded", "expected", "correct")}
+        correct = sum(f["correct"] for f in features.values())
+        result = {"kind": "accuracy", "customisation": customisation, "correct": correct, "total": len(FEATURES),
+                  "accuracy": correct / len(FEATURES), "features": features}
+        self.bus.publish(TRAINING, result)
+        return result
+
+    def publish_summary(self) -> dict[str, Any] | None:
+        if not self.codings:
+            return None
+        summary = {"kind": "summary", **summarise(self.codings)}
+        self.bus.publish(TRAINING, summary)
+        return summary
+
+
+def summarise(codings: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Accuracy overall and per feature, and a 4×4 confusion matrix per feature."""
+    rows = list(codings)
+    confusion = {f: [[0] * len(VALUES) for _ in VALUES] for f in FEATURES}
+    for row in rows:
+        confusion[row["feature"]][int(row["expected"])][int(row["coded"])] += 1
+    per_feature: dict[str, dict[str, Any]] = {}
+    for feature in FEATURES:
+        mine = [r for r in rows if r["feature"] == feature]
+        correct = sum(bool(r["correct"]) for r in mine)
+        per_feature[feature] = {"correct": correct, "total": len(mine),
+                                "accuracy": correct / len(mine) if mine else None}
+    correct = sum(bool(r["correct"]) for r in rows)
+    return {"customisations": len({r["customisation"] for r in rows}), "codings": len(rows),
+            "correct": correct, "accuracy": correct / len(rows) if rows else None,
+            "per_feature": per_feature, "confusion": confusion,
+            "confusion_axes": "rows: configured value 0-3, columns: coded value 0-3"}
+
+
+def coding_cell(feature: str, coded: Any, played: Any, *, coder: str = "you coded") -> str:
+    """One feature's coding against what the robot played: 'RNA 1 ✓' or 'RJA: you coded 2, the robot played 3'.
+
+    Both values are named: a bare 'RJA 2 (was 3)' read as if the value had changed during the session.
+    """
+    if int(coded) == int(played):
+        return f"{feature} {coded} ✓"
+    return f"{feature}: {coder} {coded}, the robot played {played}"
+
+
+def feedback_text(result: Mapping[str, Any]) -> str:
+    """'robot 2: 3 of 4 right — RNA 1 ✓; RJA: you coded 2, the robot played 3; LANG 0 ✓; PNT 3 ✓'."""
+    cells = [coding_cell(feature, f["coded"], f["expected"]) for feature, f in result["features"].items()]
+    return f"robot {result['customisation']}: {result['correct']} of {result['total']} right — " + "; ".join(cells)
+
+
+def training_report(events: Iterable[Event], *, as_json: bool = False) -> str | dict[str, Any]:
+    """The training part of `nao-session report`: text lines, or a JSON-able dict.
+
+    Returns "" (or {}) when the log holds no trainee codings.
+    """
+    codings = [e.data for e in events if e.topic == TRAINING and e.data.get("kind") == "coding"]
+    if not codings:
+        return {} if as_json else ""
+    summary = summarise(codings)
+    by_robot: dict[int, list[Mapping[str, Any]]] = {}
+    for coding in codings:
+        by_robot.setdefault(int(coding["customisation"]), []).append(coding)
+    robots = [{"customisation": i, "profile": {c["feature"]: c["expected"] for c in rows},
+               "coded": {c["feature"]: c["coded"] for c in rows},
+               "correct": sum(bool(c["correct"]) for c in rows), "total": len(rows)}
+              for i, rows in sorted(by_robot.items())]
+    if as_json:
+        return {**summary, "robots": robots}
+    return "\n".join(_report_lines(summary, robots))
+
+
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.0f}%"
+
+
+def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> list[str]:
+    lines = [f"training: {summary['customisations']} robot(s), {summary['codings']} codings, accuracy "
+             f"{_percent(summary['accuracy'])} ({summary['correct']}/{summary['codings']})"]
+    for robot in robots:
+        cells = "; ".join(coding_cell(f, robot["coded"][f], robot["profile"][f], coder="coded")
+                          for f in FEATURES if f in robot["coded"])
+        lines.append(f"  robot {robot['customisation']}: {robot['correct']}/{robot['total']} right: {cells}")
+    lines.append("  per feature: " + ", ".join(f"{f} {_percent(summary['per_feature'][f]['accuracy'])}"
+                                              for f in FEATURES))
+    lines.append("  confusion matrices (rows: configured value, columns: coded value)")
+    lines.append("         " + "   ".join(f"{f:<11}" for f in FEATURES))
+    lines.append("         " + "   ".join(" ".join(str(v) for v in VALUES) + " " * 4 for _ in FEATURES))
+    for value in VALUES:
+        row = ["".join(f"{summary['confusion'][f][value][c] or '.'} " for c in VALUES).rstrip() + " " * 4
+               for f in FEATURES]
+        lines.append(f"       {value} " + "   ".join(row))
+    return lines
+
+
+def report_json(events: Iterable[Event]) -> str:
+    return json.dumps(training_report(events, as_json=True), indent=2)

@@ -1,0 +1,653 @@
+"""The fake robot: a simulated NAO with realistic durations, in-process or as its own process.
+
+`FakeRobotCore` holds the robot's state (posture, head angles, LEDs, speaking, breathing) and
+runs primitives with realistic durations (speech length from the text). It is used
+
+* in-process by `InProcessFakeRobot` (virtual-time simulations and tests), and
+* behind a ZeroMQ ROUTER socket by `serve()` (`nao-session fake-robot --bind tcp://…`), driven
+  by `ZmqFakeRobot` over the JSON protocol documented in docs/fake-robot-protocol.md.
+
+The server keeps a watchdog: when the controlling runtime's heartbeat stops for
+`watchdog_s`, it stops speech and motion and holds its posture by itself.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import secrets
+import signal
+import sys
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from runtime.core.errors import UserError
+from runtime.robots.port import PRIMITIVES, RobotLinkError
+
+PROTOCOL_VERSION = 1
+SPEECH_CHARS_PER_S = 14.0      # NAO's TTS at normal speed speaks about 14 characters a second
+SPEECH_MIN_S = 0.4
+DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
+# The keys a perception event of each kind may have besides its kind ("event", or "kind"): what
+# validate_perception reads. Any other key is refused (a misspelt "azimuth" would be dropped
+# silently); perception scripts (runtime.receiver.runner) use the same table.
+PERCEPTION_KEYS: dict[str, tuple[str, ...]] = {"touch": ("sensor",), "word": ("text", "confidence", "azimuth_deg"),
+                                               "sound": ("azimuth_deg", "energy")}
+PERCEPTION_KINDS = tuple(PERCEPTION_KEYS)
+KEY_SHOWN_MAX = 60  # characters of an unknown key quoted in an error
+HEARTBEAT_S = 0.25
+LINK_TIMEOUT_S = 1.0
+WATCHDOG_S = 1.0
+
+Sleep = Callable[[float], Awaitable[None]]
+
+
+COMPLETION_MARGIN_S = 5.0  # a primitive not done this long after it should have been: the robot is stuck
+
+
+def completion_deadline(op: str, args: dict[str, Any]) -> float:
+    """How long to wait for a primitive to finish before treating the robot as stuck."""
+    if op == "say":
+        expected = speech_duration(str(args.get("text", "")), _speed(args))
+    elif op == "leds":
+        expected = _float(args.get("duration_s"), 1.0)
+    else:
+        expected = DURATIONS_S.get(op, 0.0) + _float(args.get("hold_s"), 0.0)
+    return 2 * expected + COMPLETION_MARGIN_S
+
+
+def _float(value: Any, default: float) -> float:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else default
+
+
+def _speed(args: dict[str, Any]) -> float:
+    return _float(args.get("speed"), 100.0)
+
+
+def speech_duration(text: str, speed: float = 100.0) -> float:
+    """Seconds NAO needs to say `text` (speed in percent, 100 = normal)."""
+    return max(SPEECH_MIN_S, len(text) / SPEECH_CHARS_PER_S * 100.0 / max(speed, 10.0))
+
+
+@dataclass
+class RobotState:
+    posture: str = "Stand"
+    head_yaw_deg: float = 0.0
+    head_pitch_deg: float = 0.0
+    gaze_target: str = "front"
+    leds: str = "off"
+    speaking: str | None = None
+    moving: list[str] = field(default_factory=list)
+    breathing: bool = False
+    stiff: bool = True
+    safe_stops: int = 0
+    watchdog_stops: int = 0
+    commands: int = 0
+
+
+# Gaze angles (degrees; yaw positive to the robot's left, pitch positive down as NAOqi's
+# HeadPitch and the scenario's [calibration]) for the named places of the study's layout
+# (SPEC §2, fig. 2.1), the same defaults as runtime.provider.scenario.Calibration.
+DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
+    "front": (0.0, 0.0), "child": (0.0, 5.0),
+    "screen_left": (35.0, 0.0), "screen_right": (-35.0, 0.0),
+    "familiar": (55.0, -10.0), "therapist": (-55.0, -10.0), "object": (0.0, 20.0),
+    "snack_left": (20.0, 25.0), "snack_right": (-20.0, 25.0),
+}
+
+
+class FakeRobotCore:
+    """The simulated robot itself, independent of transport and clock."""
+
+    def __init__(self, sleep: Sleep = asyncio.sleep, time_scale: float = 1.0) -> None:
+        self.state = RobotState()
+        self._raw_sleep = sleep
+        self.time_scale = time_scale  # < 1 makes every primitive faster (quick real-clock tests)
+        self._running: set[asyncio.Task[Any]] = set()
+        self.perception: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+
+    async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        if op not in PRIMITIVES:
+            raise ValueError(f"unknown op {op!r}")
+        if op == "stop":
+            await self.safe_stop()
+            return {"status": "done"}
+        self.state.commands += 1
+        task = asyncio.current_task()
+        if task is not None:
+            self._running.add(task)
+        try:
+            return await self._run(op, args)
+        except asyncio.CancelledError:
+            self._settle(op)
+            if task is not None and getattr(task, "_fake_robot_interrupt", False):
+                task._fake_robot_interrupt = False  # type: ignore[attr-defined]
+                task.uncancel()
+                return {"status": "interrupted"}
+            raise
+        finally:
+            if task is not None:
+                self._running.discard(task)
+
+    async def _run(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        state = self.state
+        if op == "say":
+            text = str(args.get("text", ""))
+            duration = speech_duration(text, float(args.get("speed", 100.0)))
+            state.speaking = text
+            await self._sleep(duration)
+            state.speaking = None
+            return {"status": "done", "duration": duration}
+        if op == "breathing":
+            state.breathing = bool(args.get("enabled", False))
+            return {"status": "done", "duration": 0.0}
+        if op == "leds":
+            pattern = str(args.get("pattern", "on"))
+            duration = float(args.get("duration_s", 1.0)) if pattern == "blink" else 0.0
+            state.leds = pattern
+            await self._sleep(duration)
+            if pattern == "blink":
+                state.leds = "on"
+            return {"status": "done", "duration": duration}
+        if op == "look_at":
+            yaw, pitch = _angles(args.get("target", "front"))
+            distance = math.hypot(yaw - state.head_yaw_deg, pitch - state.head_pitch_deg)
+            duration = DURATIONS_S["look_at"] * min(1.0, 0.3 + distance / 60.0)
+            await self._sleep(duration)
+            state.head_yaw_deg, state.head_pitch_deg = yaw, pitch
+            state.gaze_target = str(args.get("target")) if isinstance(args.get("target"), str) else "angles"
+            return {"status": "done", "duration": duration}
+        if op == "posture":
+            name = str(args.get("name", "Stand"))
+            duration = 0.0 if name == state.posture else DURATIONS_S["posture"]
+            await self._sleep(duration)
+            state.posture = name
+            return {"status": "done", "duration": duration}
+        duration = float(args.get("hold_s", 0.0)) + DURATIONS_S[op]  # point, wave, gesture
+        state.moving.append(op)
+        try:
+            await self._sleep(duration)
+        finally:
+            if op in state.moving:
+                state.moving.remove(op)
+        return {"status": "done", "duration": duration}
+
+    async def _sleep(self, seconds: float) -> None:
+        await self._raw_sleep(seconds * self.time_scale)
+
+    def _settle(self, op: str) -> None:
+        if op == "say":
+            self.state.speaking = None
+        if op in self.state.moving:
+            self.state.moving.remove(op)
+
+    async def safe_stop(self, *, watchdog: bool = False) -> None:
+        """Stop speech and motion; keep standing and stiff (never remove stiffness standing)."""
+        for task in list(self._running):
+            if task is not asyncio.current_task():
+                task._fake_robot_interrupt = True  # type: ignore[attr-defined]
+                task.cancel()
+        self.state.speaking = None
+        self.state.moving.clear()
+        self.state.breathing = False
+        self.state.leds = "off"
+        self.state.safe_stops += 1
+        if watchdog:
+            self.state.watchdog_stops += 1
+        await asyncio.sleep(0)
+
+    def inject(self, event: dict[str, Any]) -> dict[str, Any]:
+        """Add a perception event (word heard, head touched, sound located) to the robot's world."""
+        clean = validate_perception(event)
+        self.perception.put_nowait(clean)
+        return clean
+
+    @property
+    def still_and_silent(self) -> bool:
+        return self.state.speaking is None and not self.state.moving and not self._running
+
+
+def _angles(target: Any) -> tuple[float, float]:
+    if isinstance(target, dict):
+        return float(target.get("yaw", 0.0)), float(target.get("pitch", 0.0))
+    return DEFAULT_PLACES_DEG.get(str(target), (0.0, 0.0))
+
+
+def validate_perception(event: Any, also_known: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Check an injected perception event; raise ValueError naming the problem.
+
+    `also_known`: keys the caller strips before (a perception script's "t"), named among the known."""
+    if not isinstance(event, dict):
+        raise ValueError("a perception event must be a JSON object")
+    kind = event.get("event", event.get("kind"))
+    if kind not in PERCEPTION_KINDS:
+        raise ValueError(f"perception event kind must be one of {', '.join(PERCEPTION_KINDS)}, not {kind!r}")
+    _refuse_unknown_keys(event, kind, also_known)
+    clean: dict[str, Any] = {"kind": kind}
+    if kind == "word":
+        if not isinstance(event.get("text"), str) or not event["text"].strip():
+            raise ValueError("a 'word' event needs a non-empty 'text'")
+        clean["text"] = event["text"]
+        clean["confidence"] = _number(event, "confidence", 1.0, 0.0, 1.0)
+        if "azimuth_deg" in event:
+            clean["azimuth_deg"] = _number(event, "azimuth_deg", 0.0, -180.0, 180.0)
+    elif kind == "touch":
+        sensor = event.get("sensor", "head_front")
+        if sensor not in ("head_front", "head_middle", "head_rear"):
+            raise ValueError(f"'sensor' must be head_front, head_middle or head_rear, not {sensor!r}")
+        clean["sensor"] = sensor
+    else:
+        clean["azimuth_deg"] = _number(event, "azimuth_deg", 0.0, -180.0, 180.0)
+        clean["energy"] = _number(event, "energy", 1.0, 0.0, 1e6)
+    return clean
+
+
+def _refuse_unknown_keys(event: dict[Any, Any], kind: str, also_known: tuple[str, ...] = ()) -> None:
+    """A misspelt key ("azimuth" for "azimuth_deg") would be dropped silently: refuse it."""
+    known = (*also_known, "event", *PERCEPTION_KEYS[kind])
+    for key in event:
+        if key not in known and key != "kind":
+            raise ValueError(f'unknown key {_shown_key(key)} for a "{kind}" event (known: {", ".join(known)})')
+
+
+def _shown_key(key: Any) -> str:
+    text = json.dumps(key) if isinstance(key, str) else repr(key)
+    return text if len(text) <= KEY_SHOWN_MAX else text[:KEY_SHOWN_MAX - 1] + "…"
+
+
+def _finite(value: float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond any float (JSON allows 1000-digit numbers)
+        return False
+
+
+def _number(event: dict[str, Any], key: str, default: float, low: float, high: float) -> float:
+    value = event.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
+        raise ValueError(f"'{key}' must be a number")
+    if not low <= value <= high:
+        raise ValueError(f"'{key}' must be between {low:g} and {high:g}, not {value}")
+    return float(value)
+
+
+# --- in-process backend -----------------------------------------------------------------------
+
+class InProcessFakeRobot:
+    """The fake robot in the session's own process (works in virtual time)."""
+
+    name = "fake"
+
+    def __init__(self) -> None:
+        self.core = FakeRobotCore()
+
+    async def connect(self) -> None:
+        return None
+
+    async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        return await self.core.execute(op, args)
+
+    async def safe_stop(self) -> None:
+        await self.core.safe_stop()
+
+    async def events(self) -> AsyncIterator[dict[str, Any]]:
+        while True:
+            yield await self.core.perception.get()
+
+    def inject(self, event: dict[str, Any]) -> None:
+        self.core.inject(event)
+
+    async def close(self) -> None:
+        await self.core.safe_stop()
+
+
+# --- ZeroMQ server ----------------------------------------------------------------------------
+
+class FakeRobotServer:
+    """Serves a `FakeRobotCore` on a ZeroMQ ROUTER socket (see docs/fake-robot-protocol.md)."""
+
+    def __init__(self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None,
+                 time_scale: float = 1.0) -> None:
+        import zmq
+        import zmq.asyncio
+
+        self.bind = bind
+        self.core = FakeRobotCore(time_scale=time_scale)
+        self.watchdog_s = watchdog_s
+        self._ctx = zmq.asyncio.Context()
+        self._sock = self._ctx.socket(zmq.ROUTER)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self._curve = curve
+        if curve is not None:
+            curve.apply_server(self._sock, self._ctx)
+        try:
+            self._sock.bind(bind)
+        except zmq.ZMQError as exc:
+            raise UserError(f"cannot bind the fake robot to {bind}: {exc}") from None
+        self._clients: dict[bytes, float] = {}
+        self._controller: bytes | None = None
+        self._last_heartbeat = time.monotonic()
+        self._armed = False
+        self.rejected = 0
+        self.boot = secrets.token_hex(4)  # changes with every start: clients notice a restarted robot
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    async def run(self) -> None:
+        watchdog = asyncio.create_task(self._watchdog())
+        forward = asyncio.create_task(self._forward_perception())
+        try:
+            while True:
+                frames = await self._sock.recv_multipart()
+                if len(frames) != 2:
+                    self.rejected += 1
+                    continue
+                await self._handle(frames[0], frames[1])
+        finally:
+            for task in (watchdog, forward, *self._tasks):
+                task.cancel()
+            await self.core.safe_stop()
+            self._sock.close(0)
+            if self._curve is not None:
+                self._curve.close()  # the ZAP authenticator's socket would block ctx.term()
+            self._ctx.term()
+
+    async def _send(self, ident: bytes, message: dict[str, Any]) -> None:
+        import zmq
+
+        try:
+            body = json.dumps(message).encode()
+        except (TypeError, ValueError, RecursionError):  # an echoed field we cannot encode again
+            body = json.dumps({"type": "error", "error": "the answer could not be encoded"}).encode()
+        with contextlib.suppress(zmq.ZMQError):
+            await self._sock.send_multipart([ident, body])
+
+    async def _handle(self, ident: bytes, body: bytes) -> None:
+        try:
+            message = json.loads(body)
+            if not isinstance(message, dict):
+                raise ValueError("message must be a JSON object")
+            kind = message.get("type")
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: [[[[…]]]]
+            self.rejected += 1
+            await self._send(ident, {"type": "error", "error": f"bad message: {exc}"})
+            return
+        self._clients[ident] = time.monotonic()
+        if kind == "hello":
+            if message.get("role", "controller") == "controller":
+                self._controller, self._armed = ident, True
+                self._last_heartbeat = time.monotonic()
+            await self._send(ident, {"type": "welcome", "robot": "fake", "protocol": PROTOCOL_VERSION,
+                                     "boot": self.boot, "state": asdict(self.core.state)})
+        elif kind == "heartbeat":
+            if ident == self._controller:
+                self._last_heartbeat = time.monotonic()
+            await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
+        elif kind == "command":
+            if ident != self._controller:
+                self.rejected += 1
+                await self._send(ident, {"type": "reply", "id": message.get("id"), "status": "error",
+                                         "error": "not the controlling client (send hello first)"})
+                return
+            task = asyncio.create_task(self._command(ident, message))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+        elif kind == "inject":
+            try:
+                event = self.core.inject(message.get("event"))
+                await self._send(ident, {"type": "injected", "event": event})
+            except ValueError as exc:
+                self.rejected += 1
+                await self._send(ident, {"type": "error", "error": str(exc)})
+        elif kind == "state":
+            await self._send(ident, {"type": "state", "state": asdict(self.core.state),
+                                     "still_and_silent": self.core.still_and_silent})
+        elif kind == "bye":
+            if ident == self._controller:
+                self._armed = False
+        else:
+            self.rejected += 1
+            await self._send(ident, {"type": "error", "error": f"unknown message type {kind!r}"})
+
+    async def _command(self, ident: bytes, message: dict[str, Any]) -> None:
+        command_id = message.get("id")
+        op, args = message.get("op"), message.get("args", {})
+        if not isinstance(op, str) or not isinstance(args, dict):
+            await self._send(ident, {"type": "reply", "id": command_id, "status": "error",
+                                     "error": "a command needs 'op' (string) and 'args' (object)"})
+            return
+        try:
+            result = await self.core.execute(op, args)
+        except (ValueError, TypeError, OverflowError) as exc:  # OverflowError: float() of a 400-digit number
+            result = {"status": "error", "error": str(exc)}
+        await self._send(ident, {"type": "reply", "id": command_id, **result})
+
+    async def _forward_perception(self) -> None:
+        while True:
+            event = await self.core.perception.get()
+            for ident in list(self._clients):
+                await self._send(ident, {"type": "event", "event": event})
+
+    async def _watchdog(self) -> None:
+        while True:
+            await asyncio.sleep(self.watchdog_s / 4)
+            if self._armed and time.monotonic() - self._last_heartbeat > self.watchdog_s:
+                self._armed = False
+                await self.core.safe_stop(watchdog=True)
+                print("fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
+                      file=sys.stderr, flush=True)
+
+
+# --- ZeroMQ client backend ----------------------------------------------------------------------
+
+class ZmqFakeRobot:
+    """Drives a fake robot process over ZeroMQ; detects link loss by heartbeat."""
+
+    name = "fake+tcp"
+
+    def __init__(self, address: str, *, connect_timeout_s: float = 3.0, curve: Any = None,
+                 role: str = "controller") -> None:
+        self.address = address
+        self._connect_timeout = connect_timeout_s
+        self._curve = curve
+        self._role = role
+        self._pending: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._events: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._next_id = 0
+        self._last_ack = 0.0
+        self.link_up = False
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._welcome: asyncio.Future[dict[str, Any]] | None = None
+        self._replies: dict[str, asyncio.Future[dict[str, Any]]] = {}
+        self._boot: str | None = None  # the server's boot id: a new one means the robot restarted
+
+    async def connect(self) -> None:
+        import zmq
+        import zmq.asyncio
+
+        self._ctx = zmq.asyncio.Context()
+        self._sock = self._ctx.socket(zmq.DEALER)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        if self._curve is not None:
+            self._curve.apply_client(self._sock)
+        self._sock.connect(self.address)
+        loop = asyncio.get_running_loop()
+        self._welcome = loop.create_future()
+        self._tasks.append(asyncio.create_task(self._receive()))
+        await self._send({"type": "hello", "role": self._role})
+        try:
+            async with asyncio.timeout(self._connect_timeout):
+                await asyncio.shield(self._welcome)
+        except asyncio.TimeoutError:
+            await self.close()
+            raise RobotLinkError(f"cannot reach the fake robot at {self.address} "
+                                 f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running "
+                                 f"there, with the same CURVE keys if it uses them?)") from None
+        self._boot = self._welcome.result().get("boot")
+        self.link_up = True
+        self._last_ack = time.monotonic()
+        if self._role == "controller":
+            self._tasks.append(asyncio.create_task(self._heartbeat()))
+
+    async def _send(self, message: dict[str, Any]) -> None:
+        await self._sock.send(json.dumps(message).encode())
+
+    async def _receive(self) -> None:
+        while True:
+            try:
+                message = json.loads(await self._sock.recv())
+            except ValueError:
+                continue
+            kind = message.get("type") if isinstance(message, dict) else None
+            if kind == "reply":
+                future = self._pending.pop(message.get("id"), None)
+                if future is not None and not future.done():
+                    future.set_result(message)
+            elif kind == "heartbeat_ack":
+                self._last_ack = time.monotonic()
+                if self.link_up and message.get("boot") != self._boot:
+                    # Restarted faster than the link timeout: its replies to our pending commands are gone.
+                    self._link_lost("restarted")
+                if not self.link_up:
+                    self._boot = message.get("boot")
+                    self.link_up = True
+                    await self._send({"type": "hello", "role": self._role})
+                    self._events.put_nowait({"kind": "link_restored", "address": self.address})
+            elif kind == "event":
+                self._events.put_nowait(message.get("event", {}))
+            elif kind == "welcome" and self._welcome is not None and not self._welcome.done():
+                self._welcome.set_result(message)
+            elif kind in ("state", "injected", "error"):
+                future = self._replies.pop(kind, None) or self._replies.pop("any", None)
+                if future is not None and not future.done():
+                    future.set_result(message)
+
+    async def _heartbeat(self) -> None:
+        while True:
+            await self._send({"type": "heartbeat", "t": time.monotonic()})
+            await asyncio.sleep(HEARTBEAT_S)
+            if self.link_up and time.monotonic() - self._last_ack > LINK_TIMEOUT_S:
+                self._link_lost("lost")
+
+    def _link_lost(self, how: str) -> None:
+        """Fail every pending command and report the link as lost (`how`: lost | restarted)."""
+        self.link_up = False
+        for future in self._pending.values():
+            if not future.done():
+                future.set_exception(RobotLinkError(f"link to the fake robot at {self.address} {how}"))
+        self._pending.clear()
+        self._events.put_nowait({"kind": "link_lost", "address": self.address, "reason": how})
+
+    async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        if not self.link_up:
+            raise RobotLinkError(f"link to the fake robot at {self.address} is down")
+        self._next_id += 1
+        future: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._pending[self._next_id] = future
+        command_id = self._next_id
+        await self._send({"type": "command", "id": command_id, "op": op, "args": args})
+        deadline = completion_deadline(op, args)
+        try:
+            # asyncio.wait, not wait_for: Python 3.11's wait_for can drop a cancellation (pause,
+            # Ctrl-C) that arrives in the same loop pass as the reply.
+            done, _ = await asyncio.wait({future}, timeout=deadline)
+        finally:
+            if not future.done():
+                self._pending.pop(command_id, None)
+                future.cancel()
+            elif not future.cancelled():
+                future.exception()  # seen: a link loss in the same pass as a pause must not surface later
+        if done:
+            reply = future.result()
+        else:
+            raise RobotLinkError(f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
+                                 f"(it answers heartbeats but not this command)") from None
+        if reply.get("status") == "error":
+            raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
+        return {k: v for k, v in reply.items() if k not in ("type", "id")}
+
+    async def request(self, message: dict[str, Any], expect: str, timeout_s: float = 2.0) -> dict[str, Any]:
+        """Send a non-command message (state, inject) and await its answer."""
+        future: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._replies[expect] = future
+        await self._send(message)
+        async with asyncio.timeout(timeout_s):
+            return await future
+
+    async def safe_stop(self) -> dict[str, Any]:
+        """The stop command, waited for up to 1 s; says whether the robot confirmed it (never raises)."""
+        if not getattr(self, "_sock", None):
+            return {"status": "unconfirmed", "reason": f"not connected to the fake robot at {self.address}"}
+        try:
+            async with asyncio.timeout(1.0):
+                await self.execute("stop", {})
+        except TimeoutError:
+            return {"status": "unconfirmed", "reason": f"no answer from the fake robot at {self.address} within 1 s"}
+        except Exception as exc:  # RobotLinkError: the link is down or dropped while waiting
+            return {"status": "unconfirmed", "reason": str(exc)}
+        return {"status": "done"}
+
+    async def events(self) -> AsyncIterator[dict[str, Any]]:
+        while True:
+            yield await self._events.get()
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._tasks.clear()
+        if getattr(self, "_sock", None) is not None:
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(0.2):
+                    await self._send({"type": "bye"})
+            self._sock.close(0)
+            self._ctx.term()
+            self._sock = None
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("fake-robot", help="run the fake robot as its own process (ZeroMQ)")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5590", help="ZeroMQ address to bind (loopback by default)")
+    p.add_argument("--watchdog", type=float, default=WATCHDOG_S,
+                   help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)")
+    p.add_argument("--curve-keys", metavar="DIR", help="require CURVE authentication with keys from DIR")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="multiply every primitive's duration (0.25 = four times faster; for quick tests)")
+    p.set_defaults(handler=_serve_command)
+
+
+def _serve_command(args: argparse.Namespace) -> int:
+    curve = None
+    if args.curve_keys:
+        from runtime.core.security import CurveKeys
+
+        curve = CurveKeys.load(args.curve_keys)
+    from runtime.core.security import require_curve_off_loopback
+
+    require_curve_off_loopback(args.bind, curve, where="--bind")
+    if args.watchdog <= 0:
+        raise UserError("must be a positive number of seconds", where="--watchdog")
+    if not 0 < args.time_scale <= 100:
+        raise UserError("must be between 0 and 100", where="--time-scale")
+    return asyncio.run(_serve(args.bind, args.watchdog, curve, args.time_scale))
+
+
+async def _serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
+    server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale)
+    loop = asyncio.get_running_loop()
+    main = asyncio.current_task()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, main.cancel)  # type: ignore[union-attr]
+    print(f"fake-robot: listening on {bind}", flush=True)
+    with contextlib.suppress(asyncio.CancelledError):
+        await server.run()
+    print("fake-robot: stopped (still, silent, standing)", flush=True)
+    return 0

@@ -1,0 +1,254 @@
+"""`nao-session screens-check SCENARIO`: check both displays and the sound before the child comes in.
+
+Serves the screen pages exactly as a session would (same port, brightness and sound settings),
+waits for both pages, shows the test pattern on both, then every still of the story on both
+screens and every clip once — each part's clip on one screen, alternating, with its sound
+localised on that screen, and the theme on both — and ends on black. It prints what each page
+reported (and how long the page took to present it), so a missing display, a file the browser
+cannot decode or a blocked sound shows up here rather than in front of the child.
+
+Every exit path — the end, an error, Ctrl-C, SIGTERM — blanks both pages (and waits briefly for
+their black reports) before it closes them; Ctrl-C and SIGTERM exit 130 with a one-line message.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from runtime.core.errors import UserError
+
+DEFAULT_WAIT_S = 300.0
+BLANK_WAIT_S = 2.0          # how long the exit path waits for the pages' black reports
+EXIT_INTERRUPTED = 130
+
+
+@dataclass
+class CheckOptions:
+    scenario: Path
+    screens: str = "browser"
+    pattern_s: float = 5.0
+    still_s: float = 2.0
+    clip_max_s: float | None = None
+    wait_s: float = DEFAULT_WAIT_S
+
+
+@dataclass
+class CheckResult:
+    lines: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    interrupted: str | None = None          # the signal's name (SIGINT, SIGTERM) when one ended the check
+    unblanked: list[str] = field(default_factory=list)   # connected screens that did not confirm black
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")
+    p.add_argument("--pattern-s", type=float, default=5.0, help="seconds the test pattern stays up")
+    p.add_argument("--still-s", type=float, default=2.0, help="seconds each still stays up")
+    p.add_argument("--clip-max-s", type=float, default=None, help="cut each clip after this many seconds")
+    p.add_argument("--wait-s", type=float, default=DEFAULT_WAIT_S, help="how long to wait for both pages")
+    p.set_defaults(handler=_command)
+
+
+def _command(args: argparse.Namespace) -> int:
+    for name in ("pattern_s", "still_s", "wait_s", "clip_max_s"):
+        value = getattr(args, name)
+        if value is not None and not 0 <= value <= 3600:
+            raise UserError("must be between 0 and 3600 seconds", where="--" + name.replace("_", "-"))
+    if not args.screens.startswith("browser"):
+        raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
+    options = CheckOptions(scenario=args.scenario, screens=args.screens, pattern_s=args.pattern_s,
+                           still_s=args.still_s, clip_max_s=args.clip_max_s, wait_s=args.wait_s)
+    from runtime.core.clock import run_with_clock
+
+    result = run_with_clock(lambda: check_screens(options), virtual=False)
+    if result.interrupted:
+        print(f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    for problem in result.problems:
+        print(f"problem: {problem}", flush=True)
+    print("screens check: " + ("ok" if not result.problems else f"{len(result.problems)} problem(s)"), flush=True)
+    return 0 if not result.problems else 1
+
+
+async def check_screens(options: CheckOptions) -> CheckResult:
+    from runtime.screens.browser import BrowserScreens, EventCollector, parse_screens_address
+    from runtime.core.clock import SessionClock
+    from runtime.provider.scenario import load_scenario
+
+    loaded = load_scenario(options.scenario)
+    story = getattr(loaded, "story", None)
+    if story is None:
+        raise UserError("this scenario has no story whose media could be checked", file=options.scenario)
+    host, port = parse_screens_address(options.screens)
+    settings = loaded.scenario.screens
+    clock = SessionClock(asyncio.get_running_loop(), virtual=False)
+    backend = BrowserScreens(clock=clock, host=host, port=port, story=story, brightness=settings.brightness,
+                             jatt_sound=settings.jatt_sound)
+    with _StopOnSignals() as stop:
+        await backend.start()
+        events = EventCollector(backend).start()
+        check = _Check(backend, events, options)
+        work = stop.cancels(asyncio.ensure_future(check.wait_and_run(story)))
+        try:
+            await work
+        except asyncio.CancelledError:
+            if stop.fired is None or not work.cancelled():
+                raise
+        finally:
+            check.result.interrupted = stop.fired   # a signal ends the check even if its work had just finished
+            await check.blank()
+            events.stop()
+            await backend.close()
+    return check.result
+
+
+class _StopOnSignals:
+    """SIGINT/SIGTERM cancel the check's work once, so the exit path blanks the pages (a second is ignored)."""
+
+    def __init__(self) -> None:
+        self.fired: str | None = None
+        self._work: asyncio.Future[Any] | None = None
+        self._loop = asyncio.get_running_loop()
+        self._installed: list[signal.Signals] = []
+
+    def cancels(self, work: asyncio.Future[Any]) -> asyncio.Future[Any]:
+        self._work = work
+        if self.fired is not None:
+            work.cancel()
+        return work
+
+    def __enter__(self) -> _StopOnSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                self._loop.add_signal_handler(sig, self._on_signal, sig.name)
+                self._installed.append(sig)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig in self._installed:
+            self._loop.remove_signal_handler(sig)
+
+    def _on_signal(self, name: str) -> None:
+        if self.fired is not None:
+            return
+        self.fired = name
+        print(f"\nnao-session: {name}: blanking the screens…", file=sys.stderr, flush=True)
+        if self._work is not None:
+            self._work.cancel()
+
+
+def _blank_summary(result: CheckResult) -> str:
+    if result.unblanked:
+        return f"the {' and '.join(result.unblanked)} screen did not confirm black"
+    return "both screens black"
+
+
+class _Check:
+    def __init__(self, backend: Any, events: Any, options: CheckOptions) -> None:
+        self.backend = backend
+        self.events = events
+        self.options = options
+        self.result = CheckResult()
+        self._id = 0
+
+    async def wait_and_run(self, story: Any) -> None:
+        await self.wait_for_pages()
+        await self.run(story)
+
+    async def wait_for_pages(self) -> None:
+        for screen in ("left", "right"):  # every missing page named up front, with the URL to open
+            if not self.backend.connected(screen):
+                print(f"waiting for the {screen} screen page: {self.backend.url(screen)}", flush=True)
+        for screen in ("left", "right"):
+            try:
+                async with asyncio.timeout(self.options.wait_s):
+                    await self.backend.wait_connected(screen)
+            except asyncio.TimeoutError:
+                raise UserError(f"the {screen} screen page did not connect within {self.options.wait_s:g} s "
+                                f"(open {self.backend.url(screen)})", where="screens-check") from None
+
+    async def run(self, story: Any) -> None:
+        await self.both("pattern", {}, "pattern_shown", "test pattern")
+        await asyncio.sleep(self.options.pattern_s)
+        for part in story.story.parts:
+            await self.both("image", {"media": part.still}, "image_shown", part.still)
+            await asyncio.sleep(self.options.still_s)
+        for i, part in enumerate(story.story.parts):
+            screen = "left" if i % 2 == 0 else "right"
+            await self.both("black", {}, "black_shown", None, quiet=True)
+            await self.clip([screen], part.clip, "localised", part.clip_duration_s)
+        await self.clip(["left", "right"], story.story.theme_clip, "stereo", story.story.theme_duration_s)
+        await self.both("black", {}, "black_shown", "black")
+
+    async def blank(self) -> None:
+        """Black on every connected page, waiting briefly for each page's report (never raising)."""
+        screens = [s for s in ("left", "right") if self.backend.connected(s)]
+        with contextlib.suppress(Exception):
+            reports = await asyncio.gather(*(self._present(s, "black", {}, "black_shown", BLANK_WAIT_S)
+                                             for s in screens))
+            self.result.unblanked = [s for s, r in zip(screens, reports) if r is None]
+
+    async def _present(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float
+                       ) -> dict[str, Any] | None:
+        """Send a command; the page's report of it, or None when none came in time."""
+        command_id = self.next_id()
+        await self.backend.send(screen, op, args, command_id)
+        try:
+            return await self.events.wait_for(timeout, screen=screen, command_id=command_id, kind=kind)
+        except asyncio.TimeoutError:
+            return None
+
+    def next_id(self) -> int:
+        self._id += 1
+        return self._id
+
+    async def show(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float = 10.0
+                   ) -> dict[str, Any] | None:
+        report = await self._present(screen, op, args, kind, timeout)
+        if report is None:
+            errors = [e.get("reason", "") for e in self.events.events
+                      if e.get("screen") == screen and str(e.get("kind", "")).startswith("page_")
+                      and e.get("media") == args.get("media")]
+            detail = f": {errors[-1]}" if errors else ""
+            self.result.problems.append(f"{screen}: {op} {args.get('media', '')} was not presented{detail}")
+        return report
+
+    async def both(self, op: str, args: dict[str, Any], kind: str, label: str | None, quiet: bool = False) -> None:
+        reports = await asyncio.gather(*(self.show(s, op, args, kind) for s in ("left", "right")))
+        if label is not None and not quiet:
+            self._line(label, dict(zip(("left", "right"), reports)))
+
+    async def clip(self, screens: list[str], media: str, sound: str, duration_s: float) -> None:
+        args = {"media": media, "muted": False, "loop": False, "sound": sound, "duration_s": duration_s}
+        started = {screen: await self.show(screen, "clip", args, "clip_started") for screen in screens}
+        self._line(f"{media} ({sound} sound)", started)
+        for screen, report in started.items():
+            if report is not None and report.get("sound_blocked"):
+                self.result.problems.append(f"{screen}: the browser blocked the sound of {media}")
+        limit = duration_s + 5.0 if self.options.clip_max_s is None else self.options.clip_max_s
+        ended = await asyncio.gather(*(self._ended(s, int(r["command_id"]), limit) for s, r in started.items() if r))
+        if self.options.clip_max_s is None and not all(ended):
+            self.result.problems.append(f"{media}: the end of the clip was not reported")
+        for screen in screens:
+            await self.backend.send(screen, "stop", {}, self.next_id())
+
+    async def _ended(self, screen: str, command_id: int, limit: float) -> bool:
+        try:
+            await self.events.wait_for(limit, screen=screen, command_id=command_id, kind="clip_ended")
+            return True
+        except asyncio.TimeoutError:
+            return False
+
+    def _line(self, label: str, reports: dict[str, dict[str, Any] | None]) -> None:
+        shown = ", ".join(f"{s} {r['latency_ms']:.0f} ms" if r else f"{s} NOT SHOWN" for s, r in reports.items())
+        self.result.lines.append(f"  {label}: {shown}")
+        print(self.result.lines[-1], flush=True)

@@ -1,0 +1,425 @@
+"""Assembling and running one session: clock, bus, recorder, robot, screens, wizard, runner.
+
+`run_session(options)` owns every background task (robot events, screen events, recorder
+flushing, the wizard) and cancels them explicitly at the end. Whatever ends the session —
+finished, aborted by the wizard, Ctrl-C, SIGTERM, an error — the `finally` path makes the robot
+still and silent (stop speech and motion, keep standing), blanks both screens, logs the end and
+closes the MCAP log properly.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import secrets
+import signal
+import sys
+import tempfile
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+
+from runtime import __version__
+from runtime.core.facts import SessionFacts
+from runtime.core.bus import EventBus, PrivacyFilter
+from runtime.core.clock import SessionClock
+from runtime.session.console import LineConsole, SessionStatus
+from runtime.core.errors import UserError
+from runtime.core.events import SCREEN_EVENT, SESSION
+from runtime.log.recorder import McapRecorder, sha256_of
+from runtime.robots.port import Robot, RobotBackend, RobotLinkError
+from runtime.screens.port import SCREEN_NAMES, Screens
+
+T = TypeVar("T")
+
+SAFE_STOP_TIMEOUT_S = 3.0
+BLACK_REPORT_WAIT_S = 0.5  # how long the end of a session waits for the pages' last report
+
+
+@dataclass
+class SessionOptions:
+    scenario: Program
+    robot: str = "fake"                       # fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]
+    wizard: str = "keyboard"                  # keyboard | simulated
+    sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
+    child_name: str | None = None           # None: the robot says "friend" and nothing is redacted
+    participant: int = 1
+    seed: int | None = None
+    clock: str = "real"                       # real | virtual
+    log_dir: Path = Path("logs")
+    log_child_name: bool = False
+    record: bool = True
+    screens: str = "fake"                     # fake | browser[:[HOST:]PORT]
+    rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
+    console: bool = True
+    curve_keys: str | None = None
+    profile: str | None = None                # receiver scenarios: --profile
+    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
+    # The simulated wizard resumes after a fault pause once the link is back (the command line
+    # turns this on; tests that drive resume themselves leave it off).
+    auto_resume: bool = False
+    # Called once the runner exists, before the session starts: scripted wizards in tests,
+    # tools that watch a session in-process. Not used by the command line.
+    on_start: Callable[[SessionParts, Runner], None] | None = None
+
+
+@dataclass
+class SessionParts:
+    """What a scenario's runner gets to work with (see `Program`)."""
+
+    bus: EventBus
+    robot: Robot
+    screens: Screens
+    rng: np.random.Generator        # the session's own stream (plans, counterbalancing)
+    child_rng: np.random.Generator  # the simulated child's / operator's stream
+    options: "SessionOptions"
+
+
+class Runner(Protocol):
+    async def run(self) -> str: ...                      # "finished" | "aborted"
+    def wizard_input(self, action: str, **kw: Any) -> bool: ...
+    def on_link(self, up: bool, detail: str = "") -> None: ...
+    def attach_simulated_wizard(self, parts: SessionParts) -> None: ...
+
+
+class Program(Protocol):
+    """A loaded scenario of any kind: what the session needs to know to run it."""
+
+    path: Path
+    title: str
+    calibration: Any
+
+    def attachments(self) -> dict[str, Path]: ...
+    def clip_durations(self) -> dict[str, float]: ...
+    def build_runner(self, parts: SessionParts) -> Runner: ...
+
+
+@dataclass
+class SessionResult:
+    session_id: str
+    outcome: str
+    log_path: Path | None
+    facts: SessionFacts
+    seed: int
+    session_s: float = 0.0  # length on the session clock
+
+
+def new_session_id(participant: int) -> str:
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return f"{stamp}-p{participant:03d}-{secrets.token_hex(3)}"
+
+
+def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
+    if spec == "fake":
+        from runtime.robots.fake import InProcessFakeRobot
+
+        return InProcessFakeRobot()
+    if spec.startswith("fake+"):
+        from runtime.robots.fake import ZmqFakeRobot
+
+        from runtime.core.security import session_keys
+
+        address = spec.removeprefix("fake+")
+        return ZmqFakeRobot(address, curve=session_keys(options, address))
+    if spec.startswith("naoqi://"):
+        try:
+            from runtime.robots.naoqi import NaoqiRobot
+        except ImportError as exc:
+            raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
+                            where="--robot") from None
+        return NaoqiRobot.from_url(spec, calibration=options.scenario.calibration, program=options.scenario)
+    raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
+                    where="--robot")
+
+
+def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions) -> Any:
+    if spec == "fake":
+        from runtime.screens.port import FakeScreens
+
+        return FakeScreens(clock)
+    if spec.startswith("browser"):
+        try:
+            from runtime.screens.browser import BrowserScreens, parse_screens_address
+        except ImportError:
+            raise UserError("browser screens are not available in this build", where="--screens") from None
+        host, port = parse_screens_address(spec)
+        return BrowserScreens(clock=clock, host=host, port=port, story=options.scenario.story,
+                              brightness=options.scenario.scenario.screens.brightness,
+                              jatt_sound=options.scenario.scenario.screens.jatt_sound)
+    raise UserError(f"unknown screens {spec!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
+
+
+class _Session:
+    """One running session's parts and background tasks."""
+
+    def __init__(self, options: SessionOptions) -> None:
+        self.options = options
+        loop = asyncio.get_running_loop()
+        self.clock = SessionClock(loop, virtual=options.clock == "virtual")
+        self.seed = options.seed if options.seed is not None else secrets.randbits(32)
+        self.session_id = new_session_id(options.participant)
+        self.started_utc = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+        self.bus = EventBus(self.clock, PrivacyFilter(options.child_name, keep_name=options.log_child_name))
+        self.facts = SessionFacts()
+        self.bus.subscribe(self.facts)
+        self.status = SessionStatus(self.clock.now)
+        if options.wizard != "simulated":  # only the keyboard wizard's console reads it
+            self.bus.subscribe(self.status)
+        self.tasks: list[asyncio.Task[Any]] = []
+        self.recorder: McapRecorder | None = None
+        self.done = asyncio.Event()
+        self.rerun: Any = None
+
+    def metadata(self, backend: str) -> dict[str, str]:
+        scenario = self.options.scenario
+        files = {f"{label}_path": str(path) for label, path in scenario.attachments().items()}
+        hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
+        return {"session_id": self.session_id, "version": __version__, **files, **hashes,
+                "seed": str(self.seed), "participant": str(self.options.participant), "clock": self.options.clock,
+                "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens,
+                "child_name_logged": str(self.options.log_child_name).lower(),
+                "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
+                if self.options.wizard == "simulated" else "",
+                "title": scenario.title,
+                "started_utc": self.started_utc}
+
+    def start_recorder(self, backend: str) -> None:
+        if not self.options.record:
+            return
+        path = self.options.log_dir / f"{self.session_id}.mcap"
+        self.recorder = McapRecorder(path, metadata=self.metadata(backend),
+                                     attachments={p.name: p for p in self.options.scenario.attachments().values()})
+        self.bus.subscribe(self.recorder)
+        if not self.clock.virtual:
+            self.spawn(self._flush_periodically())
+
+    def spawn(self, coro: Any) -> None:
+        self.tasks.append(asyncio.create_task(coro))
+
+    async def _flush_periodically(self) -> None:
+        assert self.recorder is not None
+        while True:
+            await asyncio.sleep(0.1)
+            self.recorder.tick()
+
+    async def cancel_tasks(self) -> None:
+        for task in self.tasks:
+            task.cancel()
+        for task in self.tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self.tasks.clear()
+
+
+async def _follow_robot(robot: Robot, runner: Runner) -> None:
+    async for event in robot.events():   # logged there; after a link loss the robot is stopped again
+        kind = event.get("kind")
+        if kind == "link_lost":
+            runner.on_link(False, str(event.get("address", "")))
+        elif kind == "link_restored":
+            runner.on_link(True, str(event.get("address", "")))
+
+
+async def _follow_screens(backend: Any, session: _Session) -> None:
+    """Log the pages' reports; `screen_lost` when a page drops, `screen_restored` only when a lost one is back.
+
+    A page's first connection is not a restoration: it is logged as its `/screen/event` `connected` only.
+    """
+    for screen in SCREEN_NAMES:   # the console's screens line starts from the truth, not "connected"
+        session.status.screens[screen] = "connected" if backend.connected(screen) else "not connected"
+    lost: set[str] = set()
+    async for event in backend.events():
+        kind, screen = event.get("kind"), str(event.get("screen"))
+        session.bus.publish(SCREEN_EVENT, dict(event))
+        if kind == "disconnected":
+            lost.add(screen)
+            session.bus.publish(SESSION, {"kind": "screen_lost", "reason": f"{screen} screen"})
+        elif kind == "connected" and screen in lost:
+            lost.discard(screen)
+            session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
+
+
+async def run_session(options: SessionOptions) -> SessionResult:
+    session = _Session(options)
+    backend = make_robot_backend(options.robot, options)
+    try:
+        await backend.connect()
+    except RobotLinkError as exc:
+        raise UserError(str(exc), where="--robot") from None
+    try:
+        screen_backend = make_screen_backend(options.screens, session.clock, options)
+        await screen_backend.start()
+        try:
+            return await _run_connected(session, backend, screen_backend)
+        finally:
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(2.0):
+                    await screen_backend.close()
+    finally:
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(2.0):
+                await backend.close()
+
+
+async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: Any) -> SessionResult:
+    """The session proper, once the robot and the screens are there (they are closed by the caller)."""
+    options = session.options
+    session_rng, child_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(session.seed).spawn(2))
+    robot = Robot(backend, session.bus)
+    screens = Screens(screen_backend, session.bus, options.scenario.clip_durations())
+    outcome = "error"
+    loop = asyncio.get_running_loop()
+    main_task = asyncio.current_task()
+    restore = _install_signal_handlers(loop, main_task, session)
+    started = loop.time()
+    try:
+        session.start_recorder(backend.name)
+        if options.rerun != "off":
+            from runtime.viewer.live import RerunView
+
+            log_path = session.recorder.path if session.recorder else None
+            session.rerun = await _off_the_loop(
+                session, lambda: RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
+                                                 log_path=log_path),
+                abandoned=lambda view: view.close())
+        parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
+                             options=options)
+        runner = options.scenario.build_runner(parts)
+        if options.on_start is not None:
+            options.on_start(parts, runner)
+        _start_listeners(session, parts, runner, backend, screen_backend)
+        outcome = await runner.run()
+    except asyncio.CancelledError:
+        outcome = "interrupted"
+        if main_task is not None:
+            main_task.uncancel()
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM where no asyncio handler is installed (virtual clock)
+        outcome = "interrupted"
+        raise
+    except UserError:
+        outcome = "refused"
+        raise
+    except Exception as exc:  # a bug, not a user mistake: log it, stop safely, report
+        outcome = "error"
+        session.bus.publish(SESSION, {"kind": "error", "reason": f"{type(exc).__name__}: {exc}"})
+        _write_crash_report(session, exc)
+    finally:
+        await _safe_stop(robot, screens, session)
+        session.bus.publish(SESSION, {"kind": "end", "outcome": outcome})
+        session.done.set()
+        await session.cancel_tasks()
+        restore()
+        if session.rerun is not None:
+            await _off_the_loop(session, session.rerun.close)
+        if session.recorder is not None:
+            session.recorder.close()
+    return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
+                         session.facts, session.seed, session_s=loop.time() - started)
+
+
+async def _off_the_loop(session: _Session, work: Callable[[], T],
+                        abandoned: Callable[[T], object] | None = None) -> T:
+    """Blocking work (the rerun view's start and close wait for its process) in a thread on the
+    real clock, so the robot link's heartbeat keeps beating meanwhile (the fake robot's watchdog
+    fired on clean exits otherwise); inline on the virtual clock, which has no link to keep alive.
+    If the session is cancelled meanwhile, the work is let finish and `abandoned` gets its result."""
+    if session.clock.virtual:
+        return work()
+    future = asyncio.ensure_future(asyncio.to_thread(work))
+    try:
+        return await asyncio.shield(future)
+    except asyncio.CancelledError:
+        await asyncio.wait({future})
+        if abandoned is not None and not future.cancelled() and future.exception() is None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(abandoned, future.result())
+        raise
+
+
+def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend,
+                     screen_backend: Any) -> None:
+    """Background tasks the session owns: robot and screen events, and the wizard."""
+    options = session.options
+    session.spawn(_follow_robot(parts.robot, runner))
+    session.spawn(_follow_screens(screen_backend, session))
+    if options.wizard == "simulated":
+        runner.attach_simulated_wizard(parts)
+        if options.console:
+            session.bus.subscribe(LineConsole())
+    else:
+        from runtime.session.keyboard import KeyboardWizard, run_keyboard
+
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
+                                  keymap=getattr(runner, "keymap", None))
+        session.spawn(run_keyboard(keyboard, session.done))
+
+
+async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
+    """Robot still and silent, screens black — on every exit path, never raising."""
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        async with asyncio.timeout(SAFE_STOP_TIMEOUT_S):
+            await robot.stop()
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        async with asyncio.timeout(SAFE_STOP_TIMEOUT_S):
+            await screens.both("black")
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        async with asyncio.timeout(BLACK_REPORT_WAIT_S):
+            await _black_reported(screens, session)
+
+
+async def _black_reported(screens: Screens, session: _Session) -> None:
+    """Wait for connected pages to report the final black, so the log records what the child saw."""
+    from runtime.screens.port import SCREEN_NAMES
+
+    if screens.backend.name == "fake":
+        return
+    waiting = {s for s in SCREEN_NAMES if screens.backend.connected(s)}
+    while waiting:
+        event = await session.bus.wait_for(lambda e: e.topic == SCREEN_EVENT and e.data.get("kind") == "black_shown")
+        waiting.discard(event.data.get("screen"))
+
+
+def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None,
+                             session: _Session) -> Any:
+    """SIGINT/SIGTERM end the session through the safe-stop path (a second signal is ignored)."""
+    if main is None or session.clock.virtual:
+        return lambda: None
+    fired = {"n": 0}
+
+    def on_signal(name: str) -> None:
+        fired["n"] += 1
+        if fired["n"] == 1:
+            print(f"\nnao-session: {name}: stopping the robot safely…", file=sys.stderr, flush=True)
+            session.bus.publish(SESSION, {"kind": "warning", "reason": f"{name} received"})
+            main.cancel()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, on_signal, sig.name)
+            installed.append(sig)
+
+    def restore() -> None:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+    return restore
+
+
+def _write_crash_report(session: _Session, exc: BaseException) -> None:
+    text = "".join(traceback.format_exception(exc))
+    privacy = PrivacyFilter(session.options.child_name, keep_name=session.options.log_child_name)
+    path = session.options.log_dir / f"{session.session_id}.crash.txt"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(privacy.apply(text), encoding="utf-8")
+    except OSError:  # the log folder went away: keep the report anyway
+        path = Path(tempfile.gettempdir()) / path.name
+        with contextlib.suppress(OSError):
+            path.write_text(privacy.apply(text), encoding="utf-8")
+    print(f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; "
+          f"details in {path}", file=sys.stderr)
