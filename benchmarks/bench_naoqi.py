@@ -118,17 +118,18 @@ def qi_baseline(port: int, n: int = 2000) -> list[float]:
 
 def success_latencies(port: int, record: Path, tmp: Path) -> tuple[list[float], int]:
     """Run the sessions; pair each press with the first call the emulator recorded after it."""
-    from runtime.cli.session_commands import execute
+    from runtime.session.run import execute
     from runtime.robots.naoqi_emulator import read_calls
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.robots.factory import parse_robot
 
     story = (REPO / "stories" / "pip-learns-to-fly" / "story.toml").as_posix()
     path = tmp / "bench.toml"
     path.write_text(BENCH_SCENARIO.format(story=story))
     presser = SuccessPresser()
     for seed in range(SESSIONS):
-        execute(SessionOptions(scenario=load_scenario(path), robot=f"naoqi://127.0.0.1:{port}", wizard="simulated",
+        execute(SessionOptions(program=load_scenario(path), robot=parse_robot(f"naoqi://127.0.0.1:{port}"), wizard="simulated",
                                clock="real", log_dir=tmp, console=False, seed=seed, on_start=presser.attach))
     calls = read_calls(record)
     samples, unexpected = [], 0

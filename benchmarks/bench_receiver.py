@@ -82,16 +82,16 @@ def _run_cli(args: list[str]) -> tuple[list[float], list[float]]:
 
 
 def _virtual_wall(n: int = 5) -> list[float]:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     program = load_scenario(SCENARIO)
     samples = []
     with tempfile.TemporaryDirectory() as logs:
         for seed in range(n):
             started = time.perf_counter()
-            result = execute(SessionOptions(scenario=program, robot="fake", wizard="simulated", clock="virtual",
+            result = execute(SessionOptions(program=program, wizard="simulated", clock="virtual",
                                             log_dir=Path(logs), console=False, seed=seed))
             assert result.outcome == "finished"
             samples.append(time.perf_counter() - started)

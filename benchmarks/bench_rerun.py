@@ -57,11 +57,12 @@ def _free_port() -> int:
 # --- replay ----------------------------------------------------------------------------------------
 
 def _storytelling_log(folder: Path) -> Path:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.robots.factory import parse_robot
 
-    options = SessionOptions(scenario=load_scenario(REPO / "scenarios" / "storytelling.toml"), wizard="simulated",
+    options = SessionOptions(program=load_scenario(REPO / "scenarios" / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=folder, console=False, seed=3,
                              sim_child={"JATT": 2, "NAME": 3})
     result = execute(options)
@@ -226,9 +227,9 @@ async def _success_loop(robot_port: int, grpc_port: int, folder: Path) -> dict[s
 
 def _session_samples(robot_port: int, grpc_port: int, folder: Path, rounds: int) -> dict[str, list[float]]:
     from benchmarks.bench_session import BENCH_SCENARIO, SuccessTimer
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     path = folder / "bench.toml"
     path.write_text(BENCH_SCENARIO.format(story=STORY.as_posix()))
@@ -237,7 +238,7 @@ def _session_samples(robot_port: int, grpc_port: int, folder: Path, rounds: int)
     for rnd in range(rounds):
         for name, spec in specs.items():
             timer = SuccessTimer()
-            options = SessionOptions(scenario=load_scenario(path), robot=f"fake+tcp://127.0.0.1:{robot_port}",
+            options = SessionOptions(program=load_scenario(path), robot=parse_robot(f"fake+tcp://127.0.0.1:{robot_port}"),
                                      wizard="simulated", clock="real", log_dir=folder, console=False, seed=rnd,
                                      rerun=spec, on_start=timer.attach)
             execute(options)

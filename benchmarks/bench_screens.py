@@ -81,7 +81,7 @@ async def _main(chromium: str) -> None:
     from runtime.provider.story import load_story
 
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
-    backend = BrowserScreens(clock=clock, port=0, story=load_story(STORY), brightness=0.4, announce=False)
+    backend = BrowserScreens(clock=clock, port=0, media=load_story(STORY).screen_media(), brightness=0.4, announce=False)
     await backend.start()
     events = EventCollector(backend).start()
     try:

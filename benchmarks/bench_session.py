@@ -57,15 +57,16 @@ def emit(name: str, unit: str, samples: list[float] | None = None, value: float 
 
 
 def bench_virtual_session(repeats: int = 10) -> None:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.robots.factory import parse_robot
 
     scenario = load_scenario(SCENARIOS / "storytelling.toml")
     walls = []
     with tempfile.TemporaryDirectory() as logs:
         for seed in range(repeats):
-            options = SessionOptions(scenario=scenario, wizard="simulated", clock="virtual", log_dir=Path(logs),
+            options = SessionOptions(program=scenario, wizard="simulated", clock="virtual", log_dir=Path(logs),
                                      console=False, seed=seed)
             started = time.perf_counter()
             execute(options)
@@ -134,9 +135,9 @@ class SuccessTimer:
 
 
 def bench_success_latency(sessions: int = 5) -> list[float]:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     with tempfile.TemporaryDirectory() as tmp:
         story = (REPO / "stories" / "pip-learns-to-fly" / "story.toml").as_posix()
@@ -150,7 +151,7 @@ def bench_success_latency(sessions: int = 5) -> list[float]:
         timer = SuccessTimer()
         try:
             for seed in range(sessions):
-                options = SessionOptions(scenario=load_scenario(path), robot=f"fake+tcp://127.0.0.1:{port}",
+                options = SessionOptions(program=load_scenario(path), robot=parse_robot(f"fake+tcp://127.0.0.1:{port}"),
                                          wizard="simulated", clock="real", log_dir=Path(tmp), console=False,
                                          seed=seed, on_start=timer.attach)
                 execute(options)

@@ -65,7 +65,7 @@ def _cached_call_ms(spec: SimulationSpec, repeats: int = 2000) -> float:
     """One call of the scenario's optimal planner once its plans are cached (what sessions pay)."""
     from runtime.sim.batch import load_spec
 
-    planner = load_spec(spec)._optimal_planner
+    planner = load_spec(spec).optimal_planner
     assert planner is not None
     planner("JATT", 2, 4)
     t0 = time.perf_counter()

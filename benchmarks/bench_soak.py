@@ -29,9 +29,9 @@ def _rss_kb() -> int:
 
 
 def run() -> None:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     scenario = load_scenario(SCENARIO)
     times: list[float] = []
@@ -39,7 +39,7 @@ def run() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(SESSIONS):
             log_dir = Path(tmp) / f"{i // 100}"
-            options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", clock="virtual",
+            options = SessionOptions(program=scenario, wizard="simulated", clock="virtual",
                                      log_dir=log_dir, console=False, seed=i)
             started = time.perf_counter()
             outcome = execute(options).outcome

@@ -23,7 +23,8 @@ from typing import Any
 import pytest
 
 from runtime.screens.browser import (HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector, ScreenState,
-                                     audio_for, find_chromium, is_loopback, parse_screens_address)
+                                     audio_for, find_chromium, is_loopback)
+from runtime.screens.factory import parse_screens_address
 from runtime.core.errors import UserError
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
 
@@ -121,7 +122,7 @@ async def rig(story: Path, **options: Any) -> AsyncIterator[Rig]:
 
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
     options.setdefault("brightness", BRIGHTNESS)
-    backend = BrowserScreens(clock=clock, port=0, story=load_story(story), announce=False, **options)
+    backend = BrowserScreens(clock=clock, port=0, media=load_story(story).screen_media(), announce=False, **options)
     await backend.start()
     events = EventCollector(backend).start()
     try:

@@ -160,12 +160,11 @@ def damaged_copy(tmp_path: Path, seed: int) -> tuple[Path, int]:
     leaves it: no footer, no summary, a torn last record. Returns it and the complete event count."""
     from mcap.reader import make_reader
 
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
-    result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "storytelling.toml"), robot="fake",
-                                    wizard="simulated", clock="virtual", log_dir=tmp_path, console=False, seed=seed))
+    result = execute(SessionOptions(program=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated", clock="virtual", log_dir=tmp_path, console=False, seed=seed))
     assert result.log_path is not None
     with result.log_path.open("rb") as stream:
         summary = make_reader(stream).get_summary()

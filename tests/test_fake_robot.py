@@ -209,9 +209,10 @@ def test_a_robot_that_never_finishes_pauses_the_session(tmp_path: Path) -> None:
     import threading
 
     from conftest import free_port
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.robots.factory import parse_robot
 
     address = f"tcp://127.0.0.1:{free_port()}"
     stop = threading.Event()
@@ -227,7 +228,7 @@ def test_a_robot_that_never_finishes_pauses_the_session(tmp_path: Path) -> None:
         parts.bus.subscribe(Wizard())
 
     try:
-        options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{address}",
+        options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), robot=parse_robot(f"fake+{address}"),
                                  wizard="simulated", clock="real", log_dir=tmp_path, console=False, seed=1,
                                  on_start=abort_on_pause)
         result = execute(options)

@@ -26,8 +26,11 @@ from runtime.provider import simulated_child
 from runtime.session.console import LineConsole
 from runtime.core.events import SESSION, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, Event
 from runtime.log.recorder import LogContents, read_log
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionParts, run_session
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions, SessionParts
+from runtime.robots.factory import parse_robot
+
+from runtime.session.run import run_session
 
 FAULTS = 3
 CHILD = "Quillon"
@@ -142,7 +145,7 @@ def _trial_keys(event: Event) -> dict[str, Any]:
 def faulty_session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, FaultDriver, LogContents, str]:
     log_dir = tmp_path_factory.mktemp("faults")
     driver = FaultDriver(free_port())
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{driver.robot.address}",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), robot=parse_robot(f"fake+{driver.robot.address}"),
                              wizard="simulated", clock="real", log_dir=log_dir, console=False, seed=11, child_name=CHILD,
                              on_start=driver.on_start)
 
@@ -252,12 +255,12 @@ def soak(n: int, log_dir: Path, warmup: int = 50) -> dict[str, float]:
     """Run `n` simulated smoke sessions back to back in this process; live objects and RSS after the
     warm-up and at the end."""
     from benchmarks.bench_soak import _rss_kb
-    from runtime.cli.session_commands import execute
+    from runtime.session.run import execute
 
     scenario = load_scenario(SCENARIOS / "smoke.toml")
     marks: list[tuple[int, int]] = []
     for i in range(n):
-        options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", clock="virtual",
+        options = SessionOptions(program=scenario, wizard="simulated", clock="virtual",
                                  log_dir=log_dir, console=False, seed=i)
         assert execute(options).outcome == "finished"
         if i + 1 in (warmup, n):

@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 
 from conftest import SCENARIOS, STORY, FakeRobotProcess, free_port
 from runtime.core.errors import UserError
-from runtime.robots.fake import PERCEPTION_KINDS, validate_perception
+from runtime.robots.perception import PERCEPTION_KINDS, validate_perception
 from runtime.robots.port import PRIMITIVES
 
 SLOW_OK = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large]
@@ -100,7 +100,7 @@ def _script_lines() -> st.SearchStrategy[str]:
 
 
 def test_perception_scripts_raise_only_user_error(tmp_path: Path) -> None:
-    from runtime.receiver.runner import load_perception_script
+    from runtime.receiver.scripts import load_perception_script
 
     path, count = tmp_path / "perception.jsonl", 0
 
@@ -305,7 +305,7 @@ def _base_scenario() -> dict[str, Any]:
 
 
 def _load_only_user_error(path: Path) -> None:
-    from runtime.provider.scenario import load_scenario
+    from runtime.scenarios import load_scenario
 
     try:
         with time_limit(HANG_S):
@@ -358,12 +358,12 @@ def test_scenario_text_mutations_raise_only_user_error(story_dir: Path) -> None:
 
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     out = tmp_path_factory.mktemp("log")
-    result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot="fake", wizard="simulated",
+    result = execute(SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
                                     clock="virtual", log_dir=out, console=False, seed=3))
     assert result.log_path is not None
     return result.log_path.read_bytes()

@@ -125,11 +125,11 @@ def foreign_mcap(out: Path, channels: Iterable[tuple[str, str, str]], *, metadat
 # --- the real logs the hostile ones are made from ------------------------------------------------------
 
 def session_log(folder: Path, seed: int, child: dict[str, int]) -> Path:
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=folder, console=False, seed=seed, sim_child=child)
     result = execute(options)
     assert result.outcome == "finished" and result.log_path is not None

@@ -25,15 +25,18 @@ qi = pytest.importorskip("qi")
 from behaviours.action_scales import ActionLevel, load_action_scales  # noqa: E402
 from runtime.core.clock import run_with_clock  # noqa: E402
 from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, TASK_PROGRESS, TASK_TRIAL, WIZARD, Event  # noqa: E402
-from runtime.robots.fake import validate_perception  # noqa: E402
+from runtime.robots.perception import validate_perception  # noqa: E402
 from runtime.core.errors import UserError  # noqa: E402
 from runtime.robots.naoqi_emulator import read_calls, serve  # noqa: E402
-from runtime.robots.naoqi import (FALLBACK_VOCABULARY, NaoqiRobot, check_vocabulary, sound_event,  # noqa: E402
+from runtime.robots.vocabulary import FALLBACK_VOCABULARY, check_vocabulary  # noqa: E402
+from runtime.robots.naoqi import (NaoqiRobot, sound_event,  # noqa: E402
                                  speech_text, word_event)
 from runtime.log.recorder import LogContents, read_log  # noqa: E402
 from runtime.robots.port import RobotLinkError  # noqa: E402
-from runtime.provider.scenario import load_scenario  # noqa: E402
-from runtime.session.run import SessionOptions, SessionResult, run_session  # noqa: E402
+from runtime.scenarios import load_scenario  # noqa: E402
+from runtime.session.contracts import SessionOptions  # noqa: E402
+from runtime.robots.factory import parse_robot  # noqa: E402
+from runtime.session.run import SessionResult, run_session  # noqa: E402
 
 from tests.conftest import CLI, REPO, SCENARIOS, free_port, nao_session  # noqa: E402
 
@@ -188,7 +191,7 @@ def _run_with_outage(tmp: Path) -> SessionRun:
         parts.bus.subscribe(watch)
         started["runner"] = runner
 
-    options = SessionOptions(scenario=load_scenario(SMOKE), robot=first.url, wizard="simulated",
+    options = SessionOptions(program=load_scenario(SMOKE), robot=parse_robot(first.url), wizard="simulated",
                              sim_child=SIM_CHILD, seed=SEED, clock="real", log_dir=tmp, console=False,
                              on_start=on_start)
 
@@ -544,11 +547,11 @@ def receiver_scenario(tmp_path: Path, phrases: str, name: str = "receiver.toml")
 def test_the_recogniser_listens_for_the_scenario_phrases(emulator: Emulator, tmp_path: Path) -> None:
     """Built the way a session builds it, the backend sets the scenario's phrases on the emulated
     NAO through libqi; a phrase said there comes back as the scenario's action of table 5.1."""
-    from runtime.receiver.runner import Recogniser
-    from runtime.session.run import make_robot_backend
+    from runtime.receiver.brain import Recogniser
+    from runtime.session.run import open_robot
 
     program = load_scenario(receiver_scenario(tmp_path, RECEIVER_PHRASES))
-    backend = make_robot_backend(emulator.url, SessionOptions(scenario=program))
+    backend = open_robot(SessionOptions(program=program, robot=parse_robot(emulator.url)))
     assert isinstance(backend, NaoqiRobot)
 
     async def main() -> tuple[dict[str, Any], dict[str, Any], bool, bool]:
@@ -579,14 +582,14 @@ def test_the_recogniser_listens_for_the_scenario_phrases(emulator: Emulator, tmp
 
 
 def test_scenarios_without_phrases_use_the_fallback_vocabulary(smoke_run: SessionRun) -> None:
-    from runtime.session.run import make_robot_backend
+    from runtime.session.run import open_robot
 
-    backend = make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(SMOKE)))
+    backend = open_robot(SessionOptions(program=load_scenario(SMOKE), robot=parse_robot("naoqi://127.0.0.1:1")))
     assert backend.vocabulary == list(FALLBACK_VOCABULARY)      # type: ignore[attr-defined]
     sent = [c["args"] for c in smoke_run.calls_before if (c["service"], c["method"]) ==
             ("ALSpeechRecognition", "setVocabulary")]
     assert sent == [[list(FALLBACK_VOCABULARY), True]]
-    trained = make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(RECEIVER)))
+    trained = open_robot(SessionOptions(program=load_scenario(RECEIVER), robot=parse_robot("naoqi://127.0.0.1:1")))
     assert trained.vocabulary == list(FALLBACK_VOCABULARY)      # type: ignore[attr-defined]  # its phrases are table 5.1's
 
 
@@ -598,11 +601,11 @@ def test_scenarios_without_phrases_use_the_fallback_vocabulary(smoke_run: Sessio
 ])
 def test_an_absurd_vocabulary_is_a_user_error_naming_file_and_place(tmp_path: Path, phrases: str, where: str,
                                                                     problem: str) -> None:
-    from runtime.session.run import make_robot_backend
+    from runtime.session.run import open_robot
 
     path = receiver_scenario(tmp_path, phrases)
     with pytest.raises(UserError, match=problem) as error:
-        make_robot_backend("naoqi://127.0.0.1:1", SessionOptions(scenario=load_scenario(path)))
+        open_robot(SessionOptions(program=load_scenario(path), robot=parse_robot("naoqi://127.0.0.1:1")))
     assert (error.value.file, error.value.where) == (str(path), where)
 
 

@@ -21,15 +21,18 @@ from hypothesis import strategies as st
 
 from behaviours.receiver_behaviours import FEATURES, load_behaviours
 from conftest import SCENARIOS, nao_session
-from runtime.cli.session_commands import execute
+from runtime.session.run import execute
 from runtime.core.errors import UserError
 from runtime.core.events import SCHEMAS, Event
 from runtime.adossim.gbs import channels_compatible, covers, gbs, maximum_cliques
-from runtime.receiver.runner import load_perception_script
-from runtime.receiver.scenario import customisations, load_receiver, parse_profile_spec, receiver_session_options
+from runtime.receiver.scripts import load_perception_script
+from runtime.receiver.profiles import customisations, parse_profile_spec
+from runtime.receiver.program import load_receiver
+from runtime.robots.factory import parse_robot
+from runtime.session.contracts import KindOptions
 from runtime.log.recorder import LogContents, read_log
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
 from runtime.receiver.training import training_report
 
 SCENARIO = SCENARIOS / "receiver_training.toml"
@@ -71,7 +74,7 @@ def scenario_copy(tmp_path: Path, *, pinned: list[str] | None = None, replace: d
 
 def run(tmp_path: Path, profile: str, script: Path | None, scenario: Path = SCENARIO, seed: int = 1,
         **kw: Any) -> LogContents:
-    options = SessionOptions(scenario=load_scenario(scenario), robot="fake", wizard="simulated", clock="virtual",
+    options = SessionOptions(program=load_scenario(scenario), wizard="simulated", clock="virtual",
                              log_dir=tmp_path / "logs", console=False, profile=profile, perception_script=script,
                              seed=seed, **kw)
     result = execute(options)
@@ -529,7 +532,7 @@ def test_operator_abort_stops_the_robot(tmp_path: Path) -> None:
         loop.call_later(44.5, runner.wizard_input, "abort")   # during the JATT object response
         loop.call_later(44.6, runner.wizard_input, "confirm_abort")
 
-    options = SessionOptions(scenario=load_scenario(SCENARIO), robot="fake", wizard="simulated", clock="virtual",
+    options = SessionOptions(program=load_scenario(SCENARIO), wizard="simulated", clock="virtual",
                              log_dir=tmp_path, console=False, profile="RNA=0,RJA=0,LANG=0,PNT=0",
                              perception_script=tmp_path / "s.jsonl", seed=1, on_start=on_start)
     result = execute(options)
@@ -609,16 +612,15 @@ def test_cli_bad_profile_exits_2(tmp_path: Path) -> None:
     ({"perception_script": "GOOD", "robot": "naoqi://127.0.0.1"}, "--perception-script: a perception script feeds the fake robot"),
 ])
 def test_bad_receiver_options(tmp_path: Path, args: dict[str, Any], problem: str) -> None:
-    from argparse import Namespace
-
     if args.get("perception_script") == "GOOD":
         write_script(tmp_path / "good.jsonl", FULL_SCRIPT[:1])
         args = {**args, "perception_script": tmp_path / "good.jsonl"}
     if args.get("perception_script") == "TOML":
         (tmp_path / "bad.jsonl").write_text('# not a script\nkind = "receiver"\n', encoding="utf-8")
         args = {**args, "perception_script": tmp_path / "bad.jsonl"}
+    robot = parse_robot(args.pop("robot", "fake"))
     with pytest.raises(UserError) as info:
-        receiver_session_options(load_scenario(SCENARIO), Namespace(**{"robot": "fake", **args}))
+        load_scenario(SCENARIO).check(KindOptions(**args), robot)
     assert problem in info.value.format()
 
 
@@ -805,7 +807,7 @@ def test_receiver_on_the_naoqi_backend_with_the_emulator(tmp_path: Path) -> None
         outcome["task"] = asyncio.get_running_loop().create_task(drive(runner))
 
     try:
-        options = SessionOptions(scenario=load_scenario(scenario), robot=emulator.url, wizard="simulated",
+        options = SessionOptions(program=load_scenario(scenario), robot=parse_robot(emulator.url), wizard="simulated",
                                  clock="real", log_dir=tmp_path / "logs", console=False, seed=2,
                                  profile="RNA=1,RJA=2,LANG=0,PNT=0", on_start=on_start)
         result = execute(options)

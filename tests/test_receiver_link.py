@@ -34,8 +34,10 @@ from runtime.core.clock import run_with_clock
 from runtime.core.events import RECEIVER, ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
 from runtime.log.recorder import LogContents, read_log
 from runtime.robots.port import RobotLinkError
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionResult, run_session
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
+from runtime.robots.factory import parse_robot
+from runtime.session.run import SessionResult, run_session
 from test_restop import stops_first
 from test_robot_stop import Watch
 
@@ -65,7 +67,7 @@ def write_script(path: Path, lines: list[dict[str, Any]]) -> Path:
 
 def options_for(tmp_path: Path, robot: str, clock: str, script: list[dict[str, Any]],
                 on_start: Callable[[Any, Any], None]) -> SessionOptions:
-    return SessionOptions(scenario=load_scenario(scenario_copy(tmp_path)), robot=robot, wizard="simulated",
+    return SessionOptions(program=load_scenario(scenario_copy(tmp_path)), robot=parse_robot(robot), wizard="simulated",
                           clock=clock, log_dir=tmp_path / "logs", console=False, seed=5, profile=PROFILE,
                           perception_script=write_script(tmp_path / "script.jsonl", script),
                           auto_resume=True,     # what the command line sets for --wizard simulated

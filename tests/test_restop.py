@@ -32,8 +32,10 @@ from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
 from runtime.robots.fake import ZmqFakeRobot
 from runtime.log.recorder import LogContents, read_log
 from runtime.robots.port import Robot, RobotLinkError
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionResult, run_session
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
+from runtime.robots.factory import parse_robot
+from runtime.session.run import SessionResult, run_session
 from test_robot_stop import Watch, with_backend
 
 pytestmark = pytest.mark.timeout(150)
@@ -218,7 +220,7 @@ def test_a_session_stops_the_robot_before_it_resumes_after_a_frozen_link(
         parts.bus.subscribe(watch)
         started["runner"] = runner
 
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{nao_like_robot.address}",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), robot=parse_robot(f"fake+{nao_like_robot.address}"),
                              wizard="simulated", clock="real", log_dir=tmp_path, console=False, seed=3,
                              auto_resume=True, on_start=on_start)
 

@@ -24,8 +24,11 @@ from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SCHEMAS, SESSION, TA
 from runtime.robots.fake import ZmqFakeRobot
 from runtime.log.recorder import LogContents, McapRecorder, read_log
 from runtime.robots.port import STOP_CANCELLED, Robot
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SAFE_STOP_TIMEOUT_S, SessionOptions, SessionResult, run_session
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
+from runtime.robots.factory import parse_robot
+
+from runtime.session.run import SAFE_STOP_TIMEOUT_S, SessionResult, run_session
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -168,7 +171,7 @@ def _run_and_kill(tmp_path: Path, robot: FakeRobotProcess) -> tuple[SessionResul
         parts.bus.subscribe(watch)
         started["runner"] = runner
 
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot=f"fake+{robot.address}",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), robot=parse_robot(f"fake+{robot.address}"),
                              wizard="simulated", clock="real", log_dir=tmp_path, console=False, seed=3,
                              on_start=on_start)
 

@@ -29,7 +29,7 @@ def test_waiting_text_names_every_missing_screen_without_the_token() -> None:
     async def body() -> str:
         clock = SessionClock(asyncio.get_running_loop(), virtual=False)
         story = load_story(REPO / "stories" / "pip-learns-to-fly" / "story.toml")
-        backend = BrowserScreens(clock=clock, host="0.0.0.0", port=8765, story=story, token="s3cret-token",
+        backend = BrowserScreens(clock=clock, host="0.0.0.0", port=8765, media=story.screen_media(), token="s3cret-token",
                                  announce=False)
         return waiting_text(backend, "right")
 

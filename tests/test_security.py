@@ -322,9 +322,9 @@ def test_the_name_is_logged_when_asked(tmp_path: Path) -> None:
 
 def test_the_name_stays_out_of_a_crash_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A bug deep in a robot driver whose message carries the spoken text (with the name)."""
-    from runtime.cli.session_commands import execute
-    from runtime.provider.scenario import load_scenario
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
 
     def break_the_driver(parts: Any, runner: Any) -> None:
         backend = parts.robot.backend
@@ -337,7 +337,7 @@ def test_the_name_stays_out_of_a_crash_report(tmp_path: Path, capsys: pytest.Cap
 
         backend.execute = execute_with_bug
 
-    result = execute(SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), robot="fake", wizard="simulated",
+    result = execute(SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
                                     clock="virtual", log_dir=tmp_path, console=True, child_name=CHILD,
                                     on_start=break_the_driver))
     assert result.outcome == "error"

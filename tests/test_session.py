@@ -10,19 +10,21 @@ import jsonschema
 import pytest
 
 from conftest import SCENARIOS, nao_session
-from runtime.cli.session_commands import execute
+from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
 from runtime.provider.modes import therapy_plan
 from runtime.provider.assessment import NO_SUCCESS, estimate_feature
 from runtime.log.recorder import LogContents, read_log
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionResult
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
+
+from runtime.session.run import SessionResult
 
 CHILD = "Zorblax"
 
 
 def simulate(tmp_path: Path, scenario: str = "storytelling.toml", **kw: Any) -> tuple[SessionResult, LogContents]:
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / scenario), robot="fake", wizard="simulated",
+    options = SessionOptions(program=load_scenario(SCENARIOS / scenario), wizard="simulated",
                              clock="virtual", log_dir=tmp_path, console=False,
                              **{"seed": 7, "child_name": CHILD, **kw})
     result = execute(options)
@@ -223,7 +225,7 @@ def test_optimal_mode_uses_oassistme(tmp_path: Path) -> None:
     text = text.replace('"../stories/', f'"{(SCENARIOS.parent / "stories").as_posix()}/')
     path = tmp_path / "optimal.toml"
     path.write_text(text)
-    options = SessionOptions(scenario=load_scenario(path), wizard="simulated", clock="virtual", log_dir=tmp_path,
+    options = SessionOptions(program=load_scenario(path), wizard="simulated", clock="virtual", log_dir=tmp_path,
                              console=False, seed=5)
     result = execute(options)
     log = read_log(result.log_path)

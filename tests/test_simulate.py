@@ -17,8 +17,9 @@ from runtime.cli.main import main as cli_main
 from runtime.core.clock import VirtualTimeLoop
 from runtime.core.errors import UserError
 from runtime.log.recorder import read_log
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, run_session
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions
+from runtime.session.run import run_session
 from runtime.sim.batch import SimulationSpec, child_seeds, parse_profiles, run_simulation
 
 STORYTELLING = (SCENARIOS / "storytelling.toml").resolve()
@@ -160,8 +161,7 @@ def test_simulate_refuses_what_it_cannot_run(tmp_path: Path, capsys: pytest.Capt
 # --- the virtual-time loop's fast path ---------------------------------------------------------
 
 def _events_of_a_session(debug: bool) -> list[tuple[str, float, Any]]:
-    options = SessionOptions(scenario=load_scenario(STORYTELLING), wizard="simulated", clock="virtual", robot="fake",
-                             record=False, console=False, seed=11, sim_child={"JATT": 3, "NAME": 2})
+    options = SessionOptions(program=load_scenario(STORYTELLING), wizard="simulated", clock="virtual", record=False, console=False, seed=11, sim_child={"JATT": 3, "NAME": 2})
     events: list[tuple[str, float, Any]] = []
 
     def watch(parts: Any, runner: Any) -> None:

@@ -203,8 +203,9 @@ def test_perception_script_lines_are_checked(tmp_path: Path, line: str, expected
 
 
 def test_the_script_keys_are_what_the_fake_robot_reads() -> None:
-    from runtime.robots.fake import PERCEPTION_KEYS, validate_perception
-    from runtime.receiver.runner import PERCEPTION_KINDS, SCRIPT_KEYS
+    from runtime.receiver.runner import PERCEPTION_KINDS
+    from runtime.receiver.scripts import SCRIPT_KEYS
+    from runtime.robots.perception import PERCEPTION_KEYS, validate_perception
 
     assert SCRIPT_KEYS is PERCEPTION_KEYS  # one table: a script line and a ZeroMQ inject accept the same keys
     assert set(SCRIPT_KEYS) == set(PERCEPTION_KINDS)

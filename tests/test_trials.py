@@ -13,11 +13,11 @@ from typing import Any
 import pytest
 
 from conftest import SCENARIOS
-from runtime.cli.session_commands import execute
+from runtime.session.run import execute
 from runtime.core.events import TASK_PROGRESS, Event
 from runtime.log.recorder import LogContents, read_log
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionParts
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions, SessionParts
 
 TIMEOUT = 1.0  # smoke.toml's trial timeout
 
@@ -54,7 +54,7 @@ def trial(task: str, n: int, kind: str = "trial_started", phase: str = "assessme
 
 def run(tmp_path: Path, wizard: ScriptedWizard, **kw: Any) -> tuple[str, LogContents, SessionParts]:
     # A child who never responds on their own: only the script's presses count.
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
                              sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False,
                              seed=1, on_start=lambda parts, runner: _quiet_child(parts, runner, wizard), **kw)
     result = execute(options)
@@ -184,7 +184,7 @@ def test_an_internal_error_still_stops_safely(tmp_path: Path) -> None:
 
         backend.execute = flaky  # type: ignore[method-assign]
 
-    options = SessionOptions(scenario=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated", clock="virtual",
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated", clock="virtual",
                              log_dir=tmp_path, console=False, seed=1, child_name="Quintessa", on_start=break_robot)
     result = execute(options)
     assert result.outcome == "error"

@@ -6,11 +6,14 @@ import os
 import sys
 import time
 from pathlib import Path
-from runtime.core.clock import run_with_clock
+from typing import TYPE_CHECKING
+
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
-from runtime.provider.scenario import load_scenario
-from runtime.session.run import SessionOptions, SessionResult, run_session
+
+if TYPE_CHECKING:
+    from runtime.session.contracts import SessionOptions
+    from runtime.session.run import SessionResult
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
@@ -37,15 +40,6 @@ def parse_sim_child(text: str) -> dict[str, int]:
     return profile
 
 
-def sim_child_for(scenario: object, option: str | None) -> dict[str, int]:
-    """`--sim-child`, checked; only storytelling scenarios have a simulated child (in a receiver
-    scenario the robot plays the child: its profile is `--profile`)."""
-    if getattr(scenario, "kind", "storytelling") == "receiver" and option is not None:
-        raise UserError("only storytelling scenarios have a simulated child; in a receiver scenario the robot "
-                        "plays the child (give its profile with --profile)", where="--sim-child")
-    return parse_sim_child(option if option is not None else DEFAULT_SIM_CHILD)
-
-
 def check_child_name(name: str | None) -> str | None:
     """`--child-name`: left out means 'friend'; given, it must have letters the robot can say."""
     if name is None:
@@ -54,9 +48,6 @@ def check_child_name(name: str | None) -> str | None:
         raise UserError("is empty: give the child's first name, or leave --child-name out for "
                         "'friend'", where="--child-name")
     return name.strip()
-
-
-ROBOT_SCHEMES = ("fake", "fake+tcp://", "fake+ipc://", "naoqi://")
 
 
 def check_log_dir(path: Path) -> None:
@@ -69,12 +60,6 @@ def check_log_dir(path: Path) -> None:
         raise UserError(f"cannot create the log folder {path}: {exc.strerror or exc}", where="--log-dir") from None
     if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):
         raise UserError(f"the log folder {path} is not a writable folder", where="--log-dir")
-
-
-def check_robot_spec(spec: str) -> None:
-    if spec != "fake" and not spec.startswith(ROBOT_SCHEMES[1:]):
-        raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
-                        where="--robot")
 
 
 def _add_session_options(p: argparse.ArgumentParser) -> None:
@@ -117,40 +102,44 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 
 
 def options_from_args(args: argparse.Namespace) -> SessionOptions:
+    """The `run` command's options, each checked, parsed once into the session's typed options."""
+    from runtime.robots.factory import parse_robot
+    from runtime.scenarios import load_scenario
+    from runtime.screens.factory import parse_screens
+    from runtime.session.contracts import KindOptions, SessionOptions
+
     if args.participant < 1:
         raise UserError("must be a positive number", where="--participant")
-    check_robot_spec(args.robot)
+    robot = parse_robot(args.robot)
     check_log_dir(args.log_dir)
     if args.rerun and args.rerun != "off":
         from runtime.viewer.convert import parse_target
 
         parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
-    screens = args.screens or "fake"
-    if screens != "fake" and screens != "browser" and not screens.startswith("browser:"):
-        raise UserError(f"unknown screens {screens!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
-    if args.clock == "virtual" and (args.wizard != "simulated" or args.robot != "fake"):
+    screens = parse_screens(args.screens or "fake")
+    if args.clock == "virtual" and (args.wizard != "simulated" or not robot.in_process):
         raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
                         "a person or an outside process cannot keep up with a clock that jumps", where="--clock")
-    scenario = load_scenario(args.scenario)
-    if args.clock == "virtual" and screens != "fake":
+    program = load_scenario(args.scenario)
+    if args.clock == "virtual" and screens.kind != "fake":
         raise UserError("virtual time needs --screens fake", where="--screens")
+    if screens.kind != "fake" and program.screen_setup() is None:
+        raise UserError(f"{program.kind} scenarios use no screens (the robot alone plays the child): "
+                        "leave --screens out", where="--screens")
     if args.wizard == "keyboard" and not sys.stdin.isatty():
         raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
-    from runtime.receiver.scenario import receiver_session_options
-
-    receiver = receiver_session_options(scenario, args)  # --profile, --perception-script (checked)
-    return SessionOptions(**receiver, scenario=scenario, robot=args.robot, wizard=args.wizard,
-                          sim_child=sim_child_for(scenario, args.sim_child), child_name=check_child_name(args.child_name),
+    if args.profile is not None and not args.profile.strip():
+        raise UserError("is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
+                        "or leave --profile out for the scenario's default", where="--profile")
+    program.check(KindOptions(sim_child=args.sim_child, profile=args.profile,
+                              perception_script=args.perception_script), robot)
+    return SessionOptions(program=program, robot=robot, wizard=args.wizard,
+                          sim_child=parse_sim_child(args.sim_child or DEFAULT_SIM_CHILD),
+                          child_name=check_child_name(args.child_name),
                           participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
                           log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
-                          console=not args.quiet, curve_keys=args.curve_keys, auto_resume=True)
-
-
-def execute(options: SessionOptions) -> SessionResult:
-    async def main() -> SessionResult:
-        return await run_session(options)
-
-    return run_with_clock(main, virtual=options.clock == "virtual")
+                          console=not args.quiet, curve_keys=args.curve_keys, profile=args.profile,
+                          perception_script=args.perception_script, auto_resume=True)
 
 
 def _print_result(result: SessionResult, wall_s: float) -> None:
@@ -170,6 +159,8 @@ def _exit_code(result: SessionResult) -> int:
 
 
 def _run_command(args: argparse.Namespace) -> int:
+    from runtime.session.run import execute
+
     options = options_from_args(args)
     started = time.perf_counter()
     result = execute(options)
@@ -179,10 +170,13 @@ def _run_command(args: argparse.Namespace) -> int:
 
 def _demo_command(args: argparse.Namespace) -> int:
     check_log_dir(args.log_dir)
-    scenario = load_scenario(DEMO_SCENARIO)
-    options = SessionOptions(scenario=scenario, robot="fake", wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.session.run import execute
+
+    options = SessionOptions(program=load_scenario(DEMO_SCENARIO), wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
                              child_name="Alex", participant=1, seed=args.seed, clock="virtual",
-                             log_dir=args.log_dir, screens="fake", console=False,
+                             log_dir=args.log_dir, console=False,
                              rerun=args.rerun or DEMO_RERUN)
     started = time.perf_counter()
     result = execute(options)
@@ -194,14 +188,7 @@ def _demo_command(args: argparse.Namespace) -> int:
 
 
 def _validate_command(args: argparse.Namespace) -> int:
-    loaded = load_scenario(args.scenario)
-    if getattr(loaded, "kind", "") == "receiver":
-        print("\n".join(loaded.describe_lines()))  # type: ignore[attr-defined]
-        return 0
-    story = loaded.story.story
-    cfg = loaded.scenario
-    print(f"{args.scenario}: ok — {cfg.session.title}")
-    print(f"  story: {loaded.story.path} ({len(story.parts)} parts, all media present)")
-    print(f"  assessment: {cfg.assessment.parts} parts; main: {cfg.main.parts} parts, modes {cfg.main.modes}")
-    print(f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}")
+    from runtime.scenarios import load_scenario
+
+    print("\n".join(load_scenario(args.scenario).describe_lines()))
     return 0

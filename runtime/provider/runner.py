@@ -40,7 +40,25 @@ from runtime.robots.port import Robot, RobotLinkError
 from runtime.provider.scenario import LoadedScenario
 from runtime.screens.port import Screens
 from runtime.provider.story import StoryPart
-from runtime.session.keyboard import input_record
+from runtime.session.wizard_control import Key, SimulatedOperator, input_record
+
+# The storytelling wizard's keys (README, "The wizard console").
+KEYMAP: tuple[Key, ...] = (
+    Key("space", "SPACE", "success", "the child showed the goal behaviour"),
+    Key("p", "p", "pause", "pause (robot stops; the trial restarts on resume)"),
+    Key("r", "r", "resume", "resume after a pause"),
+    Key("s", "s", "skip", "skip the current story part or task"),
+    Key("a", "a", "abort", "abort the session (then y to confirm, n to cancel)"),
+    Key("y", "y", "confirm_abort", "confirm the abort"),
+    Key("n", "n", "cancel_abort", "cancel the abort"),
+    Key("c", "c", "child_answered", "greeting: the child answered its name"),
+    Key("o", "o", "parent_answered", "greeting: the parent answered"),
+    Key("1", "1", "imitation", "imitation: satisfactory", 1),
+    Key("2", "2", "imitation", "imitation: below average", 2),
+    Key("3", "3", "imitation", "imitation: poor", 3),
+    Key("m", "m", "mark", "annotation mark in the log"),
+    Key("enter", "ENTER", "confirm", "confirm a precondition (child looks at robot / screen)"),
+)
 
 WIZARD_ACTIONS = ("success", "pause", "resume", "skip", "abort", "confirm_abort", "cancel_abort",
                   "child_answered", "parent_answered", "imitation", "mark", "confirm")
@@ -93,7 +111,11 @@ class SessionAborted(Exception):
     """The wizard confirmed an abort."""
 
 
-class SessionRunner:
+class StorytellingRunner:
+    """The storytelling session's state machine (the `Runner` contract of `runtime.session`)."""
+
+    keymap = KEYMAP
+
     def __init__(self, *, scenario: LoadedScenario, bus: EventBus, robot: Robot, screens: Screens,
                  scales: dict[str, ActionScale], rng: np.random.Generator, participant: int,
                  child_name: str, optimal: OptimalPlanner | None = None) -> None:
@@ -227,15 +249,13 @@ class SessionRunner:
         if not self._abort:
             self.bus.publish(SESSION, {"kind": "resume"})
 
-    def attach_simulated_wizard(self, parts: Any) -> None:
+    def attach_simulated_wizard(self, parts: SessionParts) -> None:
         """`--wizard simulated`: the simulated child presses the wizard's keys."""
         from runtime.provider.simulated_child import SimulatedChild
 
         self.bus.subscribe(SimulatedChild(self.bus, self.wizard_input, profile=parts.options.sim_child,
                                           rng=parts.child_rng, timeout_s=self.cfg.timing.trial_timeout_s))
         if parts.options.auto_resume:
-            from runtime.provider.simulated_child import SimulatedOperator
-
             self.bus.subscribe(SimulatedOperator(self.wizard_input))
 
     # --- wizard input ----------------------------------------------------------------------------------

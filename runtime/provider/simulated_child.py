@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from runtime.core.bus import EventBus
-from runtime.core.events import SESSION, TASK_PROGRESS, WIZARD_PROMPT, Event
+from runtime.core.events import TASK_PROGRESS, WIZARD_PROMPT, Event
 
 Press = Callable[..., Any]  # press(action, *, source, value=None)
 
@@ -112,44 +112,3 @@ class SimulatedChild:
         if self._pending is not None:
             self._pending.cancel()
             self._pending = None
-
-
-
-class SimulatedOperator:
-    """What a persistent wizard does after a fault pause (robot link lost, robot stuck): once the
-    link is up again, press resume; after `MAX_FAULT_RESUMES` faults in a row without a finished
-    trial in between, give up and abort (with the confirmation), as a person would."""
-
-    RETRY_S = 1.0
-    MAX_FAULT_RESUMES = 5
-
-    def __init__(self, press: Press) -> None:
-        self._press = press
-        self._retry: asyncio.TimerHandle | None = None
-        self._faults_in_a_row = 0
-
-    def on_event(self, event: Event) -> None:
-        if event.topic == SESSION:
-            kind, reason = event.data.get("kind"), event.data.get("reason", "")
-            if kind == "pause" and reason != "wizard":
-                self._faults_in_a_row += 1
-                self._schedule()
-            elif kind in ("resume", "end") and self._retry is not None:
-                self._retry.cancel()
-                self._retry = None
-        elif event.topic == TASK_PROGRESS and event.data.get("kind") == "trial_ended" and \
-                event.data.get("outcome") != "aborted":
-            self._faults_in_a_row = 0
-
-    def _schedule(self) -> None:
-        if self._retry is not None:
-            self._retry.cancel()
-        self._retry = asyncio.get_running_loop().call_later(self.RETRY_S, self._try_resume)
-
-    def _try_resume(self) -> None:
-        self._retry = None
-        if self._faults_in_a_row > self.MAX_FAULT_RESUMES:
-            self._press("abort", source="simulated")
-            self._press("confirm_abort", source="simulated")
-        elif not self._press("resume", source="simulated"):  # refused while the link is down
-            self._schedule()

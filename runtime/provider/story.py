@@ -9,6 +9,7 @@ from pydantic import AfterValidator, Field, field_validator
 
 from runtime.core.errors import UserError
 from runtime.core.validation import Strict, file_at, read_toml, validate
+from runtime.screens.spec import StoryMedia
 
 ImitationKind = Literal["fly", "run", "cover_eyes", "look_around"]
 PLACEHOLDERS = {"name"}
@@ -102,6 +103,13 @@ class LoadedStory:
             if part.id == part_id:
                 return part
         raise KeyError(part_id)
+
+    def screen_media(self) -> StoryMedia:
+        """The media the screens show and serve (nothing else of the story's folder is served)."""
+        story = self.story
+        names = [story.theme_clip] + [m for p in story.parts for m in (p.still, p.clip)]
+        return StoryMedia(files={name: self.media(name) for name in names},
+                          parts=tuple((p.still, p.clip) for p in story.parts), theme_clip=story.theme_clip)
 
     def clip_durations(self) -> dict[str, float]:
         durations = {p.clip: p.clip_duration_s for p in self.story.parts}

@@ -48,193 +48,25 @@ from behaviours.receiver_behaviours import (ACTIONS, FEATURES, TASK_FEATURES, Re
                                  draw_random_gazes, perform_blend)
 from runtime.core.errors import UserError
 from runtime.core.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZARD, WIZARD_PROMPT, Event
-from runtime.robots.fake import PERCEPTION_KEYS
-from runtime.receiver.scenario import (ReceiverProfile, ReceiverProgram, normalise_phrase, profile_spec_for,
-                                       resolve_profiles)
+from runtime.receiver.brain import Decision, Perceived, ReceiverBrain, Recogniser
+from runtime.receiver.profiles import ReceiverProfile, profile_spec_for, resolve_profiles
+from runtime.receiver.scenario import LoadedReceiverScenario
+from runtime.receiver.scripts import load_perception_script
+from runtime.robots.perception import PERCEPTION_KINDS
 from runtime.robots.port import RobotLinkError
-from runtime.receiver.training import FEATURE_NAMES, TrainingLog, feedback_text
-from runtime.session.keyboard import input_record
+from runtime.receiver.training import FEATURE_NAMES, SimulatedTrainee, TrainingLog, feedback_text
+from runtime.session.contracts import SessionParts
+from runtime.session.wizard_control import Key, SimulatedOperator, input_record
 
-PERCEPTION_KINDS = ("word", "touch", "sound")
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort",
                   "mark")
 POLL_S = 0.1
-SCRIPT_MAX_S = 24 * 3600   # the last time a perception script line may have
-# The keys of a perception script line besides "t" and "event" ("kind" is taken for "event"), by
-# event kind: the fake robot's own table, so a script and a ZeroMQ inject accept the same keys.
-SCRIPT_KEYS: dict[str, tuple[str, ...]] = PERCEPTION_KEYS
 # What the simulated therapist does in each task: the levels of table 5.1, lowest first.
 THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("NAME", ("name_therapist", "name_familiar", "touch")),
     ("JATT", ("look", "look_at_that", "object_sound")),
     ("SNACK", ("snack",)),
 )
-
-
-# --- perception scripts --------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ScriptEvent:
-    t: float
-    event: dict[str, Any]   # as injected into the fake robot (validated)
-    line: int
-
-
-def load_perception_script(path: Path) -> list[ScriptEvent]:
-    """JSON lines `{"t": 2.0, "event": "word", "text": "NAO!", "azimuth_deg": 60}`; '#' lines are comments."""
-    from runtime.robots.fake import validate_perception
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError("perception script not found", file=path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as exc:
-        raise UserError(f"not UTF-8 text (byte {exc.start})", file=path) from None
-    events: list[ScriptEvent] = []
-    for number, text in enumerate(lines, 1):
-        if not text.strip() or text.lstrip().startswith("#"):
-            continue
-        events.append(_script_line(text, path, number, functools.partial(validate_perception, also_known=("t",))))
-    if not events:
-        raise UserError("the perception script has no events", file=path)
-    return sorted(events, key=lambda e: (e.t, e.line))
-
-
-def _script_line(text: str, path: Path, number: int, validate: Callable[[Any], dict[str, Any]]) -> ScriptEvent:
-    where = f"line {number}"
-    try:
-        item = json.loads(text)
-    except (ValueError, RecursionError) as exc:  # RecursionError: [[[[…]]]] nested too deep
-        raise UserError(f"not JSON: {exc}", file=path, where=where) from None
-    if not isinstance(item, dict):
-        raise UserError("each line is a JSON object", file=path, where=where)
-    t = item.get("t")
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t <= SCRIPT_MAX_S:
-        got = "it is missing" if t is None else f"got {json.dumps(t)[:40]}"
-        raise UserError(f"'t' (seconds from the start) must be a number from 0 to {SCRIPT_MAX_S} (24 h), {got}",
-                        file=path, where=where)
-    raw = {k: v for k, v in item.items() if k != "t"}
-    try:
-        validate(raw)
-    except ValueError as exc:
-        raise UserError(str(exc), file=path, where=where) from None
-    return ScriptEvent(t=float(t), event=raw, line=number)
-
-
-# --- recognition (table 5.1) -------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Perceived:
-    action: str                  # a key of behaviours.receiver_behaviours.ACTIONS
-    task: str
-    level: int
-    speaker: str | None = None   # familiar | therapist (voices)
-    azimuth: float | None = None
-    text: str | None = None
-
-
-class Recogniser:
-    """Turns robot perception events into the therapist's actions of table 5.1."""
-
-    def __init__(self, program: ReceiverProgram) -> None:
-        cfg = program.scenario
-        self._perception = cfg.perception
-        self._familiar_left = cfg.people.familiar_side == "left"
-        self._dead_zone = cfg.people.side_dead_zone_deg
-        self._phrases = {normalise_phrase(p): action for action, phrases in cfg.phrases.by_action().items()
-                         for p in phrases}
-        self._people = {"familiar person": cfg.calibration.familiar.yaw, "therapist": cfg.calibration.therapist.yaw}
-
-    def speaker(self, azimuth: float | None) -> str:
-        """familiar or therapist, from the voice's side; unclear sides count as the therapist."""
-        if azimuth is None or abs(azimuth) <= self._dead_zone:
-            return "therapist"
-        return "familiar" if (azimuth > 0) == self._familiar_left else "therapist"
-
-    def recognise(self, data: dict[str, Any]) -> tuple[Perceived | None, str]:
-        kind = data.get("kind")
-        if kind == "touch":
-            return self._perceived("touch", speaker="therapist"), ""
-        if kind == "sound":
-            energy = float(data.get("energy", 1.0))
-            if energy < self._perception.object_min_energy:
-                return None, f"sound too weak for the object (energy {energy:g})"
-            located = float(data.get("azimuth_deg", 0.0))
-            for person, yaw in self._people.items():
-                if abs(located - yaw) <= self._perception.person_zone_deg:
-                    return None, f"a voice from the {person}'s place ({located:g}°), not the object"
-            return self._perceived("object_sound", azimuth=located), ""
-        text = str(data.get("text", ""))
-        confidence = float(data.get("confidence", 1.0))
-        if confidence < self._perception.min_confidence:
-            return None, f"speech recognised with low confidence ({confidence:g})"
-        phrase = self._phrases.get(normalise_phrase(text))
-        if phrase is None:
-            return None, f"not a phrase of table 5.1: {text!r}"
-        raw_azimuth = data.get("azimuth_deg")
-        azimuth = float(raw_azimuth) if raw_azimuth is not None else None
-        speaker = self.speaker(azimuth)
-        action = {"name": f"name_{speaker}", "look": "look", "look_at_that": "look_at_that", "snack": "snack"}[phrase]
-        return self._perceived(action, speaker=speaker, azimuth=azimuth, text=text), ""
-
-    @staticmethod
-    def _perceived(action: str, **kw: Any) -> Perceived:
-        task, level = ACTIONS[action]
-        return Perceived(action=action, task=task, level=level, **kw)
-
-
-# --- deciding: task episodes -----------------------------------------------------------------------------------
-
-@dataclass
-class Decision:
-    perceived: Perceived
-    attempt: int
-    behaviours: list[ReceiverBehaviour]
-    reason: str = ""
-
-
-@dataclass
-class _Episode:
-    counts: Counter[str] = field(default_factory=Counter)
-    last_t: float = 0.0
-
-
-class ReceiverBrain:
-    """Which perceived actions the selected behaviours respond to (deterministic)."""
-
-    def __init__(self, selection: dict[str, list[ReceiverBehaviour]], reset_after_s: float) -> None:
-        self.selection = selection
-        self.reset_after_s = reset_after_s
-        self._episodes: dict[str, _Episode] = {}
-
-    def decide(self, p: Perceived, t: float) -> Decision:
-        for task in list(self._episodes):
-            episode = self._episodes[task]
-            if task != p.task or t - episode.last_t > self.reset_after_s:
-                del self._episodes[task]
-        episode = self._episodes.setdefault(p.task, _Episode())
-        episode.counts[p.action] += 1
-        episode.last_t = t
-        responders: list[tuple[ReceiverBehaviour, int]] = []
-        waiting: list[tuple[ReceiverBehaviour, int]] = []
-        for behaviour in self.selection[p.task]:
-            if p.action not in behaviour.triggers:
-                continue
-            attempts = sum(episode.counts[a] for a in behaviour.triggers)
-            (responders if attempts >= behaviour.respond_at_attempt else waiting).append((behaviour, attempts))
-        attempt = episode.counts[p.action]
-        if responders:
-            del self._episodes[p.task]
-            return Decision(p, attempt, [b for b, _ in responders])
-        return Decision(p, attempt, [], self._why_not(p, waiting))
-
-    def _why_not(self, p: Perceived, waiting: list[tuple[ReceiverBehaviour, int]]) -> str:
-        if waiting:
-            behaviour, attempts = waiting[0]
-            return f"{behaviour.id} responds at attempt {behaviour.respond_at_attempt} (this is {attempts})"
-        ids = ", ".join(b.id for b in self.selection[p.task])
-        return f"{ids} ignores {p.action.replace('_', ' ')}"
 
 
 # --- the runner ------------------------------------------------------------------------------------------------
@@ -299,9 +131,7 @@ class _CodingInputs:
         return True, ""
 
 
-def receiver_keymap() -> tuple[Any, ...]:
-    from runtime.session.keyboard import Key
-
+def receiver_keymap() -> tuple[Key, ...]:
     return (Key("e", "e", "end", "end this robot: the trainee codes what they saw"),
             *(Key(str(v), str(v), "code", f"coding: value {v}", v) for v in range(4)),
             Key("backspace", "BACKSPACE", "undo", "coding: go back one feature"),
@@ -316,7 +146,7 @@ def receiver_keymap() -> tuple[Any, ...]:
 class ReceiverRunner:
     """Runs a receiver scenario (the `Runner` protocol of runtime.session.run)."""
 
-    def __init__(self, program: ReceiverProgram, parts: Any) -> None:
+    def __init__(self, program: LoadedReceiverScenario, parts: SessionParts) -> None:
         self.program = program
         self.cfg = program.scenario
         self.bus = parts.bus
@@ -324,8 +154,8 @@ class ReceiverRunner:
         self.robot = parts.robot
         self.rng: np.random.Generator = parts.rng
         self.options = parts.options
-        self.spec = profile_spec_for(program, getattr(self.options, "profile", None))
-        script_path = getattr(self.options, "perception_script", None)
+        self.spec = profile_spec_for(self.cfg.profile.default, program.path.parent, self.options.profile)
+        script_path = self.options.perception_script
         self.script = load_perception_script(script_path) if script_path else None
         self.script_path = Path(script_path) if script_path else None
         self.recogniser = Recogniser(program)
@@ -364,7 +194,7 @@ class ReceiverRunner:
             self.bus.publish(RECEIVER, {"kind": "script", "path": str(self.script_path), "events": len(self.script)})
         try:
             await self._robot_step(lambda: self.robot.posture("Stand"))
-            profiles = resolve_profiles(self.spec, self.cfg, self.rng)
+            profiles = resolve_profiles(self.spec, self.rng, same_lang_and_pnt=self.cfg.profile.same_lang_and_pnt)
             for index, profile in enumerate(profiles, 1):
                 await self._customisation(index, len(profiles), profile)
         except _Aborted:
@@ -846,43 +676,16 @@ class ReceiverRunner:
         if not up:
             self.request_pause(f"robot link lost {detail}".strip())
 
-    def attach_simulated_wizard(self, parts: Any) -> None:
+    def attach_simulated_wizard(self, parts: SessionParts) -> None:
         """`--wizard simulated`: a simulated therapist acts (without a script) and a simulated trainee codes;
         with `auto_resume` (the command line), a simulated operator resumes after a fault once the link is back."""
         self.simulated = True
-        self.bus.subscribe(SimulatedTrainee(self, parts.child_rng))
-        if getattr(parts.options, "auto_resume", False):
-            from runtime.provider.simulated_child import SimulatedOperator
-
+        trainee = self.cfg.simulated_trainee
+        self.bus.subscribe(SimulatedTrainee(accuracy=trainee.accuracy, delay_s=trainee.coding_delay_s,
+                                            press=self.wizard_input, profile_of=self.profiles_seen.__getitem__,
+                                            rng=parts.child_rng))
+        if parts.options.auto_resume:
             self.bus.subscribe(SimulatedOperator(self.wizard_input))
-
-
-class SimulatedTrainee:
-    """Codes each feature: the configured value with probability `accuracy`, else a neighbouring value."""
-
-    def __init__(self, runner: ReceiverRunner, rng: np.random.Generator) -> None:
-        self.runner = runner
-        self.rng = rng
-        self.accuracy = runner.cfg.simulated_trainee.accuracy
-        self.delay = runner.cfg.simulated_trainee.coding_delay_s
-
-    def code(self, true_value: int) -> int:
-        if self.rng.random() < self.accuracy:
-            return true_value
-        neighbours = [v for v in (true_value - 1, true_value + 1) if 0 <= v <= 3]
-        return int(neighbours[int(self.rng.integers(len(neighbours)))])
-
-    def on_event(self, event: Event) -> None:
-        if event.topic != WIZARD_PROMPT or event.data.get("kind") != "coding":
-            return
-        profile = self._profile(int(event.data["customisation"]))
-        value = self.code(profile[str(event.data["feature"])])
-        delay = self.delay * (0.5 + float(self.rng.random()))
-        asyncio.get_running_loop().call_later(
-            delay, lambda: self.runner.wizard_input("code", source="simulated", value=value))
-
-    def _profile(self, index: int) -> dict[str, int]:
-        return self.runner.profiles_seen[index]
 
 
 class ReceiverConsole:
@@ -903,5 +706,3 @@ class ReceiverConsole:
         print(f"[{event.t:8.2f}] {text}", file=self._stream, flush=True)
 
 
-__all__ = ["ReceiverRunner", "ReceiverBrain", "Recogniser", "load_perception_script", "ScriptEvent",
-           "TASK_FEATURES"]

@@ -1,24 +1,14 @@
 """Receiver scenarios (`kind = "receiver"`): the robot plays a child for therapist training.
 
 A receiver scenario says who sits where (the familiar person's side, the calibration), which
-phrases the robot understands (table 5.1), which profile(s) the robot gets by default, whether
-the trainee must stay blind to them, how trainee codings are fed back, and which behaviour file
-to use. `load_receiver()` validates all of it — including that every LANG×PNT combination has
-a compatible blend of behaviours — and returns a `ReceiverProgram`, the object
-`runtime.session.run` runs (the `Program` protocol).
-
-Profiles (`--profile`, or the scenario's `[profile] default`):
-  RNA=1,RJA=2,LANG=0,PNT=3          one robot (all four features, each 0–3)
-  RNA=0,...;RNA=3,...               several robots, one after the other
-  random                            one robot, each feature uniform on 0–3 (from the seed)
-  customisations                    four robots, randomly permuted, that together show every
-                                    one of the 16 behaviours once (thesis §5.2.6)
-  sampled:MODEL.json[,total=A-B]    one robot sampled by DB-MMS from a fitted model (issue 9)
+phrases the robot understands (table 5.1), which profile(s) the robot gets by default
+(`runtime.receiver.profiles`), whether the trainee must stay blind to them, how trainee codings
+are fed back, and which behaviour file to use. `read_receiver()` validates all of it — including
+that every LANG×PNT combination has a compatible blend of behaviours.
 """
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -27,16 +17,13 @@ from pydantic import Field, field_validator, model_validator
 from behaviours.receiver_behaviours import FEATURES, TASK_FEATURES, VALUES, BehaviourLibrary, load_behaviours
 from runtime.core.errors import UserError
 from runtime.adossim.gbs import covers, gbs
-from runtime.provider.scenario import Calibration, ScenarioFile
-from runtime.core.validation import Strict, read_toml, validate
+from runtime.core.validation import Strict, validate
+from runtime.receiver.profiles import Profile, parse_profile_spec
+from runtime.robots.places import Calibration
+from runtime.robots.vocabulary import check_vocabulary
 
 if TYPE_CHECKING:
     import numpy as np
-
-    from runtime.receiver.runner import ReceiverRunner
-    from runtime.session.run import SessionParts
-
-Profile = dict[str, int]
 
 
 def normalise_phrase(text: str) -> str:
@@ -114,7 +101,7 @@ class Training(Strict):
     feedback: Literal["after_each", "at_end", "none"] = "after_each"
 
 
-class SimulatedTrainee(Strict):
+class SimulatedTraineeSection(Strict):
     accuracy: float = Field(default=0.75, ge=0, le=1)
     coding_delay_s: float = Field(default=2.0, ge=0, le=60)
     action_gap_s: float = Field(default=6.0, gt=0, le=60)
@@ -135,109 +122,35 @@ class ReceiverScenario(Strict):
     phrases: Phrases = Phrases()
     snacks: Snacks = Snacks()
     training: Training = Training()
-    simulated_trainee: SimulatedTrainee = SimulatedTrainee()
+    simulated_trainee: SimulatedTraineeSection = SimulatedTraineeSection()
     behaviours: BehavioursSection = BehavioursSection()
     calibration: Calibration = Calibration()
 
 
-# --- profiles ----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ProfileSpec:
-    kind: Literal["fixed", "random", "customisations", "sampled"]
-    text: str
-    profiles: tuple[tuple[tuple[str, int], ...], ...] = ()
-    model: Path | None = None
-    total: tuple[int, int] | None = None
-
-
-@dataclass(frozen=True)
-class ReceiverProfile:
-    values: Profile
-    source: str                              # fixed | random | customisations | sampled
-    details: dict[str, Any] = field(default_factory=dict)
-
-    def text(self) -> str:
-        return ",".join(f"{f}={self.values[f]}" for f in FEATURES)
-
-
-def parse_profile_spec(text: str, *, where: str = "--profile") -> ProfileSpec:
-    spec = text.strip()
-    if spec in ("random", "customisations"):
-        return ProfileSpec(kind=spec, text=spec)  # type: ignore[arg-type]
-    if spec.startswith("sampled:"):
-        from runtime.adossim.dbmms import parse_sampled_profile
-
-        try:
-            model, total = parse_sampled_profile(spec)
-        except UserError as exc:
-            raise UserError(exc.problem, where=where) from None
-        return ProfileSpec(kind="sampled", text=spec, model=model, total=total)
-    profiles = tuple(tuple(sorted(_fixed_profile(part, where).items())) for part in spec.split(";") if part.strip())
-    if not profiles:
-        raise UserError("expected RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json", where=where)
-    return ProfileSpec(kind="fixed", text=spec, profiles=profiles)
-
-
-def _fixed_profile(text: str, where: str) -> Profile:
-    values: Profile = {}
-    for item in filter(None, (p.strip() for p in text.split(","))):
-        feature, sep, value = item.partition("=")
-        feature = feature.strip().upper()
-        if not sep or feature not in FEATURES:
-            raise UserError(f"expected FEATURE=VALUE items with FEATURE in {', '.join(FEATURES)}, got {item!r} "
-                            "(or: random, customisations, sampled:MODEL.json)", where=where)
-        if feature in values:
-            raise UserError(f"{feature} is given twice", where=where)
-        if value.strip() not in ("0", "1", "2", "3"):
-            raise UserError(f"the value of {feature} must be 0, 1, 2 or 3, got {value.strip()!r}", where=where)
-        values[feature] = int(value)
-    missing = [f for f in FEATURES if f not in values]
-    if missing:
-        raise UserError(f"missing {', '.join(missing)} (example: RNA=1,RJA=2,LANG=0,PNT=3)", where=where)
-    return values
-
-
-def customisations(rng: "np.random.Generator", *, same_lang_and_pnt: bool = False) -> list[Profile]:
-    """Four profiles that together show each feature's four values once (thesis §5.2.6)."""
-    columns = {f: [int(v) for v in rng.permutation(len(VALUES))] for f in FEATURES}
-    if same_lang_and_pnt:
-        columns["PNT"] = list(columns["LANG"])
-    return [{f: columns[f][i] for f in FEATURES} for i in range(len(VALUES))]
-
-
-def resolve_profiles(spec: ProfileSpec, scenario: ReceiverScenario, rng: "np.random.Generator") -> list[ReceiverProfile]:
-    if spec.kind == "fixed":
-        return [ReceiverProfile(dict(p), "fixed") for p in spec.profiles]
-    if spec.kind == "random":
-        return [ReceiverProfile({f: int(rng.integers(0, 4)) for f in FEATURES}, "random")]
-    if spec.kind == "customisations":
-        return [ReceiverProfile(p, "customisations")
-                for p in customisations(rng, same_lang_and_pnt=scenario.profile.same_lang_and_pnt)]
-    return [sample_profile(spec, int(rng.integers(0, 2**32)))]
-
-
-def sample_profile(spec: ProfileSpec, seed: int) -> ReceiverProfile:
-    from runtime.adossim.dbmms import format_receiver_profile, receiver_profile_from_sample
-
-    assert spec.model is not None
-    sampled = receiver_profile_from_sample(spec.model, spec.total, seed)
-    details = {k: v for k, v in sampled.items() if k not in FEATURES}
-    details["text"] = format_receiver_profile(sampled)
-    return ReceiverProfile({f: int(sampled[f]) for f in FEATURES}, "sampled", details)
-
-
 # --- the loaded program ---------------------------------------------------------------------------------
 
-class ReceiverProgram(ScenarioFile):
-    """A loaded receiver scenario (implements runtime.session.run's `Program` protocol)."""
+class LoadedReceiverScenario:
+    """A validated receiver scenario with its behaviour library (the session runs it as a
+    `runtime.receiver.program.ReceiverProgram`)."""
 
-    kind = "receiver"
+    kind: Literal["receiver"] = "receiver"
 
     def __init__(self, scenario: ReceiverScenario, path: Path, library: BehaviourLibrary) -> None:
         self.scenario = scenario
         self.path = path
         self.library = library
+
+    @property
+    def title(self) -> str:
+        return self.scenario.session.title
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.scenario.calibration
+
+    @property
+    def language(self) -> str:
+        return self.scenario.session.language
 
     def attachments(self) -> dict[str, Path]:
         return {"scenario": self.path, "behaviours": self.library.path}
@@ -245,17 +158,18 @@ class ReceiverProgram(ScenarioFile):
     def clip_durations(self) -> dict[str, float]:
         return {}
 
-    def build_runner(self, parts: "SessionParts") -> "ReceiverRunner":
-        from runtime.receiver.runner import ReceiverRunner
-
-        return ReceiverRunner(self, parts)
+    def vocabulary(self) -> list[str]:
+        """The `[phrases]` as the NAOqi speech recogniser gets them, checked as it would check them."""
+        entries = [(f"phrases.{action}[{i}]", text) for action, texts in self.scenario.phrases.by_action().items()
+                   for i, text in enumerate(texts)]
+        return check_vocabulary(entries, file=self.path)
 
     def places(self) -> dict[str, tuple[float, float]]:
         cal = self.scenario.calibration
         named = {name: (float(p.yaw), float(p.pitch)) for name, p in cal}
         return {"front": (0.0, 0.0), **named}
 
-    def select(self, profile: Profile, rng: "np.random.Generator | None" = None) -> dict[str, list[Any]]:
+    def select(self, profile: Profile, rng: np.random.Generator | None = None) -> dict[str, list[Any]]:
         """GBS per task: the compatible behaviours this profile shows in NAME, JATT and SNACK."""
         pinned = self.scenario.behaviours.pinned
         selection: dict[str, list[Any]] = {}
@@ -279,9 +193,8 @@ class ReceiverProgram(ScenarioFile):
                 f"  training codings: {str(cfg.training.codings).lower()}, feedback {cfg.training.feedback}"]
 
 
-def load_receiver(path: Path, raw: dict[str, Any] | None = None) -> ReceiverProgram:
-    path = Path(path)
-    raw = read_toml(path) if raw is None else raw
+def read_receiver(path: Path, raw: dict[str, Any]) -> LoadedReceiverScenario:
+    """The file's content, validated, with its behaviour library; every profile must be showable."""
     scenario = _with_familiar_side(validate(ReceiverScenario, raw, path), raw, path)
     behaviours_path = (path.parent / scenario.behaviours.file).resolve() if scenario.behaviours.file else None
     if behaviours_path is not None and not behaviours_path.is_file():
@@ -291,19 +204,10 @@ def load_receiver(path: Path, raw: dict[str, Any] | None = None) -> ReceiverProg
     for i, pinned in enumerate(scenario.behaviours.pinned):
         if pinned not in library.ids:
             raise UserError(f"no behaviour {pinned!r} in {library.path.name}", file=path, where=f"behaviours.pinned[{i}]")
-    program = ReceiverProgram(scenario, path, library)
-    _check_phrases(program)
-    _check_every_blend(program, path)
-    return program
-
-
-def _check_phrases(program: ReceiverProgram) -> None:
-    """The `[phrases]` as the NAOqi speech recogniser would get them: refused at load time with the
-    very check the NAOqi backend runs (`naoqi_robot.scenario_vocabulary`), whatever the robot, so
-    `validate` and a fake-robot run catch what a NAO session would refuse."""
-    from runtime.robots.naoqi import scenario_vocabulary   # no qi there: libqi is imported on connecting
-
-    scenario_vocabulary(program)
+    loaded = LoadedReceiverScenario(scenario, path, library)
+    loaded.vocabulary()  # refused at load time, whatever the robot: `validate` catches what NAOqi would refuse
+    _check_every_blend(loaded, path)
+    return loaded
 
 
 def _with_familiar_side(scenario: ReceiverScenario, raw: dict[str, Any], path: Path) -> ReceiverScenario:
@@ -325,7 +229,7 @@ def _with_familiar_side(scenario: ReceiverScenario, raw: dict[str, Any], path: P
     return scenario
 
 
-def _check_every_blend(program: ReceiverProgram, path: Path) -> None:
+def _check_every_blend(program: LoadedReceiverScenario, path: Path) -> None:
     """Every profile must be showable: each task needs a fully compatible selection."""
     for lang in VALUES:
         for pnt in VALUES:  # every SNACK blend; NAME and JATT's values come along
@@ -335,44 +239,3 @@ def _check_every_blend(program: ReceiverProgram, path: Path) -> None:
             except UserError as exc:
                 raise UserError(exc.problem + " (check channels and pinned behaviours)", file=path,
                                 where="behaviours") from None
-
-
-# --- command-line options (runtime.cli.session_commands calls this) ---------------------------------------------
-
-def profile_spec_for(program: ReceiverProgram, option: str | None) -> ProfileSpec:
-    """The --profile spec, or the scenario's default (a sampled model path relative to the scenario)."""
-    if option:
-        return parse_profile_spec(option)
-    spec = parse_profile_spec(program.scenario.profile.default, where="profile.default")
-    if spec.kind == "sampled" and spec.model is not None and not spec.model.is_absolute():
-        spec = ProfileSpec(kind="sampled", text=spec.text, model=(program.path.parent / spec.model).resolve(),
-                           total=spec.total)
-    return spec
-
-
-def receiver_session_options(program: Any, args: Any) -> dict[str, Any]:
-    """Check `--profile` and `--perception-script` before the session starts (errors exit 2)."""
-    profile = getattr(args, "profile", None)
-    script = getattr(args, "perception_script", None)
-    if profile is not None and not str(profile).strip():
-        raise UserError("is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
-                        "or leave --profile out for the scenario's default", where="--profile")
-    if getattr(program, "kind", "storytelling") != "receiver":
-        if profile or script:
-            raise UserError("only receiver scenarios (kind = \"receiver\") take this option",
-                            where="--profile" if profile else "--perception-script")
-        return {}
-    spec = profile_spec_for(program, profile)
-    if spec.kind == "sampled":
-        if spec.model is None or not spec.model.is_file():
-            raise UserError(f"model file not found: {spec.model}", where="--profile")
-        sample_profile(spec, seed=0)  # a dry run: a bad model or an unreachable total fails here, not mid-session
-    if script is not None:
-        from runtime.receiver.runner import load_perception_script
-
-        load_perception_script(script)
-        robot = str(getattr(args, "robot", "fake"))
-        if robot != "fake" and not robot.startswith("fake+"):
-            raise UserError("a perception script feeds the fake robot: use --robot fake or fake+tcp://HOST:PORT",
-                            where="--perception-script")
-    return {"profile": profile, "perception_script": script}

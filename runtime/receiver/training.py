@@ -14,12 +14,16 @@ events are the source of truth, so an aborted session still reports what was cod
 """
 from __future__ import annotations
 
+import asyncio
 import json
-from collections.abc import Iterable, Mapping
-from typing import Any
+from collections.abc import Callable, Iterable, Mapping
+from typing import TYPE_CHECKING, Any
 
 from runtime.core.bus import EventBus
-from runtime.core.events import TRAINING, Event
+from runtime.core.events import TRAINING, WIZARD_PROMPT, Event
+
+if TYPE_CHECKING:
+    import numpy as np
 
 FEATURES = ("RNA", "RJA", "LANG", "PNT")
 FEATURE_NAMES = {"RNA": "response to name", "RJA": "response to joint attention",
@@ -138,3 +142,29 @@ def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> l
 
 def report_json(events: Iterable[Event]) -> str:
     return json.dumps(training_report(events, as_json=True), indent=2)
+
+
+class SimulatedTrainee:
+    """Codes each feature: the configured value with probability `accuracy`, else a neighbouring value."""
+
+    def __init__(self, *, accuracy: float, delay_s: float, press: Callable[..., bool],
+                 profile_of: Callable[[int], Mapping[str, int]], rng: np.random.Generator) -> None:
+        self.accuracy = accuracy
+        self.delay = delay_s
+        self._press = press
+        self._profile_of = profile_of
+        self.rng = rng
+
+    def code(self, true_value: int) -> int:
+        if self.rng.random() < self.accuracy:
+            return true_value
+        neighbours = [v for v in (true_value - 1, true_value + 1) if 0 <= v <= 3]
+        return int(neighbours[int(self.rng.integers(len(neighbours)))])
+
+    def on_event(self, event: Event) -> None:
+        if event.topic != WIZARD_PROMPT or event.data.get("kind") != "coding":
+            return
+        profile = self._profile_of(int(event.data["customisation"]))
+        value = self.code(profile[str(event.data["feature"])])
+        delay = self.delay * (0.5 + float(self.rng.random()))
+        asyncio.get_running_loop().call_later(delay, lambda: self._press("code", source="simulated", value=value))

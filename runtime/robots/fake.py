@@ -26,19 +26,13 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from runtime.core.errors import UserError
+from runtime.robots.perception import validate_perception
 from runtime.robots.port import PRIMITIVES, RobotLinkError
 
 PROTOCOL_VERSION = 1
 SPEECH_CHARS_PER_S = 14.0      # NAO's TTS at normal speed speaks about 14 characters a second
 SPEECH_MIN_S = 0.4
 DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
-# The keys a perception event of each kind may have besides its kind ("event", or "kind"): what
-# validate_perception reads. Any other key is refused (a misspelt "azimuth" would be dropped
-# silently); perception scripts (runtime.receiver.runner) use the same table.
-PERCEPTION_KEYS: dict[str, tuple[str, ...]] = {"touch": ("sensor",), "word": ("text", "confidence", "azimuth_deg"),
-                                               "sound": ("azimuth_deg", "energy")}
-PERCEPTION_KINDS = tuple(PERCEPTION_KEYS)
-KEY_SHOWN_MAX = 60  # characters of an unknown key quoted in an error
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
 WATCHDOG_S = 1.0
@@ -215,64 +209,6 @@ def _angles(target: Any) -> tuple[float, float]:
     if isinstance(target, dict):
         return float(target.get("yaw", 0.0)), float(target.get("pitch", 0.0))
     return DEFAULT_PLACES_DEG.get(str(target), (0.0, 0.0))
-
-
-def validate_perception(event: Any, also_known: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Check an injected perception event; raise ValueError naming the problem.
-
-    `also_known`: keys the caller strips before (a perception script's "t"), named among the known."""
-    if not isinstance(event, dict):
-        raise ValueError("a perception event must be a JSON object")
-    kind = event.get("event", event.get("kind"))
-    if kind not in PERCEPTION_KINDS:
-        raise ValueError(f"perception event kind must be one of {', '.join(PERCEPTION_KINDS)}, not {kind!r}")
-    _refuse_unknown_keys(event, kind, also_known)
-    clean: dict[str, Any] = {"kind": kind}
-    if kind == "word":
-        if not isinstance(event.get("text"), str) or not event["text"].strip():
-            raise ValueError("a 'word' event needs a non-empty 'text'")
-        clean["text"] = event["text"]
-        clean["confidence"] = _number(event, "confidence", 1.0, 0.0, 1.0)
-        if "azimuth_deg" in event:
-            clean["azimuth_deg"] = _number(event, "azimuth_deg", 0.0, -180.0, 180.0)
-    elif kind == "touch":
-        sensor = event.get("sensor", "head_front")
-        if sensor not in ("head_front", "head_middle", "head_rear"):
-            raise ValueError(f"'sensor' must be head_front, head_middle or head_rear, not {sensor!r}")
-        clean["sensor"] = sensor
-    else:
-        clean["azimuth_deg"] = _number(event, "azimuth_deg", 0.0, -180.0, 180.0)
-        clean["energy"] = _number(event, "energy", 1.0, 0.0, 1e6)
-    return clean
-
-
-def _refuse_unknown_keys(event: dict[Any, Any], kind: str, also_known: tuple[str, ...] = ()) -> None:
-    """A misspelt key ("azimuth" for "azimuth_deg") would be dropped silently: refuse it."""
-    known = (*also_known, "event", *PERCEPTION_KEYS[kind])
-    for key in event:
-        if key not in known and key != "kind":
-            raise ValueError(f'unknown key {_shown_key(key)} for a "{kind}" event (known: {", ".join(known)})')
-
-
-def _shown_key(key: Any) -> str:
-    text = json.dumps(key) if isinstance(key, str) else repr(key)
-    return text if len(text) <= KEY_SHOWN_MAX else text[:KEY_SHOWN_MAX - 1] + "…"
-
-
-def _finite(value: float) -> bool:
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an integer beyond any float (JSON allows 1000-digit numbers)
-        return False
-
-
-def _number(event: dict[str, Any], key: str, default: float, low: float, high: float) -> float:
-    value = event.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
-        raise ValueError(f"'{key}' must be a number")
-    if not low <= value <= high:
-        raise ValueError(f"'{key}' must be between {low:g} and {high:g}, not {value}")
-    return float(value)
 
 
 # --- in-process backend -----------------------------------------------------------------------

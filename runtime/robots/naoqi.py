@@ -1,6 +1,6 @@
 """The NAOqi backend of the robot port: drives a physical NAO (or the emulator) through libqi.
 
-`NaoqiRobot.from_url("naoqi://HOST[:PORT]", calibration=...)` builds it; `connect()` opens a
+`NaoqiRobot.from_url("naoqi://HOST[:PORT]", calibration=..., vocabulary=...)` builds it; `connect()` opens a
 `qi.Session`, fetches the services, disables autonomous life, wakes the motors and subscribes
 to perception. Each primitive of `runtime.robots.port` maps onto NAOqi calls (docs/naoqi.md):
 
@@ -15,7 +15,7 @@ to perception. Each primitive of `runtime.robots.port` maps onto NAOqi calls (do
   stop       ALTextToSpeech.stopAll + ALMotion.killTasksUsingResources(head, arms) + ...
              (returns "unconfirmed" with the reason unless the robot answered every stop call)
 
-Speech recognition listens for the scenario's phrases (`scenario_vocabulary`: a receiver
+Speech recognition listens for the scenario's phrases (`Program.vocabulary()`: a receiver
 scenario's `[phrases]`, else table 5.1's defaults), checked when the backend is built.
 
 Every call uses `_async=True`; the qi future is bridged into asyncio with
@@ -41,9 +41,12 @@ from urllib.parse import urlsplit
 
 from runtime.core.errors import UserError
 from runtime.robots.fake import speech_duration
+from runtime.robots.places import Calibration
 from runtime.robots.port import RobotLinkError
+from runtime.robots.spec import NAOQI_PORT, parse_naoqi_url
+from runtime.robots.vocabulary import FALLBACK_VOCABULARY, check_vocabulary
 
-DEFAULT_PORT = 9559
+DEFAULT_PORT = NAOQI_PORT
 CONNECT_TIMEOUT_S = 5.0
 SETUP_TIMEOUT_S = 5.0
 HEARTBEAT_S = 0.5
@@ -80,13 +83,6 @@ TOUCH_KEYS = {"FrontTactilTouched": "head_front", "MiddleTactilTouched": "head_m
               "RearTactilTouched": "head_rear"}
 WORD_KEY = "WordRecognized"
 SOUND_KEY = "ALSoundLocalization/SoundLocated"
-# The speech-recognition vocabulary is built from the scenario: a receiver scenario's `[phrases]`
-# (what the therapist says, table 5.1). Scenarios without phrases (storytelling: the wizard, not
-# the robot, hears the child) get table 5.1's default phrases, so the engine always has words.
-FALLBACK_VOCABULARY = ("nao", "look", "look at that", "which snack do you like")
-MAX_PHRASE_WORDS = 8          # word spotting is for short phrases; longer ones are never matched whole
-MAX_PHRASE_CHARS = 60
-MAX_VOCABULARY = 50           # a handful of actions; hundreds of entries would be a mistake in the file
 SOUND_FOR_WORD_S = 2.0        # a word takes the azimuth of a sound located this recently
 
 # --- arm motions as keyframes ----------------------------------------------------------------------
@@ -175,60 +171,6 @@ def speech_text(text: str, speed: float) -> str:
     return clean if percent == 100 else f"\\rspd={percent}\\{clean}"
 
 
-# --- the speech-recognition vocabulary -------------------------------------------------------------
-
-def recogniser_phrase(text: str) -> str:
-    """A phrase as ALSpeechRecognition gets it: lower case, punctuation gone, single spaces
-    (apostrophes and hyphens inside a word stay: "don't", "ice-cream")."""
-    words = (w.strip("'-") for w in re.sub(r"[^\w\s'-]", " ", text.lower()).split())
-    return " ".join(w for w in words if w)
-
-
-def _phrase_problem(text: Any) -> str:
-    """Why a phrase cannot go into the recogniser's vocabulary ('' when it can)."""
-    if not isinstance(text, str):
-        return f"a phrase is text, got {text!r}"
-    phrase = recogniser_phrase(text)
-    if not phrase:
-        return f"{text!r} has no words for the speech recogniser"
-    if re.search(r"[\d_]", phrase):
-        return f"{text!r}: write numbers and symbols as the words people say (the recogniser matches words)"
-    words = len(phrase.split())
-    if words > MAX_PHRASE_WORDS or len(phrase) > MAX_PHRASE_CHARS:
-        return (f"{text!r} is too long for word spotting ({words} words; at most {MAX_PHRASE_WORDS} words "
-                f"and {MAX_PHRASE_CHARS} characters)")
-    return ""
-
-
-def check_vocabulary(entries: Sequence[tuple[str, Any]], *, file: Any = None, where: str = "phrases") -> list[str]:
-    """(place, phrase) pairs → the vocabulary for setVocabulary, in order, without repeats.
-
-    An empty or absurd vocabulary is the user's mistake, named by file and place."""
-    if not entries:
-        raise UserError("the speech-recognition vocabulary is empty: list at least one phrase", file=file, where=where)
-    vocabulary: list[str] = []
-    for place, text in entries:
-        problem = _phrase_problem(text)
-        if problem:
-            raise UserError(problem, file=file, where=place)
-        if recogniser_phrase(text) not in vocabulary:
-            vocabulary.append(recogniser_phrase(text))
-    if len(vocabulary) > MAX_VOCABULARY:
-        raise UserError(f"{len(vocabulary)} different phrases for the speech recogniser: at most {MAX_VOCABULARY}",
-                        file=file, where=where)
-    return vocabulary
-
-
-def scenario_vocabulary(program: Any) -> list[str]:
-    """What the scenario expects people to say: its `[phrases]`, or FALLBACK_VOCABULARY without them."""
-    phrases = getattr(getattr(program, "scenario", None), "phrases", None)
-    by_action = getattr(phrases, "by_action", None)
-    if by_action is None:
-        return list(FALLBACK_VOCABULARY)
-    entries = [(f"phrases.{action}[{i}]", text) for action, texts in by_action().items() for i, text in enumerate(texts)]
-    return check_vocabulary(entries, file=getattr(program, "path", None))
-
-
 # --- perception values ----------------------------------------------------------------------------
 
 def touch_event(key: str, value: Any) -> dict[str, Any] | None:
@@ -315,32 +257,16 @@ async def _close_and_wait(link: _Link, timeout: float) -> None:
     await _join([_close_in_background(link.session)], timeout)
 
 
-def parse_url(url: str) -> tuple[str, int]:
-    """`naoqi://HOST[:PORT]` → (host, port); a bad address is the user's mistake."""
-    parts = urlsplit(url)
-    try:
-        port = parts.port
-    except ValueError:
-        port = -1
-    if parts.scheme != "naoqi" or not parts.hostname or port == -1 or parts.path not in ("", "/") \
-            or parts.query or parts.username:
-        raise UserError(f"bad robot address {url!r}: expected naoqi://HOST[:PORT] (default port {DEFAULT_PORT})",
-                        where="--robot")
-    return parts.hostname, port or DEFAULT_PORT
-
-
 class NaoqiRobot:
     """The robot port on NAOqi (a physical NAO, or `nao-session naoqi-emulator`)."""
 
     name = "naoqi"
 
-    def __init__(self, host: str, port: int = DEFAULT_PORT, *, calibration: Any = None, language: str = "English",
+    def __init__(self, host: str, port: int = DEFAULT_PORT, *, calibration: Calibration | None = None, language: str = "English",
                  connect_timeout_s: float = CONNECT_TIMEOUT_S, heartbeat_s: float = HEARTBEAT_S,
                  heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, heartbeat_misses: int = HEARTBEAT_MISSES,
                  backoff_s: Sequence[float] = BACKOFF_S,
                  vocabulary: Sequence[str] = FALLBACK_VOCABULARY, perception: bool = True) -> None:
-        from runtime.provider.scenario import Calibration
-
         self.host, self.port = host, port
         self.url = f"tcp://[{host}]:{port}" if ":" in host else f"tcp://{host}:{port}"
         self.address = f"naoqi://{host}:{port}"
@@ -369,16 +295,11 @@ class NaoqiRobot:
         self._last_sound: tuple[float, float] | None = None   # (monotonic time, azimuth)
 
     @classmethod
-    def from_url(cls, url: str, *, calibration: Any = None, program: Any = None, **options: Any) -> "NaoqiRobot":
-        """Build from `naoqi://HOST[:PORT]`; the speech language and the speech-recognition
-        vocabulary come from the scenario (`program`), checked before any connection."""
-        host, port = parse_url(url)
-        language = getattr(getattr(getattr(program, "scenario", None), "session", None), "language", None)
-        if isinstance(language, str) and "language" not in options:
-            options["language"] = language
-        if program is not None and "vocabulary" not in options:
-            options["vocabulary"] = scenario_vocabulary(program)
-        return cls(host, port, calibration=calibration, **options)
+    def from_url(cls, url: str, **options: Any) -> "NaoqiRobot":
+        """Build from `naoqi://HOST[:PORT]`; `options` as the constructor's (the session passes the
+        scenario's calibration, speech language and speech-recognition vocabulary)."""
+        host, port = parse_naoqi_url(url)
+        return cls(host, port, **options)
 
     # --- connection ------------------------------------------------------------------------------
     async def connect(self) -> None:

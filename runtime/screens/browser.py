@@ -60,13 +60,11 @@ from typing import TYPE_CHECKING, Any
 from runtime.core.clock import SessionClock
 from runtime.core.errors import UserError
 from runtime.screens.port import SCREEN_NAMES, SCREEN_OPS
-from runtime.provider.story import LoadedStory
+from runtime.screens.spec import DEFAULT_HOST, DEFAULT_PORT, StoryMedia
 
 if TYPE_CHECKING:
     from aiohttp import web
 
-DEFAULT_PORT = 8765
-DEFAULT_HOST = "127.0.0.1"
 TOKEN_ENV = "NAO_SCREENS_TOKEN"
 CLOSE_REPLACED = 4001          # a newer page took this screen: the old page must not reconnect
 CLOSE_STALE = 4002             # an older connection attempt of the page already attached
@@ -96,19 +94,6 @@ def find_chromium() -> str | None:
         if found:
             return found
     return "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
-
-
-def parse_screens_address(spec: str) -> tuple[str, int]:
-    """`browser`, `browser:PORT` or `browser:HOST:PORT` → (host, port)."""
-    rest = spec.removeprefix("browser")
-    if rest and not rest.startswith(":"):
-        raise UserError(f"unknown screens {spec!r}: expected browser, browser:PORT or browser:HOST:PORT",
-                        where="--screens")
-    host, _, port_text = rest[1:].rpartition(":") if rest else ("", "", str(DEFAULT_PORT))
-    host = host.strip("[]") or DEFAULT_HOST
-    if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
-        raise UserError(f"bad port {port_text!r} in {spec!r}: expected a number 0-65535", where="--screens")
-    return host, int(port_text)
 
 
 def is_loopback(host: str) -> bool:
@@ -203,19 +188,19 @@ class BrowserScreens:
 
     name = "browser"
 
-    def __init__(self, *, clock: SessionClock, port: int = DEFAULT_PORT, story: LoadedStory,
+    def __init__(self, *, clock: SessionClock, port: int = DEFAULT_PORT, media: StoryMedia,
                  brightness: float = 0.4, jatt_sound: str = "screen_speakers", host: str = DEFAULT_HOST,
                  token: str | None = None, announce: bool = True) -> None:
         self.clock = clock
         self.host = host
         self.port = port
-        self.story = story
+        self.media = media
         self.brightness = brightness
         self.jatt_sound = jatt_sound
         self.announce = announce
         self.token = None if is_loopback(host) else (token or os.environ.get(TOKEN_ENV) or secrets.token_urlsafe(18))
         self.state: dict[str, ScreenState] = {s: ScreenState() for s in SCREEN_NAMES}
-        self._media = _story_media(story)
+        self._media = media.files
         self._pages: dict[str, _Page] = {}
         self._locks = {s: asyncio.Lock() for s in SCREEN_NAMES}
         self._connected = {s: asyncio.Event() for s in SCREEN_NAMES}
@@ -361,28 +346,28 @@ class BrowserScreens:
             await page.ws.send_str(json.dumps({"type": "preload", "media": media, "keep": self._keep()}))
 
     def _still_of(self, clip: str) -> str | None:
-        for part in self.story.story.parts:
-            if part.clip == clip:
-                return part.still
+        for still, part_clip in self.media.parts:
+            if part_clip == clip:
+                return still
         return None
 
     def _following(self, media: str) -> list[str]:
         """What to preload once `media` is shown: its part's clip, then the next part's still and clip."""
-        parts = self.story.story.parts
-        for i, part in enumerate(parts):
-            if media in (part.still, part.clip):
-                upcoming = [part.clip] + ([parts[i + 1].still, parts[i + 1].clip] if i + 1 < len(parts) else [])
+        parts = self.media.parts
+        for i, (still, clip) in enumerate(parts):
+            if media in (still, clip):
+                upcoming = [clip, *(parts[i + 1] if i + 1 < len(parts) else ())]
                 return [m for m in upcoming if m != media]
         return []
 
     def _keep(self) -> list[str]:
-        return [self.story.story.theme_clip]
+        return [self.media.theme_clip]
 
     def _first_media(self, screen: str) -> list[str]:
-        parts = self.story.story.parts
+        still, clip = self.media.parts[0]
         current = self.state[screen].args.get("media")
         first = [str(current)] if current else []
-        return first + [parts[0].still, parts[0].clip, self.story.story.theme_clip]
+        return [*first, still, clip, self.media.theme_clip]
 
     def _restore_command(self, screen: str) -> tuple[str, dict[str, Any]] | None:
         state = self.state[screen]
@@ -582,12 +567,6 @@ def _same_origin(request: web.Request) -> bool:
 
     parsed = URL(origin)
     return f"{parsed.host}:{parsed.port}" == f"{request.url.host}:{request.url.port}"
-
-
-def _story_media(story: LoadedStory) -> dict[str, Path]:
-    """The media files the story names, by their story-relative path (nothing else is served)."""
-    names = [story.story.theme_clip] + [m for p in story.story.parts for m in (p.still, p.clip)]
-    return {name: story.media(name) for name in names}
 
 
 def _page_file(name: str) -> Path:

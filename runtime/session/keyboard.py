@@ -1,6 +1,6 @@
 """The wizard console: the hidden operator's keyboard, in the terminal (prompt_toolkit).
 
-The keys are data (`KEYMAP`), shown on screen. Every key press becomes a wizard input handed
+The keys are data (each runner's `keymap`), shown on screen. Every key press becomes a wizard input handed
 to the runner, which logs it on `/wizard` with whether it was accepted. Above the keys the
 console shows the session status (`runtime.session.console.SessionStatus`): phase, task, mode, the
 planned sequence with the current trial, the timeout countdown, the robot link and screens.
@@ -11,47 +11,10 @@ import asyncio
 import os
 import signal
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 from runtime.session.console import SessionStatus
-
-
-@dataclass(frozen=True)
-class Key:
-    key: str        # prompt_toolkit key name
-    label: str      # as printed on the console
-    action: str     # wizard action
-    help: str
-    value: int | None = None
-
-
-KEYMAP: tuple[Key, ...] = (
-    Key("space", "SPACE", "success", "the child showed the goal behaviour"),
-    Key("p", "p", "pause", "pause (robot stops; the trial restarts on resume)"),
-    Key("r", "r", "resume", "resume after a pause"),
-    Key("s", "s", "skip", "skip the current story part or task"),
-    Key("a", "a", "abort", "abort the session (then y to confirm, n to cancel)"),
-    Key("y", "y", "confirm_abort", "confirm the abort"),
-    Key("n", "n", "cancel_abort", "cancel the abort"),
-    Key("c", "c", "child_answered", "greeting: the child answered its name"),
-    Key("o", "o", "parent_answered", "greeting: the parent answered"),
-    Key("1", "1", "imitation", "imitation: satisfactory", 1),
-    Key("2", "2", "imitation", "imitation: below average", 2),
-    Key("3", "3", "imitation", "imitation: poor", 3),
-    Key("m", "m", "mark", "annotation mark in the log"),
-    Key("enter", "ENTER", "confirm", "confirm a precondition (child looks at robot / screen)"),
-)
-
-def input_record(action: str, accepted: bool, *, source: str, key: str | None = None, value: int | None = None,
-                 reason: str = "", **context: Any) -> dict[str, Any]:
-    """The `/wizard` message for one input: what was pressed, by whom, and whether it counted."""
-    data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
-    for name, item in (("key", key), ("value", value), ("reason", reason or None)):
-        if item is not None:
-            data[name] = item
-    data.update(context)
-    return data
+from runtime.session.wizard_control import Key
 
 
 Submit = Callable[..., bool]  # submit(action, *, source, key, value) -> accepted
@@ -61,7 +24,7 @@ class KeyboardWizard:
     """A full-terminal console; `run()` until `stop()` is called at the end of the session."""
 
     def __init__(self, status: SessionStatus, submit: Submit, title: str,
-                 keymap: tuple[Key, ...] | None = None) -> None:
+                 keymap: tuple[Key, ...]) -> None:
         from prompt_toolkit.application import Application
         from prompt_toolkit.key_binding import KeyBindings
         from prompt_toolkit.layout import HSplit, Layout, Window
@@ -70,7 +33,7 @@ class KeyboardWizard:
         self._status = status
         self._submit = submit
         self._title = title
-        self._keymap = keymap or KEYMAP  # a scenario kind may bring its own keys (receiver tasks)
+        self._keymap = keymap  # each scenario kind brings its own keys (its runner's `keymap`)
         bindings = KeyBindings()
         for key in self._keymap:
             bindings.add(key.key)(self._handler(key))

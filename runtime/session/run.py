@@ -16,86 +16,32 @@ import signal
 import sys
 import tempfile
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 from runtime import __version__
 from runtime.core.facts import SessionFacts
 from runtime.core.bus import EventBus, PrivacyFilter
-from runtime.core.clock import SessionClock
+from runtime.core.clock import SessionClock, run_with_clock
 from runtime.session.console import LineConsole, SessionStatus
 from runtime.core.errors import UserError
 from runtime.core.events import SCREEN_EVENT, SESSION
 from runtime.log.recorder import McapRecorder, sha256_of
+from runtime.core.security import CurveKeys
 from runtime.robots.port import Robot, RobotBackend, RobotLinkError
-from runtime.screens.port import SCREEN_NAMES, Screens
+from runtime.robots.factory import make_robot_backend
+from runtime.screens.port import SCREEN_NAMES, ScreenBackend, Screens
+from runtime.screens.factory import make_screen_backend
+from runtime.session.contracts import Runner, SessionOptions, SessionParts
 
 T = TypeVar("T")
 
 SAFE_STOP_TIMEOUT_S = 3.0
 BLACK_REPORT_WAIT_S = 0.5  # how long the end of a session waits for the pages' last report
-
-
-@dataclass
-class SessionOptions:
-    scenario: Program
-    robot: str = "fake"                       # fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]
-    wizard: str = "keyboard"                  # keyboard | simulated
-    sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
-    child_name: str | None = None           # None: the robot says "friend" and nothing is redacted
-    participant: int = 1
-    seed: int | None = None
-    clock: str = "real"                       # real | virtual
-    log_dir: Path = Path("logs")
-    log_child_name: bool = False
-    record: bool = True
-    screens: str = "fake"                     # fake | browser[:[HOST:]PORT]
-    rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
-    console: bool = True
-    curve_keys: str | None = None
-    profile: str | None = None                # receiver scenarios: --profile
-    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
-    # The simulated wizard resumes after a fault pause once the link is back (the command line
-    # turns this on; tests that drive resume themselves leave it off).
-    auto_resume: bool = False
-    # Called once the runner exists, before the session starts: scripted wizards in tests,
-    # tools that watch a session in-process. Not used by the command line.
-    on_start: Callable[[SessionParts, Runner], None] | None = None
-
-
-@dataclass
-class SessionParts:
-    """What a scenario's runner gets to work with (see `Program`)."""
-
-    bus: EventBus
-    robot: Robot
-    screens: Screens
-    rng: np.random.Generator        # the session's own stream (plans, counterbalancing)
-    child_rng: np.random.Generator  # the simulated child's / operator's stream
-    options: "SessionOptions"
-
-
-class Runner(Protocol):
-    async def run(self) -> str: ...                      # "finished" | "aborted"
-    def wizard_input(self, action: str, **kw: Any) -> bool: ...
-    def on_link(self, up: bool, detail: str = "") -> None: ...
-    def attach_simulated_wizard(self, parts: SessionParts) -> None: ...
-
-
-class Program(Protocol):
-    """A loaded scenario of any kind: what the session needs to know to run it."""
-
-    path: Path
-    title: str
-    calibration: Any
-
-    def attachments(self) -> dict[str, Path]: ...
-    def clip_durations(self) -> dict[str, float]: ...
-    def build_runner(self, parts: SessionParts) -> Runner: ...
 
 
 @dataclass
@@ -113,44 +59,14 @@ def new_session_id(participant: int) -> str:
     return f"{stamp}-p{participant:03d}-{secrets.token_hex(3)}"
 
 
-def make_robot_backend(spec: str, options: SessionOptions) -> RobotBackend:
-    if spec == "fake":
-        from runtime.robots.fake import InProcessFakeRobot
-
-        return InProcessFakeRobot()
-    if spec.startswith("fake+"):
-        from runtime.robots.fake import ZmqFakeRobot
-
-        from runtime.core.security import session_keys
-
-        address = spec.removeprefix("fake+")
-        return ZmqFakeRobot(address, curve=session_keys(options, address))
-    if spec.startswith("naoqi://"):
-        try:
-            from runtime.robots.naoqi import NaoqiRobot
-        except ImportError as exc:
-            raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
-                            where="--robot") from None
-        return NaoqiRobot.from_url(spec, calibration=options.scenario.calibration, program=options.scenario)
-    raise UserError(f"unknown robot {spec!r}: expected fake, fake+tcp://HOST:PORT or naoqi://HOST[:PORT]",
-                    where="--robot")
-
-
-def make_screen_backend(spec: str, clock: SessionClock, options: SessionOptions) -> Any:
-    if spec == "fake":
-        from runtime.screens.port import FakeScreens
-
-        return FakeScreens(clock)
-    if spec.startswith("browser"):
-        try:
-            from runtime.screens.browser import BrowserScreens, parse_screens_address
-        except ImportError:
-            raise UserError("browser screens are not available in this build", where="--screens") from None
-        host, port = parse_screens_address(spec)
-        return BrowserScreens(clock=clock, host=host, port=port, story=options.scenario.story,
-                              brightness=options.scenario.scenario.screens.brightness,
-                              jatt_sound=options.scenario.scenario.screens.jatt_sound)
-    raise UserError(f"unknown screens {spec!r}: expected fake or browser[:[HOST:]PORT]", where="--screens")
+def open_robot(options: SessionOptions) -> RobotBackend:
+    """The robot backend `--robot` names, set up for the scenario (calibration, language, phrases)."""
+    program = options.program
+    keys = CurveKeys.load(options.curve_keys) if options.curve_keys else None
+    if keys is None and options.robot.kind == "zmq":
+        keys = program.curve_keys()
+    return make_robot_backend(options.robot, calibration=program.calibration, language=program.language,
+                              vocabulary=program.vocabulary(), curve_keys=keys)
 
 
 class _Session:
@@ -175,12 +91,12 @@ class _Session:
         self.rerun: Any = None
 
     def metadata(self, backend: str) -> dict[str, str]:
-        scenario = self.options.scenario
+        scenario = self.options.program
         files = {f"{label}_path": str(path) for label, path in scenario.attachments().items()}
         hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
         return {"session_id": self.session_id, "version": __version__, **files, **hashes,
                 "seed": str(self.seed), "participant": str(self.options.participant), "clock": self.options.clock,
-                "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens,
+                "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens.text,
                 "child_name_logged": str(self.options.log_child_name).lower(),
                 "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
                 if self.options.wizard == "simulated" else "",
@@ -192,7 +108,7 @@ class _Session:
             return
         path = self.options.log_dir / f"{self.session_id}.mcap"
         self.recorder = McapRecorder(path, metadata=self.metadata(backend),
-                                     attachments={p.name: p for p in self.options.scenario.attachments().values()})
+                                     attachments={p.name: p for p in self.options.program.attachments().values()})
         self.bus.subscribe(self.recorder)
         if not self.clock.virtual:
             self.spawn(self._flush_periodically())
@@ -224,7 +140,7 @@ async def _follow_robot(robot: Robot, runner: Runner) -> None:
             runner.on_link(True, str(event.get("address", "")))
 
 
-async def _follow_screens(backend: Any, session: _Session) -> None:
+async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
     """Log the pages' reports; `screen_lost` when a page drops, `screen_restored` only when a lost one is back.
 
     A page's first connection is not a restoration: it is logged as its `/screen/event` `connected` only.
@@ -243,15 +159,23 @@ async def _follow_screens(backend: Any, session: _Session) -> None:
             session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
 
 
+def execute(options: SessionOptions) -> SessionResult:
+    """Run one session to its end on the clock it asks for (real or virtual)."""
+    async def main() -> SessionResult:
+        return await run_session(options)
+
+    return run_with_clock(main, virtual=options.clock == "virtual")
+
+
 async def run_session(options: SessionOptions) -> SessionResult:
     session = _Session(options)
-    backend = make_robot_backend(options.robot, options)
+    backend = open_robot(options)
     try:
         await backend.connect()
     except RobotLinkError as exc:
         raise UserError(str(exc), where="--robot") from None
     try:
-        screen_backend = make_screen_backend(options.screens, session.clock, options)
+        screen_backend = make_screen_backend(options.screens, session.clock, options.program.screen_setup())
         await screen_backend.start()
         try:
             return await _run_connected(session, backend, screen_backend)
@@ -265,12 +189,12 @@ async def run_session(options: SessionOptions) -> SessionResult:
                 await backend.close()
 
 
-async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: Any) -> SessionResult:
+async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: ScreenBackend) -> SessionResult:
     """The session proper, once the robot and the screens are there (they are closed by the caller)."""
     options = session.options
     session_rng, child_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(session.seed).spawn(2))
     robot = Robot(backend, session.bus)
-    screens = Screens(screen_backend, session.bus, options.scenario.clip_durations())
+    screens = Screens(screen_backend, session.bus, options.program.clip_durations())
     outcome = "error"
     loop = asyncio.get_running_loop()
     main_task = asyncio.current_task()
@@ -288,7 +212,7 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
                 abandoned=lambda view: view.close())
         parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
                              options=options)
-        runner = options.scenario.build_runner(parts)
+        runner = options.program.build_runner(parts)
         if options.on_start is not None:
             options.on_start(parts, runner)
         _start_listeners(session, parts, runner, backend, screen_backend)
@@ -341,7 +265,7 @@ async def _off_the_loop(session: _Session, work: Callable[[], T],
 
 
 def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend,
-                     screen_backend: Any) -> None:
+                     screen_backend: ScreenBackend) -> None:
     """Background tasks the session owns: robot and screen events, and the wizard."""
     options = session.options
     session.spawn(_follow_robot(parts.robot, runner))
@@ -353,8 +277,8 @@ def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, bac
     else:
         from runtime.session.keyboard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.scenario.title,
-                                  keymap=getattr(runner, "keymap", None))
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.program.title,
+                                  keymap=runner.keymap)
         session.spawn(run_keyboard(keyboard, session.done))
 
 

@@ -40,7 +40,8 @@ from runtime.core.events import FEATURE_OF_TASK, TASKS
 from runtime.analysis.metrics import MetricsTable
 
 if TYPE_CHECKING:
-    from runtime.provider.scenario import LoadedScenario
+    from runtime.provider.program import StorytellingProgram
+    from runtime.provider.scenario import Scenario
 
 LEVELS = (1, 2, 3, 4)
 MAIN_MODES = ("therapy", "explore", "optimal")
@@ -143,22 +144,21 @@ def parse_modes(text: str | None) -> tuple[str, ...] | None:
 
 
 @functools.lru_cache(maxsize=4)
-def load_spec(spec: SimulationSpec) -> "LoadedScenario":
+def load_spec(spec: SimulationSpec) -> StorytellingProgram:
     """The scenario with `--modes` and `--params` applied (loaded once per process), its `[main]
     params` checked (and planned with, warming the planner) as `load_scenario` checks the file's."""
-    from runtime.provider.scenario import LoadedScenario, check_params, load_scenario
+    from runtime.provider.program import StorytellingProgram
+    from runtime.scenarios import load_scenario
 
     loaded = load_scenario(spec.scenario)
-    if not isinstance(loaded, LoadedScenario):
+    if not isinstance(loaded, StorytellingProgram):
         raise UserError("simulate runs storytelling scenarios (this one is a receiver scenario)", file=spec.scenario)
     if spec.modes is None and spec.params is None:
         return loaded
-    overridden = LoadedScenario(_with_main(loaded, spec), loaded.path, loaded.story)
-    check_params(overridden)
-    return overridden
+    return loaded.with_scenario(_with_main(loaded, spec))
 
 
-def _with_main(loaded: "LoadedScenario", spec: SimulationSpec) -> Any:
+def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     from pydantic import ValidationError
 
     from runtime.provider.scenario import Main
@@ -204,14 +204,13 @@ class ChildResult:
 
 
 def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: int, index: int) -> ChildResult:
-    from runtime.cli.session_commands import execute
-    from runtime.session.run import SessionOptions
+    from runtime.session.run import execute
+    from runtime.session.contracts import SessionOptions
 
     rng, session_seed = child_seeds(seed, index)
     profile = profiles.draw(rng)
-    options = SessionOptions(scenario=load_spec(spec), robot="fake", wizard="simulated", sim_child=profile,
-                             participant=index + 1, seed=session_seed, clock="virtual", screens="fake",
-                             console=False, record=spec.record is not None,
+    options = SessionOptions(program=load_spec(spec), wizard="simulated", sim_child=profile,
+                             participant=index + 1, seed=session_seed, clock="virtual", console=False, record=spec.record is not None,
                              log_dir=spec.record if spec.record is not None else Path("logs"))
     result = execute(options)
     facts = result.facts

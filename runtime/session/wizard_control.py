@@ -1,0 +1,77 @@
+"""What the wizard's inputs are, whatever the scenario kind and whatever the input device.
+
+A `Key` binds a key of the console to a wizard action; each runner has its `keymap` (the
+storytelling study's and the receiver tasks' differ). Every input, accepted or not, is logged on
+`/wizard` as `input_record` makes it. `SimulatedOperator` is the persistent wizard of simulated
+runs of either kind.
+"""
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from runtime.core.events import SESSION, TASK_PROGRESS, Event
+
+Press = Callable[..., Any]  # press(action, *, source, value=None)
+
+
+@dataclass(frozen=True)
+class Key:
+    key: str        # prompt_toolkit key name
+    label: str      # as printed on the console
+    action: str     # wizard action
+    help: str
+    value: int | None = None
+
+
+def input_record(action: str, accepted: bool, *, source: str, key: str | None = None, value: int | None = None,
+                 reason: str = "", **context: Any) -> dict[str, Any]:
+    """The `/wizard` message for one input: what was pressed, by whom, and whether it counted."""
+    data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
+    for name, item in (("key", key), ("value", value), ("reason", reason or None)):
+        if item is not None:
+            data[name] = item
+    data.update(context)
+    return data
+
+
+class SimulatedOperator:
+    """What a persistent wizard does after a fault pause (robot link lost, robot stuck): once the
+    link is up again, press resume; after `MAX_FAULT_RESUMES` faults in a row without a finished
+    trial in between, give up and abort (with the confirmation), as a person would."""
+
+    RETRY_S = 1.0
+    MAX_FAULT_RESUMES = 5
+
+    def __init__(self, press: Press) -> None:
+        self._press = press
+        self._retry: asyncio.TimerHandle | None = None
+        self._faults_in_a_row = 0
+
+    def on_event(self, event: Event) -> None:
+        if event.topic == SESSION:
+            kind, reason = event.data.get("kind"), event.data.get("reason", "")
+            if kind == "pause" and reason != "wizard":
+                self._faults_in_a_row += 1
+                self._schedule()
+            elif kind in ("resume", "end") and self._retry is not None:
+                self._retry.cancel()
+                self._retry = None
+        elif event.topic == TASK_PROGRESS and event.data.get("kind") == "trial_ended" and \
+                event.data.get("outcome") != "aborted":
+            self._faults_in_a_row = 0
+
+    def _schedule(self) -> None:
+        if self._retry is not None:
+            self._retry.cancel()
+        self._retry = asyncio.get_running_loop().call_later(self.RETRY_S, self._try_resume)
+
+    def _try_resume(self) -> None:
+        self._retry = None
+        if self._faults_in_a_row > self.MAX_FAULT_RESUMES:
+            self._press("abort", source="simulated")
+            self._press("confirm_abort", source="simulated")
+        elif not self._press("resume", source="simulated"):  # refused while the link is down
+            self._schedule()

@@ -1,0 +1,80 @@
+"""The layout promises of docs/architecture.md that import-linter does not check.
+
+import-linter (`make check`) holds the dependency rule itself; these hold the rest: the CLI
+starts without the heavy libraries, the packages stay small and say what they own.
+"""
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import REPO
+
+RUNTIME = REPO / "runtime"
+HEAVY = ("numpy", "scipy", "pydantic", "rerun", "aiohttp", "qi", "mcap", "zmq", "networkx", "fastjsonschema",
+         "jsonschema", "prompt_toolkit", "PIL", "av", "dask", "distributed")
+SUBPACKAGES = ("core", "robots", "screens", "log", "viewer", "provider", "receiver", "session", "planning",
+               "analysis", "adossim", "sim", "cli")
+
+
+def _imported_by(code: str) -> list[str]:
+    probe = f"import sys\n{code}\nprint(__import__('json').dumps(sorted(sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    return list(json.loads(done.stdout.splitlines()[-1]))
+
+
+def test_help_imports_none_of_the_heavy_libraries() -> None:
+    loaded = _imported_by("from runtime.cli.main import build_parser\nbuild_parser().format_help()")
+    heavy = sorted({m.split(".")[0] for m in loaded} & set(HEAVY))
+    assert heavy == [], f"`nao-session --help` imports {heavy}: import them inside the command handlers"
+    # and the probe itself is not vacuous: the parser was really built from every command module
+    assert "runtime.cli.session_commands" in loaded and "runtime.cli.plan_commands" in loaded
+
+
+def test_the_probe_sees_a_heavy_import() -> None:
+    assert "numpy" in _imported_by("import runtime.planning.oassistme")
+
+
+def test_module_counts() -> None:
+    top = sorted(p.name for p in RUNTIME.glob("*.py"))
+    assert len(top) <= 6, top
+    for package in SUBPACKAGES:
+        modules = sorted(p.name for p in (RUNTIME / package).glob("*.py") if p.name != "__init__.py")
+        assert 1 <= len(modules) <= 15, (package, modules)
+    found = sorted(p.name for p in RUNTIME.iterdir() if (p / "__init__.py").exists())
+    assert found == sorted(SUBPACKAGES), "a new subpackage belongs in docs/architecture.md and this list"
+
+
+@pytest.mark.parametrize("package", SUBPACKAGES)
+def test_every_subpackage_says_what_it_owns(package: str) -> None:
+    docstring = ast.get_docstring(ast.parse((RUNTIME / package / "__init__.py").read_text(encoding="utf-8")))
+    assert docstring and len(docstring.split()) >= 8, f"runtime/{package}/__init__.py needs a docstring"
+
+
+def test_architecture_doc_names_every_layer() -> None:
+    text = (REPO / "docs" / "architecture.md").read_text(encoding="utf-8")
+    for package in SUBPACKAGES:
+        assert f"runtime.{package}" in text, package
+    layers = (REPO / "pyproject.toml").read_text(encoding="utf-8")
+    assert all(f"runtime.{package}" in layers for package in SUBPACKAGES)
+
+
+def test_no_getattr_on_contracts() -> None:
+    """Contracts are typed: nothing in the session or the CLI asks an object what it is."""
+    offenders = []
+    for path in [*(RUNTIME / "session").glob("*.py"), *(RUNTIME / "cli").glob("*.py"), RUNTIME / "scenarios.py"]:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("getattr", "hasattr"):
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert offenders == []
+
+
+def test_python_m_runtime_cli_is_the_command() -> None:
+    done = subprocess.run([sys.executable, "-m", "runtime.cli", "--version"], capture_output=True, text=True,
+                          timeout=60, cwd=REPO)
+    assert done.returncode == 0 and done.stdout.startswith("nao-session ")
