@@ -14,8 +14,6 @@ from typing import Any, Literal
 from runtime.robots.port import Robot
 from runtime.screens.port import Screens
 
-TaskName = Literal["JATT", "NAME"]
-
 
 @dataclass(frozen=True)
 class ActionLevel:

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from conftest import REPO, SCENARIOS, FakeRobotProcess, free_port
-from runtime.core.bus import BoundedQueue, EventBus
+from runtime.core.bus import EventBus
 from runtime.core.clock import SessionClock, run_with_clock
 from runtime.provider import simulated_child
 from runtime.session.console import LineConsole
@@ -230,20 +230,6 @@ def test_the_name_stays_out_of_a_faulty_sessions_log_and_console(faulty_session:
     records = [repr(vars(r)) for r in intact_records(data, [])]
     assert any("[Name]" in r for r in records)
     assert not any(CHILD in r for r in records) and CHILD.encode() not in data and CHILD not in console
-
-
-# --- bounded buffers ---------------------------------------------------------------------------------
-
-def test_a_slow_consumer_drops_instead_of_growing() -> None:
-    async def main() -> tuple[int, int]:
-        bus = EventBus(SessionClock(asyncio.get_running_loop(), virtual=True))
-        slow: BoundedQueue = bus.subscribe_queue(maxlen=100)
-        for i in range(10_000):
-            bus.publish("/x", {"i": i})
-        return len(slow), slow.dropped
-
-    kept, dropped = run_with_clock(main, virtual=True)
-    assert (kept, dropped) == (100, 9_900)
 
 
 # --- soak ---------------------------------------------------------------------------------------------

@@ -7,7 +7,9 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from collections.abc import AsyncIterator
 from types import SimpleNamespace
+from typing import Any
 
 from conftest import CLI, REPO, SCENARIOS, wait_until
 
@@ -67,3 +69,41 @@ def test_work_abandoned_by_a_cancelled_session_is_handed_back() -> None:
         return handed_back
 
     assert asyncio.run(scenario()) == ["view"]   # so the caller closes what was opened
+
+
+def test_a_background_task_that_dies_is_reported_and_pauses_the_session(tmp_path: Path) -> None:
+    """The robot-link follower's event stream breaks mid-session: the log says so, the session
+    pauses (robot stopped), and the wizard can still end it; nothing vanishes silently."""
+    from runtime.core.events import ROBOT_COMMAND, SESSION
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.session.run import execute
+
+    def on_start(parts: Any, runner: Any) -> None:
+        async def broken_stream() -> AsyncIterator[dict[str, Any]]:
+            await asyncio.sleep(5.0)   # well into the session (virtual time)
+            raise ConnectionError("event stream broke")
+            yield {}
+
+        parts.robot.events = broken_stream  # the fault injected: the follower's stream dies
+
+        class AbortWhenPaused:
+            def on_event(self, event: Any) -> None:
+                if event.topic == SESSION and event.data.get("kind") == "pause":
+                    asyncio.get_running_loop().call_later(1.0, lambda: (runner.wizard_input("abort"),
+                                                                        runner.wizard_input("confirm_abort")))
+
+        parts.bus.subscribe(AbortWhenPaused())
+
+    result = execute(SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+                                    clock="virtual", seed=3, log_dir=tmp_path, console=False, on_start=on_start))
+    assert result.outcome == "aborted"
+    events = read_log(result.log_path).events  # type: ignore[arg-type]
+    session = [(e.t, e.data) for e in events if e.topic == SESSION]
+    warning = next((t, d) for t, d in session if d["kind"] == "warning")
+    assert "robot-link follower stopped (ConnectionError: event stream broke)" in warning[1]["reason"]
+    assert warning[0] >= 5.0
+    pause = next((t, d) for t, d in session if d["kind"] == "pause")
+    assert pause[1]["reason"] == warning[1]["reason"] and pause[0] == warning[0]
+    stops = [e.t for e in events if e.topic == ROBOT_COMMAND and e.data.get("op") == "stop"]
+    assert any(pause[0] <= t < pause[0] + 1.0 for t in stops), "the pause stops the robot"

@@ -4,11 +4,10 @@
 filter (the child's name becomes "[Name]" unless the operator asked otherwise) and hands it to
 every subscriber in subscription order, synchronously. Subscribers must be quick and must not
 block: the recorder appends to a buffer, the console updates its model. A slow consumer (the
-rerun viewer, a screen page) subscribes through `BoundedQueue`, which drops the oldest events
-instead of growing memory or blocking the session.
+rerun view) runs in its own process behind a bounded pipe (`runtime.viewer.live`).
 
-Waiting for events (a wizard success, a robot completion) is done with `bus.wait_for()` or
-`bus.subscribe_queue()`; both are plain asyncio and are cancelled with their task.
+Waiting for an event (a wizard success, a robot completion) is done with `bus.wait_for()`, plain
+asyncio, cancelled with its task.
 """
 from __future__ import annotations
 
@@ -112,44 +111,3 @@ class EventBus:
         future: asyncio.Future[Event] = asyncio.get_running_loop().create_future()
         self._waiters.append((predicate, future))
         return await future
-
-    def subscribe_queue(self, topics: Iterable[str] | None = None, maxlen: int = 10_000) -> "BoundedQueue":
-        queue = BoundedQueue(topics, maxlen)
-        self.subscribe(queue)
-        return queue
-
-
-class BoundedQueue:
-    """A bus subscriber that buffers events for a slow consumer, dropping the oldest when full."""
-
-    def __init__(self, topics: Iterable[str] | None, maxlen: int) -> None:
-        self._topics = frozenset(topics) if topics is not None else None
-        self._items: collections.deque[Event] = collections.deque(maxlen=maxlen)
-        self._ready = asyncio.Event()
-        self.dropped = 0
-
-    def on_event(self, event: Event) -> None:
-        if self._topics is not None and event.topic not in self._topics:
-            return
-        if len(self._items) == self._items.maxlen:
-            self.dropped += 1
-        self._items.append(event)
-        self._ready.set()
-
-    def drain(self) -> list[Event]:
-        items = list(self._items)
-        self._items.clear()
-        self._ready.clear()
-        return items
-
-    async def get(self) -> Event:
-        while not self._items:
-            self._ready.clear()
-            await self._ready.wait()
-        event = self._items.popleft()
-        if not self._items:
-            self._ready.clear()
-        return event
-
-    def __len__(self) -> int:
-        return len(self._items)

@@ -17,7 +17,6 @@ from runtime.provider.story import LoadedStory, load_story
 from runtime.core.validation import Strict, file_at, validate
 from runtime.robots.places import Calibration
 
-Mode = Literal["assess", "therapy", "explore", "optimal"]
 MainMode = Literal["therapy", "explore", "optimal"]
 
 

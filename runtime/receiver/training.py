@@ -140,10 +140,6 @@ def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> l
     return lines
 
 
-def report_json(events: Iterable[Event]) -> str:
-    return json.dumps(training_report(events, as_json=True), indent=2)
-
-
 class SimulatedTrainee:
     """Codes each feature: the configured value with probability `accuracy`, else a neighbouring value."""
 

@@ -56,6 +56,10 @@ class Runner(Protocol):
         """The robot link went down (`up` False: pause) or came back."""
         ...
 
+    def request_pause(self, reason: str) -> None:
+        """Pause as the wizard's pause does (robot stopped, the interrupted trial restarts on resume)."""
+        ...
+
     def attach_simulated_wizard(self, parts: SessionParts) -> None:
         """Replace the person at the keys by a simulated one (simulated child, trainee, operator)."""
         ...

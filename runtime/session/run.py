@@ -18,7 +18,7 @@ import tempfile
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 import numpy as np
@@ -89,6 +89,7 @@ class _Session:
         self.recorder: McapRecorder | None = None
         self.done = asyncio.Event()
         self.rerun: Any = None
+        self.pause: Callable[[str], None] | None = None  # the runner's, once it exists
 
     def metadata(self, backend: str) -> dict[str, str]:
         scenario = self.options.program
@@ -111,10 +112,23 @@ class _Session:
                                      attachments={p.name: p for p in self.options.program.attachments().values()})
         self.bus.subscribe(self.recorder)
         if not self.clock.virtual:
-            self.spawn(self._flush_periodically())
+            self.spawn(self._flush_periodically(), "log flusher")
 
-    def spawn(self, coro: Any) -> None:
-        self.tasks.append(asyncio.create_task(coro))
+    def spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        """A background task the session owns; one that dies of an error is reported and pauses the session."""
+        task = asyncio.create_task(coro, name=name)
+        task.add_done_callback(self._report_death)
+        self.tasks.append(task)
+
+    def _report_death(self, task: asyncio.Task[Any]) -> None:
+        if task.cancelled() or task.exception() is None or self.done.is_set():
+            return
+        exc = task.exception()
+        reason = f"the {task.get_name()} stopped ({type(exc).__name__}: {exc}): the session is paused"
+        self.bus.publish(SESSION, {"kind": "warning", "reason": reason})
+        print(f"nao-session: {reason}", file=sys.stderr, flush=True)
+        if self.pause is not None:
+            self.pause(reason)
 
     async def _flush_periodically(self) -> None:
         assert self.recorder is not None
@@ -268,8 +282,9 @@ def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, bac
                      screen_backend: ScreenBackend) -> None:
     """Background tasks the session owns: robot and screen events, and the wizard."""
     options = session.options
-    session.spawn(_follow_robot(parts.robot, runner))
-    session.spawn(_follow_screens(screen_backend, session))
+    session.pause = runner.request_pause
+    session.spawn(_follow_robot(parts.robot, runner), "robot-link follower")
+    session.spawn(_follow_screens(screen_backend, session), "screen-event follower")
     if options.wizard == "simulated":
         runner.attach_simulated_wizard(parts)
         if options.console:
@@ -279,7 +294,7 @@ def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, bac
 
         keyboard = KeyboardWizard(session.status, runner.wizard_input, options.program.title,
                                   keymap=runner.keymap)
-        session.spawn(run_keyboard(keyboard, session.done))
+        session.spawn(run_keyboard(keyboard, session.done), "wizard console")
 
 
 async def _safe_stop(robot: Robot, screens: Screens, session: _Session) -> None:
