@@ -15,7 +15,9 @@ from runtime.core.errors import UserError
 from runtime.core.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
 from runtime.analysis.metrics import MetricsTable, compute_metrics, format_table
 from runtime.log.recorder import LogContents, read_log
-from runtime.cli.report_commands import fit_logs, fit_rows, read_logs
+from runtime.analysis.fit_logs import fit_logs, fit_rows
+from runtime.cli.report_commands import simulated_profile
+from runtime.log.inspection import read_logs
 from runtime.provider.simulated_child import study_weights
 from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
 
@@ -115,7 +117,7 @@ def test_fit_rows_need_a_profile() -> None:
     unassessed = Event(PROFILE, 0.0, {"RJA": 0, "RNA": 0, "samples": {}, "assessed": False})
     assert fit_rows(_log([unassessed, trial]), modes=["explore"], costs=COSTS) == []
     simulated = fit_rows(_log([unassessed, trial], {"sim_child": "JATT=4,NAME=1"}), modes=["explore"], costs=COSTS,
-                         profile_source="simulated")
+                         profile=simulated_profile)
     assert simulated[0]["profile"] == 4
 
 
@@ -149,7 +151,7 @@ def test_fit_recovers_the_weights_the_children_were_simulated_with(logs: list[Pa
     contents = read_logs(logs)
     truth = study_weights("basic")
     fits = fit_logs(contents, models=["basic", "trial"], modes=["assess", "therapy", "explore"],
-                    profile_source="simulated")
+                    profile=simulated_profile)
     for task in ("JATT", "NAME"):
         basic = fits[task]["basic"]
         assert basic.converged and basic.n > 1500

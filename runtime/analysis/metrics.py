@@ -16,10 +16,13 @@ however many sessions go in.
 """
 from __future__ import annotations
 
+import csv
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+from runtime.core.errors import UserError
 from runtime.core.events import TASKS
 
 MODE_ORDER = ("assess", "therapy", "explore", "optimal")
@@ -146,7 +149,18 @@ def compute_metrics(instances: Iterable[Mapping[str, Any]]) -> list[Metrics]:
     return MetricsTable().add_all(instances).rows()
 
 
-# --- text output -----------------------------------------------------------------------------
+# --- output ----------------------------------------------------------------------------------
+
+def write_csv(path: Path, rows: list[Metrics]) -> None:
+    """One row per mode and task, the columns of `COLUMNS` (`report --csv`, `simulate --csv`)."""
+    try:
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(COLUMNS))
+            writer.writeheader()
+            writer.writerows(r.as_dict() for r in rows)
+    except OSError as exc:
+        raise UserError(f"cannot write: {exc.strerror or exc}", file=path) from None
+
 
 _ROW_LABELS = (
     ("within_T_pct", "within-T success %", "{:.1f}"),

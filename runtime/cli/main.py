@@ -1,8 +1,10 @@
 """The `nao-session` command line.
 
-Each command lives with the concept it belongs to; this module only gathers them. A command
+Every command's parser and entry point is in a module of `runtime.cli` (`<area>_commands.py`),
+which calls the library packages to do the work; this module only gathers them. A command
 module exposes ``add_commands(subparsers)``, which adds its sub-parsers and sets
-``handler=<callable(args) -> int>`` on each.
+``handler=<callable(args) -> int>`` on each; a module whose commands are not neighbours in
+`--help` exposes one adder per command instead, named as ``"module:adder"``.
 """
 from __future__ import annotations
 
@@ -16,19 +18,18 @@ from collections.abc import Iterator, Sequence
 from runtime import __version__
 from runtime.core.errors import EXIT_USER_ERROR, UserError
 
-# Modules that contribute sub-commands, in the order they appear in `--help`.
+# Modules (or "module:adder") that contribute sub-commands, in the order they appear in `--help`.
 COMMAND_MODULES: tuple[str, ...] = (
-    "runtime.cli.session_commands",
-    "runtime.robots.fake",
-    "runtime.robots.naoqi_emulator",
-    "runtime.log.inspection",
-    "runtime.cli.plan_commands",
-    "runtime.cli.report_commands",
-    "runtime.cli.profiles_commands",
-    "runtime.screens.check",
-    "runtime.viewer.replay",
-    "runtime.core.security",
-    "runtime.log.recover",
+    "runtime.cli.session_commands",          # run, demo, validate
+    "runtime.cli.robot_commands",            # fake-robot, naoqi-emulator
+    "runtime.cli.log_commands:add_inspect",  # inspect
+    "runtime.cli.plan_commands",             # plan
+    "runtime.cli.report_commands",           # fit, report, simulate
+    "runtime.cli.profiles_commands",         # profiles
+    "runtime.cli.screens_commands",          # screens-check
+    "runtime.cli.log_commands:add_replay",   # replay
+    "runtime.cli.keys_commands",             # keys
+    "runtime.cli.log_commands:add_recover",  # recover
 )
 
 
@@ -45,8 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nao-session", description="Session runtime for NAO in autism therapy research.")
     parser.add_argument("--version", action="version", version=f"nao-session {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).add_commands(sub)
+    for entry in COMMAND_MODULES:
+        name, _, adder = entry.partition(":")
+        getattr(importlib.import_module(name), adder or "add_commands")(sub)
     return parser
 
 

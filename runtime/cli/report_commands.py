@@ -8,30 +8,26 @@
 * `simulate SCENARIO --children N` — N whole sessions in virtual time with simulated children,
   then the same report over all of them (runtime.sim.batch).
 
-numpy, scipy and the session code are imported only when a command runs.
+The work is done in `runtime.analysis` (metrics, fit_logs, fitting), `runtime.log.inspection`
+(reading the logs), `runtime.receiver.training` (trainee codings) and `runtime.sim.batch`; this
+module parses the options and prints. numpy, scipy and the session code are imported only when a
+command runs.
 """
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
 import json
-import sys
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
-from runtime.core.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TRIAL, TRAINING
-from runtime.analysis.metrics import COLUMNS, Metrics, MetricsTable, format_table
+from runtime.core.events import TASK_INSTANCE, TRAINING
+from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
+from runtime.analysis.metrics import Metrics, MetricsTable, format_table, write_csv
 
 if TYPE_CHECKING:
-    from runtime.analysis.fitting import FitResult
     from runtime.log.recorder import LogContents
-
-FIT_OUTCOMES = ("success", "timeout")  # aborted trials were interrupted, not answered
-DEFAULT_FIT_MODES = ("explore",)       # the thesis fitted on Explore-mode trials (§3.5.2)
-ALL_MODES = ("assess", "therapy", "explore", "optimal")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -91,25 +87,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     p.set_defaults(handler=_simulate_command)
 
 
-# --- reading logs -----------------------------------------------------------------------------
-
-def read_logs(paths: Sequence[Path]) -> list["LogContents"]:
-    """Read each log (tolerantly); say on stderr when one is damaged or has bad messages, use the valid rest."""
-    from runtime.log.inspection import print_warnings
-    from runtime.log.recorder import read_log
-
-    logs = []
-    for path in paths:
-        if path.is_dir():
-            raise UserError("is a directory; give the log files (e.g. DIR/*.mcap)", file=path)
-        contents = read_log(path)
-        if contents.damaged:
-            print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
-                  f"reading its {len(contents.events)} intact events anyway", file=sys.stderr)
-        print_warnings(contents)
-        logs.append(contents)
-    return logs
-
+# --- options ----------------------------------------------------------------------------------
 
 def _int_option(text: str, option: str, low: int) -> int:
     try:
@@ -131,88 +109,18 @@ def _mode_list(text: str, option: str) -> tuple[str, ...]:
 
 # --- fit --------------------------------------------------------------------------------------
 
-def _log_profile(contents: "LogContents", source: str) -> dict[str, int] | None:
-    """Profile per task (JATT → RJA, NAME → RNA), or None when the log has none to use."""
-    if source == "simulated":
-        from runtime.cli.session_commands import parse_sim_child
+def simulated_profile(contents: "LogContents") -> dict[str, int]:
+    """`--profile simulated`: the simulated child's true profile, from the log's metadata `sim_child`
+    (read with the session command's own parser, hence here and not in runtime.analysis)."""
+    from runtime.cli.session_commands import parse_sim_child
 
-        text = contents.session.get("sim_child", "")
-        if not text:
-            raise UserError("has no simulated child in its metadata (use --profile assessed)", file=contents.path)
-        try:
-            return parse_sim_child(text)
-        except UserError as exc:
-            raise UserError(f"metadata sim_child: {exc.problem}", file=contents.path) from None
-    records = contents.topic(PROFILE)
-    if not records or not records[-1].get("assessed", True):
-        return None
-    profile = records[-1]
-    values = {task: profile.get(feature) for task, feature in FEATURE_OF_TASK.items()}
-    if not all(isinstance(v, int) and v >= 1 for v in values.values()):
-        return None
-    return values  # type: ignore[return-value]
-
-
-def fit_rows(contents: "LogContents", *, modes: Iterable[str], costs: Mapping[str, Sequence[float]],
-             profile_source: str = "assessed") -> list[dict[str, Any]]:
-    """One row per answered trial of the chosen modes, with the history predictors of SPEC §4.
-
-    trial = trials already executed in the instance (0 for the first); cost_before = the sum
-    of the table-3.2 costs of its earlier actions; repetitions_before = how often this same
-    level was already executed in it. Aborted trials are left out (the trial was re-run).
-    """
-    profile = _log_profile(contents, profile_source)
-    if profile is None:
-        return []
-    wanted = set(modes)
-    history: dict[tuple[Any, ...], list[int]] = {}
-    rows = []
-    for key, mode, trial in _answered_trials(contents):
-        if mode not in wanted:
-            continue
-        task, level = str(trial["task"]), trial.get("level")
-        task_costs = costs[task]
-        if not isinstance(level, int) or not 1 <= level <= len(task_costs):
-            raise UserError(f"{task} trial {trial.get('trial')} of instance {trial.get('index')} has level {level!r}, "
-                            f"outside the {len(task_costs)} levels of the cost table", file=contents.path)
-        earlier = history.setdefault(key, [])
-        rows.append({"task": task, "profile": profile[task], "level": level, "trial": len(earlier),
-                     "cost_before": float(sum(task_costs[a - 1] for a in earlier)),
-                     "repetitions_before": earlier.count(level), "success": trial["outcome"] == "success"})
-        earlier.append(level)
-    return rows
-
-
-def _answered_trials(contents: "LogContents") -> Iterable[tuple[tuple[Any, ...], Any, Mapping[str, Any]]]:
-    """(instance key, mode, trial) of every answered JATT/NAME trial (the trial's mode, else its instance's)."""
-    instance_mode = {(i.get("task"), i.get("phase"), i.get("index")): i.get("mode")
-                     for i in contents.topic(TASK_INSTANCE)}
-    for trial in contents.topic(TASK_TRIAL):
-        if trial.get("outcome") not in FIT_OUTCOMES or trial.get("task") not in FEATURE_OF_TASK:
-            continue
-        key = (trial.get("task"), trial.get("phase"), trial.get("index"))
-        yield key, trial.get("mode", instance_mode.get(key)), trial
-
-
-def _answered_by_mode(logs: Sequence["LogContents"], task: str | None = None) -> dict[str, int]:
-    """How many answered trials (of `task`, or of both tasks) each mode has in the logs."""
-    counts: dict[str, int] = {}
-    for contents in logs:
-        for key, mode, _ in _answered_trials(contents):
-            if task is None or key[0] == task:
-                name = str(mode) if mode else "no mode"
-                counts[name] = counts.get(name, 0) + 1
-    return counts
-
-
-def _mode_filter_note(logs: Sequence["LogContents"], modes: Sequence[str], kept: int, task: str | None = None) -> str:
-    """'--modes explore kept 4 of 17 answered JATT trials (assess 6, explore 4, therapy 7); try --modes …'."""
-    counts = _answered_by_mode(logs, task)
-    what = f"answered {task} trials" if task else "answered trials"
-    found = f" ({', '.join(f'{m} {n}' for m, n in sorted(counts.items()))})" if counts else ""
-    others = [m for m in ALL_MODES if m in counts and m not in modes]
-    hint = f"try --modes {','.join([*modes, *others])}" if others else "try other --modes or more logs"
-    return f"--modes {','.join(modes)} kept {kept} of {sum(counts.values())} {what}{found}; {hint}"
+    text = contents.session.get("sim_child", "")
+    if not text:
+        raise UserError("has no simulated child in its metadata (use --profile assessed)", file=contents.path)
+    try:
+        return parse_sim_child(text)
+    except UserError as exc:
+        raise UserError(f"metadata sim_child: {exc.problem}", file=contents.path) from None
 
 
 def _models(text: str) -> tuple[str, ...]:
@@ -226,113 +134,25 @@ def _models(text: str) -> tuple[str, ...]:
     return models
 
 
-def fit_logs(logs: Sequence["LogContents"], *, models: Sequence[str], modes: Sequence[str],
-             profile_source: str = "assessed") -> dict[str, dict[str, "FitResult"]]:
-    """task → model → fit, over every usable trial of the logs."""
-    from runtime.planning import oassistme as planning
-    from runtime.analysis.fitting import fit_logistic
-
-    study = planning.load_params(None)
-    costs = {task: study.task(task).costs for task in FEATURE_OF_TASK}
-    rows: list[dict[str, Any]] = []
-    for contents in logs:
-        mine = fit_rows(contents, modes=modes, costs=costs, profile_source=profile_source)
-        if not mine and profile_source == "assessed" and _log_profile(contents, "assessed") is None:
-            print(f"nao-session: warning: {contents.path} has no assessed profile: its trials are not used",
-                  file=sys.stderr)
-        rows += mine
-    fits: dict[str, dict[str, FitResult]] = {}
-    for task in FEATURE_OF_TASK:
-        task_rows = [r for r in rows if r["task"] == task]
-        if not task_rows:
-            print(f"nao-session: warning: no {'/'.join(modes)} trials of {task} in these logs", file=sys.stderr)
-            continue
-        fits[task] = {}
-        for model in models:
-            try:
-                fits[task][model] = fit_logistic(task_rows, model)
-            except UserError as exc:
-                note = _mode_filter_note(logs, modes, len(task_rows), task)
-                raise UserError(f"{task}, model {model}: {exc.problem}; {note}", where="fit") from None
-    if not fits:
-        note = _mode_filter_note(logs, modes, len(rows))
-        raise UserError(f"no usable trials of modes {', '.join(modes)} in these logs; {note}", where="fit")
-    return fits
-
-
-def _stars(p: float) -> str:
-    return "**" if p < 0.01 else "*" if p < 0.05 else ""
-
-
-def _p_text(p: float) -> str:
-    return "<0.001" if p < 1e-3 else f"{p:.3f}"
-
-
-def fit_table(fits: Mapping[str, Mapping[str, "FitResult"]]) -> list[str]:
-    """Table 3.3's content: weights β with standard errors, Wald p-values, deviance d, n."""
-    lines = []
-    for task, by_model in fits.items():
-        for model, fit in by_model.items():
-            note = "" if fit.converged else "  (did not converge: the data separate the outcomes)"
-            lines.append(f"{task}  {model}: n = {fit.n} trials, residual deviance d = {fit.deviance:.2f}{note}")
-            lines.append(f"  {'predictor':<12}{'β':>9}{'s.e.':>9}{'p':>9}")
-            for name, w, se, p in zip(fit.predictors, fit.weights, fit.standard_errors, fit.p_values):
-                lines.append(f"  {name:<12}{w:>9.3f}{se:>9.3f}{_p_text(p):>9} {_stars(p)}".rstrip())
-            lines.append("")
-    lines.append("* p < 0.05, ** p < 0.01 (two-sided Wald tests)")
-    return lines
-
-
-def params_document(fits: Mapping[str, Mapping[str, "FitResult"]], *, logs: int, modes: Sequence[str],
-                    profile_source: str) -> dict[str, Any]:
-    """A parameter file in the format of runtime/planning/study.json (costs stay table 3.2's)."""
-    from importlib import resources
-
-    study = json.loads(resources.files("runtime.planning").joinpath("study.json").read_text("utf-8"))
-    tasks = {}
-    for task, by_model in fits.items():
-        spec = study["tasks"][task]
-        tasks[task] = {"costs": spec["costs"], "cost_se": spec.get("cost_se"),
-                       "models": {model: fit.to_model_json() for model, fit in by_model.items()}}
-    today = dt.date.today().isoformat()
-    return {"source": f"nao-session fit on {today}: {logs} log(s), modes {', '.join(modes)}, "
-                      f"{profile_source} profiles; costs from table 3.2",
-            "reward": study["reward"], "horizon": study["horizon"], "predictor_order": study["predictor_order"],
-            "tasks": tasks}
-
-
-def _write_text(path: Path, text: str) -> None:
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise UserError(f"cannot write: {exc.strerror or exc}", file=path) from None
-
-
 def _fit_command(args: argparse.Namespace) -> int:
+    from runtime.analysis.fit_logs import assessed_profile, fit_logs, fit_table, params_document, write_params
+    from runtime.log.inspection import read_logs
+
     models = _models(args.model)
     modes = _mode_list(args.modes, "--modes")
     logs = read_logs(args.logs)
-    fits = fit_logs(logs, models=models, modes=modes, profile_source=args.profile)
+    profile = simulated_profile if args.profile == "simulated" else assessed_profile
+    fits = fit_logs(logs, models=models, modes=modes, profile=profile)
     print(f"fitted on {len(logs)} log(s), modes {', '.join(modes)}, {args.profile} profiles")
     print("\n".join(fit_table(fits)))
     if args.out is not None:
         document = params_document(fits, logs=len(logs), modes=modes, profile_source=args.profile)
-        _write_text(args.out, json.dumps(document, indent=2) + "\n")
+        write_params(args.out, document)
         print(f"wrote {args.out} (use it with `nao-session plan --params {args.out}` or [main] params)")
     return 0
 
 
 # --- report -----------------------------------------------------------------------------------
-
-def _write_csv(path: Path, rows: list[Metrics]) -> None:
-    try:
-        with path.open("w", newline="", encoding="utf-8") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(COLUMNS))
-            writer.writeheader()
-            writer.writerows(r.as_dict() for r in rows)
-    except OSError as exc:
-        raise UserError(f"cannot write: {exc.strerror or exc}", file=path) from None
-
 
 def _training_reports(logs: Sequence["LogContents"]) -> dict[str, dict[str, Any]]:
     """The receiver-training part (runtime.receiver.training), per log that holds trainee codings."""
@@ -360,6 +180,7 @@ def _training_lines(logs: Sequence["LogContents"]) -> list[str]:
 
 
 def _report_command(args: argparse.Namespace) -> int:
+    from runtime.log.inspection import read_logs
     from runtime.log.recorder import printable
 
     logs = read_logs(args.logs)
@@ -378,7 +199,7 @@ def _report_command(args: argparse.Namespace) -> int:
         print(json.dumps(document, indent=2))
         return 0
     if args.csv is not None:
-        _write_csv(args.csv, rows)
+        write_csv(args.csv, rows)
         print(f"wrote {len(rows)} rows (mode × task) to {args.csv}")
         return 0
     print(f"{len(logs)} log(s), {table.instances} task instances")
@@ -408,7 +229,7 @@ def _simulate_command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_simulation_json(result, spec, rows), indent=2))
     elif args.csv is not None:
-        _write_csv(args.csv, rows)
+        write_csv(args.csv, rows)
         print(f"simulated {n} sessions (seed {result.seed}); wrote {len(rows)} rows (mode × task) to {args.csv}")
     else:
         print("\n".join(_simulation_lines(result, spec, rows)))

@@ -20,7 +20,6 @@ public key. Missing or malformed files are `UserError`s naming the file.
 """
 from __future__ import annotations
 
-import argparse
 import ipaddress
 import os
 from dataclasses import dataclass, field
@@ -226,29 +225,3 @@ def session_keys(options: Any, address: str) -> CurveKeys | None:
                                   where="security.curve_keys")
     require_curve_off_loopback(address, keys, where="--robot")
     return keys
-
-
-# --- command line ---------------------------------------------------------------------------------
-
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    keys = sub.add_parser("keys", help="CURVE keys for ZeroMQ links on a lab network")
-    actions = keys.add_subparsers(dest="keys_command", metavar="ACTION")
-    gen = actions.add_parser("generate", help="create server and client key pairs in DIR (with a README)")
-    gen.add_argument("dir", type=Path)
-    gen.add_argument("--force", action="store_true", help="replace keys that already exist in DIR")
-    gen.set_defaults(handler=_generate_command)
-    keys.set_defaults(handler=lambda args: _usage(keys))
-
-
-def _usage(parser: argparse.ArgumentParser) -> int:
-    parser.print_help()
-    return 2
-
-
-def _generate_command(args: argparse.Namespace) -> int:
-    written = generate(args.dir, force=args.force)
-    print(f"wrote {len(written)} files to {args.dir}:")
-    for path in written:
-        print(f"  {path.relative_to(args.dir)}")
-    print(f"see {args.dir / README_NAME} for which file goes on which machine")
-    return 0

@@ -1,31 +1,25 @@
-"""`nao-session inspect LOG.mcap [--json | --csv FILE]`: a session's phases, instances and trials."""
+"""Logs read back for people: a session's phases, instances and trials as `nao-session inspect` shows
+them (table, JSON, CSV), and the tolerant reading of one log (`load`) or several (`read_logs`, for
+`fit` and `report`) that says on stderr what was damaged or left out. The commands are in
+`runtime.cli.log_commands` and `runtime.cli.report_commands`.
+"""
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from runtime.core.facts import TRIAL_COLUMNS, SessionFacts
 from runtime.core.errors import UserError
 from runtime.core.events import RECEIVER, TRAINING
-from runtime.log.recorder import LogContents, printable, read_log
+from runtime.log.recorder import LogContents, read_log
 
 
 def receiver_note(path: Path) -> str:
     return ("a receiver-training session: the robot played the child, so there are no provider task instances "
             f"or trials here; `nao-session report {path}` shows the trainee's codings and confusion matrices")
-
-
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("inspect", help="show a session log's phases, task instances and trials")
-    p.add_argument("log", type=Path)
-    out = p.add_mutually_exclusive_group()
-    out.add_argument("--json", action="store_true", help="print everything as one JSON object")
-    out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per trial (SPSS/Excel/pandas)")
-    p.set_defaults(handler=_inspect_command)
 
 
 def load(path: Path) -> tuple[LogContents, SessionFacts]:
@@ -38,6 +32,21 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
               file=sys.stderr)
     print_warnings(contents)
     return contents, SessionFacts.from_events(contents.events)
+
+
+def read_logs(paths: Sequence[Path]) -> list[LogContents]:
+    """Read each log (tolerantly); say on stderr when one is damaged or has bad messages, use the valid rest."""
+    logs = []
+    for path in paths:
+        if path.is_dir():
+            raise UserError("is a directory; give the log files (e.g. DIR/*.mcap)", file=path)
+        contents = read_log(path)
+        if contents.damaged:
+            print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
+                  f"reading its {len(contents.events)} intact events anyway", file=sys.stderr)
+        print_warnings(contents)
+        logs.append(contents)
+    return logs
 
 
 def print_warnings(contents: LogContents) -> None:
@@ -90,16 +99,3 @@ def table(contents: LogContents, facts: SessionFacts) -> list[str]:
 
 def _levels(levels: list[int]) -> str:
     return "⟨" + ",".join(str(x) for x in levels) + "⟩"
-
-
-def _inspect_command(args: argparse.Namespace) -> int:
-    contents, facts = load(args.log)
-    if args.json:
-        print(json.dumps(as_json(contents, facts), indent=2))
-    elif args.csv:
-        n = write_csv(args.csv, contents, facts)
-        why = f" (only the header: {receiver_note(args.log)})" if is_receiver_session(contents, facts) else ""
-        print(f"wrote {n} trials to {args.csv}{why}")
-    else:
-        print("\n".join(printable(line) for line in table(contents, facts)))
-    return 0

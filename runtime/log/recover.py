@@ -1,15 +1,15 @@
-"""`nao-session recover DAMAGED.mcap [-o FIXED.mcap]`: rewrite a killed writer's log as a valid MCAP.
+"""Rewrite a killed writer's log as a valid MCAP (`nao-session recover DAMAGED.mcap [-o FIXED.mcap]`,
+in runtime.cli.log_commands).
 
 A recorder killed mid-session leaves a file with no footer, no summary and perhaps a torn last
 record. The salvage path of `runtime.log.recorder` (`intact_records`) reads every intact record;
-this command writes them again, byte for byte (schemas, channels, every message with its
+`recover` writes them again, byte for byte (schemas, channels, every message with its
 times, sequence number and data, the metadata, the attachments), into a new, finished MCAP
 with a summary and indexes, then adds a `recovery` metadata record saying what happened. The
 damaged file is never modified.
 """
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +17,6 @@ from typing import Any, BinaryIO
 
 from runtime import __version__
 from runtime.core.errors import UserError
-from runtime.log.recorder import intact_records, read_log
 
 RECOVERED_SUFFIX = ".recovered.mcap"
 
@@ -86,6 +85,8 @@ def default_output(source: Path) -> Path:
 
 def recover(source: Path, output: Path | None = None, *, force: bool = False) -> Recovery:
     """Rewrite `source` into `output` (default: SOURCE.recovered.mcap) with every intact record."""
+    from runtime.log.recorder import intact_records, read_log  # here: `--help` reads RECOVERED_SUFFIX without mcap
+
     if source.is_dir():
         raise UserError("is a directory; give the damaged log file (e.g. DIR/NAME.mcap)", file=source)
     if not source.is_file():
@@ -114,24 +115,3 @@ def recover(source: Path, output: Path | None = None, *, force: bool = False) ->
         raise UserError(f"recovery check failed: wrote {len(after.events)} events, read {len(before.events)}"
                         f" ({after.damage})", file=output)
     return result
-
-
-# --- command line ---------------------------------------------------------------------------------
-
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("recover", help="rewrite a damaged log (writer killed) into a valid MCAP")
-    p.add_argument("log", type=Path, metavar="DAMAGED.mcap")
-    p.add_argument("-o", "--output", type=Path, metavar="FIXED.mcap", default=None,
-                   help=f"where to write (default: next to it, *{RECOVERED_SUFFIX})")
-    p.add_argument("--force", action="store_true", help="replace the output file if it exists")
-    p.set_defaults(handler=_recover_command)
-
-
-def _recover_command(args: argparse.Namespace) -> int:
-    result = recover(args.log, args.output, force=args.force)
-    state = "was damaged" if result.was_damaged else "was complete (rewritten anyway)"
-    print(f"{result.source} {state}: wrote {result.messages} messages, {result.metadata} metadata records, "
-          f"{result.attachments} attachments to {result.output}")
-    for note in result.notes:
-        print(f"  {note}")
-    return 0

@@ -12,7 +12,6 @@ The server keeps a watchdog: when the controlling runtime's heartbeat stops for
 """
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import json
@@ -611,36 +610,10 @@ class ZmqFakeRobot:
             self._sock = None
 
 
-# --- command line ---------------------------------------------------------------------------------
+# --- the fake robot as its own process (`nao-session fake-robot`) ---------------------------------
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("fake-robot", help="run the fake robot as its own process (ZeroMQ)")
-    p.add_argument("--bind", default="tcp://127.0.0.1:5590", help="ZeroMQ address to bind (loopback by default)")
-    p.add_argument("--watchdog", type=float, default=WATCHDOG_S,
-                   help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)")
-    p.add_argument("--curve-keys", metavar="DIR", help="require CURVE authentication with keys from DIR")
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="multiply every primitive's duration (0.25 = four times faster; for quick tests)")
-    p.set_defaults(handler=_serve_command)
-
-
-def _serve_command(args: argparse.Namespace) -> int:
-    curve = None
-    if args.curve_keys:
-        from runtime.core.security import CurveKeys
-
-        curve = CurveKeys.load(args.curve_keys)
-    from runtime.core.security import require_curve_off_loopback
-
-    require_curve_off_loopback(args.bind, curve, where="--bind")
-    if args.watchdog <= 0:
-        raise UserError("must be a positive number of seconds", where="--watchdog")
-    if not 0 < args.time_scale <= 100:
-        raise UserError("must be between 0 and 100", where="--time-scale")
-    return asyncio.run(_serve(args.bind, args.watchdog, curve, args.time_scale))
-
-
-async def _serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
+async def serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
+    """Serve the fake robot on `bind` until SIGINT/SIGTERM (or cancellation); returns the exit code."""
     server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale)
     loop = asyncio.get_running_loop()
     main = asyncio.current_task()

@@ -20,13 +20,9 @@ unpaused, and only locates sounds while ALSoundLocalization is subscribed.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
-import os
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -662,35 +658,3 @@ def serve(listen: str, record: Path | None, *, time_scale: float = 1.0, ready: C
         session.close()
         log.close()
     return 0
-
-
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("naoqi-emulator", help="serve NAOqi-named services from a standalone libqi session (tests)")
-    p.add_argument("--listen", default="tcp://127.0.0.1:9559", help="tcp://HOST:PORT (default %(default)s)")
-    p.add_argument("--record", type=Path, default=None, metavar="CALLS.jsonl",
-                   help="write every call as a JSON line to this file")
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="multiply every simulated duration (below 1: faster, for quick tests; default %(default)s)")
-    p.set_defaults(handler=_command)
-
-
-def _command(args: argparse.Namespace) -> int:
-    try:
-        import qi  # noqa: F401
-    except ImportError:
-        raise UserError("the NAOqi emulator needs the 'qi' package; install nao-session[naoqi]") from None
-    if not 0 < args.time_scale <= 100:
-        raise UserError("must be between 0 and 100", where="--time-scale")
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    code = serve(args.listen, args.record, time_scale=args.time_scale, stop=stop)
-    print("naoqi-emulator: stopped", file=sys.stderr, flush=True)
-    sys.stdout.flush()
-    # libqi's threads may still be tearing down: interpreter finalisation then sometimes aborts
-    # the process (SIGABRT, seen 1 run in 6). Everything is closed and flushed: leave at once.
-    os._exit(code)

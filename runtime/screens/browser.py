@@ -60,10 +60,11 @@ from typing import TYPE_CHECKING, Any
 from runtime.core.clock import SessionClock
 from runtime.core.errors import UserError
 from runtime.screens.port import SCREEN_NAMES, SCREEN_OPS
-from runtime.provider.story import LoadedStory
 
 if TYPE_CHECKING:
     from aiohttp import web
+
+    from runtime.provider.story import LoadedStory  # a type only: the screens never import the provider
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"

@@ -1,4 +1,5 @@
-"""`nao-session screens-check SCENARIO`: check both displays and the sound before the child comes in.
+"""The screens check: both displays and the sound checked before the child comes in (the command,
+`nao-session screens-check SCENARIO`, is in `runtime.cli.screens_commands`).
 
 Serves the screen pages exactly as a session would (same port, brightness and sound settings),
 waits for both pages, shows the test pattern on both, then every still of the story on both
@@ -8,29 +9,26 @@ reported (and how long the page took to present it), so a missing display, a fil
 cannot decode or a blocked sound shows up here rather than in front of the child.
 
 Every exit path — the end, an error, Ctrl-C, SIGTERM — blanks both pages (and waits briefly for
-their black reports) before it closes them; Ctrl-C and SIGTERM exit 130 with a one-line message.
+their black reports) before it closes them; after Ctrl-C or SIGTERM the result names the signal
+(the command then exits 130 with a one-line message).
 """
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import signal
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from runtime.core.errors import UserError
 
 DEFAULT_WAIT_S = 300.0
 BLANK_WAIT_S = 2.0          # how long the exit path waits for the pages' black reports
-EXIT_INTERRUPTED = 130
 
 
 @dataclass
 class CheckOptions:
-    scenario: Path
     screens: str = "browser"
     pattern_s: float = 5.0
     still_s: float = 2.0
@@ -46,53 +44,16 @@ class CheckResult:
     unblanked: list[str] = field(default_factory=list)   # connected screens that did not confirm black
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")
-    p.add_argument("--pattern-s", type=float, default=5.0, help="seconds the test pattern stays up")
-    p.add_argument("--still-s", type=float, default=2.0, help="seconds each still stays up")
-    p.add_argument("--clip-max-s", type=float, default=None, help="cut each clip after this many seconds")
-    p.add_argument("--wait-s", type=float, default=DEFAULT_WAIT_S, help="how long to wait for both pages")
-    p.set_defaults(handler=_command)
-
-
-def _command(args: argparse.Namespace) -> int:
-    for name in ("pattern_s", "still_s", "wait_s", "clip_max_s"):
-        value = getattr(args, name)
-        if value is not None and not 0 <= value <= 3600:
-            raise UserError("must be between 0 and 3600 seconds", where="--" + name.replace("_", "-"))
-    if not args.screens.startswith("browser"):
-        raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
-    options = CheckOptions(scenario=args.scenario, screens=args.screens, pattern_s=args.pattern_s,
-                           still_s=args.still_s, clip_max_s=args.clip_max_s, wait_s=args.wait_s)
-    from runtime.core.clock import run_with_clock
-
-    result = run_with_clock(lambda: check_screens(options), virtual=False)
-    if result.interrupted:
-        print(f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
-              file=sys.stderr, flush=True)
-        return EXIT_INTERRUPTED
-    for problem in result.problems:
-        print(f"problem: {problem}", flush=True)
-    print("screens check: " + ("ok" if not result.problems else f"{len(result.problems)} problem(s)"), flush=True)
-    return 0 if not result.problems else 1
-
-
-async def check_screens(options: CheckOptions) -> CheckResult:
+async def check_screens(story: Any, options: CheckOptions, *, brightness: float, jatt_sound: str) -> CheckResult:
+    """Check both pages with the media of `story` (a loaded story, `runtime.provider.story.LoadedStory`),
+    served with the scenario's screen settings `brightness` and `jatt_sound`."""
     from runtime.screens.browser import BrowserScreens, EventCollector, parse_screens_address
     from runtime.core.clock import SessionClock
-    from runtime.provider.scenario import load_scenario
 
-    loaded = load_scenario(options.scenario)
-    story = getattr(loaded, "story", None)
-    if story is None:
-        raise UserError("this scenario has no story whose media could be checked", file=options.scenario)
     host, port = parse_screens_address(options.screens)
-    settings = loaded.scenario.screens
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
-    backend = BrowserScreens(clock=clock, host=host, port=port, story=story, brightness=settings.brightness,
-                             jatt_sound=settings.jatt_sound)
+    backend = BrowserScreens(clock=clock, host=host, port=port, story=story, brightness=brightness,
+                             jatt_sound=jatt_sound)
     with _StopOnSignals() as stop:
         await backend.start()
         events = EventCollector(backend).start()
@@ -144,12 +105,6 @@ class _StopOnSignals:
         print(f"\nnao-session: {name}: blanking the screens…", file=sys.stderr, flush=True)
         if self._work is not None:
             self._work.cancel()
-
-
-def _blank_summary(result: CheckResult) -> str:
-    if result.unblanked:
-        return f"the {' and '.join(result.unblanked)} screen did not confirm black"
-    return "both screens black"
 
 
 class _Check:

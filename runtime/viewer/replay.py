@@ -1,5 +1,5 @@
-"""`nao-session replay LOG.mcap`: a logged session in rerun, through the live view's own code
-(`runtime/viewer/convert.py`).
+"""A logged session in rerun, through the live view's own code (`runtime/viewer/convert.py`); the
+command `nao-session replay LOG.mcap` is in `runtime/cli/log_commands.py`.
 
 The events are read back with `runtime.log.recorder.read_log` (which salvages what it can from a
 log whose writer was killed) and fed to the same `EventConverter` and `RerunWriter` as the live
@@ -7,7 +7,6 @@ view, so a replay shows exactly what the live viewer showed (or would have shown
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from dataclasses import dataclass
@@ -60,36 +59,3 @@ def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect:
     stream.disconnect()
     return ReplayResult(session_id, len(contents.events), writer.rows, time.perf_counter() - started,
                         contents.damaged, contents.damage, save, problems)
-
-
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("replay", help="replay a session log (MCAP) in rerun: to an .rrd file and/or a viewer")
-    p.add_argument("log", type=Path, metavar="LOG.mcap")
-    p.add_argument("--save", type=Path, metavar="OUT.rrd",
-                   help="write a rerun recording (default, when no viewer is asked for: LOG.rrd next to the log)")
-    viewer = p.add_mutually_exclusive_group()
-    viewer.add_argument("--spawn", action="store_true", help="start a rerun viewer and stream to it")
-    viewer.add_argument("--connect", nargs="?", const="", metavar="ADDR",
-                        help="stream to a running viewer (default rerun+http://127.0.0.1:9876/proxy)")
-    p.set_defaults(handler=_replay_command)
-
-
-def _replay_command(args: argparse.Namespace) -> int:
-    if args.log.suffix.lower() != ".mcap" and args.log.exists():
-        raise UserError("expected an MCAP session log (.mcap)", file=args.log)
-    save = args.save
-    if save is None and not args.spawn and args.connect is None:
-        save = args.log.with_suffix(".rrd")
-    if save is not None and save.suffix.lower() != ".rrd":
-        raise UserError(f"the rerun recording should end in .rrd, got {save.name!r}", where="--save")
-    result = replay(args.log, save=save, spawn=args.spawn, connect=args.connect)
-    if result.damaged:
-        print(f"nao-session: warning: {args.log}: the log was not closed properly (its writer was killed?): "
-              f"replaying the {result.events} events that could be read ({result.damage.lstrip('; ')})",
-              file=sys.stderr)
-    for problem in result.problems:
-        print(f"nao-session: warning: rerun: {problem}", file=sys.stderr)
-    where = f" → {result.saved}" if result.saved is not None else ""
-    print(f"replayed session {result.session_id}: {result.events} events, {result.rows} rerun rows"
-          f"{where} in {result.seconds:.2f} s")
-    return 0

@@ -1,0 +1,62 @@
+"""`nao-session screens-check SCENARIO`: the screens check (`runtime.screens.check`) before a child
+comes in.
+
+The scenario is loaded here (`runtime.scenarios`, imported when the command runs) and the check is
+given its story and screen settings, so the screens layer never reads a scenario itself.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from runtime.core.errors import UserError
+from runtime.screens.check import DEFAULT_WAIT_S, CheckOptions, CheckResult, check_screens
+
+EXIT_INTERRUPTED = 130
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")
+    p.add_argument("--pattern-s", type=float, default=5.0, help="seconds the test pattern stays up")
+    p.add_argument("--still-s", type=float, default=2.0, help="seconds each still stays up")
+    p.add_argument("--clip-max-s", type=float, default=None, help="cut each clip after this many seconds")
+    p.add_argument("--wait-s", type=float, default=DEFAULT_WAIT_S, help="how long to wait for both pages")
+    p.set_defaults(handler=_screens_check_command)
+
+
+def _screens_check_command(args: argparse.Namespace) -> int:
+    for name in ("pattern_s", "still_s", "wait_s", "clip_max_s"):
+        value = getattr(args, name)
+        if value is not None and not 0 <= value <= 3600:
+            raise UserError("must be between 0 and 3600 seconds", where="--" + name.replace("_", "-"))
+    if not args.screens.startswith("browser"):
+        raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
+    options = CheckOptions(screens=args.screens, pattern_s=args.pattern_s, still_s=args.still_s,
+                           clip_max_s=args.clip_max_s, wait_s=args.wait_s)
+    from runtime.core.clock import run_with_clock
+    from runtime.scenarios import load_scenario
+
+    loaded = load_scenario(args.scenario)
+    story = getattr(loaded, "story", None)
+    if story is None:
+        raise UserError("this scenario has no story whose media could be checked", file=args.scenario)
+    settings = loaded.scenario.screens
+    result = run_with_clock(lambda: check_screens(story, options, brightness=settings.brightness,
+                                                  jatt_sound=settings.jatt_sound), virtual=False)
+    if result.interrupted:
+        print(f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    for problem in result.problems:
+        print(f"problem: {problem}", flush=True)
+    print("screens check: " + ("ok" if not result.problems else f"{len(result.problems)} problem(s)"), flush=True)
+    return 0 if not result.problems else 1
+
+
+def _blank_summary(result: CheckResult) -> str:
+    if result.unblanked:
+        return f"the {' and '.join(result.unblanked)} screen did not confirm black"
+    return "both screens black"
