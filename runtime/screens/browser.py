@@ -65,6 +65,7 @@ from runtime.screens.spec import DEFAULT_HOST, DEFAULT_PORT, StoryMedia
 if TYPE_CHECKING:
     from aiohttp import web
 
+
 TOKEN_ENV = "NAO_SCREENS_TOKEN"
 CLOSE_REPLACED = 4001          # a newer page took this screen: the old page must not reconnect
 CLOSE_STALE = 4002             # an older connection attempt of the page already attached
