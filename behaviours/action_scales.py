@@ -3,13 +3,14 @@
 `ActionScale.perform(level, ctx)` executes one action on the robot and screens and returns
 when it has finished executing (the moment the trial's timeout starts).
 """
+
 from __future__ import annotations
 
 import asyncio
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any, Literal
+from typing import Any
 
 from runtime.robots.port import Robot
 from runtime.screens.port import Screens
@@ -32,9 +33,9 @@ class ActionContext:
 
     robot: Robot
     screens: Screens
-    target_screen: str          # "left" | "right"
+    target_screen: str  # "left" | "right"
     child_name: str
-    clip: str                   # the part's clip, for the video elements
+    clip: str  # the part's clip, for the video elements
     clip_loops: bool = False
     speech_options: dict[str, Any] | None = None
 
@@ -62,9 +63,15 @@ class ActionScale:
         if spec.point:
             together.append(ctx.robot.point(ctx.place(spec.point), arm=_arm_towards(ctx.target_screen)))
         if spec.video:
-            together.append(ctx.screens.clip(ctx.target_screen, ctx.clip, muted=spec.video == "muted",
-                                             loop=ctx.clip_loops,
-                                             sound="localised" if spec.video == "localised_sound" else "none"))
+            together.append(
+                ctx.screens.clip(
+                    ctx.target_screen,
+                    ctx.clip,
+                    muted=spec.video == "muted",
+                    loop=ctx.clip_loops,
+                    sound="localised" if spec.video == "localised_sound" else "none",
+                )
+            )
         if spec.lights:
             together.append(ctx.robot.leds(spec.lights, color="white", duration_s=1.0))
         if spec.wave:

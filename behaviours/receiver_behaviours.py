@@ -7,6 +7,7 @@ behavioural-channel vector (§4.3.4) and its *beats* — lists of robot actions 
 time, one beat after the other. `perform_blend()` runs the behaviours selected for a task at the
 same time (SNACK blends LANG and PNT), through the `Robot` facade so every command is logged.
 """
+
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable, Sequence
@@ -16,8 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from behaviours.action_scales import run_together
-from runtime.core.errors import UserError
 from runtime.adossim.gbs import check_channels
+from runtime.core.errors import UserError
 from runtime.robots.port import PLACES, Robot
 
 FEATURES = ("RNA", "RJA", "LANG", "PNT")
@@ -27,8 +28,12 @@ VALUES = (0, 1, 2, 3)
 
 # Table 5.1: the therapist's actions, as (task, level).
 ACTIONS: dict[str, tuple[str, int]] = {
-    "name_therapist": ("NAME", 1), "name_familiar": ("NAME", 2), "touch": ("NAME", 3),
-    "look": ("JATT", 1), "look_at_that": ("JATT", 2), "object_sound": ("JATT", 3),
+    "name_therapist": ("NAME", 1),
+    "name_familiar": ("NAME", 2),
+    "touch": ("NAME", 3),
+    "look": ("JATT", 1),
+    "look_at_that": ("JATT", 2),
+    "object_sound": ("JATT", 3),
     "snack": ("SNACK", 1),
 }
 SPECIAL_TARGETS = {"$caller": "NAME", "$snack": "SNACK", "$sound": "JATT"}
@@ -88,6 +93,7 @@ class BehaviourLibrary:
 
 # --- loading ---------------------------------------------------------------------------------------
 
+
 def default_behaviours_path() -> Path:
     return Path(str(resources.files("behaviours").joinpath("receiver_behaviours.toml")))
 
@@ -131,7 +137,7 @@ def _require(entry: dict[str, Any], key: str, kind: type | tuple[type, ...], whe
     if key not in entry:
         raise _EntryError("required key is missing", f"{where}.{key}")
     value = entry[key]
-    if not isinstance(value, kind) or isinstance(value, bool) and kind is int:
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is int):
         raise _EntryError(f"wrong type {type(value).__name__}", f"{where}.{key}")
     return value
 
@@ -151,8 +157,9 @@ def _parse_behaviour(entry: dict[str, Any], where: str) -> ReceiverBehaviour:
     for i, trigger in enumerate(triggers):
         if ACTIONS.get(trigger, ("", 0))[0] != task:
             allowed = [a for a, (t, _) in ACTIONS.items() if t == task]
-            raise _EntryError(f"{trigger!r} is not an action of task {task} ({', '.join(allowed)})",
-                              f"{where}.triggers[{i}]")
+            raise _EntryError(
+                f"{trigger!r} is not an action of task {task} ({', '.join(allowed)})", f"{where}.triggers[{i}]"
+            )
     if not triggers:
         raise _EntryError("a behaviour needs at least one trigger", f"{where}.triggers")
     attempt = entry.get("respond_at_attempt", 1)
@@ -166,9 +173,17 @@ def _parse_behaviour(entry: dict[str, Any], where: str) -> ReceiverBehaviour:
     thesis = entry.get("thesis", False)
     if not isinstance(thesis, bool):
         raise _EntryError("must be true or false", f"{where}.thesis")
-    return ReceiverBehaviour(id=behaviour_id, feature=feature, value=value,
-                             description=str(entry.get("description", "")), triggers=triggers,
-                             respond_at_attempt=attempt, channels=channels, beats=beats, thesis=thesis)
+    return ReceiverBehaviour(
+        id=behaviour_id,
+        feature=feature,
+        value=value,
+        description=str(entry.get("description", "")),
+        triggers=triggers,
+        respond_at_attempt=attempt,
+        channels=channels,
+        beats=beats,
+        thesis=thesis,
+    )
 
 
 def _beats(raw: list[Any], task: str, triggers: tuple[str, ...], where: str) -> tuple[tuple[dict[str, Any], ...], ...]:
@@ -184,7 +199,7 @@ def _beats(raw: list[Any], task: str, triggers: tuple[str, ...], where: str) -> 
 
 def _action(action: Any, task: str, triggers: tuple[str, ...], where: str) -> dict[str, Any]:
     if not isinstance(action, dict):
-        raise _EntryError("an action is an inline table such as {look_at = \"object\"}", where)
+        raise _EntryError('an action is an inline table such as {look_at = "object"}', where)
     ops = ["random_gaze"] if "random_gaze" in action else [k for k in action if k in _OPS]
     if len(ops) != 1:
         raise _EntryError(f"an action has exactly one of {', '.join(_OPS)}", where)
@@ -234,11 +249,10 @@ def _check_target(target: Any, task: str, triggers: tuple[str, ...], where: str)
             if SPECIAL_TARGETS[target] != task:
                 raise _EntryError(f"{target} only exists in task {SPECIAL_TARGETS[target]}", where)
             if target == "$sound" and set(triggers) != {"object_sound"}:
-                raise _EntryError("$sound needs a sound: use it only with triggers = [\"object_sound\"]", where)
+                raise _EntryError('$sound needs a sound: use it only with triggers = ["object_sound"]', where)
             return
         if target not in PLACES:
-            raise _EntryError(f"unknown place {target!r} (places: {', '.join(PLACES)}, $caller, $snack, $sound)",
-                              where)
+            raise _EntryError(f"unknown place {target!r} (places: {', '.join(PLACES)}, $caller, $snack, $sound)", where)
         return
     if not isinstance(target, dict):
         raise _EntryError("a target is a place name or an inline table", where)
@@ -272,15 +286,16 @@ def _check_library(behaviours: tuple[ReceiverBehaviour, ...], path: Path) -> Non
 
 # --- performing ------------------------------------------------------------------------------------
 
+
 @dataclass
 class ResponseContext:
     """What a response needs to know: who called, where the sound was, which snack, the places."""
 
     robot: Robot
     sleep: Callable[[float], Awaitable[None]]
-    places: dict[str, Angles]                 # calibration: yaw (left +), pitch (down +), degrees
+    places: dict[str, Angles]  # calibration: yaw (left +), pitch (down +), degrees
     snack: str = "snack_left"
-    caller: str | None = None                 # "familiar" | "therapist"
+    caller: str | None = None  # "familiar" | "therapist"
     sound_azimuth: float | None = None
     random_gazes: dict[str, list[Angles]] = field(default_factory=dict)
     speech: dict[str, Any] = field(default_factory=dict)
@@ -324,7 +339,8 @@ def draw_random_gazes(behaviours: Sequence[ReceiverBehaviour], rng: Any) -> dict
                 (y0, y1), (p0, p1) = action.get("yaw", [0, 0]), action.get("pitch", [0, 0])
                 gazes.setdefault(behaviour.id, []).extend(
                     (round(float(rng.uniform(y0, y1)), 1), round(float(rng.uniform(p0, p1)), 1))
-                    for _ in range(int(action["random_gaze"])))
+                    for _ in range(int(action["random_gaze"]))
+                )
     return gazes
 
 
@@ -359,4 +375,3 @@ async def _act(action: dict[str, Any], ctx: ResponseContext, gazes: Any) -> None
         await ctx.sleep(float(action["hold"]))
     else:
         await robot.leds(action["leds"], color=action.get("color", "white"), duration_s=0.3)
-

@@ -3,6 +3,7 @@
 Gestures alternate randomly between the left and right hand; the breathing idle (weight shifts,
 about 30 per minute) runs underneath and is switched on by the session while it tells the story.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,8 +14,9 @@ from runtime.robots.port import Robot
 STORYTELLER_GESTURES = ("explain", "open_hand", "present", "enumerate")
 
 
-async def tell_line(robot: Robot, text: str, rng: np.random.Generator, *, speed: float = 100.0,
-                    gesture_probability: float = 0.7) -> None:
+async def tell_line(
+    robot: Robot, text: str, rng: np.random.Generator, *, speed: float = 100.0, gesture_probability: float = 0.7
+) -> None:
     """Say one line, with a storyteller gesture of a randomly chosen hand most of the time."""
     jobs = [robot.say(text, speed=speed)]
     if rng.random() < gesture_probability:

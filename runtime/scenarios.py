@@ -3,6 +3,7 @@
 
 The one place that knows every kind; the session itself knows none (`runtime.session.contracts`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,6 +25,7 @@ def load_scenario(path: Path) -> Program:
     if kind == "receiver":  # the reversed tasks (robot as a simulated child)
         return load_receiver(path, raw)
     if kind != "storytelling":
-        raise UserError(f"unknown scenario kind {kind!r}: expected 'storytelling' or 'receiver'",
-                        file=path, where="kind")
+        raise UserError(
+            f"unknown scenario kind {kind!r}: expected 'storytelling' or 'receiver'", file=path, where="kind"
+        )
     return load_storytelling(path, raw)

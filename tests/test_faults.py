@@ -260,7 +260,14 @@ def soak(n: int, log_dir: Path, warmup: int = 50) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_soak_back_to_back_sessions_flat_memory(tmp_path: Path) -> None:
-    figures = soak(SOAK_SESSIONS, tmp_path)
+    # In a fresh interpreter: the process's RSS is the measure, and a pytest-xdist worker holds
+    # whatever its earlier tests left running (threads of libqi, browsers), which allocate meanwhile.
+    code = (f"import json, sys; sys.path[:0] = [{str(REPO)!r}, {str(REPO / 'tests')!r}]\n"
+            "from pathlib import Path\nfrom tests.test_faults import soak\n"
+            f"print(json.dumps(soak({SOAK_SESSIONS}, Path({str(tmp_path)!r}))))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    figures = json.loads(done.stdout.splitlines()[-1])
     print("soak:", json.dumps(figures))
     assert len(list(tmp_path.glob("*.mcap"))) == SOAK_SESSIONS
     assert figures["live_objects_at_end"] - figures["live_objects_after_warmup"] < 100, figures

@@ -15,6 +15,7 @@ Codes are mapped to algorithm scores 0–2 before summing: 0, 1, 2 stay, 3 and 4
 'values greater than 2 all count the same'); the special codes 7, 8, 9 count 0, as on the ADOS-2
 algorithm forms. Sampled vectors never contain special codes.
 """
+
 from __future__ import annotations
 
 import csv
@@ -293,7 +294,9 @@ def _int_cell(text: str, column: str, path: Path, line: int, lo: int, hi: int) -
     try:
         value = int(text.strip())
     except ValueError:
-        raise UserError(f"{column} must be a whole number, not {text.strip()!r}", file=path, where=f"line {line}, column {column}") from None
+        raise UserError(
+            f"{column} must be a whole number, not {text.strip()!r}", file=path, where=f"line {line}, column {column}"
+        ) from None
     if not lo <= value <= hi:
         raise UserError(f"{column} {value} is outside {lo}–{hi}", file=path, where=f"line {line}, column {column}")
     return value
@@ -306,13 +309,21 @@ def load_severity_table(path: str | Path) -> SeverityTable:
         text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise UserError(f"cannot read severity conversion table: {exc.strerror}", file=path) from None
-    lines = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip() and not line.lstrip().startswith("#")]
+    lines = [
+        (n, line)
+        for n, line in enumerate(text.splitlines(), start=1)
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
     if not lines:
         raise UserError("empty severity conversion table", file=path)
     header_line, header = lines[0]
     columns = [c.strip().lower() for c in next(csv.reader([header]))]
     if sorted(columns) != sorted(SEVERITY_COLUMNS):
-        raise UserError(f"columns must be {', '.join(SEVERITY_COLUMNS)} (got {', '.join(columns)})", file=path, where=f"line {header_line}")
+        raise UserError(
+            f"columns must be {', '.join(SEVERITY_COLUMNS)} (got {', '.join(columns)})",
+            file=path,
+            where=f"line {header_line}",
+        )
     rows: list[SeverityRow] = []
     for n, line in lines[1:]:
         cells = next(csv.reader([line]))
@@ -321,7 +332,9 @@ def load_severity_table(path: str | Path) -> SeverityTable:
         cell = dict(zip(columns, cells))
         language = cell["language"].strip().lower()
         if language not in LANGUAGES:
-            raise UserError(f"language must be 'none' or 'some', not {language!r}", file=path, where=f"line {n}, column language")
+            raise UserError(
+                f"language must be 'none' or 'some', not {language!r}", file=path, where=f"line {n}, column language"
+            )
         r = SeverityRow(
             language,
             _int_cell(cell["age_min"], "age_min", path, n, 0, 120),
@@ -335,10 +348,14 @@ def load_severity_table(path: str | Path) -> SeverityTable:
         for other in rows:
             if (
                 other.language == r.language
-                and other.age_min <= r.age_max and r.age_min <= other.age_max
-                and other.total_min <= r.total_max and r.total_min <= other.total_max
+                and other.age_min <= r.age_max
+                and r.age_min <= other.age_max
+                and other.total_min <= r.total_max
+                and r.total_min <= other.total_max
             ):
-                raise UserError("overlaps an earlier row for the same language, ages and totals", file=path, where=f"line {n}")
+                raise UserError(
+                    "overlaps an earlier row for the same language, ages and totals", file=path, where=f"line {n}"
+                )
         rows.append(r)
     return SeverityTable(tuple(rows), str(path))
 

@@ -21,6 +21,7 @@ entry point of the receiver scenario's ``--profile sampled:MODEL.json[,total=A-B
 
 numpy is imported at module level (it is light); scipy only inside the functions that need it.
 """
+
 from __future__ import annotations
 
 import csv
@@ -103,14 +104,26 @@ def _parse_code(text: str, label: str, max_code: int, path: Path, line: int) -> 
     try:
         number = float(token)
     except ValueError:
-        raise UserError(f"{token!r} is not an ADOS code (whole number 0–{max_code}, a special code 7/8/9, or blank)", file=path, where=where) from None
+        raise UserError(
+            f"{token!r} is not an ADOS code (whole number 0–{max_code}, a special code 7/8/9, or blank)",
+            file=path,
+            where=where,
+        ) from None
     if not math.isfinite(number) or number != int(number):
-        raise UserError(f"{token!r} is not a whole number: ADOS codes are 0–{max_code} (or special 7/8/9, or blank)", file=path, where=where)
+        raise UserError(
+            f"{token!r} is not a whole number: ADOS codes are 0–{max_code} (or special 7/8/9, or blank)",
+            file=path,
+            where=where,
+        )
     code = int(number)
     if code in ados.SPECIAL_CODES and code > max_code:
         return code
     if not 0 <= code <= max_code:
-        raise UserError(f"code {code} is out of range: {label} takes 0–{max_code} (table A.3) or a special code 7/8/9", file=path, where=where)
+        raise UserError(
+            f"code {code} is out of range: {label} takes 0–{max_code} (table A.3) or a special code 7/8/9",
+            file=path,
+            where=where,
+        )
     return code
 
 
@@ -162,7 +175,9 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
     except UnicodeDecodeError:
         raise UserError("not a text (UTF-8) CSV file", file=path) from None
     all_lines = text.splitlines()
-    lines = [(n, line) for n, line in enumerate(all_lines, start=1) if line.strip() and not line.lstrip().startswith("#")]
+    lines = [
+        (n, line) for n, line in enumerate(all_lines, start=1) if line.strip() and not line.lstrip().startswith("#")
+    ]
     comments = [line for line in all_lines if line.lstrip().startswith("#")]
     if not lines:
         raise UserError("empty clinic table: expected a header of table A.3 labels, then one child a row", file=path)
@@ -175,7 +190,9 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
     for n, line in lines[1:]:
         cells = next(csv.reader([line], delimiter=delimiter))
         if len(cells) != len(columns):
-            raise UserError(f"{len(cells)} cells, but the header has {len(columns)} columns", file=path, where=f"line {n}")
+            raise UserError(
+                f"{len(cells)} cells, but the header has {len(columns)} columns", file=path, where=f"line {n}"
+            )
         rows.append([_parse_code(cells[i], label, mx, path, n) for i, label, mx in zip(feature_idx, labels, max_codes)])
     if len(rows) < MIN_CHILDREN:
         raise UserError(
@@ -185,7 +202,9 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
         )
     order = sorted(range(len(labels)), key=lambda k: ados.LABELS.index(labels[k]))  # table A.3 order
     codes = np.array(rows, dtype=np.int16)[:, order]
-    return ClinicTable(tuple(labels[k] for k in order), codes, tuple(ignored), str(path), _says_synthetic(path, comments))
+    return ClinicTable(
+        tuple(labels[k] for k in order), codes, tuple(ignored), str(path), _says_synthetic(path, comments)
+    )
 
 
 @dataclass(frozen=True)
@@ -221,7 +240,9 @@ def replace_missing(table: ClinicTable, seed: int | None = 0) -> tuple[np.ndarra
         if not bad.any():
             continue
         if bad.all():
-            raise UserError(f"column {label} has no valid code at all (only blanks or special codes)", file=table.source)
+            raise UserError(
+                f"column {label} has no valid code at all (only blanks or special codes)", file=table.source
+            )
         n_blank = int((column < 0).sum())
         if n_blank:
             blanks[label] = n_blank
@@ -316,8 +337,14 @@ def _correlations(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]
     return corr(x), corr(np.apply_along_axis(rankdata, 0, x)), constant
 
 
-def fit_model(codes: np.ndarray, labels: Sequence[str], *, preprocessing: dict[str, Any] | None = None, source: str = "",
-              synthetic: bool = False) -> ProfileModel:
+def fit_model(
+    codes: np.ndarray,
+    labels: Sequence[str],
+    *,
+    preprocessing: dict[str, Any] | None = None,
+    source: str = "",
+    synthetic: bool = False,
+) -> ProfileModel:
     """Marginals and correlations of complete codes (n, M) whose columns are table A.3 `labels`."""
     codes = np.asarray(codes)
     labels = tuple(labels)
@@ -327,8 +354,15 @@ def fit_model(codes: np.ndarray, labels: Sequence[str], *, preprocessing: dict[s
         marginals.append(tuple(float(c) / codes.shape[0] for c in counts))
     pearson, spearman, constant = _correlations(codes)
     return ProfileModel(
-        labels, tuple(marginals), pearson, spearman, int(codes.shape[0]),
-        tuple(labels[j] for j in constant), preprocessing or {}, source, synthetic,
+        labels,
+        tuple(marginals),
+        pearson,
+        spearman,
+        int(codes.shape[0]),
+        tuple(labels[j] for j in constant),
+        preprocessing or {},
+        source,
+        synthetic,
     )
 
 
@@ -357,7 +391,9 @@ class FitResult:
                     lines.append(f"  {label}: {', '.join(parts)}")
             heavy = [lb for lb in t.labels if (p.blanks.get(lb, 0) + sum(p.special.get(lb, {}).values())) > 0.2 * t.n]
             if heavy:
-                lines.append(f"warning: more than 20% replaced in {', '.join(heavy)}: their correlations are diluted towards 0")
+                lines.append(
+                    f"warning: more than 20% replaced in {', '.join(heavy)}: their correlations are diluted towards 0"
+                )
         else:
             lines.append("no blanks or special codes")
         if self.model.constant:
@@ -369,7 +405,9 @@ def fit_csv(path: str | Path, *, seed: int | None = 0) -> FitResult:
     """Read a clinic CSV, apply §4.2.1's handling, and fit the model (marginals + correlations)."""
     table = read_clinic_csv(path)
     codes, prep = replace_missing(table, seed)
-    model = fit_model(codes, table.labels, preprocessing=prep.as_json(), source=Path(path).name, synthetic=table.synthetic)
+    model = fit_model(
+        codes, table.labels, preprocessing=prep.as_json(), source=Path(path).name, synthetic=table.synthetic
+    )
     return FitResult(model, table, prep)
 
 
@@ -381,8 +419,14 @@ def _matrix(value: Any, m: int, path: Path, key: str) -> np.ndarray:
         raise UserError(f"{key} is not a numeric matrix", file=path, where=key) from None
     if array.shape != (m, m) or not np.all(np.isfinite(array)):
         raise UserError(f"{key} must be a {m}×{m} matrix of numbers", file=path, where=key)
-    if not np.allclose(array, array.T, atol=1e-9) or not np.allclose(np.diag(array), 1) or np.abs(array).max() > 1 + 1e-9:
-        raise UserError(f"{key} is not a correlation matrix (symmetric, unit diagonal, entries in [-1, 1])", file=path, where=key)
+    if (
+        not np.allclose(array, array.T, atol=1e-9)
+        or not np.allclose(np.diag(array), 1)
+        or np.abs(array).max() > 1 + 1e-9
+    ):
+        raise UserError(
+            f"{key} is not a correlation matrix (symmetric, unit diagonal, entries in [-1, 1])", file=path, where=key
+        )
     return array
 
 
@@ -396,7 +440,10 @@ def load_model(path: str | Path) -> ProfileModel:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"not a JSON profile model ({exc})", file=path) from None
     if not isinstance(data, dict) or data.get("format") != MODEL_FORMAT:
-        raise UserError(f"not a profile model (expected \"format\": \"{MODEL_FORMAT}\"; make one with `nao-session profiles fit`)", file=path)
+        raise UserError(
+            f'not a profile model (expected "format": "{MODEL_FORMAT}"; make one with `nao-session profiles fit`)',
+            file=path,
+        )
     if data.get("version") != MODEL_VERSION:
         raise UserError(f"unsupported model version {data.get('version')!r}", file=path, where="version")
     features = data.get("features")
@@ -410,8 +457,15 @@ def load_model(path: str | Path) -> ProfileModel:
         label = f["label"]
         p = f.get("marginal")
         mx = ados.feature(label).max_code
-        if not isinstance(p, list) or len(p) != mx + 1 or not all(isinstance(x, (int, float)) and x >= 0 for x in p) or abs(sum(p) - 1) > 1e-6:
-            raise UserError(f"marginal of {label} must be {mx + 1} probabilities summing to 1", file=path, where=f"{where}.marginal")
+        if (
+            not isinstance(p, list)
+            or len(p) != mx + 1
+            or not all(isinstance(x, (int, float)) and x >= 0 for x in p)
+            or abs(sum(p) - 1) > 1e-6
+        ):
+            raise UserError(
+                f"marginal of {label} must be {mx + 1} probabilities summing to 1", file=path, where=f"{where}.marginal"
+            )
         if label in labels:
             raise UserError(f"{label} appears twice", file=path, where=where)
         labels.append(label)
@@ -422,8 +476,15 @@ def load_model(path: str | Path) -> ProfileModel:
     n = data.get("n_children")
     source, synthetic = _read_provenance(data.get("provenance"), path)
     return ProfileModel(
-        tuple(labels), tuple(marginals), correlation, spearman, int(n) if isinstance(n, int) else 0,
-        tuple(data.get("constant_features", [])), data.get("preprocessing", {}), source, synthetic,
+        tuple(labels),
+        tuple(marginals),
+        correlation,
+        spearman,
+        int(n) if isinstance(n, int) else 0,
+        tuple(data.get("constant_features", [])),
+        data.get("preprocessing", {}),
+        source,
+        synthetic,
     )
 
 
@@ -431,8 +492,14 @@ def _read_provenance(value: Any, path: Path) -> tuple[str, bool]:
     """(source CSV name, synthetic) of a model's provenance note; models written before it have none."""
     if value is None:
         return "", False
-    if not isinstance(value, dict) or not isinstance(value.get("source", ""), str) or not isinstance(value.get("synthetic", False), bool):
-        raise UserError('provenance must be {"source": "CSV name", "synthetic": true|false}', file=path, where="provenance")
+    if (
+        not isinstance(value, dict)
+        or not isinstance(value.get("source", ""), str)
+        or not isinstance(value.get("synthetic", False), bool)
+    ):
+        raise UserError(
+            'provenance must be {"source": "CSV name", "synthetic": true|false}', file=path, where="provenance"
+        )
     return value.get("source", ""), value.get("synthetic", False)
 
 
@@ -458,7 +525,12 @@ def bvn_cdf(h: np.ndarray, k: np.ndarray, rho: np.ndarray) -> np.ndarray:
     r = rho[mid]
     s = np.sqrt((1.0 - r) * (1.0 + r))
     beta = np.where(hm * km > 0, 0.0, 0.5)
-    out[mid] = 0.5 * (ndtr(hm) + ndtr(km)) - owens_t(hm, (km - r * hm) / (hm * s)) - owens_t(km, (hm - r * km) / (km * s)) - beta
+    out[mid] = (
+        0.5 * (ndtr(hm) + ndtr(km))
+        - owens_t(hm, (km - r * hm) / (hm * s))
+        - owens_t(km, (hm - r * km) / (km * s))
+        - beta
+    )
     return np.clip(out, 0.0, 1.0)
 
 
@@ -476,7 +548,9 @@ def _moments(marginal: np.ndarray) -> tuple[float, float]:
     return mean, float(np.sqrt(max(((values - mean) ** 2) @ marginal, 0.0)))
 
 
-def nearest_correlation(a: np.ndarray, *, tol: float = 1e-10, max_iter: int = 1000, eig_floor: float = 1e-8) -> np.ndarray:
+def nearest_correlation(
+    a: np.ndarray, *, tol: float = 1e-10, max_iter: int = 1000, eig_floor: float = 1e-8
+) -> np.ndarray:
     """Nearest correlation matrix (Higham 2002, alternating projections with Dykstra's correction),
     then eigenvalues floored at ``eig_floor × the largest`` and the diagonal rescaled to 1, as
     ``Matrix::nearPD(corr = TRUE)`` does, so the result is strictly positive definite."""
@@ -525,7 +599,9 @@ class MeanMappingParams:
         }
 
 
-def _pair_covariance_grid(ti: np.ndarray, tj: np.ndarray, fi: np.ndarray, fj: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def _pair_covariance_grid(
+    ti: np.ndarray, tj: np.ndarray, fi: np.ndarray, fj: np.ndarray, grid: np.ndarray
+) -> np.ndarray:
     """Cov(X_i, X_j) of the discretised pair for every latent correlation in `grid`, for a stack of
     pairs: ti (P, a), tj (P, b), fi (P, a), fj (P, b) → (P, G). Uses Cov = Σ_cd Φ2(t_c, t_d; r) − F_c F_d."""
     h = np.clip(ti, -9.0, 9.0)[:, :, None, None]
@@ -535,7 +611,9 @@ def _pair_covariance_grid(ti: np.ndarray, tj: np.ndarray, fi: np.ndarray, fj: np
     return phi2.sum(axis=(1, 2)) - (fi.sum(axis=1) * fj.sum(axis=1))[:, None]
 
 
-def mean_mapping_params(correlation: np.ndarray, marginals: Sequence[np.ndarray], labels: Sequence[str]) -> MeanMappingParams:
+def mean_mapping_params(
+    correlation: np.ndarray, marginals: Sequence[np.ndarray], labels: Sequence[str]
+) -> MeanMappingParams:
     """Steps 1 and 2 of mean mapping: thresholds, and the latent correlation matrix by interpolation."""
     m = len(marginals)
     marginals = tuple(np.asarray(p, float) / np.sum(p) for p in marginals)
@@ -573,8 +651,15 @@ def mean_mapping_params(correlation: np.ndarray, marginals: Sequence[np.ndarray]
         change = float(np.abs(fixed - latent).max())
         latent, repaired = fixed, True
     return MeanMappingParams(
-        tuple(labels), marginals, cuts, latent, np.linalg.cholesky(latent), np.asarray(correlation, float),
-        tuple(clipped), repaired, change,
+        tuple(labels),
+        marginals,
+        cuts,
+        latent,
+        np.linalg.cholesky(latent),
+        np.asarray(correlation, float),
+        tuple(clipped),
+        repaired,
+        change,
     )
 
 
@@ -664,7 +749,9 @@ class TotalRange:
 
     def columns(self, labels: Sequence[str]) -> list[int]:
         """Indices of the features ψ reads (lets `db_mms` draw the others only for accepted vectors)."""
-        needed = set(ados.algorithm_items(ados.UNION) if self.language == "auto" else ados.algorithm_items(self.language))
+        needed = set(
+            ados.algorithm_items(ados.UNION) if self.language == "auto" else ados.algorithm_items(self.language)
+        )
         if self.language == "auto":
             needed.add("LANG")
         return [j for j, label in enumerate(labels) if label in needed]
@@ -681,14 +768,20 @@ class TotalRange:
             items = ados.algorithm_items(language)
             missing = [x for x in items if x not in support]
             if missing:
-                raise UserError(f"the model lacks {', '.join(missing)}, which the '{language}' algorithm needs for a total")
+                raise UserError(
+                    f"the model lacks {', '.join(missing)}, which the '{language}' algorithm needs for a total"
+                )
         spans = []
         for language in languages:
             items = ados.algorithm_items(language)
-            spans.append((sum(min(int(support[x].min()), 2) for x in items), sum(min(int(support[x].max()), 2) for x in items)))
+            spans.append(
+                (sum(min(int(support[x].min()), 2) for x in items), sum(min(int(support[x].max()), 2) for x in items))
+            )
         if all(hi < self.lo or lo > self.hi for lo, hi in spans):
             reach = ", ".join(f"{a}–{b}" for a, b in spans)
-            raise RareConstraintError(f"ψ is impossible: with these marginals the total can only be {reach}, not {self.lo}–{self.hi}")
+            raise RareConstraintError(
+                f"ψ is impossible: with these marginals the total can only be {reach}, not {self.lo}–{self.hi}"
+            )
 
 
 def parse_total_range(text: str | int | tuple[int, int] | Sequence[int]) -> tuple[int, int]:
@@ -760,7 +853,9 @@ def db_mms(
     labels = params.labels
     if psi is not None and hasattr(psi, "check_reachable"):
         psi.check_reachable(labels, params.marginals)
-    describe = psi.describe() if psi is not None and hasattr(psi, "describe") else ("custom ψ" if psi is not None else None)
+    describe = (
+        psi.describe() if psi is not None and hasattr(psi, "describe") else ("custom ψ" if psi is not None else None)
+    )
     if psi is None:
         chunks = [mean_mapping_sample(params, min(250_000, m - start), rng) for start in range(0, m, 250_000)]
         codes = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
@@ -789,7 +884,8 @@ def db_mms(
                 f"ψ ({describe}) is too rare: {accepted:,} of {drawn:,} draws accepted (rate {rate:.2g}); "
                 f"{m:,} samples would take {how}, over the budget of {max_draws:,}. "
                 "Widen the total range, change the marginals, or raise the budget.",
-                drawn=drawn, accepted=accepted,
+                drawn=drawn,
+                accepted=accepted,
             )
         need = (m - accepted) / rate * 1.2 if rate > 0 else 4 * batch
         batch = int(min(max(need, 20_000), 250_000, max_draws - drawn))
@@ -831,7 +927,9 @@ def _kmeanspp(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarra
     return np.array(centres, dtype=float)
 
 
-def kmeans_l1(points: np.ndarray, k: int, *, trials: int = 100, max_iter: int = 1000, seed: int | None = 0) -> KMeansResult:
+def kmeans_l1(
+    points: np.ndarray, k: int, *, trials: int = 100, max_iter: int = 1000, seed: int | None = 0
+) -> KMeansResult:
     """K-means with L1 distance (so centroids are component-wise medians, as MATLAB's 'cityblock'),
     k-means++ starts (probability ∝ L1 distance), best of `trials` runs."""
     points = np.asarray(points, dtype=float)
@@ -884,7 +982,7 @@ def parse_sampled_profile(spec: str) -> tuple[Path, tuple[int, int] | None]:
     """``sampled:MODEL.json[,total=A-B]`` → (model path, total range or None)."""
     if not spec.startswith("sampled:"):
         raise UserError(f"a sampled profile looks like sampled:MODEL.json[,total=A-B], not {spec!r}")
-    path, *options = spec[len("sampled:"):].split(",")
+    path, *options = spec[len("sampled:") :].split(",")
     if not path:
         raise UserError("sampled: needs a model file, e.g. sampled:clinic.model.json")
     total: tuple[int, int] | None = None

@@ -15,6 +15,7 @@ behaviour per feature, so the graph is k-partite), and GBS returns a maximum cli
 found with networkx. When several cliques are maximum, `rng` picks one (reproducible from the
 session seed); without `rng` the first in a fixed order is taken.
 """
+
 from __future__ import annotations
 
 from collections.abc import Hashable, Sequence
@@ -44,8 +45,9 @@ C = TypeVar("C", bound=Candidate)
 def check_channels(vector: str) -> str:
     """Validate a channel vector such as ``"xpnx"``; raise ValueError naming the problem."""
     if len(vector) != len(CHANNELS) or not set(vector) <= CHANNEL_VALUES:
-        raise ValueError(f"a channel vector is {len(CHANNELS)} letters from x, a, p, n "
-                         f"({', '.join(CHANNELS)}), not {vector!r}")
+        raise ValueError(
+            f"a channel vector is {len(CHANNELS)} letters from x, a, p, n ({', '.join(CHANNELS)}), not {vector!r}"
+        )
     return vector
 
 
@@ -54,7 +56,7 @@ def channels_compatible(a: str, b: str) -> bool:
     return all(frozenset((u, v)) not in FORBIDDEN_PAIRS for u, v in zip(a, b, strict=True))
 
 
-def compatibility_graph(candidates: Sequence[Candidate]) -> "nx.Graph":
+def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph:
     """Vertices: candidate ids (attribute `feature`); edges: compatible pairs of different features."""
     import networkx as nx
 
@@ -62,13 +64,13 @@ def compatibility_graph(candidates: Sequence[Candidate]) -> "nx.Graph":
     for c in candidates:
         graph.add_node(c.id, feature=c.feature)
     for i, a in enumerate(candidates):
-        for b in candidates[i + 1:]:
+        for b in candidates[i + 1 :]:
             if a.feature != b.feature and channels_compatible(a.channels, b.channels):
                 graph.add_edge(a.id, b.id)
     return graph
 
 
-def maximum_cliques(graph: "nx.Graph") -> list[tuple[Hashable, ...]]:
+def maximum_cliques(graph: nx.Graph) -> list[tuple[Hashable, ...]]:
     """Every maximum clique of `graph`, each as a sorted tuple, in sorted order."""
     import networkx as nx
 
@@ -79,7 +81,7 @@ def maximum_cliques(graph: "nx.Graph") -> list[tuple[Hashable, ...]]:
     return sorted({c for c in cliques if len(c) == size}, key=lambda c: tuple(map(str, c)))
 
 
-def gbs(candidates: Sequence[C], rng: "np.random.Generator | None" = None) -> list[C]:
+def gbs(candidates: Sequence[C], rng: np.random.Generator | None = None) -> list[C]:
     """Algorithm 6: one behaviour per feature, all pairwise compatible (a maximum clique).
 
     The result covers every feature among the candidates whenever a fully compatible

@@ -12,6 +12,7 @@ log's assessed `/profile`, the default) or another one given by the caller (the 
 
 numpy and scipy are imported only when a fit runs.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -29,14 +30,14 @@ if TYPE_CHECKING:
     from runtime.log.recorder import LogContents
 
 FIT_OUTCOMES = ("success", "timeout")  # aborted trials were interrupted, not answered
-DEFAULT_FIT_MODES = ("explore",)       # the thesis fitted on Explore-mode trials (§3.5.2)
+DEFAULT_FIT_MODES = ("explore",)  # the thesis fitted on Explore-mode trials (§3.5.2)
 ALL_MODES = ("assess", "therapy", "explore", "optimal")
 
 #: A log's profile per task (JATT → its RJA, NAME → its RNA), or None when the log has none to use.
 ProfileReader = Callable[["LogContents"], "Mapping[str, int] | None"]
 
 
-def assessed_profile(contents: "LogContents") -> dict[str, int] | None:
+def assessed_profile(contents: LogContents) -> dict[str, int] | None:
     """The log's last `/profile` when it was assessed, per task (JATT → RJA, NAME → RNA), else None."""
     records = contents.topic(PROFILE)
     if not records or not records[-1].get("assessed", True):
@@ -48,8 +49,13 @@ def assessed_profile(contents: "LogContents") -> dict[str, int] | None:
     return values  # type: ignore[return-value]
 
 
-def fit_rows(contents: "LogContents", *, modes: Iterable[str], costs: Mapping[str, Sequence[float]],
-             profile: ProfileReader = assessed_profile) -> list[dict[str, Any]]:
+def fit_rows(
+    contents: LogContents,
+    *,
+    modes: Iterable[str],
+    costs: Mapping[str, Sequence[float]],
+    profile: ProfileReader = assessed_profile,
+) -> list[dict[str, Any]]:
     """One row per answered trial of the chosen modes, with the history predictors of SPEC §4.
 
     trial = trials already executed in the instance (0 for the first); cost_before = the sum
@@ -68,20 +74,32 @@ def fit_rows(contents: "LogContents", *, modes: Iterable[str], costs: Mapping[st
         task, level = str(trial["task"]), trial.get("level")
         task_costs = costs[task]
         if not isinstance(level, int) or not 1 <= level <= len(task_costs):
-            raise UserError(f"{task} trial {trial.get('trial')} of instance {trial.get('index')} has level {level!r}, "
-                            f"outside the {len(task_costs)} levels of the cost table", file=contents.path)
+            raise UserError(
+                f"{task} trial {trial.get('trial')} of instance {trial.get('index')} has level {level!r}, "
+                f"outside the {len(task_costs)} levels of the cost table",
+                file=contents.path,
+            )
         earlier = history.setdefault(key, [])
-        rows.append({"task": task, "profile": levels[task], "level": level, "trial": len(earlier),
-                     "cost_before": float(sum(task_costs[a - 1] for a in earlier)),
-                     "repetitions_before": earlier.count(level), "success": trial["outcome"] == "success"})
+        rows.append(
+            {
+                "task": task,
+                "profile": levels[task],
+                "level": level,
+                "trial": len(earlier),
+                "cost_before": float(sum(task_costs[a - 1] for a in earlier)),
+                "repetitions_before": earlier.count(level),
+                "success": trial["outcome"] == "success",
+            }
+        )
         earlier.append(level)
     return rows
 
 
-def _answered_trials(contents: "LogContents") -> Iterable[tuple[tuple[Any, ...], Any, Mapping[str, Any]]]:
+def _answered_trials(contents: LogContents) -> Iterable[tuple[tuple[Any, ...], Any, Mapping[str, Any]]]:
     """(instance key, mode, trial) of every answered JATT/NAME trial (the trial's mode, else its instance's)."""
-    instance_mode = {(i.get("task"), i.get("phase"), i.get("index")): i.get("mode")
-                     for i in contents.topic(TASK_INSTANCE)}
+    instance_mode = {
+        (i.get("task"), i.get("phase"), i.get("index")): i.get("mode") for i in contents.topic(TASK_INSTANCE)
+    }
     for trial in contents.topic(TASK_TRIAL):
         if trial.get("outcome") not in FIT_OUTCOMES or trial.get("task") not in FEATURE_OF_TASK:
             continue
@@ -89,7 +107,7 @@ def _answered_trials(contents: "LogContents") -> Iterable[tuple[tuple[Any, ...],
         yield key, trial.get("mode", instance_mode.get(key)), trial
 
 
-def _answered_by_mode(logs: Sequence["LogContents"], task: str | None = None) -> dict[str, int]:
+def _answered_by_mode(logs: Sequence[LogContents], task: str | None = None) -> dict[str, int]:
     """How many answered trials (of `task`, or of both tasks) each mode has in the logs."""
     counts: dict[str, int] = {}
     for contents in logs:
@@ -100,7 +118,7 @@ def _answered_by_mode(logs: Sequence["LogContents"], task: str | None = None) ->
     return counts
 
 
-def _mode_filter_note(logs: Sequence["LogContents"], modes: Sequence[str], kept: int, task: str | None = None) -> str:
+def _mode_filter_note(logs: Sequence[LogContents], modes: Sequence[str], kept: int, task: str | None = None) -> str:
     """'--modes explore kept 4 of 17 answered JATT trials (assess 6, explore 4, therapy 7); try --modes …'."""
     counts = _answered_by_mode(logs, task)
     what = f"answered {task} trials" if task else "answered trials"
@@ -110,11 +128,16 @@ def _mode_filter_note(logs: Sequence["LogContents"], modes: Sequence[str], kept:
     return f"--modes {','.join(modes)} kept {kept} of {sum(counts.values())} {what}{found}; {hint}"
 
 
-def fit_logs(logs: Sequence["LogContents"], *, models: Sequence[str], modes: Sequence[str],
-             profile: ProfileReader = assessed_profile) -> dict[str, dict[str, "FitResult"]]:
+def fit_logs(
+    logs: Sequence[LogContents],
+    *,
+    models: Sequence[str],
+    modes: Sequence[str],
+    profile: ProfileReader = assessed_profile,
+) -> dict[str, dict[str, FitResult]]:
     """task → model → fit, over every usable trial of the logs."""
-    from runtime.planning import oassistme as planning
     from runtime.analysis.fitting import fit_logistic
+    from runtime.planning import oassistme as planning
 
     study = planning.load_params(None)
     costs = {task: study.task(task).costs for task in FEATURE_OF_TASK}
@@ -122,8 +145,10 @@ def fit_logs(logs: Sequence["LogContents"], *, models: Sequence[str], modes: Seq
     for contents in logs:
         mine = fit_rows(contents, modes=modes, costs=costs, profile=profile)
         if not mine and profile is assessed_profile and assessed_profile(contents) is None:
-            print(f"nao-session: warning: {contents.path} has no assessed profile: its trials are not used",
-                  file=sys.stderr)
+            print(
+                f"nao-session: warning: {contents.path} has no assessed profile: its trials are not used",
+                file=sys.stderr,
+            )
         rows += mine
     fits: dict[str, dict[str, FitResult]] = {}
     for task in FEATURE_OF_TASK:
@@ -152,7 +177,7 @@ def _p_text(p: float) -> str:
     return "<0.001" if p < 1e-3 else f"{p:.3f}"
 
 
-def fit_table(fits: Mapping[str, Mapping[str, "FitResult"]]) -> list[str]:
+def fit_table(fits: Mapping[str, Mapping[str, FitResult]]) -> list[str]:
     """Table 3.3's content: weights β with standard errors, Wald p-values, deviance d, n."""
     lines = []
     for task, by_model in fits.items():
@@ -167,8 +192,9 @@ def fit_table(fits: Mapping[str, Mapping[str, "FitResult"]]) -> list[str]:
     return lines
 
 
-def params_document(fits: Mapping[str, Mapping[str, "FitResult"]], *, logs: int, modes: Sequence[str],
-                    profile_source: str) -> dict[str, Any]:
+def params_document(
+    fits: Mapping[str, Mapping[str, FitResult]], *, logs: int, modes: Sequence[str], profile_source: str
+) -> dict[str, Any]:
     """A parameter file in the format of runtime/planning/study.json (costs stay table 3.2's)."""
     from importlib import resources
 
@@ -176,13 +202,20 @@ def params_document(fits: Mapping[str, Mapping[str, "FitResult"]], *, logs: int,
     tasks = {}
     for task, by_model in fits.items():
         spec = study["tasks"][task]
-        tasks[task] = {"costs": spec["costs"], "cost_se": spec.get("cost_se"),
-                       "models": {model: fit.to_model_json() for model, fit in by_model.items()}}
+        tasks[task] = {
+            "costs": spec["costs"],
+            "cost_se": spec.get("cost_se"),
+            "models": {model: fit.to_model_json() for model, fit in by_model.items()},
+        }
     today = dt.date.today().isoformat()
-    return {"source": f"nao-session fit on {today}: {logs} log(s), modes {', '.join(modes)}, "
-                      f"{profile_source} profiles; costs from table 3.2",
-            "reward": study["reward"], "horizon": study["horizon"], "predictor_order": study["predictor_order"],
-            "tasks": tasks}
+    return {
+        "source": f"nao-session fit on {today}: {logs} log(s), modes {', '.join(modes)}, "
+        f"{profile_source} profiles; costs from table 3.2",
+        "reward": study["reward"],
+        "horizon": study["horizon"],
+        "predictor_order": study["predictor_order"],
+        "tasks": tasks,
+    }
 
 
 def write_params(path: Path, document: Mapping[str, Any]) -> None:

@@ -12,6 +12,7 @@ by MATLAB's glmfit for table 3.3.
 
 scipy is imported inside ``fit_logistic`` only.
 """
+
 from __future__ import annotations
 
 import math
@@ -56,9 +57,14 @@ class FitResult:
 
     def to_model_json(self) -> dict[str, Any]:
         """A model entry for a parameter file (``tasks.<T>.models.<name>`` of study.json)."""
-        return {"predictors": list(self.predictors), "weights": list(self.weights),
-                "standard_errors": list(self.standard_errors), "p_values": list(self.p_values),
-                "deviance": self.deviance, "n": self.n}
+        return {
+            "predictors": list(self.predictors),
+            "weights": list(self.weights),
+            "standard_errors": list(self.standard_errors),
+            "p_values": list(self.p_values),
+            "deviance": self.deviance,
+            "n": self.n,
+        }
 
 
 def model_predictors(model: str | Sequence[str]) -> tuple[str, ...]:
@@ -70,8 +76,10 @@ def model_predictors(model: str | Sequence[str]) -> tuple[str, ...]:
     history = tuple(model)
     unknown = [h for h in history if h not in KNOWN_HISTORY_PREDICTORS]
     if unknown or len(set(history)) != len(history):
-        raise UserError(f"history predictors must be distinct ones of {', '.join(KNOWN_HISTORY_PREDICTORS)}, "
-                        f"got {list(history)}", where="model")
+        raise UserError(
+            f"history predictors must be distinct ones of {', '.join(KNOWN_HISTORY_PREDICTORS)}, got {list(history)}",
+            where="model",
+        )
     return BASE_PREDICTORS + history
 
 
@@ -104,8 +112,9 @@ def _select_task(rows: Iterable[Mapping[str, Any]], task: str | None) -> list[Ma
     return rows
 
 
-def fit_logistic(rows: Iterable[Mapping[str, Any]], model: str | Sequence[str] = "basic", *,
-                 task: str | None = None) -> FitResult:
+def fit_logistic(
+    rows: Iterable[Mapping[str, Any]], model: str | Sequence[str] = "basic", *, task: str | None = None
+) -> FitResult:
     """Fit eq. 3.14 by maximum likelihood on trial rows (of one task, or of ``task``)."""
     from scipy import optimize, special, stats
 
@@ -135,8 +144,9 @@ def fit_logistic(rows: Iterable[Mapping[str, Any]], model: str | Sequence[str] =
         p = special.expit(x @ beta)
         return (x.T * (p * (1.0 - p))) @ x
 
-    res = optimize.minimize(nll, np.zeros(k), jac=grad, hess=hess, method="Newton-CG",
-                            options={"xtol": 1e-12, "maxiter": 500})
+    res = optimize.minimize(
+        nll, np.zeros(k), jac=grad, hess=hess, method="Newton-CG", options={"xtol": 1e-12, "maxiter": 500}
+    )
     beta = res.x
     stationary = bool(res.success) or float(np.max(np.abs(grad(beta)))) <= 1e-6 * n
     converged = stationary and bool(np.all(np.abs(beta) < _SEPARATION_LIMIT))

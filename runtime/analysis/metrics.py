@@ -14,6 +14,7 @@ sequences. `MetricsTable` is an accumulator: `add()` instances, `merge()` tables
 processes (`simulate --jobs`), `rows()` for output; only sums are kept, so it stays small
 however many sessions go in.
 """
+
 from __future__ import annotations
 
 import csv
@@ -30,8 +31,17 @@ TASK_ORDER = TASKS
 WITHIN_EARLY = 2  # "within-2"
 
 #: Columns of `--csv` and keys of `--json`, in order.
-COLUMNS = ("mode", "task", "n", "successes", "within_T_pct", "within_2_pct", "mean_trials",
-           "mean_success_level", "horizon")
+COLUMNS = (
+    "mode",
+    "task",
+    "n",
+    "successes",
+    "within_T_pct",
+    "within_2_pct",
+    "mean_trials",
+    "mean_success_level",
+    "horizon",
+)
 
 
 @dataclass
@@ -57,7 +67,7 @@ class _Cell:
             level = instance.get("success_level")
             self.success_levels += int(level if level is not None else executed[int(trial) - 1])
 
-    def merge(self, other: "_Cell") -> None:
+    def merge(self, other: _Cell) -> None:
         self.n += other.n
         self.successes += other.successes
         self.within_early += other.within_early
@@ -115,12 +125,12 @@ class MetricsTable:
         key = (str(instance.get("mode", "?")), str(instance.get("task", "?")))
         self._cells.setdefault(key, _Cell()).add(instance)
 
-    def add_all(self, instances: Iterable[Mapping[str, Any]]) -> "MetricsTable":
+    def add_all(self, instances: Iterable[Mapping[str, Any]]) -> MetricsTable:
         for instance in instances:
             self.add(instance)
         return self
 
-    def merge(self, other: "MetricsTable") -> "MetricsTable":
+    def merge(self, other: MetricsTable) -> MetricsTable:
         for key, cell in other._cells.items():
             self._cells.setdefault(key, _Cell()).merge(cell)
         return self
@@ -131,17 +141,24 @@ class MetricsTable:
 
     def rows(self) -> list[Metrics]:
         """One row per mode and task, in the study's order (assess, therapy, explore, optimal)."""
-        return [_metrics(mode, task, cell) for (mode, task), cell in sorted(self._cells.items(),
-                                                                            key=lambda kv: _order(kv[0]))]
+        return [
+            _metrics(mode, task, cell)
+            for (mode, task), cell in sorted(self._cells.items(), key=lambda kv: _order(kv[0]))
+        ]
 
 
 def _metrics(mode: str, task: str, cell: _Cell) -> Metrics:
-    return Metrics(mode=mode, task=task, n=cell.n, successes=cell.successes,
-                   within_T_pct=_ratio(cell.successes, cell.n, 100.0),
-                   within_2_pct=_ratio(cell.within_early, cell.n, 100.0),
-                   mean_trials=_ratio(cell.trials, cell.n),
-                   mean_success_level=_ratio(cell.success_levels, cell.successes),
-                   horizon=_horizon_text(cell.horizons))
+    return Metrics(
+        mode=mode,
+        task=task,
+        n=cell.n,
+        successes=cell.successes,
+        within_T_pct=_ratio(cell.successes, cell.n, 100.0),
+        within_2_pct=_ratio(cell.within_early, cell.n, 100.0),
+        mean_trials=_ratio(cell.trials, cell.n),
+        mean_success_level=_ratio(cell.success_levels, cell.successes),
+        horizon=_horizon_text(cell.horizons),
+    )
 
 
 def compute_metrics(instances: Iterable[Mapping[str, Any]]) -> list[Metrics]:
@@ -150,6 +167,7 @@ def compute_metrics(instances: Iterable[Mapping[str, Any]]) -> list[Metrics]:
 
 
 # --- output ----------------------------------------------------------------------------------
+
 
 def write_csv(path: Path, rows: list[Metrics]) -> None:
     """One row per mode and task, the columns of `COLUMNS` (`report --csv`, `simulate --csv`)."""
@@ -186,8 +204,10 @@ def format_table(rows: list[Metrics]) -> list[str]:
         lines.append(f"{label:<{label_width}}{cells}")
     horizons = sorted({r.horizon for r in rows if r.horizon})
     if horizons:
-        lines.append(f"T (horizon of the planned sequences): {', '.join(horizons)}; "
-                     "within-T = within the full sequence (the study's within-4)")
+        lines.append(
+            f"T (horizon of the planned sequences): {', '.join(horizons)}; "
+            "within-T = within the full sequence (the study's within-4)"
+        )
     return lines
 
 

@@ -2,6 +2,7 @@
 
 The keys are made by `runtime.core.security.generate` (zmq is imported only when it runs).
 """
+
 from __future__ import annotations
 
 import argparse

@@ -3,8 +3,9 @@
 The work is done by `runtime.log.inspection`, `runtime.viewer.replay` and `runtime.log.recover`.
 mcap and rerun are imported only when a command runs, so `nao-session --help` stays fast.
 The three commands are not neighbours in `--help`, so this module has one adder per command
-(`add_inspect`, `add_replay`, `add_recover`), each named in `runtime.cli.main.COMMAND_MODULES`.
+(`add_inspect`, `add_replay`, `add_recover`), each listed in `runtime.cli.main.COMMANDS`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,8 +16,8 @@ from pathlib import Path
 from runtime.core.errors import UserError
 from runtime.log.recover import RECOVERED_SUFFIX, recover
 
-
 # --- inspect ----------------------------------------------------------------------------------
+
 
 def add_inspect(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("inspect", help="show a session log's phases, task instances and trials")
@@ -45,15 +46,25 @@ def _inspect_command(args: argparse.Namespace) -> int:
 
 # --- replay -----------------------------------------------------------------------------------
 
+
 def add_replay(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("replay", help="replay a session log (MCAP) in rerun: to an .rrd file and/or a viewer")
     p.add_argument("log", type=Path, metavar="LOG.mcap")
-    p.add_argument("--save", type=Path, metavar="OUT.rrd",
-                   help="write a rerun recording (default, when no viewer is asked for: LOG.rrd next to the log)")
+    p.add_argument(
+        "--save",
+        type=Path,
+        metavar="OUT.rrd",
+        help="write a rerun recording (default, when no viewer is asked for: LOG.rrd next to the log)",
+    )
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument("--spawn", action="store_true", help="start a rerun viewer and stream to it")
-    viewer.add_argument("--connect", nargs="?", const="", metavar="ADDR",
-                        help="stream to a running viewer (default rerun+http://127.0.0.1:9876/proxy)")
+    viewer.add_argument(
+        "--connect",
+        nargs="?",
+        const="",
+        metavar="ADDR",
+        help="stream to a running viewer (default rerun+http://127.0.0.1:9876/proxy)",
+    )
     p.set_defaults(handler=_replay_command)
 
 
@@ -69,24 +80,35 @@ def _replay_command(args: argparse.Namespace) -> int:
         raise UserError(f"the rerun recording should end in .rrd, got {save.name!r}", where="--save")
     result = replay(args.log, save=save, spawn=args.spawn, connect=args.connect)
     if result.damaged:
-        print(f"nao-session: warning: {args.log}: the log was not closed properly (its writer was killed?): "
-              f"replaying the {result.events} events that could be read ({result.damage.lstrip('; ')})",
-              file=sys.stderr)
+        print(
+            f"nao-session: warning: {args.log}: the log was not closed properly (its writer was killed?): "
+            f"replaying the {result.events} events that could be read ({result.damage.lstrip('; ')})",
+            file=sys.stderr,
+        )
     for problem in result.problems:
         print(f"nao-session: warning: rerun: {problem}", file=sys.stderr)
     where = f" → {result.saved}" if result.saved is not None else ""
-    print(f"replayed session {result.session_id}: {result.events} events, {result.rows} rerun rows"
-          f"{where} in {result.seconds:.2f} s")
+    print(
+        f"replayed session {result.session_id}: {result.events} events, {result.rows} rerun rows"
+        f"{where} in {result.seconds:.2f} s"
+    )
     return 0
 
 
 # --- recover ----------------------------------------------------------------------------------
 
+
 def add_recover(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("recover", help="rewrite a damaged log (writer killed) into a valid MCAP")
     p.add_argument("log", type=Path, metavar="DAMAGED.mcap")
-    p.add_argument("-o", "--output", type=Path, metavar="FIXED.mcap", default=None,
-                   help=f"where to write (default: next to it, *{RECOVERED_SUFFIX})")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="FIXED.mcap",
+        default=None,
+        help=f"where to write (default: next to it, *{RECOVERED_SUFFIX})",
+    )
     p.add_argument("--force", action="store_true", help="replace the output file if it exists")
     p.set_defaults(handler=_recover_command)
 
@@ -94,8 +116,10 @@ def add_recover(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-a
 def _recover_command(args: argparse.Namespace) -> int:
     result = recover(args.log, args.output, force=args.force)
     state = "was damaged" if result.was_damaged else "was complete (rewritten anyway)"
-    print(f"{result.source} {state}: wrote {result.messages} messages, {result.metadata} metadata records, "
-          f"{result.attachments} attachments to {result.output}")
+    print(
+        f"{result.source} {state}: wrote {result.messages} messages, {result.metadata} metadata records, "
+        f"{result.attachments} attachments to {result.output}"
+    )
     for note in result.notes:
         print(f"  {note}")
     return 0

@@ -6,37 +6,51 @@ module exposes ``add_commands(subparsers)``, which adds its sub-parsers and sets
 ``handler=<callable(args) -> int>`` on each; a module whose commands are not neighbours in
 `--help` exposes one adder per command instead, named as ``"module:adder"``.
 """
+
 from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import signal
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from runtime import __version__
+from runtime.cli import (
+    keys_commands,
+    log_commands,
+    plan_commands,
+    profiles_commands,
+    report_commands,
+    robot_commands,
+    screens_commands,
+    session_commands,
+)
 from runtime.core.errors import EXIT_USER_ERROR, UserError
 
-# Modules (or "module:adder") that contribute sub-commands, in the order they appear in `--help`.
-COMMAND_MODULES: tuple[str, ...] = (
-    "runtime.cli.session_commands",          # run, demo, validate
-    "runtime.cli.robot_commands",            # fake-robot, naoqi-emulator
-    "runtime.cli.log_commands:add_inspect",  # inspect
-    "runtime.cli.plan_commands",             # plan
-    "runtime.cli.report_commands",           # fit, report, simulate
-    "runtime.cli.profiles_commands",         # profiles
-    "runtime.cli.screens_commands",          # screens-check
-    "runtime.cli.log_commands:add_replay",   # replay
-    "runtime.cli.keys_commands",             # keys
-    "runtime.cli.log_commands:add_recover",  # recover
+Subparsers = argparse._SubParsersAction  # type: ignore[type-arg]
+
+# The sub-commands, in the order they appear in `--help`; each adder adds its sub-parsers and sets
+# `handler=<callable(args) -> int>` on each. The command modules import their heavy libraries
+# inside the handlers, so importing them all here costs little.
+COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
+    session_commands.add_commands,  # run, demo, validate
+    robot_commands.add_commands,  # fake-robot, naoqi-emulator
+    log_commands.add_inspect,  # inspect
+    plan_commands.add_commands,  # plan
+    report_commands.add_commands,  # fit, report, simulate
+    profiles_commands.add_commands,  # profiles
+    screens_commands.add_commands,  # screens-check
+    log_commands.add_replay,  # replay
+    keys_commands.add_commands,  # keys
+    log_commands.add_recover,  # recover
 )
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse that reports bad options with exit code 2 and our one-line style."""
 
-    def error(self, message: str) -> None:  # noqa: D401 - argparse API
+    def error(self, message: str) -> None:
         self.print_usage(sys.stderr)
         print(f"nao-session: error: {message}", file=sys.stderr)
         raise SystemExit(EXIT_USER_ERROR)
@@ -45,17 +59,17 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nao-session", description="Session runtime for NAO in autism therapy research.")
     parser.add_argument("--version", action="version", version=f"nao-session {__version__}")
+    parser.set_defaults(handler=None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for entry in COMMAND_MODULES:
-        name, _, adder = entry.partition(":")
-        getattr(importlib.import_module(name), adder or "add_commands")(sub)
+    for add in COMMANDS:
+        add(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not getattr(args, "handler", None):
+    if args.handler is None:
         parser.print_help()
         return EXIT_USER_ERROR
     try:
@@ -79,6 +93,7 @@ def _sigterm_as_ctrl_c() -> Iterator[None]:
     Commands that drive a robot or screens install their own asyncio handlers for both signals
     while they run (the safe-stop path); this covers the rest, e.g. a virtual-clock session.
     """
+
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 

@@ -2,6 +2,7 @@
 
 numpy and the planner are imported only when the command runs, so `nao-session --help` stays fast.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,9 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--horizon", metavar="T", help="number of trials (default: the parameter file's, 4)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--reward", metavar="R", help="reward of a success (default: the parameter file's, 950)")
-    group.add_argument("--max-failure", metavar="X",
-                       help="choose the smallest R whose optimal sequence fails with probability ≤ X")
+    group.add_argument(
+        "--max-failure", metavar="X", help="choose the smallest R whose optimal sequence fails with probability ≤ X"
+    )
     p.add_argument("--model", default="basic", metavar="MODEL", help=_MODELS_HELP)
     p.add_argument("--params", metavar="FILE", help="parameter file (format of runtime/planning/study.json)")
     p.add_argument("--costs", metavar="C1,C2,..", help="action costs, replacing the task's (any number N)")
@@ -74,15 +76,19 @@ def _problem(args: argparse.Namespace, study: Any, horizon: int) -> tuple[Any, d
     from runtime.planning import oassistme as planning
 
     costs = _floats(args.costs, "--costs", "a number > 0", lambda v: v > 0) if args.costs is not None else None
-    probs = (_floats(args.probs, "--probs", "a probability in (0, 1)", lambda v: 0 < v < 1)
-             if args.probs is not None else None)
+    probs = (
+        _floats(args.probs, "--probs", "a probability in (0, 1)", lambda v: 0 < v < 1)
+        if args.probs is not None
+        else None
+    )
     if costs is not None and probs is not None and args.task:
         raise UserError("has no effect when both --costs and --probs are given: leave it out", where="--task")
     if probs is not None and args.profile is not None:
         raise UserError("has no effect with --probs (the probabilities are given): leave it out", where="--profile")
     if probs is not None and args.model != "basic":
-        raise UserError(f"--probs gives fixed probabilities, so the model must be basic, not {args.model!r}",
-                        where="--model")
+        raise UserError(
+            f"--probs gives fixed probabilities, so the model must be basic, not {args.model!r}", where="--model"
+        )
     task = None
     if costs is None or probs is None:
         if not args.task:
@@ -119,12 +125,13 @@ def run_plan(args: argparse.Namespace) -> int:
 
     study = planning.load_params(args.params)
     horizon = _int(args.horizon, "--horizon", 1) if args.horizon is not None else study.horizon
-    reward = _float(args.reward, "--reward", "a number ≥ 0", lambda v: v >= 0) if args.reward is not None else study.reward
+    reward = (
+        _float(args.reward, "--reward", "a number ≥ 0", lambda v: v >= 0) if args.reward is not None else study.reward
+    )
     problem, labels = _problem(args, study, horizon)
     max_failure = None
     if args.max_failure is not None:
-        max_failure = _float(args.max_failure, "--max-failure", "a probability in [0, 1]",
-                             lambda v: 0 <= v <= 1)
+        max_failure = _float(args.max_failure, "--max-failure", "a probability in [0, 1]", lambda v: 0 <= v <= 1)
     try:
         result = problem.plan(reward) if max_failure is None else problem.smallest_reward_for_failure(max_failure)
     except planning.UnreachableFailure as exc:
@@ -152,8 +159,10 @@ def _text(out: dict[str, Any], result: Any) -> str:
     head.append(f"model {out['model']}")
     lines = [", ".join(head) + f": T = {out['horizon']}, R = {out['reward']:g}"]
     if "max_failure" in out:
-        lines.append(f"R chosen by bisection: the smallest R whose optimal sequence fails with "
-                     f"probability ≤ {out['max_failure']:g}")
+        lines.append(
+            f"R chosen by bisection: the smallest R whose optimal sequence fails with "
+            f"probability ≤ {out['max_failure']:g}"
+        )
     lines += [
         f"optimal sequence:            {planning.format_sequence(result.sequence)}",
         f"expected overall cost O*:    {result.expected_cost:.6g}",

@@ -3,6 +3,7 @@
 See docs/profiles.md. The heavy lifting is in `runtime.adossim.dbmms` and `runtime.adossim.ados_items`, imported
 inside the handlers so `nao-session --help` stays fast.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,49 +57,98 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
     sub = profiles.add_subparsers(dest="profiles_command", metavar="SUBCOMMAND")
     profiles.set_defaults(handler=lambda args: (profiles.print_help(), 2)[1])
 
-    fit = sub.add_parser("fit", help="marginals and correlation matrix from a clinic CSV (no rows stored)",
-                         description="Read a table of ADOS Module 1 codes (one child a row, columns named by the labels of "
-                         "thesis table A.3) and store only the marginals and correlations DB-MMS needs.")
+    fit = sub.add_parser(
+        "fit",
+        help="marginals and correlation matrix from a clinic CSV (no rows stored)",
+        description="Read a table of ADOS Module 1 codes (one child a row, columns named by the labels of "
+        "thesis table A.3) and store only the marginals and correlations DB-MMS needs.",
+    )
     fit.add_argument("csv", metavar="CLINIC.csv", type=Path)
-    fit.add_argument("--out", metavar="MODEL.json", type=Path, help="where to write the model (default: CLINIC.model.json)")
-    fit.add_argument("--seed", type=_seed, default=0, help="seed of the random codes that replace blanks and special codes (§4.2.1; default 0)")
+    fit.add_argument(
+        "--out", metavar="MODEL.json", type=Path, help="where to write the model (default: CLINIC.model.json)"
+    )
+    fit.add_argument(
+        "--seed",
+        type=_seed,
+        default=0,
+        help="seed of the random codes that replace blanks and special codes (§4.2.1; default 0)",
+    )
     fit.set_defaults(handler=_fit)
 
-    sample = sub.add_parser("sample", help="DB-MMS: sample feature vectors satisfying a descriptor constraint",
-                            description="Sample N feature vectors with the model's correlations (mean mapping) and keep those "
-                            "satisfying ψ: the total under the language ability's algorithm in a range (rejection).")
+    sample = sub.add_parser(
+        "sample",
+        help="DB-MMS: sample feature vectors satisfying a descriptor constraint",
+        description="Sample N feature vectors with the model's correlations (mean mapping) and keep those "
+        "satisfying ψ: the total under the language ability's algorithm in a range (rejection).",
+    )
     sample.add_argument("model", metavar="MODEL.json", type=Path)
     sample.add_argument("--n", type=_positive_int, required=True, help="number of vectors to return")
-    sample.add_argument("--language", choices=("none", "some", "auto"),
-                        help="language ability whose algorithm scores the total ('auto': per vector, from its LANG code)")
+    sample.add_argument(
+        "--language",
+        choices=("none", "some", "auto"),
+        help="language ability whose algorithm scores the total ('auto': per vector, from its LANG code)",
+    )
     target = sample.add_mutually_exclusive_group()
     target.add_argument("--total", metavar="A-B", help="ψ: total score in A..B (or exactly A)")
-    target.add_argument("--severity", type=int, metavar="S", help="ψ: total range of severity S (needs --age and --conversion)")
+    target.add_argument(
+        "--severity", type=int, metavar="S", help="ψ: total range of severity S (needs --age and --conversion)"
+    )
     sample.add_argument("--age", type=_age, metavar="Y", help="age in years, for --severity")
-    sample.add_argument("--conversion", type=Path, metavar="TABLE.csv",
-                        help="severity conversion table (example, ILLUSTRATIVE numbers: runtime/adossim/severity_conversion_ILLUSTRATIVE.csv)")
-    sample.add_argument("--marginals", choices=("uniform", "data"), default="uniform",
-                        help="feature marginals: uniform over each range as algorithm 5 (default) or the data's")
+    sample.add_argument(
+        "--conversion",
+        type=Path,
+        metavar="TABLE.csv",
+        help="severity conversion table (example, ILLUSTRATIVE numbers: runtime/adossim/severity_conversion_ILLUSTRATIVE.csv)",
+    )
+    sample.add_argument(
+        "--marginals",
+        choices=("uniform", "data"),
+        default="uniform",
+        help="feature marginals: uniform over each range as algorithm 5 (default) or the data's",
+    )
     sample.add_argument("--seed", type=_seed, help="random seed (default: fresh randomness)")
-    sample.add_argument("--max-draws", type=_positive_int, default=None,
-                        help="give up when ψ would need more draws than this (default 10,000,000)")
+    sample.add_argument(
+        "--max-draws",
+        type=_positive_int,
+        default=None,
+        help="give up when ψ would need more draws than this (default 10,000,000)",
+    )
     out = sample.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="print one JSON object (samples, acceptance rate, settings)")
-    out.add_argument("--csv", metavar="FILE", help="write the samples as CSV (columns: the model's table A.3 labels); - for stdout")
+    out.add_argument(
+        "--csv", metavar="FILE", help="write the samples as CSV (columns: the model's table A.3 labels); - for stdout"
+    )
     sample.set_defaults(handler=_sample)
 
-    classes = sub.add_parser("classes", help="data-driven descriptors: K-means (L1, k-means++) centroids",
-                             description="K-means with L1 distance and k-means++ starts on a clinic CSV or on vectors sampled "
-                             "from a model (thesis §4.5.1), printing the class centroids.")
+    classes = sub.add_parser(
+        "classes",
+        help="data-driven descriptors: K-means (L1, k-means++) centroids",
+        description="K-means with L1 distance and k-means++ starts on a clinic CSV or on vectors sampled "
+        "from a model (thesis §4.5.1), printing the class centroids.",
+    )
     classes.add_argument("source", metavar="MODEL_OR_CSV", type=Path)
     classes.add_argument("--k", type=_positive_int, default=4, help="number of classes (default 4)")
-    classes.add_argument("--space", choices=("subtotals", "features"), default="subtotals",
-                         help="cluster in the Comm./Soc./RRB space (D^data,lo, default) or the full feature space (D^data,hi)")
-    classes.add_argument("--language", choices=("union", "none", "some", "auto"), default="union",
-                         help="subtotals over table 4.2's 16 features as figs. 4.3/4.10 (union, default), one language's 14, or auto by LANG")
-    classes.add_argument("--n", type=_positive_int, default=1000, help="vectors to sample when given a model (default 1000)")
-    classes.add_argument("--marginals", choices=("uniform", "data"), default="uniform", help="marginals when sampling from a model")
-    classes.add_argument("--trials", type=_positive_int, default=100, help="k-means++ restarts, best kept (default 100)")
+    classes.add_argument(
+        "--space",
+        choices=("subtotals", "features"),
+        default="subtotals",
+        help="cluster in the Comm./Soc./RRB space (D^data,lo, default) or the full feature space (D^data,hi)",
+    )
+    classes.add_argument(
+        "--language",
+        choices=("union", "none", "some", "auto"),
+        default="union",
+        help="subtotals over table 4.2's 16 features as figs. 4.3/4.10 (union, default), one language's 14, or auto by LANG",
+    )
+    classes.add_argument(
+        "--n", type=_positive_int, default=1000, help="vectors to sample when given a model (default 1000)"
+    )
+    classes.add_argument(
+        "--marginals", choices=("uniform", "data"), default="uniform", help="marginals when sampling from a model"
+    )
+    classes.add_argument(
+        "--trials", type=_positive_int, default=100, help="k-means++ restarts, best kept (default 100)"
+    )
     classes.add_argument("--max-iter", type=_positive_int, default=1000, help="iterations per trial (default 1000)")
     classes.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     classes.add_argument("--json", action="store_true", help="print JSON")
@@ -121,7 +171,9 @@ def _fit(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write the model: {exc.strerror}", file=out) from None
     for line in result.report_lines():
         print(line)
-    print(f"wrote {out}: marginals and a {len(result.model.labels)}×{len(result.model.labels)} correlation matrix only, no rows")
+    print(
+        f"wrote {out}: marginals and a {len(result.model.labels)}×{len(result.model.labels)} correlation matrix only, no rows"
+    )
     return 0
 
 
@@ -130,8 +182,8 @@ def _fit(args: argparse.Namespace) -> int:
 
 def _constraint(args: argparse.Namespace) -> tuple[Any, str | None]:
     from runtime.adossim import ados_items as ados
-
     from runtime.adossim import dbmms as profiles
+
     wants_total = args.total is not None or args.severity is not None
     if (args.age is not None or args.conversion is not None) and args.severity is None:
         raise UserError("--age and --conversion go with --severity")
@@ -158,15 +210,23 @@ def _summary(result: Any, note: str | None, model: Any) -> list[str]:
     if note:
         lines.append(note)
     psi = result.constraint or "none (unconstrained)"
-    lines.append(f"DB-MMS: {len(result.codes)} samples, {len(result.labels)} features, marginals {result.marginals}, ψ: {psi}")
-    lines.append(f"acceptance rate {result.acceptance_rate:.4g} ({result.accepted_in_draws:,} of {result.drawn:,} draws satisfied ψ)")
+    lines.append(
+        f"DB-MMS: {len(result.codes)} samples, {len(result.labels)} features, marginals {result.marginals}, ψ: {psi}"
+    )
+    lines.append(
+        f"acceptance rate {result.acceptance_rate:.4g} ({result.accepted_in_draws:,} of {result.drawn:,} draws satisfied ψ)"
+    )
     p = result.params
     if p.repaired:
-        lines.append(f"note: the latent correlation matrix was not positive definite; repaired (max change {p.repair_change:.3g})")
+        lines.append(
+            f"note: the latent correlation matrix was not positive definite; repaired (max change {p.repair_change:.3g})"
+        )
     if p.clipped:
         pairs = ", ".join(f"{a}-{b} {t:+.2f}→{r:+.2f}" for a, b, t, r in p.clipped[:8])
         more = f" and {len(p.clipped) - 8} more" if len(p.clipped) > 8 else ""
-        lines.append(f"note: {len(p.clipped)} target correlations unreachable with these marginals, clipped: {pairs}{more}")
+        lines.append(
+            f"note: {len(p.clipped)} target correlations unreachable with these marginals, clipped: {pairs}{more}"
+        )
     return lines
 
 
@@ -187,8 +247,14 @@ def _sample(args: argparse.Namespace) -> int:
 
     psi, note = _constraint(args)
     model = profiles.load_model(args.model)
-    result = profiles.db_mms(model, args.n, psi, marginals=args.marginals, seed=args.seed,
-                             max_draws=args.max_draws or profiles.DEFAULT_MAX_DRAWS)
+    result = profiles.db_mms(
+        model,
+        args.n,
+        psi,
+        marginals=args.marginals,
+        seed=args.seed,
+        max_draws=args.max_draws or profiles.DEFAULT_MAX_DRAWS,
+    )
     lang, scores = _scores(result, args.language)
     if args.json:
         samples = result.rows()
@@ -196,10 +262,20 @@ def _sample(args: argparse.Namespace) -> int:
             for row, s in zip(samples, scores):
                 row.update({"total": int(s[0]), "Comm.": int(s[1]), "Soc.": int(s[2]), "RRB": int(s[3])})
         payload = {
-            "model": str(args.model), "provenance": model.provenance, "n": len(samples), "labels": list(result.labels), "marginals": result.marginals,
-            "constraint": result.constraint, "conversion": note, "scored_with": lang,
-            "acceptance_rate": result.acceptance_rate, "drawn": result.drawn, "accepted_in_draws": result.accepted_in_draws,
-            "seed": args.seed, "mean_mapping": result.params.summary(), "samples": samples,
+            "model": str(args.model),
+            "provenance": model.provenance,
+            "n": len(samples),
+            "labels": list(result.labels),
+            "marginals": result.marginals,
+            "constraint": result.constraint,
+            "conversion": note,
+            "scored_with": lang,
+            "acceptance_rate": result.acceptance_rate,
+            "drawn": result.drawn,
+            "accepted_in_draws": result.accepted_in_draws,
+            "seed": args.seed,
+            "mean_mapping": result.params.summary(),
+            "samples": samples,
         }
         json.dump(payload, sys.stdout)
         sys.stdout.write("\n")
@@ -243,20 +319,23 @@ def _classes(args: argparse.Namespace) -> int:
     import numpy as np
 
     from runtime.adossim import ados_items as ados
-
-
     from runtime.adossim import dbmms as profiles
+
     if args.source.suffix.lower() == ".json":
         model = profiles.load_model(args.source)
         result = profiles.db_mms(model, args.n, None, marginals=args.marginals, seed=args.seed)
         codes, labels = result.codes, result.labels
-        origin = (f"{len(codes)} vectors sampled by DB-MMS from {args.source} (marginals {args.marginals}, seed {args.seed}; "
-                  f"{model.provenance_line()})")
+        origin = (
+            f"{len(codes)} vectors sampled by DB-MMS from {args.source} (marginals {args.marginals}, seed {args.seed}; "
+            f"{model.provenance_line()})"
+        )
     else:
         table = profiles.read_clinic_csv(args.source)
         codes, prep = profiles.replace_missing(table, args.seed)
         labels = table.labels
-        origin = f"{len(codes)} children of {args.source}" + (f" ({prep.replaced} blanks/special codes replaced, §4.2.1)" if prep.replaced else "")
+        origin = f"{len(codes)} children of {args.source}" + (
+            f" ({prep.replaced} blanks/special codes replaced, §4.2.1)" if prep.replaced else ""
+        )
         origin += f" - {profiles.SYNTHETIC_LABEL}" if table.synthetic else ""
     if args.space == "subtotals":
         points = profiles.subtotal_points(codes, labels, args.language)
@@ -266,12 +345,21 @@ def _classes(args: argparse.Namespace) -> int:
         axes = list(labels)
     km = profiles.kmeans_l1(points, args.k, trials=args.trials, max_iter=args.max_iter, seed=args.seed)
     if args.json:
-        json.dump({
-            "source": str(args.source), "points": len(points), "space": args.space,
-            "language": args.language if args.space == "subtotals" else None, "axes": axes,
-            "k": args.k, "trials": args.trials, "seed": args.seed, "cost_l1": km.cost,
-            "classes": [{"centroid": c.tolist(), "size": s} for c, s in zip(km.centroids, km.sizes)],
-        }, sys.stdout)
+        json.dump(
+            {
+                "source": str(args.source),
+                "points": len(points),
+                "space": args.space,
+                "language": args.language if args.space == "subtotals" else None,
+                "axes": axes,
+                "k": args.k,
+                "trials": args.trials,
+                "seed": args.seed,
+                "cost_l1": km.cost,
+                "classes": [{"centroid": c.tolist(), "size": s} for c, s in zip(km.centroids, km.sizes)],
+            },
+            sys.stdout,
+        )
         sys.stdout.write("\n")
         return 0
     space = f"Comm./Soc./RRB space ({args.language})" if args.space == "subtotals" else f"{len(axes)}-feature space"

@@ -13,6 +13,7 @@ The work is done in `runtime.analysis` (metrics, fit_logs, fitting), `runtime.lo
 module parses the options and prints. numpy, scipy and the session code are imported only when a
 command runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,10 +22,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from runtime.core.errors import UserError
-from runtime.core.events import TASK_INSTANCE, TRAINING
 from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
 from runtime.analysis.metrics import Metrics, MetricsTable, format_table, write_csv
+from runtime.core.errors import UserError
+from runtime.core.events import TASK_INSTANCE, TRAINING
 
 if TYPE_CHECKING:
     from runtime.log.recorder import LogContents
@@ -43,41 +44,66 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_fit(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("fit", help="fit the child-response model (eq. 3.14) to logged trials",
-                       description="Fit p = 1/(1+exp(-β·φ)), φ = [1, profile, level, history…], per task by maximum "
-                       "likelihood on the logged trials (thesis §3.5.2, table 3.3), and write a parameter file for "
-                       "`plan --params` and scenarios' [main] params.")
+    p = sub.add_parser(
+        "fit",
+        help="fit the child-response model (eq. 3.14) to logged trials",
+        description="Fit p = 1/(1+exp(-β·φ)), φ = [1, profile, level, history…], per task by maximum "
+        "likelihood on the logged trials (thesis §3.5.2, table 3.3), and write a parameter file for "
+        "`plan --params` and scenarios' [main] params.",
+    )
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG")
-    p.add_argument("--model", default="basic", metavar="MODEL[,MODEL]",
-                   help="basic|trial|cost|repetition, or several separated by commas (default basic)")
-    p.add_argument("--modes", default=",".join(DEFAULT_FIT_MODES), metavar="MODE[,MODE]",
-                   help="modes whose trials are used: assess, therapy, explore, optimal (default explore, as the thesis)")
-    p.add_argument("--profile", choices=("assessed", "simulated"), default="assessed",
-                   help="the child profile predictor: the log's assessed /profile (default), or the simulated "
-                   "child's true profile from the log's metadata (checks on simulated logs)")
+    p.add_argument(
+        "--model",
+        default="basic",
+        metavar="MODEL[,MODEL]",
+        help="basic|trial|cost|repetition, or several separated by commas (default basic)",
+    )
+    p.add_argument(
+        "--modes",
+        default=",".join(DEFAULT_FIT_MODES),
+        metavar="MODE[,MODE]",
+        help="modes whose trials are used: assess, therapy, explore, optimal (default explore, as the thesis)",
+    )
+    p.add_argument(
+        "--profile",
+        choices=("assessed", "simulated"),
+        default="assessed",
+        help="the child profile predictor: the log's assessed /profile (default), or the simulated "
+        "child's true profile from the log's metadata (checks on simulated logs)",
+    )
     p.add_argument("--out", type=Path, metavar="FILE", help="write the parameter file here (format of study.json)")
     p.set_defaults(handler=_fit_command)
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("report", help="the study's metrics per mode and task (table 2.2) over session logs",
-                       description="Within-T and within-2 success rates, average number of trials and average "
-                       "successful level per mode and task (thesis §2.4.3), with counts; plus the trainees' "
-                       "confusion matrices when the logs hold receiver-training codings.")
+    p = sub.add_parser(
+        "report",
+        help="the study's metrics per mode and task (table 2.2) over session logs",
+        description="Within-T and within-2 success rates, average number of trials and average "
+        "successful level per mode and task (thesis §2.4.3), with counts; plus the trainees' "
+        "confusion matrices when the logs hold receiver-training codings.",
+    )
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG")
     _add_output_options(p)
     p.set_defaults(handler=_report_command)
 
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("simulate", help="many whole sessions in virtual time with simulated children, then the report",
-                       description="Run N whole sessions of a storytelling scenario in virtual time (the same session "
-                       "code as `run`, fake robot, simulated children drawn from --profiles) and report the metrics "
-                       "over all of them.")
+    p = sub.add_parser(
+        "simulate",
+        help="many whole sessions in virtual time with simulated children, then the report",
+        description="Run N whole sessions of a storytelling scenario in virtual time (the same session "
+        "code as `run`, fake robot, simulated children drawn from --profiles) and report the metrics "
+        "over all of them.",
+    )
     p.add_argument("scenario", type=Path)
     p.add_argument("--children", required=True, metavar="N", help="number of sessions (one simulated child each)")
-    p.add_argument("--profiles", default="uniform", metavar="DIST",
-                   help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform")
+    p.add_argument(
+        "--profiles",
+        default="uniform",
+        metavar="DIST",
+        help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
+    )
     p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal)")
     p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for mode optimal (e.g. from fit)")
     p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
@@ -88,6 +114,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 
 
 # --- options ----------------------------------------------------------------------------------
+
 
 def _int_option(text: str, option: str, low: int) -> int:
     try:
@@ -109,7 +136,8 @@ def _mode_list(text: str, option: str) -> tuple[str, ...]:
 
 # --- fit --------------------------------------------------------------------------------------
 
-def simulated_profile(contents: "LogContents") -> dict[str, int]:
+
+def simulated_profile(contents: LogContents) -> dict[str, int]:
     """`--profile simulated`: the simulated child's true profile, from the log's metadata `sim_child`
     (read with the session command's own parser, hence here and not in runtime.analysis)."""
     from runtime.cli.session_commands import parse_sim_child
@@ -129,8 +157,9 @@ def _models(text: str) -> tuple[str, ...]:
     models = tuple(m.strip().lower() for m in text.split(",") if m.strip())
     bad = [m for m in models if m not in MODEL_HISTORY]
     if not models or bad:
-        raise UserError(f"expected {', '.join(MODEL_HISTORY)} (or several, separated by commas), got {text!r}",
-                        where="--model")
+        raise UserError(
+            f"expected {', '.join(MODEL_HISTORY)} (or several, separated by commas), got {text!r}", where="--model"
+        )
     return models
 
 
@@ -154,7 +183,8 @@ def _fit_command(args: argparse.Namespace) -> int:
 
 # --- report -----------------------------------------------------------------------------------
 
-def _training_reports(logs: Sequence["LogContents"]) -> dict[str, dict[str, Any]]:
+
+def _training_reports(logs: Sequence[LogContents]) -> dict[str, dict[str, Any]]:
     """The receiver-training part (runtime.receiver.training), per log that holds trainee codings."""
     from runtime.receiver.training import training_report
 
@@ -167,7 +197,7 @@ def _training_reports(logs: Sequence["LogContents"]) -> dict[str, dict[str, Any]
     return reports  # type: ignore[return-value]
 
 
-def _training_lines(logs: Sequence["LogContents"]) -> list[str]:
+def _training_lines(logs: Sequence[LogContents]) -> list[str]:
     from runtime.receiver.training import training_report
 
     lines: list[str] = []
@@ -212,6 +242,7 @@ def _report_command(args: argparse.Namespace) -> int:
 
 # --- simulate ---------------------------------------------------------------------------------
 
+
 def _simulate_command(args: argparse.Namespace) -> int:
     from runtime.sim.batch import SimulationSpec, parse_modes, parse_profiles, run_simulation
 
@@ -221,9 +252,12 @@ def _simulate_command(args: argparse.Namespace) -> int:
     profiles = parse_profiles(args.profiles)
     if args.record is not None:
         _prepare_dir(args.record)
-    spec = SimulationSpec(scenario=args.scenario.resolve(), modes=parse_modes(args.modes),
-                          params=args.params.resolve() if args.params is not None else None,
-                          record=args.record.resolve() if args.record is not None else None)
+    spec = SimulationSpec(
+        scenario=args.scenario.resolve(),
+        modes=parse_modes(args.modes),
+        params=args.params.resolve() if args.params is not None else None,
+        record=args.record.resolve() if args.record is not None else None,
+    )
     result = run_simulation(spec, n, profiles=profiles, seed=seed, jobs=jobs)
     rows = result.metrics.rows()
     if args.json:
@@ -246,27 +280,42 @@ def _prepare_dir(path: Path) -> None:
 
 
 def _simulation_summary(result: Any, spec: Any) -> dict[str, Any]:
-    return {"sessions": len(result.children), "scenario": str(spec.scenario), "seed": result.seed,
-            "jobs": result.jobs, "profiles": result.profiles.text, "wall_s": round(result.wall_s, 3),
-            "sessions_per_s": round(result.sessions_per_s, 1), "outcomes": result.outcomes(),
-            "true_profiles": result.profile_counts(), "assessed_equals_true": result.assessment_agreement()}
+    return {
+        "sessions": len(result.children),
+        "scenario": str(spec.scenario),
+        "seed": result.seed,
+        "jobs": result.jobs,
+        "profiles": result.profiles.text,
+        "wall_s": round(result.wall_s, 3),
+        "sessions_per_s": round(result.sessions_per_s, 1),
+        "outcomes": result.outcomes(),
+        "true_profiles": result.profile_counts(),
+        "assessed_equals_true": result.assessment_agreement(),
+    }
 
 
 def _simulation_json(result: Any, spec: Any, rows: list[Metrics]) -> dict[str, Any]:
-    return {**_simulation_summary(result, spec), "metrics": [r.as_dict() for r in rows],
-            "logs": [c.log_path for c in result.children if c.log_path]}
+    return {
+        **_simulation_summary(result, spec),
+        "metrics": [r.as_dict() for r in rows],
+        "logs": [c.log_path for c in result.children if c.log_path],
+    }
 
 
 def _simulation_lines(result: Any, spec: Any, rows: list[Metrics]) -> list[str]:
     s = _simulation_summary(result, spec)
-    counts = "; ".join(f"{task} " + " ".join(f"{lvl}:{k}" for lvl, k in by.items())
-                       for task, by in s["true_profiles"].items())
+    counts = "; ".join(
+        f"{task} " + " ".join(f"{lvl}:{k}" for lvl, k in by.items()) for task, by in s["true_profiles"].items()
+    )
     agree = ", ".join(f"{f} {'—' if v is None else f'{100 * v:.0f}%'}" for f, v in s["assessed_equals_true"].items())
-    lines = [f"simulated {s['sessions']} sessions of {spec.scenario.name} in {s['wall_s']:.2f} s wall time "
-             f"({s['sessions_per_s']:.1f} sessions/s, {s['jobs']} job(s)), seed {s['seed']}",
-             "outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
-             f"true profiles ({s['profiles']}): {counts}",
-             f"assessed feature = true profile: {agree}", ""]
+    lines = [
+        f"simulated {s['sessions']} sessions of {spec.scenario.name} in {s['wall_s']:.2f} s wall time "
+        f"({s['sessions_per_s']:.1f} sessions/s, {s['jobs']} job(s)), seed {s['seed']}",
+        "outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
+        f"true profiles ({s['profiles']}): {counts}",
+        f"assessed feature = true profile: {agree}",
+        "",
+    ]
     lines += format_table(rows)
     if spec.record is not None:
         lines += ["", f"logs: {spec.record}"]

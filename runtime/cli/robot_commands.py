@@ -3,6 +3,7 @@
 The servers are `runtime.robots.fake.serve` (ZeroMQ) and `runtime.robots.naoqi_emulator.serve`
 (libqi); zmq and qi are imported only when a command runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,19 +22,32 @@ from runtime.robots.fake import WATCHDOG_S
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("fake-robot", help="run the fake robot as its own process (ZeroMQ)")
     p.add_argument("--bind", default="tcp://127.0.0.1:5590", help="ZeroMQ address to bind (loopback by default)")
-    p.add_argument("--watchdog", type=float, default=WATCHDOG_S,
-                   help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)")
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        default=WATCHDOG_S,
+        help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)",
+    )
     p.add_argument("--curve-keys", metavar="DIR", help="require CURVE authentication with keys from DIR")
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="multiply every primitive's duration (0.25 = four times faster; for quick tests)")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="multiply every primitive's duration (0.25 = four times faster; for quick tests)",
+    )
     p.set_defaults(handler=_fake_robot_command)
 
     p = sub.add_parser("naoqi-emulator", help="serve NAOqi-named services from a standalone libqi session (tests)")
     p.add_argument("--listen", default="tcp://127.0.0.1:9559", help="tcp://HOST:PORT (default %(default)s)")
-    p.add_argument("--record", type=Path, default=None, metavar="CALLS.jsonl",
-                   help="write every call as a JSON line to this file")
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="multiply every simulated duration (below 1: faster, for quick tests; default %(default)s)")
+    p.add_argument(
+        "--record", type=Path, default=None, metavar="CALLS.jsonl", help="write every call as a JSON line to this file"
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="multiply every simulated duration (below 1: faster, for quick tests; default %(default)s)",
+    )
     p.set_defaults(handler=_naoqi_emulator_command)
 
 

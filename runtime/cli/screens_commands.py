@@ -4,6 +4,7 @@ comes in.
 The scenario is loaded here (`runtime.scenarios`, imported when the command runs) and the check is
 given its story and screen settings, so the screens layer never reads a scenario itself.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,14 +29,24 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 
 
 def _screens_check_command(args: argparse.Namespace) -> int:
-    for name in ("pattern_s", "still_s", "wait_s", "clip_max_s"):
-        value = getattr(args, name)
+    seconds = {
+        "--pattern-s": args.pattern_s,
+        "--still-s": args.still_s,
+        "--wait-s": args.wait_s,
+        "--clip-max-s": args.clip_max_s,
+    }
+    for option, value in seconds.items():
         if value is not None and not 0 <= value <= 3600:
-            raise UserError("must be between 0 and 3600 seconds", where="--" + name.replace("_", "-"))
+            raise UserError("must be between 0 and 3600 seconds", where=option)
     if not args.screens.startswith("browser"):
         raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
-    options = CheckOptions(screens=args.screens, pattern_s=args.pattern_s, still_s=args.still_s,
-                           clip_max_s=args.clip_max_s, wait_s=args.wait_s)
+    options = CheckOptions(
+        screens=args.screens,
+        pattern_s=args.pattern_s,
+        still_s=args.still_s,
+        clip_max_s=args.clip_max_s,
+        wait_s=args.wait_s,
+    )
     from runtime.core.clock import run_with_clock
     from runtime.scenarios import load_scenario
 
@@ -46,8 +57,11 @@ def _screens_check_command(args: argparse.Namespace) -> int:
     durations = program.clip_durations()
     result = run_with_clock(lambda: check_screens(setup, durations, options), virtual=False)
     if result.interrupted:
-        print(f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
-              file=sys.stderr, flush=True)
+        print(
+            f"nao-session: {result.interrupted}: screens check stopped; {_blank_summary(result)}",
+            file=sys.stderr,
+            flush=True,
+        )
         return EXIT_INTERRUPTED
     for problem in result.problems:
         print(f"problem: {problem}", flush=True)

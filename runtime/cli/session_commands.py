@@ -1,4 +1,5 @@
 """Commands that run sessions: `run`, `demo`, `validate`."""
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,9 @@ def parse_sim_child(text: str) -> dict[str, int]:
         task, sep, value = item.partition("=")
         task = task.strip().upper()
         if not sep or task not in SIM_TASKS:
-            raise UserError(f"expected TASK=LEVEL items with TASK in {', '.join(SIM_TASKS)}, got {item!r}",
-                            where="--sim-child")
+            raise UserError(
+                f"expected TASK=LEVEL items with TASK in {', '.join(SIM_TASKS)}, got {item!r}", where="--sim-child"
+            )
         if not value.strip().isdigit() or not 1 <= int(value) <= 4:
             raise UserError(f"the level of {task} must be 1, 2, 3 or 4, got {value.strip()!r}", where="--sim-child")
         profile[task] = int(value)
@@ -45,8 +47,9 @@ def check_child_name(name: str | None) -> str | None:
     if name is None:
         return None
     if not name.strip():
-        raise UserError("is empty: give the child's first name, or leave --child-name out for "
-                        "'friend'", where="--child-name")
+        raise UserError(
+            "is empty: give the child's first name, or leave --child-name out for 'friend'", where="--child-name"
+        )
     return name.strip()
 
 
@@ -65,9 +68,13 @@ def check_log_dir(path: Path) -> None:
 def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
     p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
-    p.add_argument("--sim-child", default=None, metavar="JATT=L,NAME=L",
-                   help=f"storytelling scenarios: the simulated child's true response profile, 1-4 per task "
-                        f"(default {DEFAULT_SIM_CHILD})")
+    p.add_argument(
+        "--sim-child",
+        default=None,
+        metavar="JATT=L,NAME=L",
+        help=f"storytelling scenarios: the simulated child's true response profile, 1-4 per task "
+        f"(default {DEFAULT_SIM_CHILD})",
+    )
     p.add_argument("--child-name", default=None, help="the name the robot uses (kept out of logs); default 'friend'")
     p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
     p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
@@ -84,10 +91,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     run = sub.add_parser("run", help="run a session from a scenario file")
     run.add_argument("scenario", type=Path)
     _add_session_options(run)
-    run.add_argument("--profile", default=None, metavar="RNA=v,RJA=v,LANG=v,PNT=v|random|customisations|sampled:MODEL.json",
-                     help="receiver scenarios: the robot's simulated-child profile (default: the scenario's)")
-    run.add_argument("--perception-script", type=Path, default=None, metavar="FILE",
-                     help="receiver scenarios: timed perception events (JSON lines) fed to the fake robot")
+    run.add_argument(
+        "--profile",
+        default=None,
+        metavar="RNA=v,RJA=v,LANG=v,PNT=v|random|customisations|sampled:MODEL.json",
+        help="receiver scenarios: the robot's simulated-child profile (default: the scenario's)",
+    )
+    run.add_argument(
+        "--perception-script",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="receiver scenarios: timed perception events (JSON lines) fed to the fake robot",
+    )
     run.set_defaults(handler=_run_command)
 
     demo = sub.add_parser("demo", help="the bundled storytelling session: fake robot, simulated child, virtual time")
@@ -118,28 +134,49 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
     screens = parse_screens(args.screens or "fake")
     if args.clock == "virtual" and (args.wizard != "simulated" or not robot.in_process):
-        raise UserError("virtual time needs --wizard simulated and --robot fake (in-process): "
-                        "a person or an outside process cannot keep up with a clock that jumps", where="--clock")
+        raise UserError(
+            "virtual time needs --wizard simulated and --robot fake (in-process): "
+            "a person or an outside process cannot keep up with a clock that jumps",
+            where="--clock",
+        )
     program = load_scenario(args.scenario)
     if args.clock == "virtual" and screens.kind != "fake":
         raise UserError("virtual time needs --screens fake", where="--screens")
     if screens.kind != "fake" and program.screen_setup() is None:
-        raise UserError(f"{program.kind} scenarios use no screens (the robot alone plays the child): "
-                        "leave --screens out", where="--screens")
+        raise UserError(
+            f"{program.kind} scenarios use no screens (the robot alone plays the child): leave --screens out",
+            where="--screens",
+        )
     if args.wizard == "keyboard" and not sys.stdin.isatty():
         raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
     if args.profile is not None and not args.profile.strip():
-        raise UserError("is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
-                        "or leave --profile out for the scenario's default", where="--profile")
-    program.check(KindOptions(sim_child=args.sim_child, profile=args.profile,
-                              perception_script=args.perception_script), robot)
-    return SessionOptions(program=program, robot=robot, wizard=args.wizard,
-                          sim_child=parse_sim_child(args.sim_child or DEFAULT_SIM_CHILD),
-                          child_name=check_child_name(args.child_name),
-                          participant=args.participant, seed=args.seed, clock=args.clock, log_dir=args.log_dir,
-                          log_child_name=args.log_child_name, screens=screens, rerun=args.rerun or "off",
-                          console=not args.quiet, curve_keys=args.curve_keys, profile=args.profile,
-                          perception_script=args.perception_script, auto_resume=True)
+        raise UserError(
+            "is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
+            "or leave --profile out for the scenario's default",
+            where="--profile",
+        )
+    program.check(
+        KindOptions(sim_child=args.sim_child, profile=args.profile, perception_script=args.perception_script), robot
+    )
+    return SessionOptions(
+        program=program,
+        robot=robot,
+        wizard=args.wizard,
+        sim_child=parse_sim_child(args.sim_child or DEFAULT_SIM_CHILD),
+        child_name=check_child_name(args.child_name),
+        participant=args.participant,
+        seed=args.seed,
+        clock=args.clock,
+        log_dir=args.log_dir,
+        log_child_name=args.log_child_name,
+        screens=screens,
+        rerun=args.rerun or "off",
+        console=not args.quiet,
+        curve_keys=args.curve_keys,
+        profile=args.profile,
+        perception_script=args.perception_script,
+        auto_resume=True,
+    )
 
 
 def _print_result(result: SessionResult, wall_s: float) -> None:
@@ -174,10 +211,18 @@ def _demo_command(args: argparse.Namespace) -> int:
     from runtime.session.contracts import SessionOptions
     from runtime.session.run import execute
 
-    options = SessionOptions(program=load_scenario(DEMO_SCENARIO), wizard="simulated", sim_child={"JATT": 2, "NAME": 3},
-                             child_name="Alex", participant=1, seed=args.seed, clock="virtual",
-                             log_dir=args.log_dir, console=False,
-                             rerun=args.rerun or DEMO_RERUN)
+    options = SessionOptions(
+        program=load_scenario(DEMO_SCENARIO),
+        wizard="simulated",
+        sim_child={"JATT": 2, "NAME": 3},
+        child_name="Alex",
+        participant=1,
+        seed=args.seed,
+        clock="virtual",
+        log_dir=args.log_dir,
+        console=False,
+        rerun=args.rerun or DEMO_RERUN,
+    )
     started = time.perf_counter()
     result = execute(options)
     _print_result(result, time.perf_counter() - started)

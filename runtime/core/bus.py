@@ -9,13 +9,13 @@ rerun view) runs in its own process behind a bounded pipe (`runtime.viewer.live`
 Waiting for an event (a wizard success, a robot completion) is done with `bus.wait_for()`, plain
 asyncio, cancelled with its task.
 """
+
 from __future__ import annotations
 
 import asyncio
-import collections
 import re
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from runtime.core.clock import SessionClock
@@ -34,9 +34,30 @@ class PrivacyFilter:
     PLACEHOLDER = "[Name]"
     # Identifiers from the scenario and story, never free text: a child named like a story
     # character ("Pip") must not rewrite part ids or media paths, which analysis joins on.
-    STRUCTURAL_KEYS = frozenset({"part", "steps", "media", "still", "clip", "op", "kind", "target", "screen",
-                                 "task", "phase", "mode", "action", "source", "key", "imitation",
-                                 "answered_by", "behaviour", "feature", "place"})
+    STRUCTURAL_KEYS = frozenset(
+        {
+            "part",
+            "steps",
+            "media",
+            "still",
+            "clip",
+            "op",
+            "kind",
+            "target",
+            "screen",
+            "task",
+            "phase",
+            "mode",
+            "action",
+            "source",
+            "key",
+            "imitation",
+            "answered_by",
+            "behaviour",
+            "feature",
+            "place",
+        }
+    )
 
     def __init__(self, child_name: str | None, *, keep_name: bool) -> None:
         name = (child_name or "").strip()
@@ -78,8 +99,7 @@ class EventBus:
         # fields make a frozen Event in half the time keywords take.
         self._seq += 1
         clock = self.clock
-        event = Event(topic, clock.now() if t is None else t, self._privacy.apply(data or {}), self._seq,
-                      clock.wall())
+        event = Event(topic, clock.now() if t is None else t, self._privacy.apply(data or {}), self._seq, clock.wall())
         self.deliver(event)
         return event
 
@@ -90,8 +110,7 @@ class EventBus:
                 subscriber.on_event(event)
             except Exception as exc:  # a broken view must never stop a session
                 self.subscriber_errors += 1
-                print(f"nao-session: warning: subscriber {type(subscriber).__name__} failed: {exc!r}",
-                      file=sys.stderr)
+                print(f"nao-session: warning: subscriber {type(subscriber).__name__} failed: {exc!r}", file=sys.stderr)
         if self._waiters:
             self._wake_waiters(event)
 

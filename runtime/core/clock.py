@@ -10,6 +10,7 @@ behave the same way in both; only the loop differs:
   exactly the same code path. Sockets still work (polled without blocking), but a virtual
   session must not wait on an outside process, so the CLI allows it only with in-process parts.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -60,7 +61,7 @@ class _VirtualSelector(selectors.DefaultSelector):
 #: every this many passes. Before virtual time jumps they are always polled, so outside I/O is
 #: never skipped over, only seen a few callbacks later at the same virtual instant.
 _BUSY_POLL_EVERY = 16
-_MIN_SCHEDULED_TIMER_HANDLES = 100          # asyncio.base_events' values
+_MIN_SCHEDULED_TIMER_HANDLES = 100  # asyncio.base_events' values
 _MIN_CANCELLED_TIMER_HANDLES_FRACTION = 0.5
 _MAXIMUM_SELECT_TIMEOUT = 24 * 3600
 
@@ -70,13 +71,23 @@ class _Handle(asyncio.Handle):
 
     __slots__ = ()
 
-    def __init__(self, callback: Callable[..., Any], args: tuple[Any, ...], loop: asyncio.AbstractEventLoop,
-                 context: contextvars.Context | None = None) -> None:
+    def __init__(
+        self,
+        callback: Callable[..., Any],
+        args: tuple[Any, ...],
+        loop: asyncio.AbstractEventLoop,
+        context: contextvars.Context | None = None,
+    ) -> None:
         _init_handle(self, callback, args, loop, context)
 
 
-def _init_handle(handle: asyncio.Handle, callback: Callable[..., Any], args: tuple[Any, ...],
-                 loop: asyncio.AbstractEventLoop, context: contextvars.Context | None) -> None:
+def _init_handle(
+    handle: asyncio.Handle,
+    callback: Callable[..., Any],
+    args: tuple[Any, ...],
+    loop: asyncio.AbstractEventLoop,
+    context: contextvars.Context | None,
+) -> None:
     """The fields asyncio.Handle.__init__ sets, without its per-handle debug lookup."""
     handle._context = contextvars.copy_context() if context is None else context  # type: ignore[attr-defined]
     handle._loop = loop  # type: ignore[attr-defined]
@@ -90,8 +101,14 @@ def _init_handle(handle: asyncio.Handle, callback: Callable[..., Any], args: tup
 class _TimerHandle(asyncio.TimerHandle):
     __slots__ = ()
 
-    def __init__(self, when: float, callback: Callable[..., Any], args: tuple[Any, ...],
-                 loop: asyncio.AbstractEventLoop, context: contextvars.Context | None = None) -> None:
+    def __init__(
+        self,
+        when: float,
+        callback: Callable[..., Any],
+        args: tuple[Any, ...],
+        loop: asyncio.AbstractEventLoop,
+        context: contextvars.Context | None = None,
+    ) -> None:
         _init_handle(self, callback, args, loop, context)
         self._when = when
         self._scheduled = False
@@ -112,8 +129,9 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     # asyncio's private loop state used below (_ready, _scheduled, _stopping, _closed, _debug,
     # _timer_cancelled_count) is the same in CPython 3.11 and 3.12.
-    def call_soon(self, callback: Callable[..., Any], *args: Any,
-                  context: contextvars.Context | None = None) -> asyncio.Handle:
+    def call_soon(
+        self, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+    ) -> asyncio.Handle:
         if self._debug:
             return super().call_soon(callback, *args, context=context)
         if self._closed:
@@ -122,8 +140,9 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._ready.append(handle)  # type: ignore[attr-defined]
         return handle
 
-    def call_at(self, when: float, callback: Callable[..., Any], *args: Any,
-                context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+    def call_at(
+        self, when: float, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+    ) -> asyncio.TimerHandle:
         if self._debug or when is None:
             return super().call_at(when, callback, *args, context=context)
         if self._closed:
@@ -133,8 +152,9 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         timer._scheduled = True
         return timer
 
-    def call_later(self, delay: float, callback: Callable[..., Any], *args: Any,
-                   context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+    def call_later(
+        self, delay: float, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+    ) -> asyncio.TimerHandle:
         if self._debug or delay is None:
             return super().call_later(delay, callback, *args, context=context)
         return self.call_at(self._vselector.virtual_now + delay, callback, *args, context=context)
@@ -152,8 +172,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         elif scheduled:
             if not self._poll():  # no outside I/O: jump to the next timer
                 selector = self._vselector
-                selector.virtual_now += min(max(0, scheduled[0]._when - selector.virtual_now),
-                                            _MAXIMUM_SELECT_TIMEOUT)
+                selector.virtual_now += min(max(0, scheduled[0]._when - selector.virtual_now), _MAXIMUM_SELECT_TIMEOUT)
         else:
             self._process_events(self._vselector.select(None))  # type: ignore[attr-defined]
         end_time = self._vselector.virtual_now + self._clock_resolution
@@ -187,8 +206,10 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         """Exactly asyncio's clean-up of cancelled timers at the start of a pass."""
         scheduled = self._scheduled  # type: ignore[attr-defined]
         count = len(scheduled)
-        if (count > _MIN_SCHEDULED_TIMER_HANDLES
-                and self._timer_cancelled_count / count > _MIN_CANCELLED_TIMER_HANDLES_FRACTION):
+        if (
+            count > _MIN_SCHEDULED_TIMER_HANDLES
+            and self._timer_cancelled_count / count > _MIN_CANCELLED_TIMER_HANDLES_FRACTION
+        ):
             kept = []
             for handle in scheduled:
                 if handle._cancelled:

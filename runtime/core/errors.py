@@ -4,13 +4,14 @@ Raise `UserError` anywhere a user's input is wrong; the CLI prints it without a 
 A file with several problems names them all: `also` holds the others as (where, problem) pairs;
 they join the first line when everything is short, else follow it, one per line.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
 
 EXIT_USER_ERROR = 2
-ONE_LINE_MAX = 160   # characters: longer lists of problems get one line each
+ONE_LINE_MAX = 160  # characters: longer lists of problems get one line each
 
 
 class UserError(Exception):
@@ -19,8 +20,14 @@ class UserError(Exception):
     `where` is the location inside the file: a key path (``parts[3].still``) or ``line 12``.
     """
 
-    def __init__(self, problem: str, *, file: str | Path | None = None, where: str | None = None,
-                 also: Sequence[tuple[str | None, str]] = ()) -> None:
+    def __init__(
+        self,
+        problem: str,
+        *,
+        file: str | Path | None = None,
+        where: str | None = None,
+        also: Sequence[tuple[str | None, str]] = (),
+    ) -> None:
         self.problem = problem
         self.file = str(file) if file is not None else None
         self.where = where

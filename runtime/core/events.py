@@ -5,27 +5,28 @@ sequence number given by the bus, the topic and a JSON-serialisable payload. The
 their JSON schemas below are the log contract: the MCAP recorder writes one channel per topic
 with its schema, and analysis, replay and rerun read them back.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
 
 # --- topics -------------------------------------------------------------------------------
-SESSION = "/session"            # start, pause, resume, abort, end, link problems
-PHASE = "/phase"                # greeting, assessment, theme, main, farewell
-STORY = "/story"                # narration segments, questions, imitation prompts
-TASK_TRIAL = "/task/trial"      # one per executed (or aborted) trial
+SESSION = "/session"  # start, pause, resume, abort, end, link problems
+PHASE = "/phase"  # greeting, assessment, theme, main, farewell
+STORY = "/story"  # narration segments, questions, imitation prompts
+TASK_TRIAL = "/task/trial"  # one per executed (or aborted) trial
 TASK_INSTANCE = "/task/instance"  # one per finished task instance
 TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (drives console and simulated child)
-PROFILE = "/profile"            # the assessed profile after assessment
-WIZARD = "/wizard"              # every wizard input, accepted or not
+PROFILE = "/profile"  # the assessed profile after assessment
+WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
-ROBOT_EVENT = "/robot/event"    # completion, perception, link state
+ROBOT_EVENT = "/robot/event"  # completion, perception, link state
 SCREEN_COMMAND = "/screen/command"
 SCREEN_EVENT = "/screen/event"
-RECEIVER = "/receiver"          # receiver-task decisions (robot as a simulated child)
-TRAINING = "/training"          # trainee codings and their accuracy
+RECEIVER = "/receiver"  # receiver-task decisions (robot as a simulated child)
+TRAINING = "/training"  # trainee codings and their accuracy
 
 _NUM = {"type": "number"}
 _STR = {"type": "string"}
@@ -43,42 +44,82 @@ def _obj(required: dict[str, Any], **optional: Any) -> dict[str, Any]:
 TASKS: tuple[str, ...] = ("JATT", "NAME")
 FEATURE_OF_TASK: dict[str, str] = {"JATT": "RJA", "NAME": "RNA"}
 
-TASK_KEYS = {"task": {"enum": list(TASKS)}, "phase": {"enum": ["assessment", "main"]},
-             "index": {"type": "integer", "minimum": 1}}
+TASK_KEYS = {
+    "task": {"enum": list(TASKS)},
+    "phase": {"enum": ["assessment", "main"]},
+    "index": {"type": "integer", "minimum": 1},
+}
 
 SCHEMAS: dict[str, dict[str, Any]] = {
-    SESSION: _obj({"kind": {"enum": ["start", "pause", "resume", "abort", "end", "link_lost",
-                                     "link_restored", "error", "warning", "screen_lost",
-                                     "screen_restored", "customisation"]}},
-                  reason=_STR),
+    SESSION: _obj(
+        {
+            "kind": {
+                "enum": [
+                    "start",
+                    "pause",
+                    "resume",
+                    "abort",
+                    "end",
+                    "link_lost",
+                    "link_restored",
+                    "error",
+                    "warning",
+                    "screen_lost",
+                    "screen_restored",
+                    "customisation",
+                ]
+            }
+        },
+        reason=_STR,
+    ),
     PHASE: _obj({"phase": _STR}, mode=_STR),
-    STORY: _obj({"part": _STR, "kind": {"enum": ["narration", "question", "imitation", "greeting",
-                                                 "farewell"]}}, text=_STR),
-    TASK_TRIAL: _obj({**TASK_KEYS, "trial": {"type": "integer", "minimum": 1},
-                      "level": {"type": "integer", "minimum": 1},
-                      "outcome": {"enum": ["success", "timeout", "aborted"]},
-                      "t_start": _NUM, "t_end": _NUM},
-                     mode=_STR, screen=_STR, action_done=_NUM, success_at=_NUM),
-    TASK_INSTANCE: _obj({**TASK_KEYS, "mode": {"enum": ["assess", "therapy", "explore", "optimal"]},
-                         "screen": {"enum": ["left", "right"]}, "plan": _LEVELS, "executed": _LEVELS,
-                         "success_trial": _NULLABLE_INT, "success_level": _NULLABLE_INT},
-                        skipped={"type": "boolean"}),
-    TASK_PROGRESS: _obj({**TASK_KEYS, "kind": {"enum": ["instance_started", "trial_started", "action_done",
-                                                         "trial_ended", "paused"]}},
-                        trial={"type": "integer"}, level={"type": "integer"}, deadline=_NUM),
+    STORY: _obj(
+        {"part": _STR, "kind": {"enum": ["narration", "question", "imitation", "greeting", "farewell"]}}, text=_STR
+    ),
+    TASK_TRIAL: _obj(
+        {
+            **TASK_KEYS,
+            "trial": {"type": "integer", "minimum": 1},
+            "level": {"type": "integer", "minimum": 1},
+            "outcome": {"enum": ["success", "timeout", "aborted"]},
+            "t_start": _NUM,
+            "t_end": _NUM,
+        },
+        mode=_STR,
+        screen=_STR,
+        action_done=_NUM,
+        success_at=_NUM,
+    ),
+    TASK_INSTANCE: _obj(
+        {
+            **TASK_KEYS,
+            "mode": {"enum": ["assess", "therapy", "explore", "optimal"]},
+            "screen": {"enum": ["left", "right"]},
+            "plan": _LEVELS,
+            "executed": _LEVELS,
+            "success_trial": _NULLABLE_INT,
+            "success_level": _NULLABLE_INT,
+        },
+        skipped={"type": "boolean"},
+    ),
+    TASK_PROGRESS: _obj(
+        {**TASK_KEYS, "kind": {"enum": ["instance_started", "trial_started", "action_done", "trial_ended", "paused"]}},
+        trial={"type": "integer"},
+        level={"type": "integer"},
+        deadline=_NUM,
+    ),
     WIZARD_PROMPT: _obj({"kind": _STR}),
-    PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"},
-                   "samples": {"type": "object"}}),
+    PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}}),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
     # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:
     # link down, no answer, cancelled first; `reason` says which) for a command `id`; touch | word |
     # sound | link_lost | link_restored | warning from the backend.
     ROBOT_EVENT: _obj({"kind": _STR}, op=_STR, id={"type": "integer"}, reason=_STR),
-    SCREEN_COMMAND: _obj({"screen": {"enum": ["left", "right"]}, "op": _STR, "id": {"type": "integer"}},
-                         args={"type": "object"}),
-    SCREEN_EVENT: _obj({"screen": {"enum": ["left", "right"]}, "kind": _STR},
-                       presented_at=_NUM, latency_ms=_NUM),
+    SCREEN_COMMAND: _obj(
+        {"screen": {"enum": ["left", "right"]}, "op": _STR, "id": {"type": "integer"}}, args={"type": "object"}
+    ),
+    SCREEN_EVENT: _obj({"screen": {"enum": ["left", "right"]}, "kind": _STR}, presented_at=_NUM, latency_ms=_NUM),
     RECEIVER: _obj({"kind": _STR}),
     TRAINING: _obj({"kind": _STR}),
 }
@@ -93,4 +134,3 @@ class Event:
     data: dict[str, Any] = field(default_factory=dict)
     seq: int = 0
     wall: float = 0.0  # seconds since the epoch when it happened (for the wall-clock timeline)
-

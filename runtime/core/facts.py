@@ -3,6 +3,7 @@
 Works on events from a live bus or read back from an MCAP log, so `run`'s summary, `inspect`
 and `report` all read the same contract.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -11,8 +12,22 @@ from typing import Any
 
 from runtime.core.events import PHASE, PROFILE, SESSION, TASK_INSTANCE, TASK_TRIAL, Event
 
-TRIAL_COLUMNS = ("session_id", "participant", "phase", "task", "index", "mode", "screen", "trial", "level",
-                 "outcome", "t_start", "t_end", "profile_RJA", "profile_RNA")
+TRIAL_COLUMNS = (
+    "session_id",
+    "participant",
+    "phase",
+    "task",
+    "index",
+    "mode",
+    "screen",
+    "trial",
+    "level",
+    "outcome",
+    "t_start",
+    "t_end",
+    "profile_RJA",
+    "profile_RNA",
+)
 
 
 class SessionFacts:
@@ -42,7 +57,7 @@ class SessionFacts:
             self.end_t = event.t
 
     @classmethod
-    def from_events(cls, events: Iterable[Event]) -> "SessionFacts":
+    def from_events(cls, events: Iterable[Event]) -> SessionFacts:
         facts = cls()
         for event in events:
             facts.on_event(event)
@@ -68,9 +83,16 @@ class SessionFacts:
 
     def trial_rows(self, session: dict[str, str]) -> list[dict[str, Any]]:
         profile = self.profile or {}
-        return [{"session_id": session.get("session_id", ""), "participant": session.get("participant", ""),
-                 **{k: trial.get(k) for k in TRIAL_COLUMNS if k in trial},
-                 "profile_RJA": profile.get("RJA"), "profile_RNA": profile.get("RNA")} for trial in self.trials]
+        return [
+            {
+                "session_id": session.get("session_id", ""),
+                "participant": session.get("participant", ""),
+                **{k: trial.get(k) for k in TRIAL_COLUMNS if k in trial},
+                "profile_RJA": profile.get("RJA"),
+                "profile_RNA": profile.get("RNA"),
+            }
+            for trial in self.trials
+        ]
 
     def summary_lines(self) -> list[str]:
         lines = [f"phases: {' → '.join(p for p, _ in self.phases)}  ({self.end_t:.1f} s on the session clock)"]
@@ -85,8 +107,10 @@ class SessionFacts:
             lines.append(f"successes in {mode}: {cells}")
         if self.profile:
             samples = self.profile.get("samples", {})
-            lines.append(f"assessed profile: RJA={self.profile.get('RJA')} (samples {samples.get('RJA')}), "
-                         f"RNA={self.profile.get('RNA')} (samples {samples.get('RNA')})")
+            lines.append(
+                f"assessed profile: RJA={self.profile.get('RJA')} (samples {samples.get('RJA')}), "
+                f"RNA={self.profile.get('RNA')} (samples {samples.get('RNA')})"
+            )
         else:
             lines.append("assessed profile: none (assessment not completed)")
         lines.append(f"outcome: {self.outcome}")

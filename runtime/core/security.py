@@ -18,6 +18,7 @@ nor inject a perception event nor read any event: the server never sees its mess
 secret and at least one authorised client, `apply_client` the client's secret and the server's
 public key. Missing or malformed files are `UserError`s naming the file.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -71,8 +72,9 @@ class CurveKeys:
     _authenticators: list[Any] = field(default_factory=list, repr=False)
 
     @classmethod
-    def load(cls, directory: str | Path, *, file: str | Path | None = None,
-             where: str | None = "--curve-keys") -> "CurveKeys":
+    def load(
+        cls, directory: str | Path, *, file: str | Path | None = None, where: str | None = "--curve-keys"
+    ) -> CurveKeys:
         """Read the keys in `directory` (`file`/`where` name where the directory was given)."""
         root = Path(directory)
         if not root.is_dir():
@@ -82,8 +84,9 @@ class CurveKeys:
         keys.client_public, keys.client_secret = _read_pair(root, CLIENT)
         keys.authorized = _read_authorized(root / AUTHORIZED_DIR)
         if keys.server_public is None and keys.client_secret is None and not keys.authorized:
-            raise UserError(f"no CURVE keys in {root} (make some with `nao-session keys generate DIR`)",
-                            file=file, where=where)
+            raise UserError(
+                f"no CURVE keys in {root} (make some with `nao-session keys generate DIR`)", file=file, where=where
+            )
         return keys
 
     # --- the two ends of a link ----------------------------------------------------------------
@@ -98,8 +101,10 @@ class CurveKeys:
         if self.server_secret is None or self.server_public is None:
             raise UserError(f"the serving side needs {SERVER}.key_secret in {self.directory}", where="--curve-keys")
         if not self.authorized:
-            raise UserError(f"no authorised client keys in {self.directory / AUTHORIZED_DIR} "
-                            f"(copy the runtime's client.key there)", where="--curve-keys")
+            raise UserError(
+                f"no authorised client keys in {self.directory / AUTHORIZED_DIR} (copy the runtime's client.key there)",
+                where="--curve-keys",
+            )
         if not any(getattr(a, "context", None) is ctx for a in self._authenticators):
             auth = AsyncioAuthenticator(ctx)
             auth.start()
@@ -112,11 +117,12 @@ class CurveKeys:
     def apply_client(self, sock: Any) -> None:
         """Make `sock` a CURVE client that talks only to the server whose public key we hold."""
         if self.client_secret is None or self.client_public is None:
-            raise UserError(f"the connecting side needs {CLIENT}.key_secret in {self.directory}",
-                            where="--curve-keys")
+            raise UserError(f"the connecting side needs {CLIENT}.key_secret in {self.directory}", where="--curve-keys")
         if self.server_public is None:
-            raise UserError(f"the connecting side needs the server's public key {SERVER}.key in {self.directory}",
-                            where="--curve-keys")
+            raise UserError(
+                f"the connecting side needs the server's public key {SERVER}.key in {self.directory}",
+                where="--curve-keys",
+            )
         sock.curve_secretkey = self.client_secret
         sock.curve_publickey = self.client_public
         sock.curve_serverkey = self.server_public
@@ -182,6 +188,7 @@ def generate(directory: Path, *, force: bool = False) -> list[Path]:
 
 # --- the loopback rule --------------------------------------------------------------------------
 
+
 def endpoint_host(address: str) -> str:
     """The host part of a ZeroMQ address ('' for ipc:// and inproc://)."""
     scheme, sep, rest = address.partition("://")
@@ -207,8 +214,11 @@ def is_loopback(address: str) -> bool:
 def require_curve_off_loopback(address: str, keys: CurveKeys | None, *, where: str) -> None:
     """A ZeroMQ link that can leave this machine must be authenticated."""
     if keys is None and not is_loopback(address):
-        raise UserError(f"{address} is reachable from the network: ZeroMQ links off loopback need CURVE "
-                        f"keys (--curve-keys DIR; make them with `nao-session keys generate DIR`)", where=where)
+        raise UserError(
+            f"{address} is reachable from the network: ZeroMQ links off loopback need CURVE "
+            f"keys (--curve-keys DIR; make them with `nao-session keys generate DIR`)",
+            where=where,
+        )
 
 
 def session_keys(options: Any, address: str) -> CurveKeys | None:
@@ -221,7 +231,6 @@ def session_keys(options: Any, address: str) -> CurveKeys | None:
         security = getattr(getattr(program, "scenario", None), "security", None)
         relative = getattr(security, "curve_keys", None)
         if relative:
-            keys = CurveKeys.load(Path(program.path).parent / relative, file=program.path,
-                                  where="security.curve_keys")
+            keys = CurveKeys.load(Path(program.path).parent / relative, file=program.path, where="security.curve_keys")
     require_curve_off_loopback(address, keys, where="--robot")
     return keys

@@ -9,6 +9,7 @@ File models are strict: a number must be written as a number (`horizon = true` o
 `horizon = "4"` is refused, never read as 1 or 4); a whole number is accepted where a decimal
 one is expected.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -139,17 +140,25 @@ def describe_error(model: type[BaseModel], error: dict[str, Any]) -> str:
 
 
 _PLAIN = {
-    "int_type": "must be a whole number", "int_parsing": "must be a whole number",
-    "int_from_float": "must be a whole number", "float_type": "must be a number",
-    "float_parsing": "must be a number", "finite_number": "must be a finite number",
-    "bool_type": "must be true or false", "bool_parsing": "must be true or false",
-    "string_type": "must be text (in quotes)", "list_type": "must be a list [ … ]",
-    "greater_than": "must be greater than {gt}", "greater_than_equal": "must be at least {ge}",
-    "less_than": "must be less than {lt}", "less_than_equal": "must be at most {le}",
+    "int_type": "must be a whole number",
+    "int_parsing": "must be a whole number",
+    "int_from_float": "must be a whole number",
+    "float_type": "must be a number",
+    "float_parsing": "must be a number",
+    "finite_number": "must be a finite number",
+    "bool_type": "must be true or false",
+    "bool_parsing": "must be true or false",
+    "string_type": "must be text (in quotes)",
+    "list_type": "must be a list [ … ]",
+    "greater_than": "must be greater than {gt}",
+    "greater_than_equal": "must be at least {ge}",
+    "less_than": "must be less than {lt}",
+    "less_than_equal": "must be at most {le}",
     "string_too_short": "must have at least {min_length} character(s)",
     "string_too_long": "must have at most {max_length} characters",
     "string_pattern_mismatch": "must match the pattern {pattern}",
-    "too_short": "must have at least {min_length} item(s)", "too_long": "must have at most {max_length} items",
+    "too_short": "must have at least {min_length} item(s)",
+    "too_long": "must have at most {max_length} items",
 }
 
 
@@ -162,7 +171,7 @@ def _got(error: dict[str, Any]) -> str:
 def shown(value: Any) -> str:
     """A value as the user wrote it (true, not True), cut when long."""
     text = ("true" if value else "false") if isinstance(value, bool) else repr(value)
-    return text if len(text) <= SHOWN_MAX else text[:SHOWN_MAX - 1] + "…"
+    return text if len(text) <= SHOWN_MAX else text[: SHOWN_MAX - 1] + "…"
 
 
 def _listed(keys: list[str]) -> str:

@@ -3,6 +3,7 @@ them (table, JSON, CSV), and the tolerant reading of one log (`load`) or several
 `fit` and `report`) that says on stderr what was damaged or left out. The commands are in
 `runtime.cli.log_commands` and `runtime.cli.report_commands`.
 """
+
 from __future__ import annotations
 
 import csv
@@ -11,15 +12,17 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from runtime.core.facts import TRIAL_COLUMNS, SessionFacts
 from runtime.core.errors import UserError
 from runtime.core.events import RECEIVER, TRAINING
+from runtime.core.facts import TRIAL_COLUMNS, SessionFacts
 from runtime.log.recorder import LogContents, read_log
 
 
 def receiver_note(path: Path) -> str:
-    return ("a receiver-training session: the robot played the child, so there are no provider task instances "
-            f"or trials here; `nao-session report {path}` shows the trainee's codings and confusion matrices")
+    return (
+        "a receiver-training session: the robot played the child, so there are no provider task instances "
+        f"or trials here; `nao-session report {path}` shows the trainee's codings and confusion matrices"
+    )
 
 
 def load(path: Path) -> tuple[LogContents, SessionFacts]:
@@ -27,9 +30,11 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
         raise UserError("is a directory; give one log file (e.g. DIR/NAME.mcap)", file=path)
     contents = read_log(path)
     if contents.damaged:
-        print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
-              f"read {len(contents.events)} intact events anyway (`nao-session recover` rewrites it)",
-              file=sys.stderr)
+        print(
+            f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
+            f"read {len(contents.events)} intact events anyway (`nao-session recover` rewrites it)",
+            file=sys.stderr,
+        )
     print_warnings(contents)
     return contents, SessionFacts.from_events(contents.events)
 
@@ -42,8 +47,11 @@ def read_logs(paths: Sequence[Path]) -> list[LogContents]:
             raise UserError("is a directory; give the log files (e.g. DIR/*.mcap)", file=path)
         contents = read_log(path)
         if contents.damaged:
-            print(f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
-                  f"reading its {len(contents.events)} intact events anyway", file=sys.stderr)
+            print(
+                f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
+                f"reading its {len(contents.events)} intact events anyway",
+                file=sys.stderr,
+            )
         print_warnings(contents)
         logs.append(contents)
     return logs
@@ -62,10 +70,17 @@ def is_receiver_session(contents: LogContents, facts: SessionFacts) -> bool:
 
 def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
     kind = "receiver" if is_receiver_session(contents, facts) else "storytelling"
-    return {"session": contents.session, "kind": kind, "damaged": contents.damaged, "outcome": facts.outcome,
-            "phases": [{"phase": p, "t": t} for p, t in facts.phases], "profile": facts.profile,
-            "instances": facts.instances, "trials": facts.trials,
-            "problems": [p.as_json() for p in contents.problems]}
+    return {
+        "session": contents.session,
+        "kind": kind,
+        "damaged": contents.damaged,
+        "outcome": facts.outcome,
+        "phases": [{"phase": p, "t": t} for p, t in facts.phases],
+        "profile": facts.profile,
+        "instances": facts.instances,
+        "trials": facts.trials,
+        "problems": [p.as_json() for p in contents.problems],
+    }
 
 
 def write_csv(path: Path, contents: LogContents, facts: SessionFacts) -> int:
@@ -82,9 +97,13 @@ def write_csv(path: Path, contents: LogContents, facts: SessionFacts) -> int:
 
 def table(contents: LogContents, facts: SessionFacts) -> list[str]:
     session = contents.session
-    lines = [f"session {session.get('session_id', '?')}  participant {session.get('participant', '?')}  "
-             f"seed {session.get('seed', '?')}  clock {session.get('clock', '?')}  "
-             f"robot {session.get('robot_backend', '?')}", *facts.summary_lines(), ""]
+    lines = [
+        f"session {session.get('session_id', '?')}  participant {session.get('participant', '?')}  "
+        f"seed {session.get('seed', '?')}  clock {session.get('clock', '?')}  "
+        f"robot {session.get('robot_backend', '?')}",
+        *facts.summary_lines(),
+        "",
+    ]
     if is_receiver_session(contents, facts):
         return [*lines, f"{receiver_note(contents.path)}."]
     lines.append(f"{'phase':<11}{'task':<6}{'#':>3}  {'mode':<8}{'screen':<7}{'plan':<14}{'executed':<14}success")
@@ -92,8 +111,10 @@ def table(contents: LogContents, facts: SessionFacts) -> list[str]:
         success = f"trial {inst['success_trial']} (level {inst['success_level']})" if inst["success_trial"] else "—"
         if inst.get("skipped"):
             success += " (skipped)"
-        lines.append(f"{inst['phase']:<11}{inst['task']:<6}{inst['index']:>3}  {inst['mode']:<8}{inst['screen']:<7}"
-                     f"{_levels(inst['plan']):<14}{_levels(inst['executed']):<14}{success}")
+        lines.append(
+            f"{inst['phase']:<11}{inst['task']:<6}{inst['index']:>3}  {inst['mode']:<8}{inst['screen']:<7}"
+            f"{_levels(inst['plan']):<14}{_levels(inst['executed']):<14}{success}"
+        )
     return lines
 
 

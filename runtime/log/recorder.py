@@ -17,6 +17,7 @@ contract): undecodable, schema-violating and unknown-topic messages are left out
 and counted per topic and kind in `problems`; a file that is not a nao-session log at all is a
 UserError (docs/safety.md, "Logs with bad content").
 """
+
 from __future__ import annotations
 
 import functools
@@ -49,8 +50,15 @@ def _ns(seconds: float) -> int:
 class McapRecorder:
     """Writes every bus event to an MCAP file, crash-safe within `flush_interval_s`."""
 
-    def __init__(self, path: Path, *, metadata: dict[str, str], attachments: dict[str, Path] | None = None,
-                 flush_interval_s: float = FLUSH_INTERVAL_S, flush_every: int = FLUSH_EVERY) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        metadata: dict[str, str],
+        attachments: dict[str, Path] | None = None,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        flush_every: int = FLUSH_EVERY,
+    ) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file: BinaryIO = open(path, "wb")
@@ -66,8 +74,9 @@ class McapRecorder:
         self._writer.add_metadata("session", {k: str(v) for k, v in metadata.items()})
         now = time.time_ns()
         for name, file in (attachments or {}).items():
-            self._writer.add_attachment(create_time=now, log_time=0, name=name,
-                                        media_type=_media_type(file), data=file.read_bytes())
+            self._writer.add_attachment(
+                create_time=now, log_time=0, name=name, media_type=_media_type(file), data=file.read_bytes()
+            )
         self.flush()
 
     def _channel(self, topic: str) -> int:
@@ -84,8 +93,13 @@ class McapRecorder:
         if self.closed:
             return
         payload = {"t": event.t, "seq": event.seq, **event.data}
-        self._writer.add_message(self._channel(event.topic), log_time=_ns(event.t), publish_time=_ns(event.wall),
-                                 data=json.dumps(payload, separators=(",", ":")).encode(), sequence=event.seq)
+        self._writer.add_message(
+            self._channel(event.topic),
+            log_time=_ns(event.t),
+            publish_time=_ns(event.wall),
+            data=json.dumps(payload, separators=(",", ":")).encode(),
+            sequence=event.seq,
+        )
         self.count += 1
         self._unflushed += 1
         if self._unflushed >= self._flush_every or time.monotonic() - self._last_flush >= self._flush_interval:
@@ -117,7 +131,8 @@ class McapRecorder:
 
 def _media_type(path: Path) -> str:
     return {".toml": "application/toml", ".json": "application/json", ".txt": "text/plain"}.get(
-        path.suffix.lower(), "application/octet-stream")
+        path.suffix.lower(), "application/octet-stream"
+    )
 
 
 def sha256_of(path: Path) -> str:
@@ -132,8 +147,10 @@ UNKNOWN_TOPIC = "unknown topic"
 ORPHAN = "no channel"
 _PROBLEM_TEXT = {  # (one message …, n messages …)
     UNDECODABLE: ("could not be decoded", "could not be decoded"),
-    INVALID: ("does not match the topic's schema in the log contract",
-              "do not match the topic's schema in the log contract"),
+    INVALID: (
+        "does not match the topic's schema in the log contract",
+        "do not match the topic's schema in the log contract",
+    ),
     UNKNOWN_TOPIC: ("is on a topic that is not in the log contract", "are on a topic that is not in the log contract"),
     ORPHAN: ("belongs to a channel whose channel record was lost", "belong to a channel whose channel record was lost"),
 }
@@ -158,8 +175,14 @@ class LogProblem:
         return f"{path}: {self.topic}: {count} ({first}{detail}); left out"
 
     def as_json(self) -> dict[str, Any]:
-        return {"topic": self.topic, "kind": self.kind, "count": self.count, "first_log_time_ns": self.log_time,
-                "first_sequence": self.sequence, "detail": self.detail}
+        return {
+            "topic": self.topic,
+            "kind": self.kind,
+            "count": self.count,
+            "first_log_time_ns": self.log_time,
+            "first_sequence": self.sequence,
+            "detail": self.detail,
+        }
 
 
 @dataclass
@@ -191,8 +214,11 @@ class LogContents:
 
     def warning_lines(self) -> list[str]:
         """One line per kind of problem (without the `nao-session: warning:` prefix), printable."""
-        lines = [] if "session" in self.metadata else [
-            f"{self.path}: no 'session' metadata record (session id, participant and seed are unknown)"]
+        lines = (
+            []
+            if "session" in self.metadata
+            else [f"{self.path}: no 'session' metadata record (session id, participant and seed are unknown)"]
+        )
         return [printable(line) for line in lines + [p.line(self.path) for p in self.problems]]
 
 
@@ -226,7 +252,10 @@ def read_log(path: Path) -> LogContents:
         reader = _LogReader(LogContents(path=path, damaged=True, damage="not finished or corrupted"))
         _salvage(data, reader)
         if reader.empty:
-            raise UserError("not a readable MCAP session log: no intact record (not an MCAP file, or damaged beyond repair)", file=path) from None
+            raise UserError(
+                "not a readable MCAP session log: no intact record (not an MCAP file, or damaged beyond repair)",
+                file=path,
+            ) from None
     return reader.finish()
 
 
@@ -238,8 +267,21 @@ def _decode_errors() -> tuple[type[BaseException], ...]:
     from mcap.exceptions import McapError
 
     # RuntimeError: lz4's corrupt-frame error; MemoryError: a forged uncompressed size.
-    return (McapError, OSError, ValueError, KeyError, IndexError, EOFError, AssertionError, TypeError,
-            struct.error, OverflowError, MemoryError, RuntimeError, zstandard.ZstdError)
+    return (
+        McapError,
+        OSError,
+        ValueError,
+        KeyError,
+        IndexError,
+        EOFError,
+        AssertionError,
+        TypeError,
+        struct.error,
+        OverflowError,
+        MemoryError,
+        RuntimeError,
+        zstandard.ZstdError,
+    )
 
 
 # --- the log contract, checked per message ---------------------------------------------------------
@@ -268,6 +310,7 @@ def compile_schema(schema: Any) -> Check | None:
         except fastjsonschema.JsonSchemaValueException:
             return False
         return True
+
     return check
 
 
@@ -338,8 +381,11 @@ class _LogReader:
     def channel(self, channel_id: int, topic: str, message_encoding: str, schema: Any) -> None:
         name, encoding = (getattr(schema, "name", ""), getattr(schema, "encoding", "")) if schema else ("", "")
         ours = topic in SCHEMAS and name == SCHEMA_PREFIX + topic.replace("/", ".")
-        described = printable(f"{topic} [{name or 'no schema'}{f', {encoding}' if encoding else ''}; "
-                              f"{message_encoding or 'no encoding'}]", 100)
+        described = printable(
+            f"{topic} [{name or 'no schema'}{f', {encoding}' if encoding else ''}; "
+            f"{message_encoding or 'no encoding'}]",
+            100,
+        )
         self.channels[channel_id] = _Channel(topic, message_encoding, ours, described, _topic_check(topic))
 
     def message(self, channel_id: int, log_time: int, publish_time: int, sequence: int, raw: bytes) -> None:
@@ -393,8 +439,9 @@ class _LogReader:
 
         contents = self.contents
         foreign = [c for c in self.channels.values() if not c.ours]
-        if not any(c.ours for c in self.channels.values()) and ("session" not in contents.metadata
-                                                                  or any(c.messages for c in foreign)):
+        if not any(c.ours for c in self.channels.values()) and (
+            "session" not in contents.metadata or any(c.messages for c in foreign)
+        ):
             raise UserError(f"not a nao-session log ({self._found()})", file=contents.path)
         contents.events.sort(key=lambda e: (e.t, e.seq))
         for key, problem in self._problems.items():
@@ -404,13 +451,19 @@ class _LogReader:
 
     def _found(self) -> str:
         names = sorted(self.contents.metadata)
-        parts = [f"metadata records {', '.join(repr(printable(n, 40)) for n in names[:5])}" if names
-                 else "no 'session' metadata record"]
+        parts = [
+            f"metadata records {', '.join(repr(printable(n, 40)) for n in names[:5])}"
+            if names
+            else "no 'session' metadata record"
+        ]
         messages = sum(c.messages for c in self.channels.values())
         shown = sorted({c.described for c in self.channels.values()})
         more = f", … ({len(shown) - 5} more)" if len(shown) > 5 else ""
-        parts.append(f"{messages} messages on {len(self.channels)} channels: {', '.join(shown[:5])}{more}"
-                     if self.channels else "no channels")
+        parts.append(
+            f"{messages} messages on {len(self.channels)} channels: {', '.join(shown[:5])}{more}"
+            if self.channels
+            else "no channels"
+        )
         if self.library:
             parts.append(f"written by {printable(self.library, 60)!r}")
         return "; ".join(parts)

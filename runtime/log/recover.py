@@ -8,6 +8,7 @@ times, sequence number and data, the metadata, the attachments), into a new, fin
 with a summary and indexes, then adds a `recovery` metadata record saying what happened. The
 damaged file is never modified.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -55,26 +56,44 @@ class _Rewriter:
             if schema is None:
                 self.result.notes.append(f"channel {record.topic} lost its schema; kept it schemaless")
                 schema = 0
-            self._channels[record.id] = w.register_channel(record.topic, record.message_encoding, schema,
-                                                           dict(record.metadata))
+            self._channels[record.id] = w.register_channel(
+                record.topic, record.message_encoding, schema, dict(record.metadata)
+            )
         elif isinstance(record, Message) and record.channel_id in self._channels:
-            w.add_message(self._channels[record.channel_id], log_time=record.log_time, data=record.data,
-                          publish_time=record.publish_time, sequence=record.sequence)
+            w.add_message(
+                self._channels[record.channel_id],
+                log_time=record.log_time,
+                data=record.data,
+                publish_time=record.publish_time,
+                sequence=record.sequence,
+            )
             self.result.messages += 1
         elif isinstance(record, Metadata):
             w.add_metadata(record.name, dict(record.metadata))
             self.result.metadata += 1
         elif isinstance(record, Attachment):
-            w.add_attachment(create_time=record.create_time, log_time=record.log_time, name=record.name,
-                             media_type=record.media_type, data=bytes(record.data))
+            w.add_attachment(
+                create_time=record.create_time,
+                log_time=record.log_time,
+                name=record.name,
+                media_type=record.media_type,
+                data=bytes(record.data),
+            )
             self.result.attachments += 1
 
     def finish(self) -> None:
         r = self.result
-        self.writer.add_metadata("recovery", {
-            "source": str(r.source), "was_damaged": str(r.was_damaged).lower(), "messages": str(r.messages),
-            "notes": "; ".join(r.notes), "recovered_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "tool": f"nao-session {__version__}"})
+        self.writer.add_metadata(
+            "recovery",
+            {
+                "source": str(r.source),
+                "was_damaged": str(r.was_damaged).lower(),
+                "messages": str(r.messages),
+                "notes": "; ".join(r.notes),
+                "recovered_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+                "tool": f"nao-session {__version__}",
+            },
+        )
         self.writer.finish()
 
 
@@ -112,6 +131,8 @@ def recover(source: Path, output: Path | None = None, *, force: bool = False) ->
         raise UserError(f"cannot write: {exc.strerror or exc}", file=output) from None
     after = read_log(output)
     if after.damaged or len(after.events) < len(before.events):
-        raise UserError(f"recovery check failed: wrote {len(after.events)} events, read {len(before.events)}"
-                        f" ({after.damage})", file=output)
+        raise UserError(
+            f"recovery check failed: wrote {len(after.events)} events, read {len(before.events)} ({after.damage})",
+            file=output,
+        )
     return result

@@ -40,6 +40,7 @@ Decisions where the thesis is ambiguous (also in docs/planning.md):
 - R may be 0 (pure cost minimisation); the thesis asks R > 0, and R > R_min for nondecreasing
   sequences (theorem 4b).
 """
+
 from __future__ import annotations
 
 import json
@@ -100,7 +101,7 @@ class ModelParams:
 
     @property
     def history_predictors(self) -> tuple[str, ...]:
-        return self.predictors[len(BASE_PREDICTORS):]
+        return self.predictors[len(BASE_PREDICTORS) :]
 
 
 @dataclass(frozen=True)
@@ -199,29 +200,44 @@ def _parse_model(name: str, data: Any, file: str | None, where: str) -> ModelPar
     if not isinstance(data, dict):
         raise UserError("expected an object with predictors and weights", file=file, where=where)
     predictors = data.get("predictors")
-    if (not isinstance(predictors, list) or not all(isinstance(p, str) for p in predictors)
-            or tuple(predictors[:3]) != BASE_PREDICTORS):
-        raise UserError(f"must be a list starting with {list(BASE_PREDICTORS)}, got {predictors!r}",
-                        file=file, where=f"{where}.predictors")
+    if (
+        not isinstance(predictors, list)
+        or not all(isinstance(p, str) for p in predictors)
+        or tuple(predictors[:3]) != BASE_PREDICTORS
+    ):
+        raise UserError(
+            f"must be a list starting with {list(BASE_PREDICTORS)}, got {predictors!r}",
+            file=file,
+            where=f"{where}.predictors",
+        )
     if len(set(predictors)) != len(predictors):
         raise UserError(f"repeated predictor in {predictors!r}", file=file, where=f"{where}.predictors")
     weights = _number_list(data.get("weights"), file, f"{where}.weights")
     if len(weights) != len(predictors):
-        raise UserError(f"has {len(weights)} weights for {len(predictors)} predictors",
-                        file=file, where=f"{where}.weights")
+        raise UserError(
+            f"has {len(weights)} weights for {len(predictors)} predictors", file=file, where=f"{where}.weights"
+        )
     optional: dict[str, tuple[float, ...] | None] = {}
     for key in ("p_values", "standard_errors"):
         optional[key] = None
         if data.get(key) is not None:
             optional[key] = _number_list(data[key], file, f"{where}.{key}")
             if len(optional[key]) != len(predictors):
-                raise UserError(f"has {len(optional[key])} values for {len(predictors)} predictors",
-                                file=file, where=f"{where}.{key}")
+                raise UserError(
+                    f"has {len(optional[key])} values for {len(predictors)} predictors",
+                    file=file,
+                    where=f"{where}.{key}",
+                )
     deviance = data.get("deviance")
     if deviance is not None and not _is_number(deviance):
         raise UserError(f"must be a number, got {deviance!r}", file=file, where=f"{where}.deviance")
-    return ModelParams(tuple(predictors), weights, optional["p_values"], optional["standard_errors"],
-                       None if deviance is None else float(deviance))
+    return ModelParams(
+        tuple(predictors),
+        weights,
+        optional["p_values"],
+        optional["standard_errors"],
+        None if deviance is None else float(deviance),
+    )
 
 
 def _is_number(value: Any) -> bool:
@@ -286,8 +302,9 @@ def logistic_model(weights: Sequence[float], profile: float) -> ProbFn:
     return prob
 
 
-def history_features(predictors: Sequence[str], prefix: Sequence[int], action: int,
-                     costs: Sequence[float]) -> tuple[float, ...]:
+def history_features(
+    predictors: Sequence[str], prefix: Sequence[int], action: int, costs: Sequence[float]
+) -> tuple[float, ...]:
     """The named history predictors for ``action`` after the executed ``prefix`` (1-based levels).
 
     trial = len(prefix); cost = Σ costs of the prefix; repetitions = prefix.count(action).
@@ -327,19 +344,24 @@ class PlanResult:
     probabilities: tuple[float, ...] = field(default=(), repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"sequence": list(self.sequence), "expected_cost": self.expected_cost,
-                "failure_probability": self.failure_probability, "r_min": self.r_min,
-                "reward": self.reward, "model": self.model}
+        return {
+            "sequence": list(self.sequence),
+            "expected_cost": self.expected_cost,
+            "failure_probability": self.failure_probability,
+            "r_min": self.r_min,
+            "reward": self.reward,
+            "model": self.model,
+        }
 
 
 def expected_cost(costs_along: Sequence[float], probs_along: Sequence[float], reward: float) -> float:
     """Eq. 3.5 for a sequence given the cost and success probability of each of its trials."""
     c = np.asarray(costs_along, dtype=float)
     p = np.asarray(probs_along, dtype=float)
-    survive = np.cumprod(1.0 - p)                      # Π_{τ≤t} (1 − p_τ)
-    before = np.concatenate(([1.0], survive[:-1]))     # Π_{τ<t} (1 − p_τ)
-    success_at = p * before                            # P_t, eq. 3.1
-    spent = np.cumsum(c)                               # C_t, eq. 3.3
+    survive = np.cumprod(1.0 - p)  # Π_{τ≤t} (1 − p_τ)
+    before = np.concatenate(([1.0], survive[:-1]))  # Π_{τ<t} (1 − p_τ)
+    success_at = p * before  # P_t, eq. 3.1
+    spent = np.cumsum(c)  # C_t, eq. 3.3
     tail = survive[-1] * spent[-1] if c.size else 0.0  # (1 − Σ P_t) C_T
     return float(np.sum(success_at * (spent - reward)) + tail)
 
@@ -354,8 +376,9 @@ def r_min(costs: Sequence[float], probs: Sequence[float]) -> float:
     return float(np.min(np.asarray(costs, dtype=float) / np.asarray(probs, dtype=float)))
 
 
-def _result(costs: np.ndarray, actions: np.ndarray, probs_along: np.ndarray, first_probs: np.ndarray,
-            reward: float, model: str) -> PlanResult:
+def _result(
+    costs: np.ndarray, actions: np.ndarray, probs_along: np.ndarray, first_probs: np.ndarray, reward: float, model: str
+) -> PlanResult:
     costs_along = costs[actions]
     return PlanResult(
         sequence=tuple((actions + 1).tolist()),
@@ -379,8 +402,9 @@ def _select(values: np.ndarray, scale: float) -> np.ndarray:
     return np.argmax(values <= best + _TIE_RTOL * (np.abs(best) + scale), axis=-1)
 
 
-def _stage(p: np.ndarray, follow: np.ndarray | float, c: np.ndarray, reward: float,
-           scale: float) -> tuple[np.ndarray, np.ndarray]:
+def _stage(
+    p: np.ndarray, follow: np.ndarray | float, c: np.ndarray, reward: float, scale: float
+) -> tuple[np.ndarray, np.ndarray]:
     """One backward step over M histories: p (M, N), follow = O* after each h ∪ a (M, N).
 
     Returns the chosen action and its value (1 − p) O*_next + c − pR for every history.
@@ -443,7 +467,7 @@ def _basic_backward(c: np.ndarray, p: np.ndarray, horizon: int, reward: float) -
         picks = _select(q[None, :] * xs[:n, None] + b[None, :], scale)
         changed = np.flatnonzero(picks != a)
         run = int(changed[0]) if changed.size else n  # ≥ 1: picks[0] == a
-        chosen[k:k + run] = a
+        chosen[k : k + run] = a
         x = float(q[a] * x + b[a]) if run == 1 else float(xs[run])
         k += run
         block = block * 2 if run == n else 16
@@ -481,8 +505,10 @@ def _count_histories(n_actions: int, horizon: int) -> tuple[list[np.ndarray], li
     """Unordered histories ⟨n(1) … n(N)⟩ of sizes 0 … T−1, and the child index of h ∪ a."""
     total = math.comb(n_actions + horizon - 1, horizon - 1)
     if total > MAX_HISTORIES:
-        raise PlanTooLarge(f"N = {n_actions}, T = {horizon} needs {total:,} histories "
-                           f"(more than {MAX_HISTORIES:,}): use a smaller horizon")
+        raise PlanTooLarge(
+            f"N = {n_actions}, T = {horizon} needs {total:,} histories "
+            f"(more than {MAX_HISTORIES:,}): use a smaller horizon"
+        )
     levels = [np.zeros((1, n_actions), dtype=np.int64)]
     children: list[np.ndarray] = []
     eye = np.eye(n_actions, dtype=np.int64)
@@ -494,8 +520,9 @@ def _count_histories(n_actions: int, horizon: int) -> tuple[list[np.ndarray], li
     return levels, children
 
 
-def _counts_dp(c: np.ndarray, prob: ProbFn, features: CountFeatures, horizon: int, reward: float,
-               model: str) -> PlanResult:
+def _counts_dp(
+    c: np.ndarray, prob: ProbFn, features: CountFeatures, horizon: int, reward: float, model: str
+) -> PlanResult:
     """Algorithms 3 and 4 (and §3.4.4 for order-free features) over unordered histories."""
     n = c.size
     levels = np.arange(1, n + 1)
@@ -552,8 +579,7 @@ def cs_oassistme(costs: Sequence[float], prob: ProbFn, horizon: int, reward: flo
 def rs_oassistme(costs: Sequence[float], prob: ProbFn, horizon: int, reward: float) -> PlanResult:
     """Algorithm 4 (RS-OAssistMe): p(a) depends on how often a was already executed."""
     c = _check_inputs(costs, horizon, reward)
-    return _counts_dp(c, prob, _named_count_features(("repetitions",), c), int(horizon), float(reward),
-                      "repetition")
+    return _counts_dp(c, prob, _named_count_features(("repetitions",), c), int(horizon), float(reward), "repetition")
 
 
 def _feature_array(values: list[list[Any]]) -> np.ndarray:
@@ -566,8 +592,16 @@ def _feature_array(values: list[list[Any]]) -> np.ndarray:
     return arr
 
 
-def g_oassistme(costs: Sequence[float], prob: ProbFn, feature: HistoryFeature, horizon: int, reward: float,
-                *, order_free: bool = False, model: str = "general") -> PlanResult:
+def g_oassistme(
+    costs: Sequence[float],
+    prob: ProbFn,
+    feature: HistoryFeature,
+    horizon: int,
+    reward: float,
+    *,
+    order_free: bool = False,
+    model: str = "general",
+) -> PlanResult:
     """§3.4.4 (G-OAssistMe): p(a, φ(h_t, a)) for a feature φ of the executed prefix h_t.
 
     ``feature(prefix, action)`` gets the prefix as a tuple of 1-based levels (empty for the first
@@ -581,18 +615,22 @@ def g_oassistme(costs: Sequence[float], prob: ProbFn, feature: HistoryFeature, h
     n = c.size
     actions_1 = tuple(range(1, n + 1))
     if order_free:
+
         def features(counts: np.ndarray, k: int) -> np.ndarray:
             rows = []
             for h in counts:
                 prefix = tuple(np.repeat(np.arange(1, n + 1), h).tolist())
                 rows.append([feature(prefix, a) for a in actions_1])
             return _feature_array(rows)
+
         return _counts_dp(c, prob, features, horizon, reward, model)
 
-    total = sum(n ** k for k in range(horizon))
+    total = sum(n**k for k in range(horizon))
     if total > MAX_HISTORIES:
-        raise PlanTooLarge(f"N = {n}, T = {horizon} needs {total:,} ordered histories "
-                           f"(more than {MAX_HISTORIES:,}): use a smaller horizon or order_free=True")
+        raise PlanTooLarge(
+            f"N = {n}, T = {horizon} needs {total:,} ordered histories "
+            f"(more than {MAX_HISTORIES:,}): use a smaller horizon or order_free=True"
+        )
     levels = np.arange(1, n + 1)
     scale = reward + float(np.max(np.abs(c)))
     # Histories of size k in lexicographic order: the children of history i are i*N + a.
@@ -645,8 +683,9 @@ class Problem:
         """The optimal sequence for reward R, with the algorithm the history calls for."""
         c = self.costs
         if callable(self.history):
-            return g_oassistme(c, self.prob, self.history, self.horizon, reward,
-                               order_free=self.order_free, model=self.model)
+            return g_oassistme(
+                c, self.prob, self.history, self.horizon, reward, order_free=self.order_free, model=self.model
+            )
         names = tuple(self.history)
         if not names:
             probs = np.broadcast_to(self.prob(np.arange(1, len(c) + 1), None), (len(c),))
@@ -654,8 +693,9 @@ class Problem:
         if names == ("trial",):
             return replace(ts_oassistme(c, self.prob, self.horizon, reward), model=self.model)
         carr = _check_inputs(c, self.horizon, reward)
-        return _counts_dp(carr, self.prob, _named_count_features(names, carr), int(self.horizon),
-                          float(reward), self.model)
+        return _counts_dp(
+            carr, self.prob, _named_count_features(names, carr), int(self.horizon), float(reward), self.model
+        )
 
     def first_probabilities(self) -> np.ndarray:
         """p(a, ∅) for a = 1 … N: the success probabilities at the first trial."""
@@ -695,7 +735,8 @@ class Problem:
                 raise UnreachableFailure(
                     f"failure probability ≤ {max_failure:g} is unreachable: even for R → ∞ the optimal "
                     f"sequence {format_sequence(best.sequence)} fails with probability "
-                    f"{best.failure_probability:.6g}")
+                    f"{best.failure_probability:.6g}"
+                )
             lo, hi = hi, min(hi * 2.0, cap)
             best = self.plan(hi)
         while hi - lo > rtol * hi:
@@ -708,8 +749,15 @@ class Problem:
         return best
 
 
-def problem(task: TaskParams, profile: int, horizon: int, model: str = "basic", *,
-            history_feature: HistoryFeature | None = None, order_free: bool = False) -> Problem:
+def problem(
+    task: TaskParams,
+    profile: int,
+    horizon: int,
+    model: str = "basic",
+    *,
+    history_feature: HistoryFeature | None = None,
+    order_free: bool = False,
+) -> Problem:
     """The planning problem for a task, an assessed profile (1–4; 5 is clipped to 4) and a model.
 
     The model's history predictors pick the algorithm: none → OAssistMe, trial → TS, cost → CS,
@@ -727,10 +775,13 @@ def problem(task: TaskParams, profile: int, horizon: int, model: str = "basic", 
     else:
         unknown = [x for x in params.history_predictors if x not in KNOWN_HISTORY_PREDICTORS]
         if unknown:
-            raise UserError(f"model {model!r} of task {task.name} uses unknown history predictor(s) "
-                            f"{', '.join(unknown)}: known are {', '.join(KNOWN_HISTORY_PREDICTORS)}")
-    return Problem(task.costs, logistic_model(params.weights, min(int(profile), 4)), int(horizon), model,
-                   history, order_free)
+            raise UserError(
+                f"model {model!r} of task {task.name} uses unknown history predictor(s) "
+                f"{', '.join(unknown)}: known are {', '.join(KNOWN_HISTORY_PREDICTORS)}"
+            )
+    return Problem(
+        task.costs, logistic_model(params.weights, min(int(profile), 4)), int(horizon), model, history, order_free
+    )
 
 
 def fixed_problem(costs: Sequence[float], probs: Sequence[float], horizon: int) -> Problem:
@@ -745,11 +796,20 @@ def fixed_problem(costs: Sequence[float], probs: Sequence[float], horizon: int) 
     return Problem(tuple(float(x) for x in costs), prob, int(horizon), "basic")
 
 
-def plan(task_params: TaskParams, profile: int, horizon: int, reward: float, model: str = "basic", *,
-         history_feature: HistoryFeature | None = None, order_free: bool = False) -> PlanResult:
+def plan(
+    task_params: TaskParams,
+    profile: int,
+    horizon: int,
+    reward: float,
+    model: str = "basic",
+    *,
+    history_feature: HistoryFeature | None = None,
+    order_free: bool = False,
+) -> PlanResult:
     """The optimal sequence for a task and an assessed profile (what mode "optimal" runs)."""
-    return problem(task_params, profile, horizon, model, history_feature=history_feature,
-                   order_free=order_free).plan(reward)
+    return problem(task_params, profile, horizon, model, history_feature=history_feature, order_free=order_free).plan(
+        reward
+    )
 
 
 def format_sequence(sequence: Sequence[int]) -> str:

@@ -11,6 +11,7 @@ arise with fewer than two samples left, which the rule never produces. Should no
 samples ever be passed, a remaining tie rounds *up*, towards the more explicit level: in
 Therapy mode that errs on the side of prompts the child is known to answer.
 """
+
 from __future__ import annotations
 
 import math

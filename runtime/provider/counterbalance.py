@@ -7,6 +7,7 @@
 * The first mode of the main phase's alternation is counterbalanced across participants: odd
   participants start with the first listed mode, even ones with the second.
 """
+
 from __future__ import annotations
 
 import itertools

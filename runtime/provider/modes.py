@@ -6,6 +6,7 @@
 * explore  levels drawn uniformly and independently
 * optimal  OAssistMe on the child's assessed profile (runtime.planning.oassistme)
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -32,8 +33,15 @@ def explore_plan(rng: np.random.Generator, horizon: int) -> list[int]:
     return [int(level) for level in rng.integers(1, LEVELS + 1, size=horizon)]
 
 
-def plan_for(mode: str, task: str, *, feature: int | None, horizon: int, rng: np.random.Generator,
-             optimal: OptimalPlanner | None = None) -> list[int]:
+def plan_for(
+    mode: str,
+    task: str,
+    *,
+    feature: int | None,
+    horizon: int,
+    rng: np.random.Generator,
+    optimal: OptimalPlanner | None = None,
+) -> list[int]:
     """The planned sequence for one task instance. `feature` is RJA (JATT) or RNA (NAME)."""
     if mode == "assess":
         return assess_plan(horizon)

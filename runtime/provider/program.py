@@ -4,6 +4,7 @@
 parameters mode 'optimal' would use, and returns a `StorytellingProgram`, which builds the
 `StorytellingRunner` for each session.
 """
+
 from __future__ import annotations
 
 from functools import cached_property
@@ -40,9 +41,17 @@ class StorytellingProgram(LoadedScenario):
 
     def build_runner(self, parts: SessionParts) -> StorytellingRunner:
         options = parts.options
-        return StorytellingRunner(scenario=self, bus=parts.bus, robot=parts.robot, screens=parts.screens,
-                                  scales=self._action_scales, rng=parts.rng, participant=options.participant,
-                                  child_name=options.child_name or DEFAULT_CHILD_NAME, optimal=self.optimal_planner)
+        return StorytellingRunner(
+            scenario=self,
+            bus=parts.bus,
+            robot=parts.robot,
+            screens=parts.screens,
+            scales=self._action_scales,
+            rng=parts.rng,
+            participant=options.participant,
+            child_name=options.child_name or DEFAULT_CHILD_NAME,
+            optimal=self.optimal_planner,
+        )
 
     def vocabulary(self) -> list[str]:
         """The wizard, not the robot, hears the child: the recogniser gets table 5.1's phrases."""
@@ -62,15 +71,19 @@ class StorytellingProgram(LoadedScenario):
 
     def describe_lines(self) -> list[str]:
         cfg = self.scenario
-        return [f"{self.path}: ok — {cfg.session.title}",
-                f"  story: {self.story.path} ({len(self.story.story.parts)} parts, all media present)",
-                f"  assessment: {cfg.assessment.parts} parts; main: {cfg.main.parts} parts, modes {cfg.main.modes}",
-                f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}"]
+        return [
+            f"{self.path}: ok — {cfg.session.title}",
+            f"  story: {self.story.path} ({len(self.story.story.parts)} parts, all media present)",
+            f"  assessment: {cfg.assessment.parts} parts; main: {cfg.main.parts} parts, modes {cfg.main.modes}",
+            f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}",
+        ]
 
     def check(self, options: KindOptions, robot: RobotSpec) -> None:
         if options.profile or options.perception_script:
-            raise UserError("only receiver scenarios (kind = \"receiver\") take this option",
-                            where="--profile" if options.profile else "--perception-script")
+            raise UserError(
+                'only receiver scenarios (kind = "receiver") take this option',
+                where="--profile" if options.profile else "--perception-script",
+            )
 
     # Both are made once per loaded scenario and shared by its sessions (`simulate` runs many):
     # the scales are read-only data, and the planner's answers depend only on its arguments.
@@ -129,5 +142,7 @@ def check_params(program: StorytellingProgram) -> None:
     except UserError as exc:
         if exc.file is not None:
             raise
-        raise UserError(f"{exc.problem} (mode 'optimal' plans {' and '.join(PLANNED_TASKS)} with the "
-                        "'basic' model)", file=params_path) from None
+        raise UserError(
+            f"{exc.problem} (mode 'optimal' plans {' and '.join(PLANNED_TASKS)} with the 'basic' model)",
+            file=params_path,
+        ) from None

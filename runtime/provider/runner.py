@@ -18,6 +18,7 @@ finished executing, the timeout (3.5 s) runs; success or timeout ends the trial,
 ends the instance. The callback order on every trial is fixed: `trial_started` → (`action_done`)
 → `/task/trial` → `trial_ended`.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -31,15 +32,25 @@ import numpy as np
 from behaviours.action_scales import ActionContext, ActionScale
 from behaviours.storytelling import tell_line
 from runtime.core.bus import EventBus
-from runtime.provider.counterbalance import assessment_screens, first_screen, main_screens, mode_order
-from runtime.core.events import (FEATURE_OF_TASK, PHASE, PROFILE, SESSION, STORY, TASK_INSTANCE, TASK_PROGRESS,
-                            TASK_TRIAL, WIZARD, WIZARD_PROMPT)
-from runtime.provider.modes import OptimalPlanner, plan_for
+from runtime.core.events import (
+    FEATURE_OF_TASK,
+    PHASE,
+    PROFILE,
+    SESSION,
+    STORY,
+    TASK_INSTANCE,
+    TASK_PROGRESS,
+    TASK_TRIAL,
+    WIZARD,
+    WIZARD_PROMPT,
+)
 from runtime.provider.assessment import NO_SUCCESS, estimate_feature
-from runtime.robots.port import Robot, RobotLinkError
+from runtime.provider.counterbalance import assessment_screens, first_screen, main_screens, mode_order
+from runtime.provider.modes import OptimalPlanner, plan_for
 from runtime.provider.scenario import LoadedScenario
-from runtime.screens.port import Screens
 from runtime.provider.story import StoryPart
+from runtime.robots.port import Robot, RobotLinkError
+from runtime.screens.port import Screens
 from runtime.session.wizard_control import Key, SimulatedOperator, input_record
 
 # The storytelling wizard's keys (README, "The wizard console").
@@ -60,8 +71,20 @@ KEYMAP: tuple[Key, ...] = (
     Key("enter", "ENTER", "confirm", "confirm a precondition (child looks at robot / screen)"),
 )
 
-WIZARD_ACTIONS = ("success", "pause", "resume", "skip", "abort", "confirm_abort", "cancel_abort",
-                  "child_answered", "parent_answered", "imitation", "mark", "confirm")
+WIZARD_ACTIONS = (
+    "success",
+    "pause",
+    "resume",
+    "skip",
+    "abort",
+    "confirm_abort",
+    "cancel_abort",
+    "child_answered",
+    "parent_answered",
+    "imitation",
+    "mark",
+    "confirm",
+)
 
 
 @dataclass
@@ -116,9 +139,19 @@ class StorytellingRunner:
 
     keymap = KEYMAP
 
-    def __init__(self, *, scenario: LoadedScenario, bus: EventBus, robot: Robot, screens: Screens,
-                 scales: dict[str, ActionScale], rng: np.random.Generator, participant: int,
-                 child_name: str, optimal: OptimalPlanner | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        scenario: LoadedScenario,
+        bus: EventBus,
+        robot: Robot,
+        screens: Screens,
+        scales: dict[str, ActionScale],
+        rng: np.random.Generator,
+        participant: int,
+        child_name: str,
+        optimal: OptimalPlanner | None = None,
+    ) -> None:
         self.loaded = scenario
         self.cfg = scenario.scenario
         self.story = scenario.story
@@ -155,15 +188,18 @@ class StorytellingRunner:
         if cfg.greeting.enabled:
             steps.append(Step("greeting", "greeting", self._greeting))
         n_assess, n_main = cfg.assessment.parts, cfg.main.parts
-        first = first_screen(self.participant) if cfg.assessment.first_screen == "counterbalanced" \
+        first = (
+            first_screen(self.participant)
+            if cfg.assessment.first_screen == "counterbalanced"
             else cfg.assessment.first_screen
+        )
         for i, (part, screen) in enumerate(zip(parts[:n_assess], assessment_screens(n_assess, first))):
             steps.append(self._part_step("assessment", i + 1, part, "assess", screen))
         if cfg.theme.before_main and n_main:
             steps.append(Step("theme", "theme", self._theme))
         screens = main_screens(n_main, self.rng, cfg.main.max_same_screen_in_a_row)
         modes = mode_order(list(cfg.main.modes), n_main, self.participant, cfg.main.first_mode)
-        for i, part in enumerate(parts[n_assess:n_assess + n_main]):
+        for i, part in enumerate(parts[n_assess : n_assess + n_main]):
             steps.append(self._part_step("main", i + 1, part, modes[i], screens[i]))
         steps.append(Step("farewell", "farewell", self._farewell))
         return steps
@@ -184,8 +220,9 @@ class StorytellingRunner:
     # --- running -------------------------------------------------------------------------------------
     async def run(self) -> str:
         """Run every step; return "finished" or "aborted" (errors propagate)."""
-        self.bus.publish(SESSION, {"kind": "start", "participant": self.participant,
-                                   "steps": [s.name for s in self._steps]})
+        self.bus.publish(
+            SESSION, {"kind": "start", "participant": self.participant, "steps": [s.name for s in self._steps]}
+        )
         # Preparing the robot and screens is a step like the others: a robot fault there pauses too.
         prepare = Step(self.phase, "prepare the robot and the screens", self._prepare)
         try:
@@ -253,19 +290,28 @@ class StorytellingRunner:
         """`--wizard simulated`: the simulated child presses the wizard's keys."""
         from runtime.provider.simulated_child import SimulatedChild
 
-        self.bus.subscribe(SimulatedChild(self.bus, self.wizard_input, profile=parts.options.sim_child,
-                                          rng=parts.child_rng, timeout_s=self.cfg.timing.trial_timeout_s))
+        self.bus.subscribe(
+            SimulatedChild(
+                self.bus,
+                self.wizard_input,
+                profile=parts.options.sim_child,
+                rng=parts.child_rng,
+                timeout_s=self.cfg.timing.trial_timeout_s,
+            )
+        )
         if parts.options.auto_resume:
             self.bus.subscribe(SimulatedOperator(self.wizard_input))
 
     # --- wizard input ----------------------------------------------------------------------------------
-    def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
-                     value: int | None = None) -> bool:
+    def wizard_input(
+        self, action: str, *, source: str = "keyboard", key: str | None = None, value: int | None = None
+    ) -> bool:
         """Every wizard input arrives here; it is logged with whether it was accepted."""
         accepted, reason = self._handle(action, value)
         context = {"task": self.trial.instance.task, "trial": self.trial.trial} if self.trial is not None else {}
-        self.bus.publish(WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason,
-                                              **context))
+        self.bus.publish(
+            WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason, **context)
+        )
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:
@@ -310,8 +356,9 @@ class StorytellingRunner:
             if not self.trial.success.done():
                 self.trial.success.set_result(self.clock.now())
             return True, ""
-        future = self._waiting.get(action) or (self._waiting.get("answer") if action in
-                                                 ("child_answered", "parent_answered") else None)
+        future = self._waiting.get(action) or (
+            self._waiting.get("answer") if action in ("child_answered", "parent_answered") else None
+        )
         if future is None or future.done():
             return False, "nothing is waiting for this input"
         future.set_result(value if action == "imitation" else action)
@@ -339,8 +386,9 @@ class StorytellingRunner:
         if self._step_task is not None and not self._step_task.done():
             self._step_task.cancel()
 
-    async def _wait_input(self, kind: str, timeout: float | None, *, while_saying: Awaitable[Any] | None = None,
-                          **prompt: Any) -> Any:
+    async def _wait_input(
+        self, kind: str, timeout: float | None, *, while_saying: Awaitable[Any] | None = None, **prompt: Any
+    ) -> Any:
         """Ask the wizard for an input (name answer, imitation code, confirmation).
 
         The input is accepted from the moment the prompt is published: with `while_saying`, also
@@ -375,12 +423,24 @@ class StorytellingRunner:
         while True:
             asks += 1
             question = greeting.ask_name if asks == 1 or not greeting.ask_again else greeting.ask_again
-            answer = await self._wait_input("answer", self.cfg.timing.ask_name_again_after_s,
-                                            while_saying=self._say(question, "greeting", "greeting"),
-                                            prompt="ask_name", asks=asks)
+            answer = await self._wait_input(
+                "answer",
+                self.cfg.timing.ask_name_again_after_s,
+                while_saying=self._say(question, "greeting", "greeting"),
+                prompt="ask_name",
+                asks=asks,
+            )
             if answer is not None:
-                self.bus.publish(STORY, {"part": "greeting", "kind": "greeting", "text": f"answered by {answer}",
-                                         "asks": asks, "answered_by": answer.removesuffix("_answered")})
+                self.bus.publish(
+                    STORY,
+                    {
+                        "part": "greeting",
+                        "kind": "greeting",
+                        "text": f"answered by {answer}",
+                        "asks": asks,
+                        "answered_by": answer.removesuffix("_answered"),
+                    },
+                )
                 break
         await self._say(greeting.thanks, "greeting", "greeting")
 
@@ -404,18 +464,31 @@ class StorytellingRunner:
 
     async def _imitation(self, part: StoryPart) -> None:
         assert part.imitation is not None
-        code = await self._wait_input("imitation", self.cfg.timing.imitation_coding_window_s,
-                                      while_saying=self._say(part.imitation.prompt, part.id, "imitation"),
-                                      prompt="imitation", imitation=part.imitation.kind)
-        self.bus.publish(STORY, {"part": part.id, "kind": "imitation", "imitation": part.imitation.kind,
-                                 "coding": code, "text": "coded" if code else "not coded"})
+        code = await self._wait_input(
+            "imitation",
+            self.cfg.timing.imitation_coding_window_s,
+            while_saying=self._say(part.imitation.prompt, part.id, "imitation"),
+            prompt="imitation",
+            imitation=part.imitation.kind,
+        )
+        self.bus.publish(
+            STORY,
+            {
+                "part": part.id,
+                "kind": "imitation",
+                "imitation": part.imitation.kind,
+                "coding": code,
+                "text": "coded" if code else "not coded",
+            },
+        )
         await self._say(part.imitation.praise, part.id)
 
     async def _theme(self) -> None:
         story = self.story.story
         await self._say(story.theme_intro, "theme")
-        await self.screens.both("clip", media=story.theme_clip, muted=False, loop=False, sound="stereo",
-                                duration_s=story.theme_duration_s)
+        await self.screens.both(
+            "clip", media=story.theme_clip, muted=False, loop=False, sound="stereo", duration_s=story.theme_duration_s
+        )
         await self.clock.sleep(story.theme_duration_s)
         next_part = self.story.story.parts[self.cfg.assessment.parts]
         await self._show_still_both(next_part.still)
@@ -424,8 +497,14 @@ class StorytellingRunner:
         story = self.story.story
         await self.robot.look_at("child")
         if self.cfg.theme.at_farewell:
-            await self.screens.both("clip", media=story.theme_clip, muted=False, loop=False, sound="stereo",
-                                    duration_s=story.theme_duration_s)
+            await self.screens.both(
+                "clip",
+                media=story.theme_clip,
+                muted=False,
+                loop=False,
+                sound="stereo",
+                duration_s=story.theme_duration_s,
+            )
         await self._say(story.farewell.text, "farewell", "farewell")
         await self.robot.wave("right")
         if self.cfg.theme.at_farewell:
@@ -441,8 +520,9 @@ class StorytellingRunner:
     async def _precondition(self, inst: TaskInstance, looks_at: str) -> None:
         pre = self.cfg.preconditions
         if pre.wizard_confirms and inst.next_trial == 0:
-            await self._wait_input("confirm", pre.confirm_timeout_s, prompt="precondition",
-                                   task=inst.task, looks_at=looks_at)
+            await self._wait_input(
+                "confirm", pre.confirm_timeout_s, prompt="precondition", task=inst.task, looks_at=looks_at
+            )
 
     async def _jatt(self, inst: TaskInstance) -> None:
         if inst.finished:
@@ -502,10 +582,18 @@ class StorytellingRunner:
 
     async def _run_instance(self, inst: TaskInstance) -> None:
         if not inst.plan:
-            inst.plan = plan_for(inst.mode, inst.task, feature=self._feature(inst.task),
-                                 horizon=self.cfg.timing.horizon, rng=self.rng, optimal=self.optimal)
-            self.bus.publish(TASK_PROGRESS, {**inst.keys, "kind": "instance_started", "mode": inst.mode,
-                                             "screen": inst.screen, "plan": inst.plan})
+            inst.plan = plan_for(
+                inst.mode,
+                inst.task,
+                feature=self._feature(inst.task),
+                horizon=self.cfg.timing.horizon,
+                rng=self.rng,
+                optimal=self.optimal,
+            )
+            self.bus.publish(
+                TASK_PROGRESS,
+                {**inst.keys, "kind": "instance_started", "mode": inst.mode, "screen": inst.screen, "plan": inst.plan},
+            )
         while inst.next_trial < len(inst.plan) and inst.success_trial is None:
             succeeded = await self._run_trial(inst, inst.next_trial + 1, inst.plan[inst.next_trial])
             inst.executed.append(inst.plan[inst.next_trial])
@@ -520,9 +608,15 @@ class StorytellingRunner:
         self.trial = active
         base = {**inst.keys, "trial": trial, "level": level}
         self.bus.publish(TASK_PROGRESS, {**base, "kind": "trial_started"})
-        ctx = ActionContext(robot=self.robot, screens=self.screens, target_screen=inst.screen,
-                            child_name=self.child_name, clip=inst.part.clip, clip_loops=self._clip_loops(),
-                            speech_options=self._speech)
+        ctx = ActionContext(
+            robot=self.robot,
+            screens=self.screens,
+            target_screen=inst.screen,
+            child_name=self.child_name,
+            clip=inst.part.clip,
+            clip_loops=self._clip_loops(),
+            speech_options=self._speech,
+        )
         action = asyncio.create_task(self.scales[inst.task].perform(level, ctx))
         record: dict[str, Any] = {**base, "mode": inst.mode, "screen": inst.screen, "t_start": active.t_start}
         try:
@@ -555,9 +649,16 @@ class StorytellingRunner:
     def _finish_instance(self, inst: TaskInstance, *, skipped: bool = False) -> None:
         inst.finished = True
         level = inst.executed[inst.success_trial - 1] if inst.success_trial else None
-        data: dict[str, Any] = {**inst.keys, "mode": inst.mode, "screen": inst.screen, "plan": inst.plan,
-                                "executed": inst.executed, "success_trial": inst.success_trial,
-                                "success_level": level, "part": inst.part.id}
+        data: dict[str, Any] = {
+            **inst.keys,
+            "mode": inst.mode,
+            "screen": inst.screen,
+            "plan": inst.plan,
+            "executed": inst.executed,
+            "success_trial": inst.success_trial,
+            "success_level": level,
+            "part": inst.part.id,
+        }
         if skipped:
             data["skipped"] = True
         self.bus.publish(TASK_INSTANCE, data)
@@ -567,6 +668,12 @@ class StorytellingRunner:
     def _estimate_profile(self) -> None:
         rja, rna = estimate_feature(self.samples["JATT"]), estimate_feature(self.samples["NAME"])
         self.profile = {k: v for k, v in (("RJA", rja), ("RNA", rna)) if v is not None}
-        self.bus.publish(PROFILE, {"RJA": rja if rja is not None else 0, "RNA": rna if rna is not None else 0,
-                                   "samples": {"RJA": self.samples["JATT"], "RNA": self.samples["NAME"]},
-                                   "assessed": rja is not None and rna is not None})
+        self.bus.publish(
+            PROFILE,
+            {
+                "RJA": rja if rja is not None else 0,
+                "RNA": rna if rna is not None else 0,
+                "samples": {"RJA": self.samples["JATT"], "RNA": self.samples["NAME"]},
+                "assessed": rja is not None and rna is not None,
+            },
+        )

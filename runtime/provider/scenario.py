@@ -5,6 +5,7 @@ preconditions, the screens and the robot's calibration (where the screens, the c
 people are, in the robot's frame). `read_storytelling()` validates all of it, including the story
 and its media, and raises `UserError` naming the file and key for any problem.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,8 +14,8 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from runtime.core.errors import UserError
-from runtime.provider.story import LoadedStory, load_story
 from runtime.core.validation import Strict, file_at, validate
+from runtime.provider.story import LoadedStory, load_story
 from runtime.robots.places import Calibration
 
 MainMode = Literal["therapy", "explore", "optimal"]
@@ -64,7 +65,7 @@ class Main(Strict):
     reward: float | None = Field(default=None, gt=0)
 
     @model_validator(mode="after")
-    def _first_mode_in_modes(self) -> "Main":
+    def _first_mode_in_modes(self) -> Main:
         if self.first_mode != "counterbalanced" and self.first_mode not in self.modes:
             raise ValueError(f"first_mode {self.first_mode!r} is not one of modes {self.modes}")
         return self
@@ -81,8 +82,9 @@ class ScreensSection(Strict):
 
 
 class Security(Strict):
-    curve_keys: str | None = Field(default=None, min_length=1,
-                                   description="CURVE key directory for ZeroMQ links, relative to the scenario")
+    curve_keys: str | None = Field(
+        default=None, min_length=1, description="CURVE key directory for ZeroMQ links, relative to the scenario"
+    )
 
 
 class Scenario(Strict):
@@ -139,13 +141,21 @@ def read_storytelling(path: Path, raw: dict[str, Any]) -> tuple[Scenario, Loaded
     scenario = validate(Scenario, raw, path)
     story_path = file_at(path.parent, scenario.session.story)
     if story_path is None:
-        raise UserError(f"story file not found: {scenario.session.story} "
-                        f"(resolved to {path.parent.resolve() / scenario.session.story})", file=path, where="session.story")
+        raise UserError(
+            f"story file not found: {scenario.session.story} "
+            f"(resolved to {path.parent.resolve() / scenario.session.story})",
+            file=path,
+            where="session.story",
+        )
     story = load_story(story_path)
     needed = scenario.assessment.parts + scenario.main.parts
     if needed > len(story.story.parts):
-        raise UserError(f"the phases need {needed} story parts (assessment.parts + main.parts) "
-                        f"but the story has {len(story.story.parts)}", file=path, where="main.parts")
+        raise UserError(
+            f"the phases need {needed} story parts (assessment.parts + main.parts) "
+            f"but the story has {len(story.story.parts)}",
+            file=path,
+            where="main.parts",
+        )
     return scenario, story
 
 
@@ -158,7 +168,9 @@ def _refuse_a_story(raw: dict[str, Any], path: Path) -> None:
         return
     found = [key for key in STORY_KEYS if key in raw]
     if len(found) >= 2:
-        listed = ", ".join(f"[[{k}]]" if k == "parts" else f"[{k}]" if isinstance(raw[k], dict) else k
-                           for k in found)
-        raise UserError(f"this is a story file, not a scenario (it has {listed}); give a scenario, whose "
-                        "[session] story = \"…\" names this story", file=path)
+        listed = ", ".join(f"[[{k}]]" if k == "parts" else f"[{k}]" if isinstance(raw[k], dict) else k for k in found)
+        raise UserError(
+            f"this is a story file, not a scenario (it has {listed}); give a scenario, whose "
+            '[session] story = "…" names this story',
+            file=path,
+        )

@@ -6,6 +6,7 @@ time: sometimes while the robot is still acting, usually within the timeout afte
 its name in the greeting, codes imitation prompts at random, confirms preconditions, and it does
 all of this by pressing the same wizard inputs a person would.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -23,7 +24,7 @@ from runtime.core.events import TASK_PROGRESS, WIZARD_PROMPT, Event
 
 Press = Callable[..., Any]  # press(action, *, source, value=None)
 
-DURING_ACTION_SHARE = 0.25   # share of successes that come while the robot still acts
+DURING_ACTION_SHARE = 0.25  # share of successes that come while the robot still acts
 MIN_RESPONSE_S = 0.3
 
 
@@ -47,8 +48,16 @@ def logistic(weights: list[float], profile: int, level: int) -> float:
 class SimulatedChild:
     """Subscribes to task progress and presses wizard inputs with the child's response model."""
 
-    def __init__(self, bus: EventBus, press: Press, *, profile: dict[str, int], rng: np.random.Generator,
-                 timeout_s: float, weights: dict[str, list[float]] | None = None) -> None:
+    def __init__(
+        self,
+        bus: EventBus,
+        press: Press,
+        *,
+        profile: dict[str, int],
+        rng: np.random.Generator,
+        timeout_s: float,
+        weights: dict[str, list[float]] | None = None,
+    ) -> None:
         self.bus = bus
         self._press = press
         self.profile = profile

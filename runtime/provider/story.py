@@ -1,4 +1,5 @@
 """Stories: the text the robot tells and the media the screens show (see stories/README.md)."""
+
 from __future__ import annotations
 
 import string
@@ -108,8 +109,11 @@ class LoadedStory:
         """The media the screens show and serve (nothing else of the story's folder is served)."""
         story = self.story
         names = [story.theme_clip] + [m for p in story.parts for m in (p.still, p.clip)]
-        return StoryMedia(files={name: self.media(name) for name in names},
-                          parts=tuple((p.still, p.clip) for p in story.parts), theme_clip=story.theme_clip)
+        return StoryMedia(
+            files={name: self.media(name) for name in names},
+            parts=tuple((p.still, p.clip) for p in story.parts),
+            theme_clip=story.theme_clip,
+        )
 
     def clip_durations(self) -> dict[str, float]:
         durations = {p.clip: p.clip_duration_s for p in self.story.parts}
@@ -125,21 +129,32 @@ class LoadedStory:
         for where, relative, kind in refs:
             path = file_at(self.root, relative)
             if path is None:
-                raise UserError(f"media file not found: {relative} (looked in {self.root})", file=self.path,
-                                where=where)
+                raise UserError(
+                    f"media file not found: {relative} (looked in {self.root})", file=self.path, where=where
+                )
             if not path.is_relative_to(root):
-                raise UserError(f"media must be inside the story's folder ({root}), not {relative}",
-                                file=self.path, where=where)
+                raise UserError(
+                    f"media must be inside the story's folder ({root}), not {relative}", file=self.path, where=where
+                )
             problem = media_problem(path, kind)
             if problem:
                 raise UserError(f"{relative}: {problem}", file=self.path, where=where)
 
 
 # What the screens can show: stills and clips, recognised by their first bytes, not their names.
-STILL_SIGNATURES = {".png": (b"\x89PNG\r\n\x1a\n",), ".jpg": (b"\xff\xd8\xff",), ".jpeg": (b"\xff\xd8\xff",),
-                    ".webp": (b"RIFF",)}
-CLIP_SIGNATURES = {".webm": (b"\x1a\x45\xdf\xa3",), ".mkv": (b"\x1a\x45\xdf\xa3",), ".ogv": (b"OggS",),
-                   ".mp4": (b"ftyp",), ".m4v": (b"ftyp",)}
+STILL_SIGNATURES = {
+    ".png": (b"\x89PNG\r\n\x1a\n",),
+    ".jpg": (b"\xff\xd8\xff",),
+    ".jpeg": (b"\xff\xd8\xff",),
+    ".webp": (b"RIFF",),
+}
+CLIP_SIGNATURES = {
+    ".webm": (b"\x1a\x45\xdf\xa3",),
+    ".mkv": (b"\x1a\x45\xdf\xa3",),
+    ".ogv": (b"OggS",),
+    ".mp4": (b"ftyp",),
+    ".m4v": (b"ftyp",),
+}
 
 
 def media_problem(path: Path, kind: str) -> str:
@@ -147,7 +162,9 @@ def media_problem(path: Path, kind: str) -> str:
     signatures = STILL_SIGNATURES if kind == "still" else CLIP_SIGNATURES
     expected = signatures.get(path.suffix.lower())
     if expected is None:
-        return f"a {kind} must be one of {', '.join(sorted(signatures))}, not {path.suffix or 'a file without extension'}"
+        return (
+            f"a {kind} must be one of {', '.join(sorted(signatures))}, not {path.suffix or 'a file without extension'}"
+        )
     try:
         with path.open("rb") as handle:
             head = handle.read(12)

@@ -1,6 +1,7 @@
 """What the robot perceives and how it decides (thesis §5.2.4): perception events recognised as
 the therapist's actions of table 5.1, and the task episodes that say when a behaviour responds.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -13,10 +14,10 @@ from runtime.receiver.scenario import LoadedReceiverScenario, normalise_phrase
 
 @dataclass(frozen=True)
 class Perceived:
-    action: str                  # a key of behaviours.receiver_behaviours.ACTIONS
+    action: str  # a key of behaviours.receiver_behaviours.ACTIONS
     task: str
     level: int
-    speaker: str | None = None   # familiar | therapist (voices)
+    speaker: str | None = None  # familiar | therapist (voices)
     azimuth: float | None = None
     text: str | None = None
 
@@ -29,8 +30,9 @@ class Recogniser:
         self._perception = cfg.perception
         self._familiar_left = cfg.people.familiar_side == "left"
         self._dead_zone = cfg.people.side_dead_zone_deg
-        self._phrases = {normalise_phrase(p): action for action, phrases in cfg.phrases.by_action().items()
-                         for p in phrases}
+        self._phrases = {
+            normalise_phrase(p): action for action, phrases in cfg.phrases.by_action().items() for p in phrases
+        }
         self._people = {"familiar person": cfg.calibration.familiar.yaw, "therapist": cfg.calibration.therapist.yaw}
 
     def speaker(self, azimuth: float | None) -> str:
@@ -72,6 +74,7 @@ class Recogniser:
 
 
 # --- deciding: task episodes -----------------------------------------------------------------------------------
+
 
 @dataclass
 class Decision:

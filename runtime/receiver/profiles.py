@@ -8,6 +8,7 @@
                                     one of the 16 behaviours once (thesis §5.2.6)
   sampled:MODEL.json[,total=A-B]    one robot sampled by DB-MMS from a fitted model
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ class ProfileSpec:
 @dataclass(frozen=True)
 class ReceiverProfile:
     values: Profile
-    source: str                              # fixed | random | customisations | sampled
+    source: str  # fixed | random | customisations | sampled
     details: dict[str, Any] = field(default_factory=dict)
 
     def text(self) -> str:
@@ -66,8 +67,11 @@ def _fixed_profile(text: str, where: str) -> Profile:
         feature, sep, value = item.partition("=")
         feature = feature.strip().upper()
         if not sep or feature not in FEATURES:
-            raise UserError(f"expected FEATURE=VALUE items with FEATURE in {', '.join(FEATURES)}, got {item!r} "
-                            "(or: random, customisations, sampled:MODEL.json)", where=where)
+            raise UserError(
+                f"expected FEATURE=VALUE items with FEATURE in {', '.join(FEATURES)}, got {item!r} "
+                "(or: random, customisations, sampled:MODEL.json)",
+                where=where,
+            )
         if feature in values:
             raise UserError(f"{feature} is given twice", where=where)
         if value.strip() not in ("0", "1", "2", "3"):
@@ -87,15 +91,15 @@ def customisations(rng: np.random.Generator, *, same_lang_and_pnt: bool = False)
     return [{f: columns[f][i] for f in FEATURES} for i in range(len(VALUES))]
 
 
-def resolve_profiles(spec: ProfileSpec, rng: np.random.Generator, *, same_lang_and_pnt: bool = False
-                     ) -> list[ReceiverProfile]:
+def resolve_profiles(
+    spec: ProfileSpec, rng: np.random.Generator, *, same_lang_and_pnt: bool = False
+) -> list[ReceiverProfile]:
     if spec.kind == "fixed":
         return [ReceiverProfile(dict(p), "fixed") for p in spec.profiles]
     if spec.kind == "random":
         return [ReceiverProfile({f: int(rng.integers(0, 4)) for f in FEATURES}, "random")]
     if spec.kind == "customisations":
-        return [ReceiverProfile(p, "customisations")
-                for p in customisations(rng, same_lang_and_pnt=same_lang_and_pnt)]
+        return [ReceiverProfile(p, "customisations") for p in customisations(rng, same_lang_and_pnt=same_lang_and_pnt)]
     return [sample_profile(spec, int(rng.integers(0, 2**32)))]
 
 

@@ -4,6 +4,7 @@
 `ReceiverProgram`, which checks the receiver's own options (`--profile`, `--perception-script`)
 and builds the `ReceiverRunner` for each session.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -46,11 +47,16 @@ class ReceiverProgram(LoadedReceiverScenario):
         if script is not None:
             load_perception_script(script)
             if not robot.feeds_perception_scripts:
-                raise UserError("a perception script feeds the fake robot: use --robot fake or fake+tcp://HOST:PORT",
-                                where="--perception-script")
+                raise UserError(
+                    "a perception script feeds the fake robot: use --robot fake or fake+tcp://HOST:PORT",
+                    where="--perception-script",
+                )
         if options.sim_child is not None:
-            raise UserError("only storytelling scenarios have a simulated child; in a receiver scenario the robot "
-                            "plays the child (give its profile with --profile)", where="--sim-child")
+            raise UserError(
+                "only storytelling scenarios have a simulated child; in a receiver scenario the robot "
+                "plays the child (give its profile with --profile)",
+                where="--sim-child",
+            )
 
 
 def load_receiver(path: Path, raw: dict[str, Any] | None = None) -> ReceiverProgram:

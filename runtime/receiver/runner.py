@@ -29,37 +29,39 @@ the worker lives on. While paused, perceived actions are logged as ignored. Once
 simulated runs); the robot goes back to its idle and responds to the next actions. A cut
 response is not replayed.
 """
+
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import json
 import sys
-from collections import Counter
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from behaviours.receiver_behaviours import (ACTIONS, FEATURES, TASK_FEATURES, ReceiverBehaviour, ResponseContext,
-                                 draw_random_gazes, perform_blend)
-from runtime.core.errors import UserError
+from behaviours.receiver_behaviours import (
+    FEATURES,
+    ReceiverBehaviour,
+    ResponseContext,
+    draw_random_gazes,
+    perform_blend,
+)
 from runtime.core.events import PHASE, RECEIVER, ROBOT_EVENT, SESSION, TRAINING, WIZARD, WIZARD_PROMPT, Event
-from runtime.receiver.brain import Decision, Perceived, ReceiverBrain, Recogniser
+from runtime.receiver.brain import Decision, ReceiverBrain, Recogniser
 from runtime.receiver.profiles import ReceiverProfile, profile_spec_for, resolve_profiles
 from runtime.receiver.scenario import LoadedReceiverScenario
 from runtime.receiver.scripts import load_perception_script
+from runtime.receiver.training import FEATURE_NAMES, SimulatedTrainee, TrainingLog, feedback_text
 from runtime.robots.perception import PERCEPTION_KINDS
 from runtime.robots.port import RobotLinkError
-from runtime.receiver.training import FEATURE_NAMES, SimulatedTrainee, TrainingLog, feedback_text
 from runtime.session.contracts import SessionParts
 from runtime.session.wizard_control import Key, SimulatedOperator, input_record
 
-WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort",
-                  "mark")
+WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort", "mark")
 POLL_S = 0.1
 # What the simulated therapist does in each task: the levels of table 5.1, lowest first.
 THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -70,6 +72,7 @@ THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
 
 
 # --- the runner ------------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Customisation:
@@ -82,11 +85,18 @@ class Customisation:
     brain: ReceiverBrain
 
     def record(self, blind: bool) -> dict[str, Any]:
-        return {"kind": "customisation", "customisation": self.index, "of": self.of,
-                "profile": self.profile.values, "source": self.profile.source,
-                "details": _jsonable(self.profile.details),
-                "selection": {task: [b.id for b in bs] for task, bs in self.selection.items()},
-                "preferred_snack": self.snack, "random_gazes": self.gazes, "blind": blind}
+        return {
+            "kind": "customisation",
+            "customisation": self.index,
+            "of": self.of,
+            "profile": self.profile.values,
+            "source": self.profile.source,
+            "details": _jsonable(self.profile.details),
+            "selection": {task: [b.id for b in bs] for task, bs in self.selection.items()},
+            "preferred_snack": self.snack,
+            "random_gazes": self.gazes,
+            "blind": blind,
+        }
 
 
 def _source(data: dict[str, Any]) -> dict[str, Any]:
@@ -114,7 +124,7 @@ class _CodingInputs:
     def __init__(self, features: int) -> None:
         self.queue: asyncio.Queue[int | str] = asyncio.Queue()
         self.features = features
-        self.slots = features          # features not coded yet, minus codes already queued
+        self.slots = features  # features not coded yet, minus codes already queued
 
     def code(self, value: int) -> tuple[bool, str]:
         if self.slots <= 0:
@@ -132,15 +142,17 @@ class _CodingInputs:
 
 
 def receiver_keymap() -> tuple[Key, ...]:
-    return (Key("e", "e", "end", "end this robot: the trainee codes what they saw"),
-            *(Key(str(v), str(v), "code", f"coding: value {v}", v) for v in range(4)),
-            Key("backspace", "BACKSPACE", "undo", "coding: go back one feature"),
-            Key("p", "p", "pause", "pause (the robot stops and ignores actions)"),
-            Key("r", "r", "resume", "resume"),
-            Key("a", "a", "abort", "abort the session (then y to confirm, n to cancel)"),
-            Key("y", "y", "confirm_abort", "confirm the abort"),
-            Key("n", "n", "cancel_abort", "cancel the abort"),
-            Key("m", "m", "mark", "annotation mark in the log"))
+    return (
+        Key("e", "e", "end", "end this robot: the trainee codes what they saw"),
+        *(Key(str(v), str(v), "code", f"coding: value {v}", v) for v in range(4)),
+        Key("backspace", "BACKSPACE", "undo", "coding: go back one feature"),
+        Key("p", "p", "pause", "pause (the robot stops and ignores actions)"),
+        Key("r", "r", "resume", "resume"),
+        Key("a", "a", "abort", "abort the session (then y to confirm, n to cancel)"),
+        Key("y", "y", "confirm_abort", "confirm the abort"),
+        Key("n", "n", "cancel_abort", "cancel the abort"),
+        Key("m", "m", "mark", "annotation mark in the log"),
+    )
 
 
 class ReceiverRunner:
@@ -172,14 +184,14 @@ class ReceiverRunner:
         self._codings: _CodingInputs | None = None
         self._held_sound: tuple[dict[str, Any], float, asyncio.TimerHandle] | None = None
         self._end = asyncio.Event()
-        self._stop = asyncio.Event()       # abort confirmed: leave now
+        self._stop = asyncio.Event()  # abort confirmed: leave now
         self._abort_pending = False
         self._paused = False
         self._pause_reason = ""
-        self._resumed = asyncio.Event()    # set while not paused
+        self._resumed = asyncio.Event()  # set while not paused
         self._resumed.set()
-        self._robot_task: asyncio.Task[bool] | None = None   # stand/idle of the session's own flow
-        self._responding = False           # a robot's responses are being taken (its worker runs)
+        self._robot_task: asyncio.Task[bool] | None = None  # stand/idle of the session's own flow
+        self._responding = False  # a robot's responses are being taken (its worker runs)
         self._last_activity = 0.0
         self._tasks: set[asyncio.Task[Any]] = set()
         self.bus.subscribe(self)
@@ -188,8 +200,15 @@ class ReceiverRunner:
 
     # --- the session ----------------------------------------------------------------------------------
     async def run(self) -> str:
-        self.bus.publish(SESSION, {"kind": "start", "receiver": True, "profile_spec": self.spec.text,
-                                   "perception_script": str(self.script_path) if self.script_path else None})
+        self.bus.publish(
+            SESSION,
+            {
+                "kind": "start",
+                "receiver": True,
+                "profile_spec": self.spec.text,
+                "perception_script": str(self.script_path) if self.script_path else None,
+            },
+        )
         if self.script is not None:
             self.bus.publish(RECEIVER, {"kind": "script", "path": str(self.script_path), "events": len(self.script)})
         try:
@@ -212,8 +231,14 @@ class ReceiverRunner:
         announcement = self._announcement(self.current)
         self.bus.publish(PHASE, {"phase": f"robot {index}"})
         self.bus.publish(SESSION, {"kind": "customisation", "reason": announcement})
-        self.bus.publish(WIZARD_PROMPT, {"kind": "customisation", "customisation": index,
-                                         "text": f"{announcement} — NAME, JATT, SNACK in any order; e = done"})
+        self.bus.publish(
+            WIZARD_PROMPT,
+            {
+                "kind": "customisation",
+                "customisation": index,
+                "text": f"{announcement} — NAME, JATT, SNACK in any order; e = done",
+            },
+        )
         await self._robot_step(self._idle)
         worker = self._spawn(self._worker())
         self._responding = True
@@ -221,7 +246,7 @@ class ReceiverRunner:
         driver = self._spawn(self._drive(0.0 if index == 1 else started))
         ended = self._spawn(self._end.wait())
         try:
-            await self._until(driver, ended, worker)   # a worker that died of a bug ends the session
+            await self._until(driver, ended, worker)  # a worker that died of a bug ends the session
         finally:
             driver.cancel()
             ended.cancel()
@@ -238,8 +263,15 @@ class ReceiverRunner:
         preferred = self.cfg.snacks.preferred
         side = preferred if preferred != "random" else ("left" if self.rng.random() < 0.5 else "right")
         chosen = [b for bs in selection.values() for b in bs]
-        return Customisation(index, of, profile, selection, f"snack_{side}", draw_random_gazes(chosen, self.rng),
-                             ReceiverBrain(selection, self.cfg.perception.episode_reset_s))
+        return Customisation(
+            index,
+            of,
+            profile,
+            selection,
+            f"snack_{side}",
+            draw_random_gazes(chosen, self.rng),
+            ReceiverBrain(selection, self.cfg.perception.episode_reset_s),
+        )
 
     def _announcement(self, c: Customisation) -> str:
         head = f"robot {c.index} of {c.of}"
@@ -260,7 +292,7 @@ class ReceiverRunner:
         else:
             await asyncio.Event().wait()  # until the operator presses e (or aborts)
 
-    async def _until(self, *waits: "asyncio.Future[Any]") -> None:
+    async def _until(self, *waits: asyncio.Future[Any]) -> None:
         """Wait for the first of `waits`; raise _Aborted if the operator confirms an abort first."""
         stop = self._spawn(self._stop.wait())
         try:
@@ -282,10 +314,11 @@ class ReceiverRunner:
             finally:
                 resumed.cancel()
 
-    def _start_robot_task(self, step: Callable[[], Awaitable[Any]]) -> "asyncio.Task[bool]":
+    def _start_robot_task(self, step: Callable[[], Awaitable[Any]]) -> asyncio.Task[bool]:
         """A robot step of the session's own flow (stand up, idle) as a task a pause cancels, so the
         robot does not go on to breathe while paused. True if it ran to its end; a link problem
         pauses the session (False)."""
+
         async def guarded() -> bool:
             try:
                 await step()
@@ -345,9 +378,9 @@ class ReceiverRunner:
     async def _worker(self) -> None:
         while True:
             response = await self._queue.get()
-            if self._robot_task is not None:   # the idle after a resume first, then the response
+            if self._robot_task is not None:  # the idle after a resume first, then the response
                 await asyncio.wait({self._robot_task})
-            if self._paused:                 # paused while waiting: the queue was cleared, drop it too
+            if self._paused:  # paused while waiting: the queue was cleared, drop it too
                 continue
             self._response_task = asyncio.create_task(self._respond(response))
             try:
@@ -356,7 +389,7 @@ class ReceiverRunner:
                 if (task := asyncio.current_task()) is not None and task.cancelling():
                     self._response_task.cancel()
                     raise
-            except RobotLinkError as exc:   # a command failed before (or without) a link_lost event
+            except RobotLinkError as exc:  # a command failed before (or without) a link_lost event
                 self.request_pause(f"robot link problem: {exc}")
             finally:
                 self._response_task = None
@@ -367,15 +400,28 @@ class ReceiverRunner:
         decision, c = response.decision, self.current
         self.responses += 1
         number = self.responses
-        info = {"response": number, "task": decision.perceived.task, "action": decision.perceived.action,
-                "level": decision.perceived.level, "attempt": decision.attempt,
-                "behaviours": [b.id for b in decision.behaviours],
-                "values": {b.feature: b.value for b in decision.behaviours}, "customisation": c.index,
-                "perceived_at": response.t}
+        info = {
+            "response": number,
+            "task": decision.perceived.task,
+            "action": decision.perceived.action,
+            "level": decision.perceived.level,
+            "attempt": decision.attempt,
+            "behaviours": [b.id for b in decision.behaviours],
+            "values": {b.feature: b.value for b in decision.behaviours},
+            "customisation": c.index,
+            "perceived_at": response.t,
+        }
         self.bus.publish(RECEIVER, {"kind": "response_started", **info})
-        ctx = ResponseContext(robot=self.robot, sleep=self.clock.sleep, places=self.places, snack=c.snack,
-                              caller=decision.perceived.speaker, sound_azimuth=decision.perceived.azimuth,
-                              random_gazes=c.gazes, speech={"speed": self.cfg.session.speech_speed})
+        ctx = ResponseContext(
+            robot=self.robot,
+            sleep=self.clock.sleep,
+            places=self.places,
+            snack=c.snack,
+            caller=decision.perceived.speaker,
+            sound_azimuth=decision.perceived.azimuth,
+            random_gazes=c.gazes,
+            speech={"speed": self.cfg.session.speech_speed},
+        )
         try:
             await self.robot.breathing(False)
             await perform_blend(decision.behaviours, ctx)
@@ -399,8 +445,14 @@ class ReceiverRunner:
         """Log a response that did not run to its end; on a fault, tell the operator it does not count."""
         self.bus.publish(RECEIVER, {"kind": "response_interrupted", **info, "reason": reason})
         if "link" in reason:
-            self.bus.publish(SESSION, {"kind": "warning", "reason": f"response {info['response']} ({info['task']}) "
-                                       f"was cut ({reason}); after the resume, perform the action again"})
+            self.bus.publish(
+                SESSION,
+                {
+                    "kind": "warning",
+                    "reason": f"response {info['response']} ({info['task']}) "
+                    f"was cut ({reason}); after the resume, perform the action again",
+                },
+            )
 
     @property
     def busy(self) -> bool:
@@ -452,8 +504,15 @@ class ReceiverRunner:
         data, t, handle = self._held_sound
         handle.cancel()
         self._held_sound = None
-        self.bus.publish(RECEIVER, {"kind": "unrecognised", "perceived": _source(data), "t_perceived": t,
-                                    "reason": "the voice of the word that followed, not the object"})
+        self.bus.publish(
+            RECEIVER,
+            {
+                "kind": "unrecognised",
+                "perceived": _source(data),
+                "t_perceived": t,
+                "reason": "the voice of the word that followed, not the object",
+            },
+        )
 
     def _decide(self, data: dict[str, Any], t: float) -> None:
         source = _source(data)
@@ -466,12 +525,23 @@ class ReceiverRunner:
             self.bus.publish(RECEIVER, {"kind": "unrecognised", "perceived": source, "reason": why, "t_perceived": t})
             return
         decision = self.current.brain.decide(perceived, t)
-        self.bus.publish(RECEIVER, {"kind": "action", "task": perceived.task, "action": perceived.action,
-                                    "level": perceived.level, "attempt": decision.attempt,
-                                    "speaker": perceived.speaker, "azimuth_deg": perceived.azimuth,
-                                    "responds": bool(decision.behaviours),
-                                    "behaviours": [b.id for b in decision.behaviours], "reason": decision.reason,
-                                    "customisation": self.current.index, "t_perceived": t})
+        self.bus.publish(
+            RECEIVER,
+            {
+                "kind": "action",
+                "task": perceived.task,
+                "action": perceived.action,
+                "level": perceived.level,
+                "attempt": decision.attempt,
+                "speaker": perceived.speaker,
+                "azimuth_deg": perceived.azimuth,
+                "responds": bool(decision.behaviours),
+                "behaviours": [b.id for b in decision.behaviours],
+                "reason": decision.reason,
+                "customisation": self.current.index,
+                "t_perceived": t,
+            },
+        )
         if decision.behaviours:
             self._queue.put_nowait(_Response(decision, t))
 
@@ -493,15 +563,16 @@ class ReceiverRunner:
         elif hasattr(backend, "request"):
             try:
                 await backend.request({"type": "inject", "event": event}, expect="injected")
-            except (TimeoutError, RobotLinkError) as exc:   # the robot froze or went away meanwhile
+            except (TimeoutError, RobotLinkError) as exc:  # the robot froze or went away meanwhile
                 self._not_delivered(event, f"the robot did not confirm the injection ({exc or 'no answer'})")
         else:
             raise RuntimeError(f"the {backend.name} robot cannot take injected perception events")
 
     def _not_delivered(self, event: dict[str, Any], reason: str) -> None:
         source = _source({"kind": event.get("event", event.get("kind")), **event})
-        self.bus.publish(RECEIVER, {"kind": "ignored", "perceived": source, "reason": reason,
-                                    "t_perceived": self.clock.now()})
+        self.bus.publish(
+            RECEIVER, {"kind": "ignored", "perceived": source, "reason": reason, "t_perceived": self.clock.now()}
+        )
 
     async def _play_script(self, start: float) -> None:
         assert self.script is not None
@@ -516,7 +587,7 @@ class ReceiverRunner:
             responded = False
             for action in actions:
                 for _ in range(reps):
-                    await self._until_resumed()      # a therapist waits for the operator's resume too
+                    await self._until_resumed()  # a therapist waits for the operator's resume too
                     before = self.responses
                     await self.inject(self.perception_for(action))
                     await self.clock.sleep(gap)
@@ -532,9 +603,13 @@ class ReceiverRunner:
         """The perception event a therapist's action of table 5.1 produces on the robot."""
         phrases = self.cfg.phrases
         cal = self.cfg.calibration
-        words = {"name_therapist": (phrases.name[0], cal.therapist.yaw), "name_familiar": (phrases.name[0], cal.familiar.yaw),
-                 "look": (phrases.look[0], cal.therapist.yaw), "look_at_that": (phrases.look_at_that[0], cal.therapist.yaw),
-                 "snack": (phrases.snack[0], cal.therapist.yaw)}
+        words = {
+            "name_therapist": (phrases.name[0], cal.therapist.yaw),
+            "name_familiar": (phrases.name[0], cal.familiar.yaw),
+            "look": (phrases.look[0], cal.therapist.yaw),
+            "look_at_that": (phrases.look_at_that[0], cal.therapist.yaw),
+            "snack": (phrases.snack[0], cal.therapist.yaw),
+        }
         if action in words:
             text, azimuth = words[action]
             return {"event": "word", "text": text, "azimuth_deg": azimuth, "confidence": 0.9}
@@ -551,9 +626,16 @@ class ReceiverRunner:
         try:
             while i < len(FEATURES):
                 feature = FEATURES[i]
-                self.bus.publish(WIZARD_PROMPT, {"kind": "coding", "feature": feature, "customisation": index,
-                                                 "text": f"robot {index}: code {feature} ({FEATURE_NAMES[feature]}): "
-                                                         f"0, 1, 2 or 3 (BACKSPACE: back)"})
+                self.bus.publish(
+                    WIZARD_PROMPT,
+                    {
+                        "kind": "coding",
+                        "feature": feature,
+                        "customisation": index,
+                        "text": f"robot {index}: code {feature} ({FEATURE_NAMES[feature]}): "
+                        f"0, 1, 2 or 3 (BACKSPACE: back)",
+                    },
+                )
                 answer = await self._next_coding(self._codings)
                 if answer == "undo":
                     i = max(0, i - 1)
@@ -564,10 +646,9 @@ class ReceiverRunner:
             self._codings = None
         result = self.training.record(index, profile.values, coded)
         if self.cfg.training.feedback == "after_each":
-            self.bus.publish(WIZARD_PROMPT, {"kind": "feedback", "text": feedback_text(result),
-                                             "customisation": index})
+            self.bus.publish(WIZARD_PROMPT, {"kind": "feedback", "text": feedback_text(result), "customisation": index})
 
-    async def _next_coding(self, inputs: "_CodingInputs") -> int | str:
+    async def _next_coding(self, inputs: _CodingInputs) -> int | str:
         getter = self._spawn(inputs.queue.get())
         try:
             await self._until(getter)
@@ -587,12 +668,14 @@ class ReceiverRunner:
         return [Event(TRAINING, 0.0, c) for c in self.training.codings]
 
     # --- operator and link --------------------------------------------------------------------------------------------
-    def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
-                     value: int | None = None) -> bool:
+    def wizard_input(
+        self, action: str, *, source: str = "keyboard", key: str | None = None, value: int | None = None
+    ) -> bool:
         accepted, reason = self._handle(action, value)
         context = {"customisation": self.current.index} if self.current is not None else {}
-        self.bus.publish(WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason,
-                                              **context))
+        self.bus.publish(
+            WIZARD, input_record(action, accepted, source=source, key=key, value=value, reason=reason, **context)
+        )
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:
@@ -644,7 +727,7 @@ class ReceiverRunner:
         self._paused = False
         self._resumed.set()
         self.bus.publish(SESSION, {"kind": "resume"})
-        if self._responding:     # else the next robot's start goes to the idle itself
+        if self._responding:  # else the next robot's start goes to the idle itself
             self._start_robot_task(self._idle)
         return True, ""
 
@@ -681,9 +764,15 @@ class ReceiverRunner:
         with `auto_resume` (the command line), a simulated operator resumes after a fault once the link is back."""
         self.simulated = True
         trainee = self.cfg.simulated_trainee
-        self.bus.subscribe(SimulatedTrainee(accuracy=trainee.accuracy, delay_s=trainee.coding_delay_s,
-                                            press=self.wizard_input, profile_of=self.profiles_seen.__getitem__,
-                                            rng=parts.child_rng))
+        self.bus.subscribe(
+            SimulatedTrainee(
+                accuracy=trainee.accuracy,
+                delay_s=trainee.coding_delay_s,
+                press=self.wizard_input,
+                profile_of=self.profiles_seen.__getitem__,
+                rng=parts.child_rng,
+            )
+        )
         if parts.options.auto_resume:
             self.bus.subscribe(SimulatedOperator(self.wizard_input))
 
@@ -704,5 +793,3 @@ class ReceiverConsole:
         else:
             return
         print(f"[{event.t:8.2f}] {text}", file=self._stream, flush=True)
-
-

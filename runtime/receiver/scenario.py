@@ -6,6 +6,7 @@ phrases the robot understands (table 5.1), which profile(s) the robot gets by de
 are fed back, and which behaviour file to use. `read_receiver()` validates all of it — including
 that every LANG×PNT combination has a compatible blend of behaviours.
 """
+
 from __future__ import annotations
 
 import re
@@ -14,9 +15,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from behaviours.receiver_behaviours import FEATURES, TASK_FEATURES, VALUES, BehaviourLibrary, load_behaviours
-from runtime.core.errors import UserError
+from behaviours.receiver_behaviours import TASK_FEATURES, VALUES, BehaviourLibrary, load_behaviours
 from runtime.adossim.gbs import covers, gbs
+from runtime.core.errors import UserError
 from runtime.core.validation import Strict, validate
 from runtime.receiver.profiles import Profile, parse_profile_spec
 from runtime.robots.places import Calibration
@@ -76,7 +77,7 @@ class Phrases(Strict):
     snack: list[str] = Field(default_factory=lambda: ["Which snack do you like?"], min_length=1)
 
     @model_validator(mode="after")
-    def _distinct(self) -> "Phrases":
+    def _distinct(self) -> Phrases:
         seen: dict[str, str] = {}
         for action, phrases in self.by_action().items():
             for phrase in phrases:
@@ -129,6 +130,7 @@ class ReceiverScenario(Strict):
 
 # --- the loaded program ---------------------------------------------------------------------------------
 
+
 class LoadedReceiverScenario:
     """A validated receiver scenario with its behaviour library (the session runs it as a
     `runtime.receiver.program.ReceiverProgram`)."""
@@ -160,8 +162,11 @@ class LoadedReceiverScenario:
 
     def vocabulary(self) -> list[str]:
         """The `[phrases]` as the NAOqi speech recogniser gets them, checked as it would check them."""
-        entries = [(f"phrases.{action}[{i}]", text) for action, texts in self.scenario.phrases.by_action().items()
-                   for i, text in enumerate(texts)]
+        entries = [
+            (f"phrases.{action}[{i}]", text)
+            for action, texts in self.scenario.phrases.by_action().items()
+            for i, text in enumerate(texts)
+        ]
         return check_vocabulary(entries, file=self.path)
 
     def places(self) -> dict[str, tuple[float, float]]:
@@ -177,20 +182,25 @@ class LoadedReceiverScenario:
             candidates = [b for f in features for b in self.library.candidates(f, profile[f], pinned)]
             chosen = gbs(candidates, rng)
             if not covers(chosen, candidates):
-                raise UserError(f"no compatible blend of behaviours for task {task} with "
-                                + ", ".join(f"{f}={profile[f]}" for f in features), file=self.library.path)
+                raise UserError(
+                    f"no compatible blend of behaviours for task {task} with "
+                    + ", ".join(f"{f}={profile[f]}" for f in features),
+                    file=self.library.path,
+                )
             selection[task] = chosen
         return selection
 
     def describe_lines(self) -> list[str]:
         cfg = self.scenario
         variants = len(self.library.behaviours) - sum(b.thesis for b in self.library.behaviours)
-        return [f"{self.path}: ok — {cfg.session.title}",
-                f"  behaviours: {self.library.path} ({len(self.library.behaviours)} behaviours, "
-                f"{variants} beyond table 5.2; pinned: {', '.join(cfg.behaviours.pinned) or 'none'})",
-                f"  profile: {cfg.profile.default} (blind: {str(cfg.profile.blind).lower()}); "
-                f"familiar person on the {cfg.people.familiar_side}",
-                f"  training codings: {str(cfg.training.codings).lower()}, feedback {cfg.training.feedback}"]
+        return [
+            f"{self.path}: ok — {cfg.session.title}",
+            f"  behaviours: {self.library.path} ({len(self.library.behaviours)} behaviours, "
+            f"{variants} beyond table 5.2; pinned: {', '.join(cfg.behaviours.pinned) or 'none'})",
+            f"  profile: {cfg.profile.default} (blind: {str(cfg.profile.blind).lower()}); "
+            f"familiar person on the {cfg.people.familiar_side}",
+            f"  training codings: {str(cfg.training.codings).lower()}, feedback {cfg.training.feedback}",
+        ]
 
 
 def read_receiver(path: Path, raw: dict[str, Any]) -> LoadedReceiverScenario:
@@ -198,12 +208,17 @@ def read_receiver(path: Path, raw: dict[str, Any]) -> LoadedReceiverScenario:
     scenario = _with_familiar_side(validate(ReceiverScenario, raw, path), raw, path)
     behaviours_path = (path.parent / scenario.behaviours.file).resolve() if scenario.behaviours.file else None
     if behaviours_path is not None and not behaviours_path.is_file():
-        raise UserError(f"behaviour file not found: {scenario.behaviours.file} (resolved to {behaviours_path})",
-                        file=path, where="behaviours.file")
+        raise UserError(
+            f"behaviour file not found: {scenario.behaviours.file} (resolved to {behaviours_path})",
+            file=path,
+            where="behaviours.file",
+        )
     library = load_behaviours(behaviours_path)
     for i, pinned in enumerate(scenario.behaviours.pinned):
         if pinned not in library.ids:
-            raise UserError(f"no behaviour {pinned!r} in {library.path.name}", file=path, where=f"behaviours.pinned[{i}]")
+            raise UserError(
+                f"no behaviour {pinned!r} in {library.path.name}", file=path, where=f"behaviours.pinned[{i}]"
+            )
     loaded = LoadedReceiverScenario(scenario, path, library)
     loaded.vocabulary()  # refused at load time, whatever the robot: `validate` catches what NAOqi would refuse
     _check_every_blend(loaded, path)
@@ -220,12 +235,19 @@ def _with_familiar_side(scenario: ReceiverScenario, raw: dict[str, Any], path: P
         return scenario.model_copy(update={"calibration": mirrored})
     familiar_left = cal.familiar.yaw > 0
     if familiar_left != left:
-        raise UserError(f"calibration.familiar.yaw is {cal.familiar.yaw:g}° (to the robot's "
-                        f"{'left' if familiar_left else 'right'}) but people.familiar_side is "
-                        f"{scenario.people.familiar_side!r}", file=path, where="people.familiar_side")
+        raise UserError(
+            f"calibration.familiar.yaw is {cal.familiar.yaw:g}° (to the robot's "
+            f"{'left' if familiar_left else 'right'}) but people.familiar_side is "
+            f"{scenario.people.familiar_side!r}",
+            file=path,
+            where="people.familiar_side",
+        )
     if (cal.therapist.yaw > 0) == left:
-        raise UserError("the therapist must sit on the other side from the familiar person "
-                        "(voices are told apart by their side)", file=path, where="calibration.therapist.yaw")
+        raise UserError(
+            "the therapist must sit on the other side from the familiar person (voices are told apart by their side)",
+            file=path,
+            where="calibration.therapist.yaw",
+        )
     return scenario
 
 
@@ -237,5 +259,6 @@ def _check_every_blend(program: LoadedReceiverScenario, path: Path) -> None:
             try:
                 program.select(profile)
             except UserError as exc:
-                raise UserError(exc.problem + " (check channels and pinned behaviours)", file=path,
-                                where="behaviours") from None
+                raise UserError(
+                    exc.problem + " (check channels and pinned behaviours)", file=path, where="behaviours"
+                ) from None

@@ -4,6 +4,7 @@ JSON lines `{"t": 2.0, "event": "word", "text": "NAO!", "azimuth_deg": 60}`; '#'
 The keys besides "t" and "event" are the fake robot's own (`PERCEPTION_KEYS`), so a script and a
 ZeroMQ inject accept the same events.
 """
+
 from __future__ import annotations
 
 import functools
@@ -16,14 +17,14 @@ from typing import Any
 from runtime.core.errors import UserError
 from runtime.robots.perception import PERCEPTION_KEYS, validate_perception
 
-SCRIPT_MAX_S = 24 * 3600   # the last time a perception script line may have
+SCRIPT_MAX_S = 24 * 3600  # the last time a perception script line may have
 SCRIPT_KEYS: dict[str, tuple[str, ...]] = PERCEPTION_KEYS
 
 
 @dataclass(frozen=True)
 class ScriptEvent:
     t: float
-    event: dict[str, Any]   # as injected into the fake robot (validated)
+    event: dict[str, Any]  # as injected into the fake robot (validated)
     line: int
 
 
@@ -57,8 +58,11 @@ def _script_line(text: str, path: Path, number: int, validate: Callable[[Any], d
     t = item.get("t")
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t <= SCRIPT_MAX_S:
         got = "it is missing" if t is None else f"got {json.dumps(t)[:40]}"
-        raise UserError(f"'t' (seconds from the start) must be a number from 0 to {SCRIPT_MAX_S} (24 h), {got}",
-                        file=path, where=where)
+        raise UserError(
+            f"'t' (seconds from the start) must be a number from 0 to {SCRIPT_MAX_S} (24 h), {got}",
+            file=path,
+            where=where,
+        )
     raw = {k: v for k, v in item.items() if k != "t"}
     try:
         validate(raw)

@@ -12,10 +12,10 @@ value, columns = coded value (like the thesis' fig. 5.5: expected on the y-axis,
 the x-axis). `training_report(events)` rebuilds all of it from a log's events (the `coding`
 events are the source of truth, so an aborted session still reports what was coded).
 """
+
 from __future__ import annotations
 
 import asyncio
-import json
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -26,8 +26,12 @@ if TYPE_CHECKING:
     import numpy as np
 
 FEATURES = ("RNA", "RJA", "LANG", "PNT")
-FEATURE_NAMES = {"RNA": "response to name", "RJA": "response to joint attention",
-                 "LANG": "non-echoed language", "PNT": "pointing"}
+FEATURE_NAMES = {
+    "RNA": "response to name",
+    "RJA": "response to joint attention",
+    "LANG": "non-echoed language",
+    "PNT": "pointing",
+}
 VALUES = range(4)
 
 
@@ -41,15 +45,26 @@ class TrainingLog:
     def record(self, customisation: int, expected: Mapping[str, int], coded: Mapping[str, int]) -> dict[str, Any]:
         features: dict[str, dict[str, Any]] = {}
         for feature in FEATURES:
-            coding = {"kind": "coding", "customisation": customisation, "feature": feature,
-                      "coded": int(coded[feature]), "expected": int(expected[feature]),
-                      "correct": int(coded[feature]) == int(expected[feature])}
+            coding = {
+                "kind": "coding",
+                "customisation": customisation,
+                "feature": feature,
+                "coded": int(coded[feature]),
+                "expected": int(expected[feature]),
+                "correct": int(coded[feature]) == int(expected[feature]),
+            }
             self.codings.append(coding)
             self.bus.publish(TRAINING, coding)
             features[feature] = {k: coding[k] for k in ("coded", "expected", "correct")}
         correct = sum(f["correct"] for f in features.values())
-        result = {"kind": "accuracy", "customisation": customisation, "correct": correct, "total": len(FEATURES),
-                  "accuracy": correct / len(FEATURES), "features": features}
+        result = {
+            "kind": "accuracy",
+            "customisation": customisation,
+            "correct": correct,
+            "total": len(FEATURES),
+            "accuracy": correct / len(FEATURES),
+            "features": features,
+        }
         self.bus.publish(TRAINING, result)
         return result
 
@@ -71,13 +86,21 @@ def summarise(codings: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     for feature in FEATURES:
         mine = [r for r in rows if r["feature"] == feature]
         correct = sum(bool(r["correct"]) for r in mine)
-        per_feature[feature] = {"correct": correct, "total": len(mine),
-                                "accuracy": correct / len(mine) if mine else None}
+        per_feature[feature] = {
+            "correct": correct,
+            "total": len(mine),
+            "accuracy": correct / len(mine) if mine else None,
+        }
     correct = sum(bool(r["correct"]) for r in rows)
-    return {"customisations": len({r["customisation"] for r in rows}), "codings": len(rows),
-            "correct": correct, "accuracy": correct / len(rows) if rows else None,
-            "per_feature": per_feature, "confusion": confusion,
-            "confusion_axes": "rows: configured value 0-3, columns: coded value 0-3"}
+    return {
+        "customisations": len({r["customisation"] for r in rows}),
+        "codings": len(rows),
+        "correct": correct,
+        "accuracy": correct / len(rows) if rows else None,
+        "per_feature": per_feature,
+        "confusion": confusion,
+        "confusion_axes": "rows: configured value 0-3, columns: coded value 0-3",
+    }
 
 
 def coding_cell(feature: str, coded: Any, played: Any, *, coder: str = "you coded") -> str:
@@ -108,10 +131,16 @@ def training_report(events: Iterable[Event], *, as_json: bool = False) -> str | 
     by_robot: dict[int, list[Mapping[str, Any]]] = {}
     for coding in codings:
         by_robot.setdefault(int(coding["customisation"]), []).append(coding)
-    robots = [{"customisation": i, "profile": {c["feature"]: c["expected"] for c in rows},
-               "coded": {c["feature"]: c["coded"] for c in rows},
-               "correct": sum(bool(c["correct"]) for c in rows), "total": len(rows)}
-              for i, rows in sorted(by_robot.items())]
+    robots = [
+        {
+            "customisation": i,
+            "profile": {c["feature"]: c["expected"] for c in rows},
+            "coded": {c["feature"]: c["coded"] for c in rows},
+            "correct": sum(bool(c["correct"]) for c in rows),
+            "total": len(rows),
+        }
+        for i, rows in sorted(by_robot.items())
+    ]
     if as_json:
         return {**summary, "robots": robots}
     return "\n".join(_report_lines(summary, robots))
@@ -122,20 +151,27 @@ def _percent(value: float | None) -> str:
 
 
 def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> list[str]:
-    lines = [f"training: {summary['customisations']} robot(s), {summary['codings']} codings, accuracy "
-             f"{_percent(summary['accuracy'])} ({summary['correct']}/{summary['codings']})"]
+    lines = [
+        f"training: {summary['customisations']} robot(s), {summary['codings']} codings, accuracy "
+        f"{_percent(summary['accuracy'])} ({summary['correct']}/{summary['codings']})"
+    ]
     for robot in robots:
-        cells = "; ".join(coding_cell(f, robot["coded"][f], robot["profile"][f], coder="coded")
-                          for f in FEATURES if f in robot["coded"])
+        cells = "; ".join(
+            coding_cell(f, robot["coded"][f], robot["profile"][f], coder="coded")
+            for f in FEATURES
+            if f in robot["coded"]
+        )
         lines.append(f"  robot {robot['customisation']}: {robot['correct']}/{robot['total']} right: {cells}")
-    lines.append("  per feature: " + ", ".join(f"{f} {_percent(summary['per_feature'][f]['accuracy'])}"
-                                              for f in FEATURES))
+    lines.append(
+        "  per feature: " + ", ".join(f"{f} {_percent(summary['per_feature'][f]['accuracy'])}" for f in FEATURES)
+    )
     lines.append("  confusion matrices (rows: configured value, columns: coded value)")
     lines.append("         " + "   ".join(f"{f:<11}" for f in FEATURES))
     lines.append("         " + "   ".join(" ".join(str(v) for v in VALUES) + " " * 4 for _ in FEATURES))
     for value in VALUES:
-        row = ["".join(f"{summary['confusion'][f][value][c] or '.'} " for c in VALUES).rstrip() + " " * 4
-               for f in FEATURES]
+        row = [
+            "".join(f"{summary['confusion'][f][value][c] or '.'} " for c in VALUES).rstrip() + " " * 4 for f in FEATURES
+        ]
         lines.append(f"       {value} " + "   ".join(row))
     return lines
 
@@ -143,8 +179,15 @@ def _report_lines(summary: Mapping[str, Any], robots: list[dict[str, Any]]) -> l
 class SimulatedTrainee:
     """Codes each feature: the configured value with probability `accuracy`, else a neighbouring value."""
 
-    def __init__(self, *, accuracy: float, delay_s: float, press: Callable[..., bool],
-                 profile_of: Callable[[int], Mapping[str, int]], rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        *,
+        accuracy: float,
+        delay_s: float,
+        press: Callable[..., bool],
+        profile_of: Callable[[int], Mapping[str, int]],
+        rng: np.random.Generator,
+    ) -> None:
         self.accuracy = accuracy
         self.delay = delay_s
         self._press = press

@@ -6,6 +6,7 @@ own module here plus its scheme and construction in this file.
   fake+tcp://HOST:PORT       the fake robot as its own process, over ZeroMQ (also fake+ipc://PATH)
   naoqi://HOST[:PORT]        a NAO through libqi (default port 9559)
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -47,9 +48,9 @@ def _zmq(spec: str) -> RobotSpec:
     return RobotSpec("zmq", spec, address=address, host=host.strip("[]"), port=int(port))
 
 
-
-def make_robot_backend(spec: RobotSpec, *, calibration: Calibration, language: str, vocabulary: Sequence[str],
-                       curve_keys: CurveKeys | None) -> RobotBackend:
+def make_robot_backend(
+    spec: RobotSpec, *, calibration: Calibration, language: str, vocabulary: Sequence[str], curve_keys: CurveKeys | None
+) -> RobotBackend:
     """The backend `spec` names. `curve_keys` authenticate a ZeroMQ link (required off loopback)."""
     if spec.kind == "fake":
         from runtime.robots.fake import InProcessFakeRobot
@@ -64,6 +65,7 @@ def make_robot_backend(spec: RobotSpec, *, calibration: Calibration, language: s
     try:
         from runtime.robots.naoqi import NaoqiRobot
     except ImportError as exc:
-        raise UserError(f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]",
-                        where="--robot") from None
+        raise UserError(
+            f"the NAOqi backend needs the 'qi' package ({exc}); install nao-session[naoqi]", where="--robot"
+        ) from None
     return NaoqiRobot(spec.host, spec.port, calibration=calibration, language=language, vocabulary=vocabulary)

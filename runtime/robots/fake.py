@@ -10,6 +10,7 @@ runs primitives with realistic durations (speech length from the text). It is us
 The server keeps a watchdog: when the controlling runtime's heartbeat stops for
 `watchdog_s`, it stops speech and motion and holds its posture by itself.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -29,7 +30,7 @@ from runtime.robots.perception import validate_perception
 from runtime.robots.port import PRIMITIVES, RobotLinkError
 
 PROTOCOL_VERSION = 1
-SPEECH_CHARS_PER_S = 14.0      # NAO's TTS at normal speed speaks about 14 characters a second
+SPEECH_CHARS_PER_S = 14.0  # NAO's TTS at normal speed speaks about 14 characters a second
 SPEECH_MIN_S = 0.4
 DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
 HEARTBEAT_S = 0.25
@@ -86,10 +87,15 @@ class RobotState:
 # HeadPitch and the scenario's [calibration]) for the named places of the study's layout
 # (SPEC §2, fig. 2.1), the same defaults as runtime.provider.scenario.Calibration.
 DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
-    "front": (0.0, 0.0), "child": (0.0, 5.0),
-    "screen_left": (35.0, 0.0), "screen_right": (-35.0, 0.0),
-    "familiar": (55.0, -10.0), "therapist": (-55.0, -10.0), "object": (0.0, 20.0),
-    "snack_left": (20.0, 25.0), "snack_right": (-20.0, 25.0),
+    "front": (0.0, 0.0),
+    "child": (0.0, 5.0),
+    "screen_left": (35.0, 0.0),
+    "screen_right": (-35.0, 0.0),
+    "familiar": (55.0, -10.0),
+    "therapist": (-55.0, -10.0),
+    "object": (0.0, 20.0),
+    "snack_left": (20.0, 25.0),
+    "snack_right": (-20.0, 25.0),
 }
 
 
@@ -212,6 +218,7 @@ def _angles(target: Any) -> tuple[float, float]:
 
 # --- in-process backend -----------------------------------------------------------------------
 
+
 class InProcessFakeRobot:
     """The fake robot in the session's own process (works in virtual time)."""
 
@@ -242,11 +249,13 @@ class InProcessFakeRobot:
 
 # --- ZeroMQ server ----------------------------------------------------------------------------
 
+
 class FakeRobotServer:
     """Serves a `FakeRobotCore` on a ZeroMQ ROUTER socket (see docs/fake-robot-protocol.md)."""
 
-    def __init__(self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None,
-                 time_scale: float = 1.0) -> None:
+    def __init__(
+        self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None, time_scale: float = 1.0
+    ) -> None:
         import zmq
         import zmq.asyncio
 
@@ -316,8 +325,16 @@ class FakeRobotServer:
             if message.get("role", "controller") == "controller":
                 self._controller, self._armed = ident, True
                 self._last_heartbeat = time.monotonic()
-            await self._send(ident, {"type": "welcome", "robot": "fake", "protocol": PROTOCOL_VERSION,
-                                     "boot": self.boot, "state": asdict(self.core.state)})
+            await self._send(
+                ident,
+                {
+                    "type": "welcome",
+                    "robot": "fake",
+                    "protocol": PROTOCOL_VERSION,
+                    "boot": self.boot,
+                    "state": asdict(self.core.state),
+                },
+            )
         elif kind == "heartbeat":
             if ident == self._controller:
                 self._last_heartbeat = time.monotonic()
@@ -325,8 +342,15 @@ class FakeRobotServer:
         elif kind == "command":
             if ident != self._controller:
                 self.rejected += 1
-                await self._send(ident, {"type": "reply", "id": message.get("id"), "status": "error",
-                                         "error": "not the controlling client (send hello first)"})
+                await self._send(
+                    ident,
+                    {
+                        "type": "reply",
+                        "id": message.get("id"),
+                        "status": "error",
+                        "error": "not the controlling client (send hello first)",
+                    },
+                )
                 return
             task = asyncio.create_task(self._command(ident, message))
             self._tasks.add(task)
@@ -339,8 +363,10 @@ class FakeRobotServer:
                 self.rejected += 1
                 await self._send(ident, {"type": "error", "error": str(exc)})
         elif kind == "state":
-            await self._send(ident, {"type": "state", "state": asdict(self.core.state),
-                                     "still_and_silent": self.core.still_and_silent})
+            await self._send(
+                ident,
+                {"type": "state", "state": asdict(self.core.state), "still_and_silent": self.core.still_and_silent},
+            )
         elif kind == "bye":
             if ident == self._controller:
                 self._armed = False
@@ -352,8 +378,15 @@ class FakeRobotServer:
         command_id = message.get("id")
         op, args = message.get("op"), message.get("args", {})
         if not isinstance(op, str) or not isinstance(args, dict):
-            await self._send(ident, {"type": "reply", "id": command_id, "status": "error",
-                                     "error": "a command needs 'op' (string) and 'args' (object)"})
+            await self._send(
+                ident,
+                {
+                    "type": "reply",
+                    "id": command_id,
+                    "status": "error",
+                    "error": "a command needs 'op' (string) and 'args' (object)",
+                },
+            )
             return
         try:
             result = await self.core.execute(op, args)
@@ -373,19 +406,24 @@ class FakeRobotServer:
             if self._armed and time.monotonic() - self._last_heartbeat > self.watchdog_s:
                 self._armed = False
                 await self.core.safe_stop(watchdog=True)
-                print("fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
-                      file=sys.stderr, flush=True)
+                print(
+                    "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
 
 # --- ZeroMQ client backend ----------------------------------------------------------------------
+
 
 class ZmqFakeRobot:
     """Drives a fake robot process over ZeroMQ; detects link loss by heartbeat."""
 
     name = "fake+tcp"
 
-    def __init__(self, address: str, *, connect_timeout_s: float = 3.0, curve: Any = None,
-                 role: str = "controller") -> None:
+    def __init__(
+        self, address: str, *, connect_timeout_s: float = 3.0, curve: Any = None, role: str = "controller"
+    ) -> None:
         self.address = address
         self._connect_timeout = connect_timeout_s
         self._curve = curve
@@ -417,11 +455,13 @@ class ZmqFakeRobot:
         try:
             async with asyncio.timeout(self._connect_timeout):
                 await asyncio.shield(self._welcome)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             await self.close()
-            raise RobotLinkError(f"cannot reach the fake robot at {self.address} "
-                                 f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running "
-                                 f"there, with the same CURVE keys if it uses them?)") from None
+            raise RobotLinkError(
+                f"cannot reach the fake robot at {self.address} "
+                f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running "
+                f"there, with the same CURVE keys if it uses them?)"
+            ) from None
         self._boot = self._welcome.result().get("boot")
         self.link_up = True
         self._last_ack = time.monotonic()
@@ -499,8 +539,10 @@ class ZmqFakeRobot:
         if done:
             reply = future.result()
         else:
-            raise RobotLinkError(f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
-                                 f"(it answers heartbeats but not this command)") from None
+            raise RobotLinkError(
+                f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
+                f"(it answers heartbeats but not this command)"
+            ) from None
         if reply.get("status") == "error":
             raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
         return {k: v for k, v in reply.items() if k not in ("type", "id")}
@@ -547,6 +589,7 @@ class ZmqFakeRobot:
 
 
 # --- the fake robot as its own process (`nao-session fake-robot`) ---------------------------------
+
 
 async def serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
     """Serve the fake robot on `bind` until SIGINT/SIGTERM (or cancellation); returns the exit code."""

@@ -26,6 +26,7 @@ connection; on link loss the backend emits `link_lost`, fails running commands w
 fetching the services and connecting the signals again before it emits `link_restored`.
 Stiffness is never removed: the backend never calls `rest()` or `setStiffnesses`.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -37,9 +38,7 @@ import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
-from urllib.parse import urlsplit
 
-from runtime.core.errors import UserError
 from runtime.robots.fake import speech_duration
 from runtime.robots.places import Calibration
 from runtime.robots.port import RobotLinkError
@@ -51,11 +50,11 @@ CONNECT_TIMEOUT_S = 5.0
 SETUP_TIMEOUT_S = 5.0
 HEARTBEAT_S = 0.5
 HEARTBEAT_TIMEOUT_S = 1.5
-HEARTBEAT_MISSES = 2          # consecutive unanswered heartbeats that mean "frozen" (one Wi-Fi hiccup is not)
+HEARTBEAT_MISSES = 2  # consecutive unanswered heartbeats that mean "frozen" (one Wi-Fi hiccup is not)
 BACKOFF_S = (0.2, 0.4, 0.8, 1.6, 3.0)
-CALL_MARGIN_S = 3.0           # a primitive may take this much longer than planned before it counts as lost
+CALL_MARGIN_S = 3.0  # a primitive may take this much longer than planned before it counts as lost
 SAFE_STOP_CALL_S = 1.0
-TASK_STOP_S = 2.0             # close() waits this long for the heartbeat and a reconnection to stop
+TASK_STOP_S = 2.0  # close() waits this long for the heartbeat and a reconnection to stop
 SUBSCRIBER = "nao_session"
 
 REQUIRED_SERVICES = ("ALTextToSpeech", "ALMotion", "ALRobotPosture", "ALLeds", "ALMemory", "ALAutonomousLife")
@@ -67,7 +66,7 @@ ARM_JOINTS = ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll", "WristYa
 _MIRRORED = (False, True, True, True, True, False)
 HEAD_YAW_DEG = (-119.5, 119.5)
 HEAD_PITCH_DEG = (-38.5, 29.5)
-LSHOULDER_ROLL_DEG = (-18.0, 76.0)    # the right arm's range is the mirror image
+LSHOULDER_ROLL_DEG = (-18.0, 76.0)  # the right arm's range is the mirror image
 
 POSTURES = ("Stand", "StandInit", "StandZero", "Crouch", "Sit", "SitRelax", "LyingBelly", "LyingBack")
 POSTURE_SPEED = 0.6
@@ -76,14 +75,26 @@ BREATH_CHAIN = "Legs"
 BREATH_CONFIG = [["Bpm", 30.0], ["Amplitude", 0.3]]
 LED_GROUPS = ("FaceLeds", "ChestLeds")
 BLINK_PERIOD_S = 0.5
-COLOURS = {"white": 0xFFFFFF, "red": 0xFF0000, "green": 0x00FF00, "blue": 0x0000FF, "yellow": 0xFFFF00,
-           "cyan": 0x00FFFF, "magenta": 0xFF00FF, "orange": 0xFF8000, "black": 0x000000}
+COLOURS = {
+    "white": 0xFFFFFF,
+    "red": 0xFF0000,
+    "green": 0x00FF00,
+    "blue": 0x0000FF,
+    "yellow": 0xFFFF00,
+    "cyan": 0x00FFFF,
+    "magenta": 0xFF00FF,
+    "orange": 0xFF8000,
+    "black": 0x000000,
+}
 
-TOUCH_KEYS = {"FrontTactilTouched": "head_front", "MiddleTactilTouched": "head_middle",
-              "RearTactilTouched": "head_rear"}
+TOUCH_KEYS = {
+    "FrontTactilTouched": "head_front",
+    "MiddleTactilTouched": "head_middle",
+    "RearTactilTouched": "head_rear",
+}
 WORD_KEY = "WordRecognized"
 SOUND_KEY = "ALSoundLocalization/SoundLocated"
-SOUND_FOR_WORD_S = 2.0        # a word takes the azimuth of a sound located this recently
+SOUND_FOR_WORD_S = 2.0  # a word takes the azimuth of a sound located this recently
 
 # --- arm motions as keyframes ----------------------------------------------------------------------
 # A pose is the six arm joints in radians, in the *left* arm's convention; `_mirror` gives the
@@ -106,14 +117,27 @@ WAVE: list[tuple[float, Pose]] = [
     (2.2, REST),
 ]
 GESTURES: dict[str, list[tuple[float, Pose]]] = {
-    "explain": [(0.5, _pose(0.60, 0.15, -1.60, -1.10, -0.8, 0.8)), (1.0, _pose(0.50, 0.25, -1.40, -0.90, -1.2, 0.9)),
-                (1.5, REST)],
-    "open_hand": [(0.5, _pose(0.40, 0.45, -1.80, -0.60, -1.4, 1.0)), (1.0, _pose(0.40, 0.55, -1.80, -0.50, -1.4, 1.0)),
-                  (1.5, REST)],
-    "present": [(0.6, _pose(0.30, 0.70, -1.50, -0.35, -1.0, 1.0)), (1.0, _pose(0.35, 0.75, -1.50, -0.30, -1.0, 1.0)),
-                (1.5, REST)],
-    "enumerate": [(0.4, _pose(0.70, 0.10, -1.40, -1.30, 0.0, 0.6)), (0.8, _pose(0.80, 0.10, -1.40, -1.00, 0.0, 0.6)),
-                  (1.1, _pose(0.70, 0.10, -1.40, -1.30, 0.0, 0.6)), (1.5, REST)],
+    "explain": [
+        (0.5, _pose(0.60, 0.15, -1.60, -1.10, -0.8, 0.8)),
+        (1.0, _pose(0.50, 0.25, -1.40, -0.90, -1.2, 0.9)),
+        (1.5, REST),
+    ],
+    "open_hand": [
+        (0.5, _pose(0.40, 0.45, -1.80, -0.60, -1.4, 1.0)),
+        (1.0, _pose(0.40, 0.55, -1.80, -0.50, -1.4, 1.0)),
+        (1.5, REST),
+    ],
+    "present": [
+        (0.6, _pose(0.30, 0.70, -1.50, -0.35, -1.0, 1.0)),
+        (1.0, _pose(0.35, 0.75, -1.50, -0.30, -1.0, 1.0)),
+        (1.5, REST),
+    ],
+    "enumerate": [
+        (0.4, _pose(0.70, 0.10, -1.40, -1.30, 0.0, 0.6)),
+        (0.8, _pose(0.80, 0.10, -1.40, -1.00, 0.0, 0.6)),
+        (1.1, _pose(0.70, 0.10, -1.40, -1.30, 0.0, 0.6)),
+        (1.5, REST),
+    ],
 }
 
 
@@ -121,7 +145,9 @@ def _mirror(pose: Pose) -> Pose:
     return tuple(-v if flip else v for v, flip in zip(pose, _MIRRORED))  # type: ignore[return-value]
 
 
-def arm_call(side: str, keyframes: Sequence[tuple[float, Pose]]) -> tuple[list[str], list[list[float]], list[list[float]]]:
+def arm_call(
+    side: str, keyframes: Sequence[tuple[float, Pose]]
+) -> tuple[list[str], list[list[float]], list[list[float]]]:
     """angleInterpolation arguments (names, angleLists, timeLists) for one arm's keyframes."""
     prefix = "L" if side == "left" else "R"
     poses = [pose if prefix == "L" else _mirror(pose) for _, pose in keyframes]
@@ -147,8 +173,10 @@ def point_keyframes(yaw_deg: float, pitch_deg: float, side: str, hold_s: float) 
 
 def head_angles(yaw_deg: float, pitch_deg: float) -> tuple[float, float]:
     """HeadYaw and HeadPitch in radians, clamped to NAO's range (pitch positive down, as HeadPitch)."""
-    return (round(math.radians(_clamp(yaw_deg, HEAD_YAW_DEG)), 4),
-            round(math.radians(_clamp(pitch_deg, HEAD_PITCH_DEG)), 4))
+    return (
+        round(math.radians(_clamp(yaw_deg, HEAD_YAW_DEG)), 4),
+        round(math.radians(_clamp(pitch_deg, HEAD_PITCH_DEG)), 4),
+    )
 
 
 def gaze_duration(distance_deg: float) -> float:
@@ -172,6 +200,7 @@ def speech_text(text: str, speed: float) -> str:
 
 
 # --- perception values ----------------------------------------------------------------------------
+
 
 def touch_event(key: str, value: Any) -> dict[str, Any] | None:
     """A head-touch ALMemory value (1.0 press, 0.0 release) → a touch event on the press."""
@@ -213,11 +242,12 @@ def sound_event(value: Any) -> dict[str, Any] | None:
 
 # --- the link: one qi session and its proxies ---------------------------------------------------
 
+
 @dataclass
 class _Link:
     session: Any
     services: dict[str, Any] = field(default_factory=dict)
-    signals: list[tuple[Any, Any, Any]] = field(default_factory=list)   # (signal, link id, owner kept alive)
+    signals: list[tuple[Any, Any, Any]] = field(default_factory=list)  # (signal, link id, owner kept alive)
     alive: bool = True
 
     def disconnect_signals(self) -> None:
@@ -234,6 +264,7 @@ class _QiError(Exception):
 
 def _close_in_background(session: Any) -> threading.Thread:
     """Close a qi session without blocking the loop (a frozen peer can make close() hang)."""
+
     def close() -> None:
         with contextlib.suppress(Exception):
             session.close()
@@ -262,11 +293,21 @@ class NaoqiRobot:
 
     name = "naoqi"
 
-    def __init__(self, host: str, port: int = DEFAULT_PORT, *, calibration: Calibration | None = None, language: str = "English",
-                 connect_timeout_s: float = CONNECT_TIMEOUT_S, heartbeat_s: float = HEARTBEAT_S,
-                 heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S, heartbeat_misses: int = HEARTBEAT_MISSES,
-                 backoff_s: Sequence[float] = BACKOFF_S,
-                 vocabulary: Sequence[str] = FALLBACK_VOCABULARY, perception: bool = True) -> None:
+    def __init__(
+        self,
+        host: str,
+        port: int = DEFAULT_PORT,
+        *,
+        calibration: Calibration | None = None,
+        language: str = "English",
+        connect_timeout_s: float = CONNECT_TIMEOUT_S,
+        heartbeat_s: float = HEARTBEAT_S,
+        heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
+        heartbeat_misses: int = HEARTBEAT_MISSES,
+        backoff_s: Sequence[float] = BACKOFF_S,
+        vocabulary: Sequence[str] = FALLBACK_VOCABULARY,
+        perception: bool = True,
+    ) -> None:
         self.host, self.port = host, port
         self.url = f"tcp://[{host}]:{port}" if ":" in host else f"tcp://{host}:{port}"
         self.address = f"naoqi://{host}:{port}"
@@ -277,8 +318,9 @@ class NaoqiRobot:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.heartbeat_misses = max(1, heartbeat_misses)
         self.backoff_s = tuple(backoff_s) or BACKOFF_S
-        self.vocabulary = check_vocabulary([(f"vocabulary[{i}]", w) for i, w in enumerate(vocabulary)],
-                                           where="vocabulary")
+        self.vocabulary = check_vocabulary(
+            [(f"vocabulary[{i}]", w) for i, w in enumerate(vocabulary)], where="vocabulary"
+        )
         self.perception = perception
         self.link_up = False
         self.reconnects = 0
@@ -291,11 +333,11 @@ class NaoqiRobot:
         self._closed = False
         self._closing: list[threading.Thread] = []
         self._stop_epoch = 0
-        self._head: tuple[float, float] | None = (0.0, 0.0)   # last commanded HeadYaw, HeadPitch (rad)
-        self._last_sound: tuple[float, float] | None = None   # (monotonic time, azimuth)
+        self._head: tuple[float, float] | None = (0.0, 0.0)  # last commanded HeadYaw, HeadPitch (rad)
+        self._last_sound: tuple[float, float] | None = None  # (monotonic time, azimuth)
 
     @classmethod
-    def from_url(cls, url: str, **options: Any) -> "NaoqiRobot":
+    def from_url(cls, url: str, **options: Any) -> NaoqiRobot:
         """Build from `naoqi://HOST[:PORT]`; `options` as the constructor's (the session passes the
         scenario's calibration, speech language and speech-recognition vocabulary)."""
         host, port = parse_naoqi_url(url)
@@ -309,8 +351,10 @@ class NaoqiRobot:
             link = await self._open_link()
         except RobotLinkError as exc:
             detail = str(exc).replace(f" on the NAO at {self.address}", "")
-            raise RobotLinkError(f"cannot reach the NAO at {self.address} ({detail}); check the address, the "
-                                 f"network and that NAOqi runs on the robot") from None
+            raise RobotLinkError(
+                f"cannot reach the NAO at {self.address} ({detail}); check the address, the "
+                f"network and that NAOqi runs on the robot"
+            ) from None
         self._link, self.link_up = link, True
         self._tasks.append(asyncio.create_task(self._heartbeat(), name="naoqi-heartbeat"))
 
@@ -318,19 +362,21 @@ class NaoqiRobot:
         import qi
         import qi.logging
 
-        qi.logging.setLevel(qi.logging.ERROR)   # libqi logs to stdout; keep the console for the session
+        qi.logging.setLevel(qi.logging.ERROR)  # libqi logs to stdout; keep the console for the session
         session = qi.Session()
         link = _Link(session)
         try:
             await self._await(session.connect(self.url, _async=True), self.connect_timeout_s, "connect")
             await self._fetch_services(link)
-            link_id = session.disconnected.connect(lambda reason: self._from_qi(self._on_disconnected, link, str(reason)))
+            link_id = session.disconnected.connect(
+                lambda reason: self._from_qi(self._on_disconnected, link, str(reason))
+            )
             link.signals.append((session.disconnected, link_id, session))
             await self._setup(link)
         except (RobotLinkError, RuntimeError) as exc:
             await _close_and_wait(link, 2.0)
             raise RobotLinkError(_first_line(exc)) from None
-        except asyncio.CancelledError:     # close() during a reconnection attempt
+        except asyncio.CancelledError:  # close() during a reconnection attempt
             link.alive = False
             link.disconnect_signals()
             self._closing.append(_close_in_background(session))
@@ -339,8 +385,13 @@ class NaoqiRobot:
 
     async def _fetch_services(self, link: _Link) -> None:
         wanted = REQUIRED_SERVICES + (PERCEPTION_SERVICES if self.perception else ())
-        results = await asyncio.gather(*(self._await(link.session.service(name, _async=True), self.connect_timeout_s,
-                                                     f"service {name}") for name in wanted), return_exceptions=True)
+        results = await asyncio.gather(
+            *(
+                self._await(link.session.service(name, _async=True), self.connect_timeout_s, f"service {name}")
+                for name in wanted
+            ),
+            return_exceptions=True,
+        )
         for name, result in zip(wanted, results):
             if isinstance(result, BaseException):
                 if name in REQUIRED_SERVICES:
@@ -359,29 +410,42 @@ class NaoqiRobot:
         await asyncio.gather(
             self._call(link, "ALTextToSpeech", "setLanguage", self.language, timeout=SETUP_TIMEOUT_S),
             self._call(link, "ALMotion", "setBreathConfig", BREATH_CONFIG, timeout=SETUP_TIMEOUT_S),
-            self._call(link, "ALMotion", "setBreathEnabled", BREATH_CHAIN, False, timeout=SETUP_TIMEOUT_S))
+            self._call(link, "ALMotion", "setBreathEnabled", BREATH_CHAIN, False, timeout=SETUP_TIMEOUT_S),
+        )
         if self.perception:
             await self._setup_perception(link)
 
     async def _setup_perception(self, link: _Link) -> None:
         keys: dict[str, Callable[[Any], dict[str, Any] | None]] = {
-            key: (lambda value, key=key: touch_event(key, value)) for key in TOUCH_KEYS}
+            key: (lambda value, key=key: touch_event(key, value)) for key in TOUCH_KEYS
+        }
         keys[WORD_KEY] = word_event
         keys[SOUND_KEY] = sound_event
         for key, convert in keys.items():
             subscriber = await self._call(link, "ALMemory", "subscriber", key, timeout=SETUP_TIMEOUT_S)
             callback = self._perception_callback(link, convert)
-            link_id = await self._await(subscriber.signal.connect(callback, _async=True), SETUP_TIMEOUT_S,
-                                        f"signal {key}")
+            link_id = await self._await(
+                subscriber.signal.connect(callback, _async=True), SETUP_TIMEOUT_S, f"signal {key}"
+            )
             link.signals.append((subscriber.signal, link_id, subscriber))
         if "ALSpeechRecognition" in link.services:
-            await self._guarded_setup(link, "ALSpeechRecognition", [
-                ("pause", True), ("setLanguage", self.language), ("setVocabulary", self.vocabulary, True),
-                ("setAudioExpression", False), ("setVisualExpression", False), ("pause", False),
-                ("subscribe", SUBSCRIBER)])
+            await self._guarded_setup(
+                link,
+                "ALSpeechRecognition",
+                [
+                    ("pause", True),
+                    ("setLanguage", self.language),
+                    ("setVocabulary", self.vocabulary, True),
+                    ("setAudioExpression", False),
+                    ("setVisualExpression", False),
+                    ("pause", False),
+                    ("subscribe", SUBSCRIBER),
+                ],
+            )
         if "ALSoundLocalization" in link.services:
-            await self._guarded_setup(link, "ALSoundLocalization", [
-                ("setParameter", "EnergyComputation", 1.0), ("subscribe", SUBSCRIBER)])
+            await self._guarded_setup(
+                link, "ALSoundLocalization", [("setParameter", "EnergyComputation", 1.0), ("subscribe", SUBSCRIBER)]
+            )
 
     async def _guarded_setup(self, link: _Link, service: str, calls: list[tuple[Any, ...]]) -> None:
         """Perception set-up: a robot-side refusal degrades perception, it does not end the session."""
@@ -393,8 +457,10 @@ class NaoqiRobot:
                 raise
             self._emit({"kind": "warning", "reason": f"{service} set-up failed: {exc}"})
 
-    def _perception_callback(self, link: _Link, convert: Callable[[Any], dict[str, Any] | None]) -> Callable[[Any], None]:
-        def on_value(value: Any) -> None:   # runs on a libqi thread
+    def _perception_callback(
+        self, link: _Link, convert: Callable[[Any], dict[str, Any] | None]
+    ) -> Callable[[Any], None]:
+        def on_value(value: Any) -> None:  # runs on a libqi thread
             event = convert(value)
             if event is not None and link.alive:
                 self._from_qi(self._on_perception, event)
@@ -415,7 +481,7 @@ class NaoqiRobot:
         loop = self._loop
         if loop is None:
             return
-        with contextlib.suppress(RuntimeError):   # the loop is closed: the session is over
+        with contextlib.suppress(RuntimeError):  # the loop is closed: the session is over
             loop.call_soon_threadsafe(fn, *args)
 
     def _emit(self, event: dict[str, Any]) -> None:
@@ -454,7 +520,7 @@ class NaoqiRobot:
                 return
             self._link, self.link_up = link, True
             self.reconnects += 1
-            self._head = None        # where the head points after the outage is unknown
+            self._head = None  # where the head points after the outage is unknown
             self._emit({"kind": "link_restored", "address": self.address, "attempts": attempt})
             return
 
@@ -489,7 +555,7 @@ class NaoqiRobot:
             else:
                 future.set_exception(_QiError(value))
 
-        def on_done(qf: Any) -> None:   # runs on a libqi thread
+        def on_done(qf: Any) -> None:  # runs on a libqi thread
             try:
                 if qf.hasError(0):
                     outcome = (False, qf.error(0))
@@ -518,9 +584,8 @@ class NaoqiRobot:
         expiry = future.get_loop().call_later(timeout, _expire, future, timeout)
         try:
             return await future
-        except asyncio.TimeoutError:
-            raise RobotLinkError(f"{what} did not finish within {timeout:.1f} s on the NAO at {self.address}") \
-                from None
+        except TimeoutError:
+            raise RobotLinkError(f"{what} did not finish within {timeout:.1f} s on the NAO at {self.address}") from None
         except _QiError as exc:
             raise RobotLinkError(f"{what} failed on the NAO at {self.address}: {_first_line(exc)}") from None
         finally:
@@ -534,8 +599,9 @@ class NaoqiRobot:
         try:
             return getattr(link.services[service], method)(*args, _async=True)
         except RuntimeError as exc:
-            raise RobotLinkError(f"{service}.{method} failed on the NAO at {self.address}: {_first_line(exc)}") \
-                from None
+            raise RobotLinkError(
+                f"{service}.{method} failed on the NAO at {self.address}: {_first_line(exc)}"
+            ) from None
 
     async def _call(self, link: _Link | None, service: str, method: str, *args: Any, timeout: float) -> Any:
         return await self._await(self._send(link, service, method, *args), timeout, f"{service}.{method}")
@@ -579,8 +645,7 @@ class NaoqiRobot:
         text = str(args.get("text", ""))
         speed = float(args.get("speed", 100.0))
         planned = speech_duration(text, speed)
-        call = self._call(link, "ALTextToSpeech", "say", speech_text(text, speed),
-                          timeout=planned * 2 + CALL_MARGIN_S)
+        call = self._call(link, "ALTextToSpeech", "say", speech_text(text, speed), timeout=planned * 2 + CALL_MARGIN_S)
         await self._interruptible(call, ("ALTextToSpeech", "stopAll"))
         return {}
 
@@ -601,16 +666,25 @@ class NaoqiRobot:
         head = self._head
         distance = 90.0 if head is None else math.degrees(math.hypot(angles[0] - head[0], angles[1] - head[1]))
         duration = gaze_duration(distance)
-        call = self._call(link, "ALMotion", "angleInterpolation", list(HEAD), list(angles), [duration, duration],
-                          True, timeout=duration + CALL_MARGIN_S)
+        call = self._call(
+            link,
+            "ALMotion",
+            "angleInterpolation",
+            list(HEAD),
+            list(angles),
+            [duration, duration],
+            True,
+            timeout=duration + CALL_MARGIN_S,
+        )
         self._head = angles
         await self._interruptible(call, ("ALMotion", "killTasksUsingResources", list(HEAD)))
         return {}
 
     async def _arm(self, link: _Link, side: str, keyframes: Sequence[tuple[float, Pose]]) -> dict[str, Any]:
         names, angles, times = arm_call(side, keyframes)
-        call = self._call(link, "ALMotion", "angleInterpolation", names, angles, times, True,
-                          timeout=max(times[0]) + CALL_MARGIN_S)
+        call = self._call(
+            link, "ALMotion", "angleInterpolation", names, angles, times, True, timeout=max(times[0]) + CALL_MARGIN_S
+        )
         await self._interruptible(call, ("ALMotion", "killTasksUsingResources", names))
         return {"arm": side}
 
@@ -643,28 +717,37 @@ class NaoqiRobot:
             method, args_of, timeout = "fadeRGB", (colour if pattern == "on" else 0x000000, 0.1), CALL_MARGIN_S
         else:
             raise ValueError(f"unknown LED pattern {pattern!r} (blink, on, off)")
-        sent = [self._send(link, "ALLeds", method, group, *args_of) for group in LED_GROUPS]   # both at once
+        sent = [self._send(link, "ALLeds", method, group, *args_of) for group in LED_GROUPS]  # both at once
         await asyncio.gather(*(self._await(f, timeout, f"ALLeds.{method}") for f in sent))
         return {}
 
     async def _breathing(self, link: _Link, args: dict[str, Any]) -> dict[str, Any]:
-        await self._call(link, "ALMotion", "setBreathEnabled", BREATH_CHAIN, bool(args.get("enabled", False)),
-                         timeout=CALL_MARGIN_S)
+        await self._call(
+            link, "ALMotion", "setBreathEnabled", BREATH_CHAIN, bool(args.get("enabled", False)), timeout=CALL_MARGIN_S
+        )
         return {}
 
     async def _posture(self, link: _Link, args: dict[str, Any]) -> dict[str, Any]:
         name = str(args.get("name", "Stand"))
         if name not in POSTURES:
             raise ValueError(f"unknown posture {name!r} (known: {', '.join(POSTURES)})")
-        reached = await self._call(link, "ALRobotPosture", "goToPosture", name, POSTURE_SPEED,
-                                   timeout=POSTURE_TIMEOUT_S)
+        reached = await self._call(
+            link, "ALRobotPosture", "goToPosture", name, POSTURE_SPEED, timeout=POSTURE_TIMEOUT_S
+        )
         if not reached:
             return {"status": "failed", "error": f"the robot did not reach the posture {name}"}
         return {}
 
     _HANDLERS: dict[str, Callable[..., Any]] = {
-        "say": _say, "look_at": _look_at, "point": _point, "wave": _wave, "gesture": _gesture,
-        "leds": _leds, "breathing": _breathing, "posture": _posture}
+        "say": _say,
+        "look_at": _look_at,
+        "point": _point,
+        "wave": _wave,
+        "gesture": _gesture,
+        "leds": _leds,
+        "breathing": _breathing,
+        "posture": _posture,
+    }
 
     # --- stopping and closing --------------------------------------------------------------------
     async def safe_stop(self) -> dict[str, Any]:
@@ -678,11 +761,13 @@ class NaoqiRobot:
         link = self._link
         if link is None or not link.alive:
             return {"status": "unconfirmed", "reason": f"link to the NAO at {self.address} is down"}
-        stops = [("ALTextToSpeech", "stopAll"),
-                 ("ALMotion", "killTasksUsingResources", list(HEAD) + [p + j for p in "LR" for j in ARM_JOINTS]),
-                 ("ALMotion", "setBreathEnabled", BREATH_CHAIN, False),
-                 ("ALMotion", "stopMove"),
-                 ("ALLeds", "reset", "AllLeds")]
+        stops = [
+            ("ALTextToSpeech", "stopAll"),
+            ("ALMotion", "killTasksUsingResources", list(HEAD) + [p + j for p in "LR" for j in ARM_JOINTS]),
+            ("ALMotion", "setBreathEnabled", BREATH_CHAIN, False),
+            ("ALMotion", "stopMove"),
+            ("ALLeds", "reset", "AllLeds"),
+        ]
         results = await asyncio.gather(*(self._stop_call(link, call) for call in stops))
         failures = [r for r in results if r]
         if failures:
@@ -693,7 +778,7 @@ class NaoqiRobot:
         """One call of the safe stop: '' when the robot answered, else why not."""
         try:
             await self._call(link, *call, timeout=SAFE_STOP_CALL_S)
-        except Exception as exc:   # RobotLinkError, or a proxy broken by the disconnection
+        except Exception as exc:  # RobotLinkError, or a proxy broken by the disconnection
             return _first_line(exc)
         return ""
 
@@ -707,11 +792,11 @@ class NaoqiRobot:
         tasks = [t for t in (*self._tasks, self._reconnecting) if t is not None]
         for task in tasks:
             task.cancel()
-        if tasks:      # bounded: a task that ignored its cancellation must not hold the session open
+        if tasks:  # bounded: a task that ignored its cancellation must not hold the session open
             await asyncio.wait(tasks, timeout=TASK_STOP_S)
         for task in tasks:
             if task.done() and not task.cancelled():
-                task.exception()      # retrieved: a supervisor's failure at close is not news
+                task.exception()  # retrieved: a supervisor's failure at close is not news
         self._tasks.clear()
         link, self._link = self._link, None
         self.link_up = False
@@ -720,14 +805,15 @@ class NaoqiRobot:
             return
         releases = [(name, "unsubscribe", SUBSCRIBER) for name in PERCEPTION_SERVICES if name in link.services]
         with contextlib.suppress(Exception):
-            await asyncio.gather(*(self._call(link, *call, timeout=SAFE_STOP_CALL_S) for call in releases),
-                                 return_exceptions=True)
+            await asyncio.gather(
+                *(self._call(link, *call, timeout=SAFE_STOP_CALL_S) for call in releases), return_exceptions=True
+            )
         await _close_and_wait(link, 2.0)
 
 
 def _expire(future: asyncio.Future[Any], timeout: float) -> None:
     if not future.done():
-        future.set_exception(asyncio.TimeoutError(f"no answer within {timeout:.1f} s"))
+        future.set_exception(TimeoutError(f"no answer within {timeout:.1f} s"))
 
 
 def _first_line(exc: BaseException) -> str:

@@ -18,6 +18,7 @@ confidence)`, `sound(azimuth_deg, energy)`), which raises the ALMemory events in
 formats — and, like the robot, only hears words while ALSpeechRecognition is subscribed and
 unpaused, and only locates sounds while ALSoundLocalization is subscribed.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,11 +39,16 @@ POSTURE_SAME_S = 0.3
 WAKE_UP_S = 1.0
 POSTURES = ("Stand", "StandInit", "StandZero", "Crouch", "Sit", "SitRelax", "LyingBelly", "LyingBack")
 LIFE_STATES = ("disabled", "solitary", "interactive", "safeguard")
-TOUCH_KEYS = {"head_front": "FrontTactilTouched", "head_middle": "MiddleTactilTouched",
-              "head_rear": "RearTactilTouched"}
-CHAINS = {"Head": ("HeadYaw", "HeadPitch"),
-          "LArm": tuple("L" + j for j in ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll", "WristYaw", "Hand")),
-          "RArm": tuple("R" + j for j in ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll", "WristYaw", "Hand"))}
+TOUCH_KEYS = {
+    "head_front": "FrontTactilTouched",
+    "head_middle": "MiddleTactilTouched",
+    "head_rear": "RearTactilTouched",
+}
+CHAINS = {
+    "Head": ("HeadYaw", "HeadPitch"),
+    "LArm": tuple("L" + j for j in ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll", "WristYaw", "Hand")),
+    "RArm": tuple("R" + j for j in ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll", "WristYaw", "Hand")),
+}
 CHAINS["Arms"] = CHAINS["LArm"] + CHAINS["RArm"]
 CHAINS["Body"] = CHAINS["Head"] + CHAINS["Arms"]
 _RSPD = re.compile(r"\\rspd=(\d+(?:\.\d+)?)\\")
@@ -50,6 +56,7 @@ _TAG = re.compile(r"\\[a-z]+=?[^\\]*\\")
 
 
 # --- the call record ------------------------------------------------------------------------------
+
 
 class CallLog:
     """JSON lines of every call, flushed at once (a killed emulator leaves whole lines)."""
@@ -60,8 +67,10 @@ class CallLog:
         self.count = 0
 
     def record(self, service: str, method: str, args: Iterable[Any]) -> None:
-        line = json.dumps({"t": time.time(), "mono": time.monotonic(), "service": service, "method": method,
-                           "args": list(args)}, default=str)
+        line = json.dumps(
+            {"t": time.time(), "mono": time.monotonic(), "service": service, "method": method, "args": list(args)},
+            default=str,
+        )
         with self._lock:
             self.count += 1
             if self._stream is not None:
@@ -88,6 +97,7 @@ def read_calls(path: Path) -> list[dict[str, Any]]:
 
 # --- simulated durations ----------------------------------------------------------------------------
 
+
 class Activities:
     """Calls in progress: each holds resources (joints, "speech", LED groups) until done or interrupted."""
 
@@ -95,10 +105,11 @@ class Activities:
         self._lock = threading.Lock()
         self._items: dict[int, tuple[Any, frozenset[str], threading.Timer, Any]] = {}
         self._next = 0
-        self.time_scale = time_scale   # < 1 makes every call faster (quick real-clock tests)
+        self.time_scale = time_scale  # < 1 makes every call faster (quick real-clock tests)
 
-    def start(self, duration: float, resources: Iterable[str], value: Any = None,
-              on_done: Callable[[], None] | None = None) -> Any:
+    def start(
+        self, duration: float, resources: Iterable[str], value: Any = None, on_done: Callable[[], None] | None = None
+    ) -> Any:
         import qi
 
         promise = qi.Promise()
@@ -159,6 +170,7 @@ def _max_time(times: Any) -> float:
 
 # --- the robot's state and the services ------------------------------------------------------------
 
+
 class EmulatedNao:
     """The emulated robot: state shared by its services, the call record and the activities."""
 
@@ -181,26 +193,42 @@ class EmulatedNao:
         self.sound_subscribers: set[str] = set()
         self.memory = MemoryStore()
         self.services: dict[str, Any] = {
-            "ALTextToSpeech": ALTextToSpeech(self), "ALAnimatedSpeech": ALAnimatedSpeech(self),
-            "ALMotion": ALMotion(self), "ALRobotPosture": ALRobotPosture(self), "ALLeds": ALLeds(self),
-            "ALAutonomousLife": ALAutonomousLife(self), "ALMemory": ALMemory(self),
-            "ALSpeechRecognition": ALSpeechRecognition(self), "ALSoundLocalization": ALSoundLocalization(self),
-            CONTROL_SERVICE: NaoEmulator(self)}
+            "ALTextToSpeech": ALTextToSpeech(self),
+            "ALAnimatedSpeech": ALAnimatedSpeech(self),
+            "ALMotion": ALMotion(self),
+            "ALRobotPosture": ALRobotPosture(self),
+            "ALLeds": ALLeds(self),
+            "ALAutonomousLife": ALAutonomousLife(self),
+            "ALMemory": ALMemory(self),
+            "ALSpeechRecognition": ALSpeechRecognition(self),
+            "ALSoundLocalization": ALSoundLocalization(self),
+            CONTROL_SERVICE: NaoEmulator(self),
+        }
 
     def state(self) -> dict[str, Any]:
         with self.lock:
-            return {"posture": self.posture, "awake": self.awake, "life": self.life, "language": self.language,
-                    "breathing": dict(self.breathing), "busy": self.activities.busy(),
-                    "stiffness_removed": self.stiffness_removed, "asr_subscribers": sorted(self.asr_subscribers),
-                    "asr_paused": self.asr_paused, "vocabulary": list(self.vocabulary),
-                    "sound_subscribers": sorted(self.sound_subscribers), "calls": self.log.count,
-                    "memory_subscribers": self.memory.subscribed_keys()}
+            return {
+                "posture": self.posture,
+                "awake": self.awake,
+                "life": self.life,
+                "language": self.language,
+                "breathing": dict(self.breathing),
+                "busy": self.activities.busy(),
+                "stiffness_removed": self.stiffness_removed,
+                "asr_subscribers": sorted(self.asr_subscribers),
+                "asr_paused": self.asr_paused,
+                "vocabulary": list(self.vocabulary),
+                "sound_subscribers": sorted(self.sound_subscribers),
+                "calls": self.log.count,
+                "memory_subscribers": self.memory.subscribed_keys(),
+            }
 
 
 def recorded(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Record a service method's call before running it. (No functools.wraps: libqi would bind the
     wrapped signature with a fixed arity, and NAOqi methods have optional arguments.)"""
-    def wrapper(self: "_Service", *args: Any) -> Any:
+
+    def wrapper(self: _Service, *args: Any) -> Any:
         self.nao.log.record(self.service_name, fn.__name__, args)
         return fn(self, *args)
 
@@ -501,7 +529,11 @@ class ALSpeechRecognition(_Service):
         entry is refused, so a backend that sends one fails its tests."""
         if self.nao.asr_subscribers and not self.nao.asr_paused:
             raise RuntimeError("ALSpeechRecognition: the engine is running: pause it before changing the vocabulary")
-        if not isinstance(words, (list, tuple)) or not words or not all(isinstance(w, str) and w.strip() for w in words):
+        if (
+            not isinstance(words, (list, tuple))
+            or not words
+            or not all(isinstance(w, str) and w.strip() for w in words)
+        ):
             raise RuntimeError(f"ALSpeechRecognition: setVocabulary needs a non-empty list of words, got {words!r}")
         vocabulary = [w.lower() for w in words]
         if len(set(vocabulary)) != len(vocabulary):
@@ -581,8 +613,7 @@ class NaoEmulator(_Service):
         now = time.time()
         seconds, micro = int(now), int((now % 1) * 1e6)
         located = [math.radians(float(azimuth_deg)), 0.0, 0.8, float(energy[0]) if energy else 0.5]
-        self.nao.memory.emit("ALSoundLocalization/SoundLocated",
-                             [[seconds, micro], located, [0.0] * 6, [0.0] * 6])
+        self.nao.memory.emit("ALSoundLocalization/SoundLocated", [[seconds, micro], located, [0.0] * 6, [0.0] * 6])
         return True
 
     def state(self) -> dict[str, Any]:
@@ -590,6 +621,7 @@ class NaoEmulator(_Service):
 
 
 # --- serving ------------------------------------------------------------------------------------------
+
 
 def _check_listen(url: str) -> None:
     match = re.fullmatch(r"tcp://(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.-]+):(\d{1,5})", url)
@@ -610,7 +642,9 @@ def _listen_problem(url: str, qi_message: str) -> str:
             probe.bind((host, int(port)))
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
-            return f"port {port} is already in use (another program listens there); pick another port, or 0 for a free one"
+            return (
+                f"port {port} is already in use (another program listens there); pick another port, or 0 for a free one"
+            )
         if exc.errno == errno.EADDRNOTAVAIL or isinstance(exc, socket.gaierror):
             return f"{host} is not an address of this computer; use 127.0.0.1, 0.0.0.0 or one of its addresses"
         if exc.errno == errno.EACCES:
@@ -629,8 +663,14 @@ def _open_record(path: Path | None) -> TextIO | None:
         raise UserError(f"cannot write the call record: {exc.strerror}", file=path, where="--record") from None
 
 
-def serve(listen: str, record: Path | None, *, time_scale: float = 1.0, ready: Callable[[str], None] | None = None,
-          stop: threading.Event | None = None) -> int:
+def serve(
+    listen: str,
+    record: Path | None,
+    *,
+    time_scale: float = 1.0,
+    ready: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
+) -> int:
     """Serve the emulated NAO on `listen` until `stop` is set (or SIGINT/SIGTERM)."""
     _check_listen(listen)
     import qi

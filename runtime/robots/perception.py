@@ -3,6 +3,7 @@
 One table of the keys each kind may have (`PERCEPTION_KEYS`), used by the fake robot's inject
 command and by perception scripts alike; the NAOqi backend produces events of the same shape.
 """
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,11 @@ from typing import Any
 # The keys a perception event of each kind may have besides its kind ("event", or "kind"): what
 # validate_perception reads. Any other key is refused (a misspelt "azimuth" would be dropped
 # silently); perception scripts (runtime.receiver.scripts) use the same table.
-PERCEPTION_KEYS: dict[str, tuple[str, ...]] = {"touch": ("sensor",), "word": ("text", "confidence", "azimuth_deg"),
-                                               "sound": ("azimuth_deg", "energy")}
+PERCEPTION_KEYS: dict[str, tuple[str, ...]] = {
+    "touch": ("sensor",),
+    "word": ("text", "confidence", "azimuth_deg"),
+    "sound": ("azimuth_deg", "energy"),
+}
 PERCEPTION_KINDS = tuple(PERCEPTION_KEYS)
 KEY_SHOWN_MAX = 60  # characters of an unknown key quoted in an error
 
@@ -57,7 +61,7 @@ def _refuse_unknown_keys(event: dict[Any, Any], kind: str, also_known: tuple[str
 
 def _shown_key(key: Any) -> str:
     text = json.dumps(key) if isinstance(key, str) else repr(key)
-    return text if len(text) <= KEY_SHOWN_MAX else text[:KEY_SHOWN_MAX - 1] + "…"
+    return text if len(text) <= KEY_SHOWN_MAX else text[: KEY_SHOWN_MAX - 1] + "…"
 
 
 def _finite(value: float) -> bool:

@@ -4,6 +4,7 @@ The screens, the child, the familiar person, the therapist, the object and the s
 direction (yaw, pitch) and a distance; the defaults follow the study's layout (thesis fig. 2.1).
 Both scenario kinds carry a `Calibration`; the NAOqi backend turns it into joint angles.
 """
+
 from __future__ import annotations
 
 from pydantic import Field

@@ -32,6 +32,7 @@ Primitives (op → args):
   stop()                               stop speech and motion at once, hold posture
 Places: screen_left, screen_right, child, familiar, therapist, object, snack_left, snack_right.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -42,13 +43,22 @@ from runtime.core.bus import EventBus
 from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION
 
 PRIMITIVES = ("say", "look_at", "point", "wave", "leds", "gesture", "breathing", "posture", "stop")
-PLACES = ("screen_left", "screen_right", "child", "familiar", "therapist", "object", "snack_left",
-          "snack_right", "front")
+PLACES = (
+    "screen_left",
+    "screen_right",
+    "child",
+    "familiar",
+    "therapist",
+    "object",
+    "snack_left",
+    "snack_right",
+    "front",
+)
 
 
-StopOutcome = dict[str, Any]   # {"status": "done"} | {"status": "unconfirmed", "reason": str}
+StopOutcome = dict[str, Any]  # {"status": "done"} | {"status": "unconfirmed", "reason": str}
 STOP_CANCELLED = "cancelled before the robot confirmed the stop"
-RESTOP_TIMEOUT_S = 3.0   # a backend's stop that hangs must not hold up the robot's events for longer
+RESTOP_TIMEOUT_S = 3.0  # a backend's stop that hangs must not hold up the robot's events for longer
 
 
 class RobotLinkError(RuntimeError):
@@ -64,7 +74,7 @@ class RobotBackend(Protocol):
         """Run one primitive; return {"status": "done"|"interrupted", ...} when finished."""
         ...
 
-    async def safe_stop(self) -> "StopOutcome | None":
+    async def safe_stop(self) -> StopOutcome | None:
         """Stop speech and motion, hold a safe standing posture, LEDs neutral. Never raises
         (except CancelledError).
 
@@ -89,7 +99,7 @@ class Robot:
         self.bus = bus
         self._next_id = 0
         self.link_up = True
-        self._restop_due = False            # the link was lost: no stop confirmed since
+        self._restop_due = False  # the link was lost: no stop confirmed since
         self._restop_lock = asyncio.Lock()
 
     async def events(self) -> AsyncIterator[dict[str, Any]]:
@@ -110,21 +120,22 @@ class Robot:
 
     async def _restop(self) -> StopOutcome | None:
         """The safe stop again, if no stop was confirmed since the link was lost (None: none due)."""
-        async with self._restop_lock:       # concurrent callers: one stop, the others see its outcome
+        async with self._restop_lock:  # concurrent callers: one stop, the others see its outcome
             if not self._restop_due:
                 return None
             try:
                 async with asyncio.timeout(RESTOP_TIMEOUT_S):
                     return await self.stop()
-            except TimeoutError:                # logged by stop() as cancelled: unconfirmed
+            except TimeoutError:  # logged by stop() as cancelled: unconfirmed
                 return unconfirmed(STOP_CANCELLED)
 
     async def _stopped_before(self, op: str) -> None:
         """Refuse `op` while the robot has not confirmed a stop since the link was lost."""
         outcome = await self._restop()
         if outcome is not None and outcome["status"] != "done":
-            raise RobotLinkError(f"{op} not sent: the robot did not confirm the safe stop after the link "
-                                 f"was lost ({outcome['reason']})")
+            raise RobotLinkError(
+                f"{op} not sent: the robot did not confirm the safe stop after the link was lost ({outcome['reason']})"
+            )
 
     async def run(self, op: str, **args: Any) -> dict[str, Any]:
         if self._restop_due:
@@ -140,8 +151,15 @@ class Robot:
         except RobotLinkError as exc:
             self.bus.publish(ROBOT_EVENT, {"kind": "failed", "op": op, "id": command_id, "error": str(exc)})
             raise
-        self.bus.publish(ROBOT_EVENT, {"kind": result.get("status", "done"), "op": op, "id": command_id,
-                                       **{k: v for k, v in result.items() if k != "status"}})
+        self.bus.publish(
+            ROBOT_EVENT,
+            {
+                "kind": result.get("status", "done"),
+                "op": op,
+                "id": command_id,
+                **{k: v for k, v in result.items() if k != "status"},
+            },
+        )
         return result
 
     async def say(self, text: str, **options: Any) -> dict[str, Any]:
@@ -195,8 +213,13 @@ class Robot:
         extra = {"reason": outcome["reason"]} if status != "done" else {}
         self.bus.publish(ROBOT_EVENT, {"kind": status, "op": "stop", "id": command_id, **extra})
         if status != "done":
-            self.bus.publish(SESSION, {"kind": "warning", "reason": f"robot stop not confirmed ({outcome['reason']}): "
-                                                                    "it may still be moving or speaking"})
+            self.bus.publish(
+                SESSION,
+                {
+                    "kind": "warning",
+                    "reason": f"robot stop not confirmed ({outcome['reason']}): it may still be moving or speaking",
+                },
+            )
 
 
 def unconfirmed(reason: str) -> StopOutcome:

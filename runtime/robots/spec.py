@@ -5,6 +5,7 @@ session's options carry.
   fake+tcp://HOST:PORT       the fake robot as its own process, over ZeroMQ (also fake+ipc://PATH)
   naoqi://HOST[:PORT]        a NAO through libqi (default port 9559)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,9 +18,9 @@ NAOQI_PORT = 9559
 
 @dataclass(frozen=True)
 class RobotSpec:
-    kind: str            # fake | zmq | naoqi: the backend `runtime.robots.factory` builds
-    text: str            # as the operator wrote it (logged in the metadata)
-    address: str = ""    # zmq: the ZeroMQ endpoint; naoqi: naoqi://HOST:PORT
+    kind: str  # fake | zmq | naoqi: the backend `runtime.robots.factory` builds
+    text: str  # as the operator wrote it (logged in the metadata)
+    address: str = ""  # zmq: the ZeroMQ endpoint; naoqi: naoqi://HOST:PORT
     host: str = ""
     port: int = 0
 
@@ -43,8 +44,15 @@ def parse_naoqi_url(url: str) -> tuple[str, int]:
         port = parts.port
     except ValueError:
         port = -1
-    if parts.scheme != "naoqi" or not parts.hostname or port == -1 or parts.path not in ("", "/") \
-            or parts.query or parts.username:
-        raise UserError(f"bad robot address {url!r}: expected naoqi://HOST[:PORT] (default port {NAOQI_PORT})",
-                        where="--robot")
+    if (
+        parts.scheme != "naoqi"
+        or not parts.hostname
+        or port == -1
+        or parts.path not in ("", "/")
+        or parts.query
+        or parts.username
+    ):
+        raise UserError(
+            f"bad robot address {url!r}: expected naoqi://HOST[:PORT] (default port {NAOQI_PORT})", where="--robot"
+        )
     return parts.hostname, port or NAOQI_PORT

@@ -41,6 +41,7 @@ position it should have reached (held if it was stopped or has ended). One page 
 newer page for the same screen replaces the older one; a page's own connection attempts that
 arrive late (queued while the runtime hung) are refused in favour of its newest.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -67,23 +68,49 @@ if TYPE_CHECKING:
 
 
 TOKEN_ENV = "NAO_SCREENS_TOKEN"
-CLOSE_REPLACED = 4001          # a newer page took this screen: the old page must not reconnect
-CLOSE_STALE = 4002             # an older connection attempt of the page already attached
-BEAT_S = 0.5                   # the runtime's heartbeat to each page (the page's watchdog: 1.5 s)
-HEARTBEAT_S = 2.0              # WebSocket ping interval; a page silent for ~1.5x this is dropped
-MAX_PAGE_VIDEOS = 6            # preloaded clips a page keeps decoded (least recently used go first)
+CLOSE_REPLACED = 4001  # a newer page took this screen: the old page must not reconnect
+CLOSE_STALE = 4002  # an older connection attempt of the page already attached
+BEAT_S = 0.5  # the runtime's heartbeat to each page (the page's watchdog: 1.5 s)
+HEARTBEAT_S = 2.0  # WebSocket ping interval; a page silent for ~1.5x this is dropped
+MAX_PAGE_VIDEOS = 6  # preloaded clips a page keeps decoded (least recently used go first)
 DUPLICATE_SOUND_WINDOW_S = 1.0
 SCREEN_PAGE_OPS = (*SCREEN_OPS, "pattern")
-REPORT_KINDS = ("image_shown", "black_shown", "clip_started", "clip_ended", "clip_stopped",
-                "clip_unmuted", "pattern_shown")
-_REPORT_EXTRAS = ("media", "muted", "paused", "loop", "pan", "position_s", "restored", "sound_blocked",
-                  "page_ms", "frame_source", "sync_rtt_ms")
+REPORT_KINDS = (
+    "image_shown",
+    "black_shown",
+    "clip_started",
+    "clip_ended",
+    "clip_stopped",
+    "clip_unmuted",
+    "pattern_shown",
+)
+_REPORT_EXTRAS = (
+    "media",
+    "muted",
+    "paused",
+    "loop",
+    "pan",
+    "position_s",
+    "restored",
+    "sound_blocked",
+    "page_ms",
+    "frame_source",
+    "sync_rtt_ms",
+)
 
 
 # How tests and benchmarks start Debian's chromium (never a downloaded browser build).
-HEADLESS_CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                           "--autoplay-policy=no-user-gesture-required")
+HEADLESS_CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--autoplay-policy=no-user-gesture-required",
+)
 
 
 def find_chromium() -> str | None:
@@ -117,8 +144,8 @@ class ScreenState:
     op: str = "black"
     args: dict[str, Any] = field(default_factory=dict)
     command_id: int = 0
-    started_at: float | None = None   # session time at which the clip was at position 0
-    held_at_s: float | None = None    # clip position where it was stopped or ended
+    started_at: float | None = None  # session time at which the clip was at position 0
+    held_at_s: float | None = None  # clip position where it was stopped or ended
 
     def clip_position(self, now: float) -> tuple[float, bool]:
         """(position in seconds, held?) of the clip now."""
@@ -134,8 +161,9 @@ class ScreenState:
         return (duration, True) if position >= duration else (position, False)
 
 
-def audio_for(screen: str, args: dict[str, Any], jatt_sound: str, other: ScreenState | None = None,
-              now: float = 0.0) -> dict[str, Any]:
+def audio_for(
+    screen: str, args: dict[str, Any], jatt_sound: str, other: ScreenState | None = None, now: float = 0.0
+) -> dict[str, Any]:
     """How the page should play a clip's sound: {"muted": bool, "pan": float | None}.
 
     `pan` None plays through the element (the page's own output); a number routes the sound
@@ -166,8 +194,8 @@ class _Page:
 
     def __init__(self, ws: web.WebSocketResponse, page_id: str = "", conn: int = 0) -> None:
         self.ws = ws
-        self.page_id = page_id      # the page's random id ("" for clients that send none)
-        self.conn = conn            # its connection attempt number
+        self.page_id = page_id  # the page's random id ("" for clients that send none)
+        self.conn = conn  # its connection attempt number
         self.echo_waiters: dict[int, asyncio.Future[float]] = {}
 
     def older_than(self, other: _Page) -> bool:
@@ -189,9 +217,18 @@ class BrowserScreens:
 
     name = "browser"
 
-    def __init__(self, *, clock: SessionClock, port: int = DEFAULT_PORT, media: StoryMedia,
-                 brightness: float = 0.4, jatt_sound: str = "screen_speakers", host: str = DEFAULT_HOST,
-                 token: str | None = None, announce: bool = True) -> None:
+    def __init__(
+        self,
+        *,
+        clock: SessionClock,
+        port: int = DEFAULT_PORT,
+        media: StoryMedia,
+        brightness: float = 0.4,
+        jatt_sound: str = "screen_speakers",
+        host: str = DEFAULT_HOST,
+        token: str | None = None,
+        announce: bool = True,
+    ) -> None:
         self.clock = clock
         self.host = host
         self.port = port
@@ -208,7 +245,7 @@ class BrowserScreens:
         self._events: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
         self._runner: web.AppRunner | None = None
         self._echo_n = 0
-        self._instance = secrets.token_hex(8)   # a page that meets a new server drops its media cache
+        self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -238,8 +275,9 @@ class BrowserScreens:
             sock.bind((self.host, self.port))
         except OSError as exc:
             sock.close()
-            raise UserError(f"cannot serve the screen pages on {self.host}:{self.port}: {exc.strerror or exc}",
-                            where="--screens") from None
+            raise UserError(
+                f"cannot serve the screen pages on {self.host}:{self.port}: {exc.strerror or exc}", where="--screens"
+            ) from None
         sock.listen(16)
         sock.setblocking(False)
         return sock
@@ -313,23 +351,28 @@ class BrowserScreens:
                 page_args["still"] = still
         elif op == "unmute":
             current = self.state[screen].args
-            page_args.update(audio_for(screen, {**current, "muted": False, "sound": _unmuted_sound(current)},
-                                       self.jatt_sound))
+            page_args.update(
+                audio_for(screen, {**current, "muted": False, "sound": _unmuted_sound(current)}, self.jatt_sound)
+            )
         return page_args
 
     def _remember(self, screen: str, op: str, args: dict[str, Any], command_id: int) -> None:
         state = self.state[screen]
         if op in ("image", "black", "clip", "pattern"):
-            self.state[screen] = ScreenState(op=op, args=dict(args), command_id=command_id,
-                                             started_at=self.clock.now() - float(args.get("from_s", 0.0))
-                                             if op == "clip" else None)
+            self.state[screen] = ScreenState(
+                op=op,
+                args=dict(args),
+                command_id=command_id,
+                started_at=self.clock.now() - float(args.get("from_s", 0.0)) if op == "clip" else None,
+            )
         elif op == "stop" and state.op == "clip" and state.held_at_s is None:
             state.held_at_s = state.clip_position(self.clock.now())[0]
         elif op == "unmute" and state.op == "clip":
             state.args.update(muted=args.get("muted", False), pan=args.get("pan"), sound=_unmuted_sound(state.args))
 
-    async def _command(self, page: _Page, command_id: int, op: str, args: dict[str, Any],
-                       restored: bool = False) -> None:
+    async def _command(
+        self, page: _Page, command_id: int, op: str, args: dict[str, Any], restored: bool = False
+    ) -> None:
         public = {k: v for k, v in args.items() if not k.startswith("_")}
         message = {"type": "cmd", "id": command_id, "op": op, "args": public, "restored": restored}
         message["sent_at"] = self.clock.now()
@@ -385,8 +428,11 @@ class BrowserScreens:
         @web.middleware
         async def guard(request: web.Request, handler: Any) -> web.StreamResponse:
             needs_token = request.path.startswith(("/ws/", "/media/"))
-            if needs_token and self.token and not secrets.compare_digest(
-                    request.query.get("token", "").encode(), self.token.encode()):
+            if (
+                needs_token
+                and self.token
+                and not secrets.compare_digest(request.query.get("token", "").encode(), self.token.encode())
+            ):
                 raise web.HTTPForbidden(text="a screen page needs the session's ?token=")
             return await handler(request)
 
@@ -396,8 +442,9 @@ class BrowserScreens:
         from aiohttp import web
 
         links = "".join(f'<li><a href="{self.url(s)}">{s} screen</a></li>' for s in SCREEN_NAMES)
-        return web.Response(text=f"<!doctype html><title>nao-session screens</title><ul>{links}</ul>",
-                            content_type="text/html")
+        return web.Response(
+            text=f"<!doctype html><title>nao-session screens</title><ul>{links}</ul>", content_type="text/html"
+        )
 
     async def _page(self, request: web.Request) -> web.StreamResponse:
         from aiohttp import web
@@ -457,8 +504,10 @@ class BrowserScreens:
         if old is not None:
             own = old.page_id == page.page_id and bool(page.page_id)
             with contextlib.suppress(Exception):
-                await old.ws.close(code=CLOSE_STALE if own else CLOSE_REPLACED,
-                                   message=b"superseded" if own else b"replaced by a newer page")
+                await old.ws.close(
+                    code=CLOSE_STALE if own else CLOSE_REPLACED,
+                    message=b"superseded" if own else b"replaced by a newer page",
+                )
         else:
             self._connected[screen].set()
             self._events.put_nowait({"screen": screen, "kind": "connected"})
@@ -475,9 +524,17 @@ class BrowserScreens:
             self._events.put_nowait({"screen": screen, "kind": "disconnected"})
 
     async def _greet(self, screen: str, page: _Page) -> None:
-        hello = {"type": "hello", "instance": self._instance, "screen": screen, "brightness": self.brightness,
-                 "jatt_sound": self.jatt_sound, "max_videos": MAX_PAGE_VIDEOS, "server_ms": self.clock.now() * 1000.0,
-                 "preload": [m for m in self._first_media(screen) if m in self._media], "keep": self._keep()}
+        hello = {
+            "type": "hello",
+            "instance": self._instance,
+            "screen": screen,
+            "brightness": self.brightness,
+            "jatt_sound": self.jatt_sound,
+            "max_videos": MAX_PAGE_VIDEOS,
+            "server_ms": self.clock.now() * 1000.0,
+            "preload": [m for m in self._first_media(screen) if m in self._media],
+            "keep": self._keep(),
+        }
         await page.ws.send_str(json.dumps(hello))
         restore = self._restore_command(screen)
         if restore is not None and self.state[screen].command_id:
@@ -504,9 +561,14 @@ class BrowserScreens:
         elif kind == "report":
             self._on_report(screen, message)
         elif kind == "log":
-            self._events.put_nowait({"screen": screen, "kind": "page_" + str(message.get("level", "info"))[:16],
-                                     "reason": str(message.get("text", ""))[:500],
-                                     **({"media": str(message["media"])} if "media" in message else {})})
+            self._events.put_nowait(
+                {
+                    "screen": screen,
+                    "kind": "page_" + str(message.get("level", "info"))[:16],
+                    "reason": str(message.get("text", ""))[:500],
+                    **({"media": str(message["media"])} if "media" in message else {}),
+                }
+            )
 
     def _on_report(self, screen: str, message: dict[str, Any]) -> None:
         kind = message.get("kind")
@@ -514,8 +576,13 @@ class BrowserScreens:
         latency: Any = message.get("latency_ms")
         if kind not in REPORT_KINDS or not _finite(presented_at) or not _finite(latency):
             return
-        event: dict[str, Any] = {"screen": screen, "kind": kind, "presented_at": float(presented_at),
-                                 "latency_ms": float(latency), "command_id": int(message.get("command_id") or 0)}
+        event: dict[str, Any] = {
+            "screen": screen,
+            "kind": kind,
+            "presented_at": float(presented_at),
+            "latency_ms": float(latency),
+            "command_id": int(message.get("command_id") or 0),
+        }
         event.update({k: message[k] for k in _REPORT_EXTRAS if k in message})
         self._track_report(screen, event)
         self._events.put_nowait(event)
@@ -598,6 +665,7 @@ class EventCollector:
 
     async def wait_for(self, timeout: float = 10.0, since: int = 0, **match: Any) -> dict[str, Any]:
         """The first event from position `since` (already seen or to come) whose fields equal `match`."""
+
         async def find() -> dict[str, Any]:
             checked = since
             while True:

@@ -12,6 +12,7 @@ Every exit path — the end, an error, Ctrl-C, SIGTERM — blanks both pages (an
 their black reports) before it closes them; after Ctrl-C or SIGTERM the result names the signal
 (the command then exits 130 with a one-line message).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -26,7 +27,7 @@ from runtime.core.errors import UserError
 from runtime.screens.spec import ScreenSetup, StoryMedia
 
 DEFAULT_WAIT_S = 300.0
-BLANK_WAIT_S = 2.0          # how long the exit path waits for the pages' black reports
+BLANK_WAIT_S = 2.0  # how long the exit path waits for the pages' black reports
 
 
 @dataclass
@@ -42,8 +43,8 @@ class CheckOptions:
 class CheckResult:
     lines: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
-    interrupted: str | None = None          # the signal's name (SIGINT, SIGTERM) when one ended the check
-    unblanked: list[str] = field(default_factory=list)   # connected screens that did not confirm black
+    interrupted: str | None = None  # the signal's name (SIGINT, SIGTERM) when one ended the check
+    unblanked: list[str] = field(default_factory=list)  # connected screens that did not confirm black
 
 
 async def check_screens(setup: ScreenSetup, durations: Mapping[str, float], options: CheckOptions) -> CheckResult:
@@ -55,8 +56,9 @@ async def check_screens(setup: ScreenSetup, durations: Mapping[str, float], opti
 
     host, port = parse_screens_address(options.screens)
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
-    backend = BrowserScreens(clock=clock, host=host, port=port, media=setup.media, brightness=setup.brightness,
-                             jatt_sound=setup.jatt_sound)
+    backend = BrowserScreens(
+        clock=clock, host=host, port=port, media=setup.media, brightness=setup.brightness, jatt_sound=setup.jatt_sound
+    )
     with _StopOnSignals() as stop:
         await backend.start()
         events = EventCollector(backend).start()
@@ -68,7 +70,7 @@ async def check_screens(setup: ScreenSetup, durations: Mapping[str, float], opti
             if stop.fired is None or not work.cancelled():
                 raise
         finally:
-            check.result.interrupted = stop.fired   # a signal ends the check even if its work had just finished
+            check.result.interrupted = stop.fired  # a signal ends the check even if its work had just finished
             await check.blank()
             events.stop()
             await backend.close()
@@ -130,9 +132,12 @@ class _Check:
             try:
                 async with asyncio.timeout(self.options.wait_s):
                     await self.backend.wait_connected(screen)
-            except asyncio.TimeoutError:
-                raise UserError(f"the {screen} screen page did not connect within {self.options.wait_s:g} s "
-                                f"(open {self.backend.url(screen)})", where="screens-check") from None
+            except TimeoutError:
+                raise UserError(
+                    f"the {screen} screen page did not connect within {self.options.wait_s:g} s "
+                    f"(open {self.backend.url(screen)})",
+                    where="screens-check",
+                ) from None
 
     async def run(self, media: StoryMedia, durations: Mapping[str, float]) -> None:
         await self.both("pattern", {}, "pattern_shown", "test pattern")
@@ -151,31 +156,38 @@ class _Check:
         """Black on every connected page, waiting briefly for each page's report (never raising)."""
         screens = [s for s in ("left", "right") if self.backend.connected(s)]
         with contextlib.suppress(Exception):
-            reports = await asyncio.gather(*(self._present(s, "black", {}, "black_shown", BLANK_WAIT_S)
-                                             for s in screens))
+            reports = await asyncio.gather(
+                *(self._present(s, "black", {}, "black_shown", BLANK_WAIT_S) for s in screens)
+            )
             self.result.unblanked = [s for s, r in zip(screens, reports) if r is None]
 
-    async def _present(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float
-                       ) -> dict[str, Any] | None:
+    async def _present(
+        self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float
+    ) -> dict[str, Any] | None:
         """Send a command; the page's report of it, or None when none came in time."""
         command_id = self.next_id()
         await self.backend.send(screen, op, args, command_id)
         try:
             return await self.events.wait_for(timeout, screen=screen, command_id=command_id, kind=kind)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return None
 
     def next_id(self) -> int:
         self._id += 1
         return self._id
 
-    async def show(self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float = 10.0
-                   ) -> dict[str, Any] | None:
+    async def show(
+        self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float = 10.0
+    ) -> dict[str, Any] | None:
         report = await self._present(screen, op, args, kind, timeout)
         if report is None:
-            errors = [e.get("reason", "") for e in self.events.events
-                      if e.get("screen") == screen and str(e.get("kind", "")).startswith("page_")
-                      and e.get("media") == args.get("media")]
+            errors = [
+                e.get("reason", "")
+                for e in self.events.events
+                if e.get("screen") == screen
+                and str(e.get("kind", "")).startswith("page_")
+                and e.get("media") == args.get("media")
+            ]
             detail = f": {errors[-1]}" if errors else ""
             self.result.problems.append(f"{screen}: {op} {args.get('media', '')} was not presented{detail}")
         return report
@@ -203,7 +215,7 @@ class _Check:
         try:
             await self.events.wait_for(limit, screen=screen, command_id=command_id, kind="clip_ended")
             return True
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return False
 
     def _line(self, label: str, reports: dict[str, dict[str, Any] | None]) -> None:

@@ -4,6 +4,7 @@
   fake                       screens kept in the session's memory (tests, simulations)
   browser[:[HOST:]PORT]      two full-screen browser pages served by the session (default port 8765)
 """
+
 from __future__ import annotations
 
 from runtime.core.clock import SessionClock
@@ -27,8 +28,9 @@ def parse_screens_address(spec: str) -> tuple[str, int]:
     """`browser`, `browser:PORT` or `browser:HOST:PORT` → (host, port)."""
     rest = spec.removeprefix("browser")
     if rest and not rest.startswith(":"):
-        raise UserError(f"unknown screens {spec!r}: expected browser, browser:PORT or browser:HOST:PORT",
-                        where="--screens")
+        raise UserError(
+            f"unknown screens {spec!r}: expected browser, browser:PORT or browser:HOST:PORT", where="--screens"
+        )
     host, _, port_text = rest[1:].rpartition(":") if rest else ("", "", str(DEFAULT_PORT))
     host = host.strip("[]") or DEFAULT_HOST
     if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
@@ -46,5 +48,11 @@ def make_screen_backend(spec: ScreensSpec, clock: SessionClock, setup: ScreenSet
         raise UserError("this scenario kind uses no screens: leave --screens out (or give fake)", where="--screens")
     from runtime.screens.browser import BrowserScreens
 
-    return BrowserScreens(clock=clock, host=spec.host, port=spec.port, media=setup.media,
-                          brightness=setup.brightness, jatt_sound=setup.jatt_sound)
+    return BrowserScreens(
+        clock=clock,
+        host=spec.host,
+        port=spec.port,
+        media=setup.media,
+        brightness=setup.brightness,
+        jatt_sound=setup.jatt_sound,
+    )

@@ -13,6 +13,7 @@ A backend only *sends*; what the screen actually presented comes back as events
 session clock and `latency_ms` from the command to its presentation. `FakeScreens` is the
 recording-only backend (virtual clock, tests); `browser_screens.BrowserScreens` drives real pages.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -53,8 +54,9 @@ def waiting_text(backend: ScreenBackend, screen: str) -> str:
     A URL's token (pages on a non-loopback address) is left out: the text goes into the log.
     """
     url = getattr(backend, "url", None)
-    missing = [f"{s} screen" + (f" {_without_token(url(s))}" if url else "")
-               for s in SCREEN_NAMES if not backend.connected(s)]
+    missing = [
+        f"{s} screen" + (f" {_without_token(url(s))}" if url else "") for s in SCREEN_NAMES if not backend.connected(s)
+    ]
     return f"waiting for the {screen} screen to connect; not connected: " + ", ".join(missing)
 
 
@@ -93,7 +95,7 @@ class Screens:
         if self.backend.connected(screen):
             return
         self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, screen)})
-        await self.backend.wait_connected(screen)   # the session logs the connection (runtime/session/run.py)
+        await self.backend.wait_connected(screen)  # the session logs the connection (runtime/session/run.py)
 
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))
@@ -101,10 +103,16 @@ class Screens:
     async def image(self, screen: str, media: str) -> None:
         await self.command(screen, "image", media=media)
 
-    async def clip(self, screen: str, media: str, *, muted: bool, loop: bool = False,
-                   sound: str = "stereo") -> None:
-        await self.command(screen, "clip", media=media, muted=muted, loop=loop, sound=sound,
-                           duration_s=self.clip_durations.get(media, 12.0))
+    async def clip(self, screen: str, media: str, *, muted: bool, loop: bool = False, sound: str = "stereo") -> None:
+        await self.command(
+            screen,
+            "clip",
+            media=media,
+            muted=muted,
+            loop=loop,
+            sound=sound,
+            duration_s=self.clip_durations.get(media, 12.0),
+        )
 
     async def black(self, screen: str) -> None:
         await self.command(screen, "black")
@@ -143,8 +151,9 @@ class FakeScreens:
                 duration = float(args.get("duration_s", 12.0))
                 loop = asyncio.get_running_loop()
                 self._clip_end[screen] = loop.call_later(
-                    duration, lambda: self._emit(screen, "clip_ended", self._clock.now(), command_id,
-                                                 media=args.get("media")))
+                    duration,
+                    lambda: self._emit(screen, "clip_ended", self._clock.now(), command_id, media=args.get("media")),
+                )
         elif op == "stop":
             self._cancel_clip_end(screen)
             self.state[screen] = {**self.state[screen], "stopped": True}
@@ -157,8 +166,9 @@ class FakeScreens:
             handle.cancel()
 
     def _emit(self, screen: str, kind: str, at: float, command_id: int, **extra: Any) -> None:
-        self._events.put_nowait({"screen": screen, "kind": kind, "presented_at": at, "latency_ms": 0.0,
-                                 "command_id": command_id, **extra})
+        self._events.put_nowait(
+            {"screen": screen, "kind": kind, "presented_at": at, "latency_ms": 0.0, "command_id": command_id, **extra}
+        )
 
     async def events(self) -> AsyncIterator[dict[str, Any]]:
         while True:

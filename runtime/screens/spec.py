@@ -1,6 +1,7 @@
 """What the screens need: `--screens` parsed (`runtime.screens.factory.parse_screens`) into a
 `ScreensSpec`, and a story's media as the screens show them (`StoryMedia`), so that this package
 never reads story files."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,8 +15,8 @@ DEFAULT_HOST = "127.0.0.1"
 class StoryMedia:
     """A story's media as the screens show them: story-relative names, in the story's order."""
 
-    files: dict[str, Path]                 # every name the story uses -> its file
-    parts: tuple[tuple[str, str], ...]     # (still, clip) of each part
+    files: dict[str, Path]  # every name the story uses -> its file
+    parts: tuple[tuple[str, str], ...]  # (still, clip) of each part
     theme_clip: str
 
 
@@ -30,8 +31,8 @@ class ScreenSetup:
 
 @dataclass(frozen=True)
 class ScreensSpec:
-    kind: str            # fake | browser: the backend `runtime.screens.factory` builds
-    text: str            # as the operator wrote it (logged in the metadata)
+    kind: str  # fake | browser: the backend `runtime.screens.factory` builds
+    text: str  # as the operator wrote it (logged in the metadata)
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
 

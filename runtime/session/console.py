@@ -5,14 +5,25 @@ mode, the planned sequence with the current trial, the timeout's deadline, the r
 the screens, the last messages. `LineConsole` prints one line per notable event (for a
 simulated wizard, or when no terminal is attached).
 """
+
 from __future__ import annotations
 
 import sys
 from collections import deque
 from typing import Any, TextIO
 
-from runtime.core.events import (PHASE, PROFILE, ROBOT_COMMAND, SCREEN_EVENT, SESSION, TASK_INSTANCE, TASK_PROGRESS,
-                            WIZARD, WIZARD_PROMPT, Event)
+from runtime.core.events import (
+    PHASE,
+    PROFILE,
+    ROBOT_COMMAND,
+    SCREEN_EVENT,
+    SESSION,
+    TASK_INSTANCE,
+    TASK_PROGRESS,
+    WIZARD,
+    WIZARD_PROMPT,
+    Event,
+)
 
 
 class SessionStatus:
@@ -40,7 +51,9 @@ class SessionStatus:
             self._progress(data)
         elif event.topic == TASK_INSTANCE:
             self.task, self.deadline, self.trial = None, None, 0
-            result = f"L{data['success_level']} at trial {data['success_trial']}" if data["success_trial"] else "no success"
+            result = (
+                f"L{data['success_level']} at trial {data['success_trial']}" if data["success_trial"] else "no success"
+            )
             self.messages.append(f"{data['task']} {data['phase']} #{data['index']} ({data['mode']}): {result}")
         elif event.topic == SESSION:
             self._session(data)
@@ -98,10 +111,12 @@ class SessionStatus:
     def lines(self) -> list[str]:
         task = self.task
         task_text = f"{task['task']} #{task['index']}  mode {task['mode']}  screen {task['screen']}" if task else "—"
-        out = [f"phase: {self.phase}    robot link: {self.link}    screens: "
-               f"L {self.screens['left']}, R {self.screens['right']}",
-               f"task: {task_text}",
-               f"plan: {self.plan_text() if task else '—'}    trial: {self.trial or '—'}    timeout: {self.countdown()}"]
+        out = [
+            f"phase: {self.phase}    robot link: {self.link}    screens: "
+            f"L {self.screens['left']}, R {self.screens['right']}",
+            f"task: {task_text}",
+            f"plan: {self.plan_text() if task else '—'}    trial: {self.trial or '—'}    timeout: {self.countdown()}",
+        ]
         if self.profile:
             out.append(f"profile: RJA {self.profile.get('RJA')}  RNA {self.profile.get('RNA')}")
         if self.paused is not None:
@@ -142,8 +157,11 @@ class LineConsole:
         if event.topic == PHASE:
             text = f"phase {d['phase']}"
         elif event.topic == TASK_INSTANCE:
-            result = f"success at trial {d['success_trial']} (level {d['success_level']})" if d["success_trial"] \
+            result = (
+                f"success at trial {d['success_trial']} (level {d['success_level']})"
+                if d["success_trial"]
                 else "no success"
+            )
             text = f"{d['task']} {d['phase']} #{d['index']} {d['mode']} {d['screen']} plan {d['plan']}: {result}"
         elif event.topic == PROFILE:
             text = f"profile RJA={d['RJA']} RNA={d['RNA']}"

@@ -5,6 +5,7 @@ robot and the screens, then asks the program for its `Runner` and runs it. The s
 kind: everything it needs of one is declared here, typed, so that no part of the session has to
 find out what an object is.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -35,20 +36,21 @@ ClockKind = Literal["real", "virtual"]
 class KindOptions:
     """The command line's options that only one scenario kind takes (checked by `Program.check`)."""
 
-    sim_child: str | None = None              # storytelling: the simulated child's profile
-    profile: str | None = None                # receiver: the robot's simulated-child profile
-    perception_script: Path | None = None     # receiver: timed perception events for the fake robot
+    sim_child: str | None = None  # storytelling: the simulated child's profile
+    profile: str | None = None  # receiver: the robot's simulated-child profile
+    perception_script: Path | None = None  # receiver: timed perception events for the fake robot
 
 
 class Runner(Protocol):
     """Runs one session of a kind, from its first step to its end, and takes the wizard's inputs."""
 
-    keymap: tuple[Key, ...]          # the wizard console's keys for this kind
+    keymap: tuple[Key, ...]  # the wizard console's keys for this kind
 
     async def run(self) -> Outcome: ...
 
-    def wizard_input(self, action: str, *, source: str = "keyboard", key: str | None = None,
-                     value: int | None = None) -> bool:
+    def wizard_input(
+        self, action: str, *, source: str = "keyboard", key: str | None = None, value: int | None = None
+    ) -> bool:
         """One wizard input; logged on `/wizard` with whether it was accepted."""
         ...
 
@@ -118,7 +120,7 @@ class SessionOptions:
     robot: RobotSpec = FAKE_ROBOT
     wizard: WizardKind = "keyboard"
     sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
-    child_name: str | None = None           # None: the robot says "friend" and nothing is redacted
+    child_name: str | None = None  # None: the robot says "friend" and nothing is redacted
     participant: int = 1
     seed: int | None = None
     clock: ClockKind = "real"
@@ -126,11 +128,11 @@ class SessionOptions:
     log_child_name: bool = False
     record: bool = True
     screens: ScreensSpec = FAKE_SCREENS
-    rerun: str = "off"                        # off | spawn | connect[=ADDR] | save=PATH
+    rerun: str = "off"  # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None
-    profile: str | None = None                # receiver scenarios: --profile
-    perception_script: Path | None = None     # receiver scenarios: --perception-script (fake robot)
+    profile: str | None = None  # receiver scenarios: --profile
+    perception_script: Path | None = None  # receiver scenarios: --perception-script (fake robot)
     # The simulated wizard resumes after a fault pause once the link is back (the command line
     # turns this on; tests that drive resume themselves leave it off).
     auto_resume: bool = False
@@ -146,6 +148,6 @@ class SessionParts:
     bus: EventBus
     robot: Robot
     screens: Screens
-    rng: np.random.Generator        # the session's own stream (plans, counterbalancing)
+    rng: np.random.Generator  # the session's own stream (plans, counterbalancing)
     child_rng: np.random.Generator  # the simulated child's / operator's stream
     options: SessionOptions

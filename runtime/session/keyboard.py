@@ -5,6 +5,7 @@ to the runner, which logs it on `/wizard` with whether it was accepted. Above th
 console shows the session status (`runtime.session.console.SessionStatus`): phase, task, mode, the
 planned sequence with the current trial, the timeout countdown, the robot link and screens.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -16,15 +17,13 @@ from typing import Any
 from runtime.session.console import SessionStatus
 from runtime.session.wizard_control import Key
 
-
 Submit = Callable[..., bool]  # submit(action, *, source, key, value) -> accepted
 
 
 class KeyboardWizard:
     """A full-terminal console; `run()` until `stop()` is called at the end of the session."""
 
-    def __init__(self, status: SessionStatus, submit: Submit, title: str,
-                 keymap: tuple[Key, ...]) -> None:
+    def __init__(self, status: SessionStatus, submit: Submit, title: str, keymap: tuple[Key, ...]) -> None:
         from prompt_toolkit.application import Application
         from prompt_toolkit.key_binding import KeyBindings
         from prompt_toolkit.layout import HSplit, Layout, Window
@@ -41,12 +40,14 @@ class KeyboardWizard:
         # stop as a SIGINT from outside (robot still and silent, screens black, exit 130).
         bindings.add("c-c")(lambda event: os.kill(os.getpid(), signal.SIGINT))
         body = Window(FormattedTextControl(self._render), wrap_lines=True)
-        self.app: Application[Any] = Application(layout=Layout(HSplit([body])), key_bindings=bindings,
-                                                 full_screen=False, refresh_interval=0.1)
+        self.app: Application[Any] = Application(
+            layout=Layout(HSplit([body])), key_bindings=bindings, full_screen=False, refresh_interval=0.1
+        )
 
     def _handler(self, key: Key) -> Callable[[Any], None]:
         def handle(event: Any) -> None:
             self._submit(key.action, source="keyboard", key=key.label, value=key.value)
+
         return handle
 
     def _render(self) -> str:

@@ -6,6 +6,7 @@ finished, aborted by the wizard, Ctrl-C, SIGTERM, an error — the `finally` pat
 still and silent (stop speech and motion, keep standing), blanks both screens, logs the end and
 closes the MCAP log properly.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -16,26 +17,26 @@ import signal
 import sys
 import tempfile
 import traceback
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 import numpy as np
 
 from runtime import __version__
-from runtime.core.facts import SessionFacts
 from runtime.core.bus import EventBus, PrivacyFilter
 from runtime.core.clock import SessionClock, run_with_clock
-from runtime.session.console import LineConsole, SessionStatus
 from runtime.core.errors import UserError
 from runtime.core.events import SCREEN_EVENT, SESSION
-from runtime.log.recorder import McapRecorder, sha256_of
+from runtime.core.facts import SessionFacts
 from runtime.core.security import CurveKeys
-from runtime.robots.port import Robot, RobotBackend, RobotLinkError
+from runtime.log.recorder import McapRecorder, sha256_of
 from runtime.robots.factory import make_robot_backend
-from runtime.screens.port import SCREEN_NAMES, ScreenBackend, Screens
+from runtime.robots.port import Robot, RobotBackend, RobotLinkError
 from runtime.screens.factory import make_screen_backend
+from runtime.screens.port import SCREEN_NAMES, ScreenBackend, Screens
+from runtime.session.console import LineConsole, SessionStatus
 from runtime.session.contracts import Runner, SessionOptions, SessionParts
 
 T = TypeVar("T")
@@ -55,7 +56,7 @@ class SessionResult:
 
 
 def new_session_id(participant: int) -> str:
-    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
     return f"{stamp}-p{participant:03d}-{secrets.token_hex(3)}"
 
 
@@ -65,8 +66,13 @@ def open_robot(options: SessionOptions) -> RobotBackend:
     keys = CurveKeys.load(options.curve_keys) if options.curve_keys else None
     if keys is None and options.robot.kind == "zmq":
         keys = program.curve_keys()
-    return make_robot_backend(options.robot, calibration=program.calibration, language=program.language,
-                              vocabulary=program.vocabulary(), curve_keys=keys)
+    return make_robot_backend(
+        options.robot,
+        calibration=program.calibration,
+        language=program.language,
+        vocabulary=program.vocabulary(),
+        curve_keys=keys,
+    )
 
 
 class _Session:
@@ -78,7 +84,7 @@ class _Session:
         self.clock = SessionClock(loop, virtual=options.clock == "virtual")
         self.seed = options.seed if options.seed is not None else secrets.randbits(32)
         self.session_id = new_session_id(options.participant)
-        self.started_utc = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+        self.started_utc = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         self.bus = EventBus(self.clock, PrivacyFilter(options.child_name, keep_name=options.log_child_name))
         self.facts = SessionFacts()
         self.bus.subscribe(self.facts)
@@ -95,21 +101,34 @@ class _Session:
         scenario = self.options.program
         files = {f"{label}_path": str(path) for label, path in scenario.attachments().items()}
         hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
-        return {"session_id": self.session_id, "version": __version__, **files, **hashes,
-                "seed": str(self.seed), "participant": str(self.options.participant), "clock": self.options.clock,
-                "robot_backend": backend, "wizard": self.options.wizard, "screens": self.options.screens.text,
-                "child_name_logged": str(self.options.log_child_name).lower(),
-                "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
-                if self.options.wizard == "simulated" else "",
-                "title": scenario.title,
-                "started_utc": self.started_utc}
+        return {
+            "session_id": self.session_id,
+            "version": __version__,
+            **files,
+            **hashes,
+            "seed": str(self.seed),
+            "participant": str(self.options.participant),
+            "clock": self.options.clock,
+            "robot_backend": backend,
+            "wizard": self.options.wizard,
+            "screens": self.options.screens.text,
+            "child_name_logged": str(self.options.log_child_name).lower(),
+            "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
+            if self.options.wizard == "simulated"
+            else "",
+            "title": scenario.title,
+            "started_utc": self.started_utc,
+        }
 
     def start_recorder(self, backend: str) -> None:
         if not self.options.record:
             return
         path = self.options.log_dir / f"{self.session_id}.mcap"
-        self.recorder = McapRecorder(path, metadata=self.metadata(backend),
-                                     attachments={p.name: p for p in self.options.program.attachments().values()})
+        self.recorder = McapRecorder(
+            path,
+            metadata=self.metadata(backend),
+            attachments={p.name: p for p in self.options.program.attachments().values()},
+        )
         self.bus.subscribe(self.recorder)
         if not self.clock.virtual:
             self.spawn(self._flush_periodically(), "log flusher")
@@ -146,7 +165,7 @@ class _Session:
 
 
 async def _follow_robot(robot: Robot, runner: Runner) -> None:
-    async for event in robot.events():   # logged there; after a link loss the robot is stopped again
+    async for event in robot.events():  # logged there; after a link loss the robot is stopped again
         kind = event.get("kind")
         if kind == "link_lost":
             runner.on_link(False, str(event.get("address", "")))
@@ -159,7 +178,7 @@ async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
 
     A page's first connection is not a restoration: it is logged as its `/screen/event` `connected` only.
     """
-    for screen in SCREEN_NAMES:   # the console's screens line starts from the truth, not "connected"
+    for screen in SCREEN_NAMES:  # the console's screens line starts from the truth, not "connected"
         session.status.screens[screen] = "connected" if backend.connected(screen) else "not connected"
     lost: set[str] = set()
     async for event in backend.events():
@@ -175,6 +194,7 @@ async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
 
 def execute(options: SessionOptions) -> SessionResult:
     """Run one session to its end on the clock it asks for (real or virtual)."""
+
     async def main() -> SessionResult:
         return await run_session(options)
 
@@ -221,11 +241,13 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
 
             log_path = session.recorder.path if session.recorder else None
             session.rerun = await _off_the_loop(
-                session, lambda: RerunView.start(options.rerun, session.bus, session.metadata(backend.name),
-                                                 log_path=log_path),
-                abandoned=lambda view: view.close())
-        parts = SessionParts(bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng,
-                             options=options)
+                session,
+                lambda: RerunView.start(options.rerun, session.bus, session.metadata(backend.name), log_path=log_path),
+                abandoned=lambda view: view.close(),
+            )
+        parts = SessionParts(
+            bus=session.bus, robot=robot, screens=screens, rng=session_rng, child_rng=child_rng, options=options
+        )
         runner = options.program.build_runner(parts)
         if options.on_start is not None:
             options.on_start(parts, runner)
@@ -255,12 +277,17 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
             await _off_the_loop(session, session.rerun.close)
         if session.recorder is not None:
             session.recorder.close()
-    return SessionResult(session.session_id, outcome, session.recorder.path if session.recorder else None,
-                         session.facts, session.seed, session_s=loop.time() - started)
+    return SessionResult(
+        session.session_id,
+        outcome,
+        session.recorder.path if session.recorder else None,
+        session.facts,
+        session.seed,
+        session_s=loop.time() - started,
+    )
 
 
-async def _off_the_loop(session: _Session, work: Callable[[], T],
-                        abandoned: Callable[[T], object] | None = None) -> T:
+async def _off_the_loop(session: _Session, work: Callable[[], T], abandoned: Callable[[T], object] | None = None) -> T:
     """Blocking work (the rerun view's start and close wait for its process) in a thread on the
     real clock, so the robot link's heartbeat keeps beating meanwhile (the fake robot's watchdog
     fired on clean exits otherwise); inline on the virtual clock, which has no link to keep alive.
@@ -278,8 +305,9 @@ async def _off_the_loop(session: _Session, work: Callable[[], T],
         raise
 
 
-def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend,
-                     screen_backend: ScreenBackend) -> None:
+def _start_listeners(
+    session: _Session, parts: SessionParts, runner: Runner, backend: RobotBackend, screen_backend: ScreenBackend
+) -> None:
     """Background tasks the session owns: robot and screen events, and the wizard."""
     options = session.options
     session.pause = runner.request_pause
@@ -292,8 +320,7 @@ def _start_listeners(session: _Session, parts: SessionParts, runner: Runner, bac
     else:
         from runtime.session.keyboard import KeyboardWizard, run_keyboard
 
-        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.program.title,
-                                  keymap=runner.keymap)
+        keyboard = KeyboardWizard(session.status, runner.wizard_input, options.program.title, keymap=runner.keymap)
         session.spawn(run_keyboard(keyboard, session.done), "wizard console")
 
 
@@ -322,8 +349,7 @@ async def _black_reported(screens: Screens, session: _Session) -> None:
         waiting.discard(event.data.get("screen"))
 
 
-def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None,
-                             session: _Session) -> Any:
+def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None, session: _Session) -> Any:
     """SIGINT/SIGTERM end the session through the safe-stop path (a second signal is ignored)."""
     if main is None or session.clock.virtual:
         return lambda: None
@@ -360,5 +386,7 @@ def _write_crash_report(session: _Session, exc: BaseException) -> None:
         path = Path(tempfile.gettempdir()) / path.name
         with contextlib.suppress(OSError):
             path.write_text(privacy.apply(text), encoding="utf-8")
-    print(f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; "
-          f"details in {path}", file=sys.stderr)
+    print(
+        f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; details in {path}",
+        file=sys.stderr,
+    )

@@ -5,6 +5,7 @@ storytelling study's and the receiver tasks' differ). Every input, accepted or n
 `/wizard` as `input_record` makes it. `SimulatedOperator` is the persistent wizard of simulated
 runs of either kind.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -19,15 +20,23 @@ Press = Callable[..., Any]  # press(action, *, source, value=None)
 
 @dataclass(frozen=True)
 class Key:
-    key: str        # prompt_toolkit key name
-    label: str      # as printed on the console
-    action: str     # wizard action
+    key: str  # prompt_toolkit key name
+    label: str  # as printed on the console
+    action: str  # wizard action
     help: str
     value: int | None = None
 
 
-def input_record(action: str, accepted: bool, *, source: str, key: str | None = None, value: int | None = None,
-                 reason: str = "", **context: Any) -> dict[str, Any]:
+def input_record(
+    action: str,
+    accepted: bool,
+    *,
+    source: str,
+    key: str | None = None,
+    value: int | None = None,
+    reason: str = "",
+    **context: Any,
+) -> dict[str, Any]:
     """The `/wizard` message for one input: what was pressed, by whom, and whether it counted."""
     data: dict[str, Any] = {"action": action, "accepted": accepted, "source": source}
     for name, item in (("key", key), ("value", value), ("reason", reason or None)):
@@ -59,8 +68,11 @@ class SimulatedOperator:
             elif kind in ("resume", "end") and self._retry is not None:
                 self._retry.cancel()
                 self._retry = None
-        elif event.topic == TASK_PROGRESS and event.data.get("kind") == "trial_ended" and \
-                event.data.get("outcome") != "aborted":
+        elif (
+            event.topic == TASK_PROGRESS
+            and event.data.get("kind") == "trial_ended"
+            and event.data.get("outcome") != "aborted"
+        ):
             self._faults_in_a_row = 0
 
     def _schedule(self) -> None:

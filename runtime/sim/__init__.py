@@ -1,2 +1,1 @@
-"""Many sessions: the same session code as `run`, with simulated children, on one machine.
-"""
+"""Many sessions: the same session code as `run`, with simulated children, on one machine."""

@@ -21,6 +21,7 @@ Profile distributions (`--profiles`), per task, tasks separated by `,` or `;`:
 
 e.g. `uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -35,9 +36,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from runtime.analysis.metrics import MetricsTable
 from runtime.core.errors import UserError
 from runtime.core.events import FEATURE_OF_TASK, TASKS
-from runtime.analysis.metrics import MetricsTable
 
 if TYPE_CHECKING:
     from runtime.provider.program import StorytellingProgram
@@ -51,6 +52,7 @@ _TASK_SPLIT = re.compile(r"[,;]\s*(?=[A-Za-z_]+\s*=)")
 
 
 # --- profile distributions ---------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ProfileDistribution:
@@ -71,7 +73,7 @@ PROBABILITY_TOLERANCE = 1e-6
 def parse_profiles(text: str | None) -> ProfileDistribution:
     """`uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform` (see the module docstring)."""
     spec = (text or "uniform").strip()
-    weights = {task: _UNIFORM for task in TASKS}
+    weights = dict.fromkeys(TASKS, _UNIFORM)
     if spec.lower() == "uniform":
         return ProfileDistribution(weights, "uniform")
     seen: set[str] = set()
@@ -79,8 +81,9 @@ def parse_profiles(text: str | None) -> ProfileDistribution:
         task, sep, value = item.partition("=")
         task = task.strip().upper()
         if not sep or task not in TASKS:
-            raise UserError(f"expected TASK=SPEC items with TASK in {', '.join(TASKS)} (or 'uniform'), got {item!r}",
-                            where=_WHERE)
+            raise UserError(
+                f"expected TASK=SPEC items with TASK in {', '.join(TASKS)} (or 'uniform'), got {item!r}", where=_WHERE
+            )
         if task in seen:
             raise UserError(f"{task} is given twice", where=_WHERE)
         seen.add(task)
@@ -93,7 +96,7 @@ def _task_weights(task: str, value: str) -> tuple[float, ...]:
         return _UNIFORM
     if ":" not in value:
         return tuple(1.0 if level == _level(task, value) else 0.0 for level in LEVELS)
-    raw = {level: 0.0 for level in LEVELS}
+    raw = dict.fromkeys(LEVELS, 0.0)
     for pair in (p.strip() for p in value.split(",")):
         level_text, sep, weight_text = pair.partition(":")
         if not sep:
@@ -102,15 +105,18 @@ def _task_weights(task: str, value: str) -> tuple[float, ...]:
         try:
             weight = float(weight_text)
         except ValueError:
-            raise UserError(f"{task}: the probability of level {level} is not a number: {weight_text.strip()!r}",
-                            where=_WHERE) from None
+            raise UserError(
+                f"{task}: the probability of level {level} is not a number: {weight_text.strip()!r}", where=_WHERE
+            ) from None
         if not math.isfinite(weight) or weight < 0:
             raise UserError(f"{task}: probabilities must be numbers ≥ 0, got {weight_text.strip()!r}", where=_WHERE)
         raw[level] += weight
     total = sum(raw.values())
     if abs(total - 1.0) > PROBABILITY_TOLERANCE:
-        raise UserError(f"{task}: the probabilities of the levels must add up to 1, but they add up to {total:.6g} "
-                        f"(in {value!r})", where=_WHERE)
+        raise UserError(
+            f"{task}: the probabilities of the levels must add up to 1, but they add up to {total:.6g} (in {value!r})",
+            where=_WHERE,
+        )
     return tuple(raw[level] / total for level in LEVELS)
 
 
@@ -122,6 +128,7 @@ def _level(task: str, text: str) -> int:
 
 
 # --- the scenario with the command line's overrides ----------------------------------------
+
 
 @dataclass(frozen=True)
 class SimulationSpec:
@@ -161,8 +168,8 @@ def load_spec(spec: SimulationSpec) -> StorytellingProgram:
 def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     from pydantic import ValidationError
 
-    from runtime.provider.scenario import Main
     from runtime.core.validation import describe_errors
+    from runtime.provider.scenario import Main
 
     main = loaded.scenario.main.model_dump()
     if spec.modes is not None:
@@ -184,6 +191,7 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
 
 # --- one child, a chunk of children -------------------------------------------------------
 
+
 def child_seeds(seed: int, index: int) -> tuple[Any, int]:
     """Child `index`'s profile generator and session seed, from (seed, index) alone."""
     import numpy as np
@@ -204,26 +212,42 @@ class ChildResult:
 
 
 def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: int, index: int) -> ChildResult:
-    from runtime.session.run import execute
     from runtime.session.contracts import SessionOptions
+    from runtime.session.run import execute
 
     rng, session_seed = child_seeds(seed, index)
     profile = profiles.draw(rng)
-    options = SessionOptions(program=load_spec(spec), wizard="simulated", sim_child=profile,
-                             participant=index + 1, seed=session_seed, clock="virtual", console=False, record=spec.record is not None,
-                             log_dir=spec.record if spec.record is not None else Path("logs"))
+    options = SessionOptions(
+        program=load_spec(spec),
+        wizard="simulated",
+        sim_child=profile,
+        participant=index + 1,
+        seed=session_seed,
+        clock="virtual",
+        console=False,
+        record=spec.record is not None,
+        log_dir=spec.record if spec.record is not None else Path("logs"),
+    )
     result = execute(options)
     facts = result.facts
     assessed = None
     if facts.profile and facts.profile.get("assessed", True):
         assessed = {k: int(facts.profile[k]) for k in ("RJA", "RNA") if k in facts.profile}
     instances = [{k: inst[k] for k in _INSTANCE_KEYS if k in inst} for inst in facts.instances]
-    return ChildResult(index, profile, assessed, result.outcome, result.session_s, instances,
-                       str(result.log_path) if result.log_path else None)
+    return ChildResult(
+        index,
+        profile,
+        assessed,
+        result.outcome,
+        result.session_s,
+        instances,
+        str(result.log_path) if result.log_path else None,
+    )
 
 
-def simulate_chunk(spec: SimulationSpec, profiles: ProfileDistribution, seed: int,
-                   indices: Sequence[int]) -> list[ChildResult]:
+def simulate_chunk(
+    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, indices: Sequence[int]
+) -> list[ChildResult]:
     return [simulate_child(spec, profiles, seed, i) for i in indices]
 
 
@@ -241,6 +265,7 @@ def _chunks(n: int, jobs: int) -> Iterator[range]:
 
 
 # --- the whole simulation ---------------------------------------------------------------------
+
 
 @dataclass
 class SimulationResult:
@@ -271,8 +296,9 @@ class SimulationResult:
         return out
 
 
-def run_simulation(spec: SimulationSpec, n: int, *, profiles: ProfileDistribution, seed: int | None = None,
-                   jobs: int = 1) -> SimulationResult:
+def run_simulation(
+    spec: SimulationSpec, n: int, *, profiles: ProfileDistribution, seed: int | None = None, jobs: int = 1
+) -> SimulationResult:
     """N whole sessions; `jobs` > 1 runs them in that many worker processes."""
     if n < 1:
         raise UserError("must be at least 1", where="--children")
@@ -295,8 +321,9 @@ def run_simulation(spec: SimulationSpec, n: int, *, profiles: ProfileDistributio
     return result
 
 
-def _in_processes(spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int,
-                  jobs: int) -> list[ChildResult]:
+def _in_processes(
+    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int, jobs: int
+) -> list[ChildResult]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 

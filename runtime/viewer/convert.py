@@ -30,6 +30,7 @@ Entities (timelines `session_time`, a duration since the session started, and `w
   profile                  TextDocument (the assessed profile) and profile/RJA, profile/RNA scalars
   events/<topic>           TextLog of any other topic (receiver tasks, training), as JSON
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -47,27 +48,50 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from runtime.core.errors import UserError
-from runtime.core.events import (PHASE, PROFILE, ROBOT_COMMAND, ROBOT_EVENT, SCREEN_COMMAND, SCREEN_EVENT, SESSION,
-                            STORY, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, WIZARD, WIZARD_PROMPT, Event)
+from runtime.core.events import (
+    PHASE,
+    PROFILE,
+    ROBOT_COMMAND,
+    ROBOT_EVENT,
+    SCREEN_COMMAND,
+    SCREEN_EVENT,
+    SESSION,
+    STORY,
+    TASK_INSTANCE,
+    TASK_PROGRESS,
+    TASK_TRIAL,
+    WIZARD,
+    WIZARD_PROMPT,
+    Event,
+)
 
 APPLICATION_ID = "nao_session"
 SESSION_TIME = "session_time"
 WALL_TIME = "wall_time"
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 SPAWN_PORT = 9876
-SPAWN_BIND = "127.0.0.1"        # the spawned viewer's gRPC server (the viewer's own default is 0.0.0.0)
-BATCH_EVENTS = 256              # events converted per batch of send_columns calls
-PROBE_TIMEOUT_S = 1.0           # a viewer that does not accept a TCP connection within this is absent
-SCREEN_FRAME_MAX = (320, 180)   # downscaled screen pictures (pixels)
+SPAWN_BIND = "127.0.0.1"  # the spawned viewer's gRPC server (the viewer's own default is 0.0.0.0)
+BATCH_EVENTS = 256  # events converted per batch of send_columns calls
+PROBE_TIMEOUT_S = 1.0  # a viewer that does not accept a TCP connection within this is absent
+SCREEN_FRAME_MAX = (320, 180)  # downscaled screen pictures (pixels)
 
 OUTCOMES = ("success", "timeout", "aborted")
 CLIP_CHANGES = {"clip_ended": "ended", "clip_stopped": "stopped", "clip_unmuted": "sound on"}  # screen events
-CLIP_COMMANDS = {"stop": "stopped", "unmute": "sound on"}                                     # screen commands
-PHASE_COLOURS = {"greeting": 0x90CAF9FF, "assessment": 0xFFB74DFF, "theme": 0xCE93D8FF,
-                 "main": 0x81C784FF, "farewell": 0xB0BEC5FF}
+CLIP_COMMANDS = {"stop": "stopped", "unmute": "sound on"}  # screen commands
+PHASE_COLOURS = {
+    "greeting": 0x90CAF9FF,
+    "assessment": 0xFFB74DFF,
+    "theme": 0xCE93D8FF,
+    "main": 0x81C784FF,
+    "farewell": 0xB0BEC5FF,
+}
 LINK_COLOURS = {"up": 0x66BB6AFF, "lost": 0xEF5350FF}
-SERIES_STYLE = {"trial": (0x42A5F5FF, "circle", 5.0), "success": (0x2E7D32FF, "diamond", 9.0),
-                "timeout": (0xC62828FF, "cross", 9.0), "aborted": (0x757575FF, "asterisk", 9.0)}
+SERIES_STYLE = {
+    "trial": (0x42A5F5FF, "circle", 5.0),
+    "success": (0x2E7D32FF, "diamond", 9.0),
+    "timeout": (0xC62828FF, "cross", 9.0),
+    "aborted": (0x757575FF, "asterisk", 9.0),
+}
 
 # --- rows: what the converter produces ------------------------------------------------------------
 
@@ -94,6 +118,7 @@ def _wall_ns(event: Event, at: float | None = None) -> int:
 
 # --- what the screens show --------------------------------------------------------------------------
 
+
 class ScreenFrames:
     """Downscaled JPEG pictures of story media, read from the story folder and cached.
 
@@ -101,8 +126,9 @@ class ScreenFrames:
     theme) by its first frame decoded with PyAV when available.
     """
 
-    def __init__(self, story_dir: Path | None, clip_stills: dict[str, str] | None = None,
-                 other_media: Iterable[str] = ()) -> None:
+    def __init__(
+        self, story_dir: Path | None, clip_stills: dict[str, str] | None = None, other_media: Iterable[str] = ()
+    ) -> None:
         self.story_dir = story_dir
         self.clip_stills = clip_stills or {}
         self.other_media = tuple(other_media)
@@ -115,7 +141,7 @@ class ScreenFrames:
             self.frame(media)
 
     @classmethod
-    def from_metadata(cls, metadata: dict[str, str]) -> "ScreenFrames":
+    def from_metadata(cls, metadata: dict[str, str]) -> ScreenFrames:
         story = metadata.get("story_path")
         if not story:
             return cls(None)
@@ -183,6 +209,7 @@ def _first_video_frame(path: Path) -> bytes | None:
 
 # --- events → rows -----------------------------------------------------------------------------------
 
+
 def _media_name(media: Any) -> str:
     return Path(str(media)).name if media else "?"
 
@@ -201,10 +228,19 @@ class EventConverter:
         self._screen_state: dict[str, str] = {}
         self._styled: set[str] = set()
         self._handlers: dict[str, Callable[[Event], list[Row]]] = {
-            SESSION: self._session, PHASE: self._phase, STORY: self._story, TASK_TRIAL: self._trial,
-            TASK_INSTANCE: self._instance, TASK_PROGRESS: self._progress, PROFILE: self._profile,
-            WIZARD: self._wizard, WIZARD_PROMPT: self._prompt, ROBOT_COMMAND: self._robot_command,
-            ROBOT_EVENT: self._robot_event, SCREEN_COMMAND: self._screen_command, SCREEN_EVENT: self._screen_event,
+            SESSION: self._session,
+            PHASE: self._phase,
+            STORY: self._story,
+            TASK_TRIAL: self._trial,
+            TASK_INSTANCE: self._instance,
+            TASK_PROGRESS: self._progress,
+            PROFILE: self._profile,
+            WIZARD: self._wizard,
+            WIZARD_PROMPT: self._prompt,
+            ROBOT_COMMAND: self._robot_command,
+            ROBOT_EVENT: self._robot_event,
+            SCREEN_COMMAND: self._screen_command,
+            SCREEN_EVENT: self._screen_event,
         }
 
     def static_rows(self) -> list[Row]:
@@ -235,22 +271,32 @@ class EventConverter:
         d = event.data
         kind = str(d.get("kind", "?"))
         detail = d.get("reason") or d.get("outcome") or ""
-        level = {"warning": "WARN", "error": "ERROR", "abort": "WARN", "link_lost": "WARN",
-                 "screen_lost": "WARN", "pause": "WARN"}.get(kind, "INFO")
+        level = {
+            "warning": "WARN",
+            "error": "ERROR",
+            "abort": "WARN",
+            "link_lost": "WARN",
+            "screen_lost": "WARN",
+            "pause": "WARN",
+        }.get(kind, "INFO")
         rows = [self._text(event, "session/events", f"{kind}: {detail}" if detail else kind, level)]
         if kind == "start":
             rows.append(self._at(event, "robot/link", STATE, "up"))
         elif kind in ("link_lost", "link_restored"):
             state = "lost" if kind == "link_lost" else "up"
-            rows += [self._at(event, "robot/link", STATE, state),
-                     self._text(event, "robot/link", f"link {state} {detail}".strip(), level)]
+            rows += [
+                self._at(event, "robot/link", STATE, state),
+                self._text(event, "robot/link", f"link {state} {detail}".strip(), level),
+            ]
         return rows
 
     def _phase(self, event: Event) -> list[Row]:
         phase = str(event.data.get("phase", "?"))
         mode = event.data.get("mode")
-        return [self._at(event, "session/phase", STATE, phase),
-                self._text(event, "session/phase", f"{phase} ({mode})" if mode else phase)]
+        return [
+            self._at(event, "session/phase", STATE, phase),
+            self._text(event, "session/phase", f"{phase} ({mode})" if mode else phase),
+        ]
 
     def _story(self, event: Event) -> list[Row]:
         d = event.data
@@ -269,26 +315,34 @@ class EventConverter:
         d = event.data
         task, level, outcome = str(d.get("task", "?")), float(d.get("level", 0)), str(d.get("outcome", "?"))
         t_start = float(d.get("t_start", event.t))
-        t_mark = float(d.get("success_at", d.get("t_end", event.t)) if outcome == "success" else d.get("t_end", event.t))
+        t_mark = float(
+            d.get("success_at", d.get("t_end", event.t)) if outcome == "success" else d.get("t_end", event.t)
+        )
         rows = self._task_rows_style(task)
         rows.append(self._at(event, f"tasks/{task}/trial", SCALAR, level, at=t_start))
         if outcome in OUTCOMES:
             rows.append(self._at(event, f"tasks/{task}/trial/{outcome}", SCALAR, level, at=t_mark))
-        text = (f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')}: level {int(level)} "
-                f"→ {outcome} ({d.get('mode', '?')}, {d.get('screen', '?')} screen)")
-        rows.append(self._text(event, f"tasks/{task}/log", text, "WARN" if outcome == "aborted" else "INFO",
-                               at=t_mark))
+        text = (
+            f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')}: level {int(level)} "
+            f"→ {outcome} ({d.get('mode', '?')}, {d.get('screen', '?')} screen)"
+        )
+        rows.append(self._text(event, f"tasks/{task}/log", text, "WARN" if outcome == "aborted" else "INFO", at=t_mark))
         return rows
 
     def _instance(self, event: Event) -> list[Row]:
         d = event.data
         task = str(d.get("task", "?"))
-        result = (f"success at trial {d['success_trial']} (level {d.get('success_level')})"
-                  if d.get("success_trial") else "no success")
+        result = (
+            f"success at trial {d['success_trial']} (level {d.get('success_level')})"
+            if d.get("success_trial")
+            else "no success"
+        )
         skipped = " — skipped" if d.get("skipped") else ""
-        text = (f"{d.get('phase', '?')} #{d.get('index', '?')} done ({d.get('mode', '?')}, {d.get('screen', '?')} "
-                f"screen, part {d.get('part', '?')}): executed {_levels(d.get('executed', []))} of plan "
-                f"{_levels(d.get('plan', []))}, {result}{skipped}")
+        text = (
+            f"{d.get('phase', '?')} #{d.get('index', '?')} done ({d.get('mode', '?')}, {d.get('screen', '?')} "
+            f"screen, part {d.get('part', '?')}): executed {_levels(d.get('executed', []))} of plan "
+            f"{_levels(d.get('plan', []))}, {result}{skipped}"
+        )
         return [self._text(event, f"tasks/{task}/log", text)]
 
     def _progress(self, event: Event) -> list[Row]:
@@ -296,8 +350,10 @@ class EventConverter:
         task = str(d.get("task", "?"))
         kind = d.get("kind")
         if kind == "instance_started":
-            text = (f"{d.get('phase', '?')} #{d.get('index', '?')} starts: {d.get('mode', '?')}, "
-                    f"{d.get('screen', '?')} screen, plan {_levels(d.get('plan', []))}")
+            text = (
+                f"{d.get('phase', '?')} #{d.get('index', '?')} starts: {d.get('mode', '?')}, "
+                f"{d.get('screen', '?')} screen, plan {_levels(d.get('plan', []))}"
+            )
             return self._task_rows_style(task) + [self._text(event, f"tasks/{task}/log", text)]
         if kind == "trial_started":
             text = f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')} (level {d.get('level', '?')}) starts"
@@ -312,8 +368,11 @@ class EventConverter:
         if d.get("assessed") is False:
             lines += ["", "_not every assessment instance ran: the profile is incomplete_"]
         rows = [self._at(event, "profile", DOC, "\n".join(lines))]
-        rows += [self._at(event, f"profile/{f}", SCALAR, float(d[f])) for f in ("RJA", "RNA")
-                 if isinstance(d.get(f), (int, float))]
+        rows += [
+            self._at(event, f"profile/{f}", SCALAR, float(d[f]))
+            for f in ("RJA", "RNA")
+            if isinstance(d.get(f), (int, float))
+        ]
         return rows
 
     # -- wizard
@@ -354,8 +413,14 @@ class EventConverter:
             detail = ", ".join(f"{k}={v}" for k, v in d.items() if k != "kind")
             return [self._text(event, "robot/perception", f"{kind}: {detail}")]
         if kind in ("link_lost", "link_restored"):
-            return [self._text(event, "robot/link", f"backend reports {kind} {d.get('address', '')}".strip(),
-                               "WARN" if kind == "link_lost" else "INFO")]
+            return [
+                self._text(
+                    event,
+                    "robot/link",
+                    f"backend reports {kind} {d.get('address', '')}".strip(),
+                    "WARN" if kind == "link_lost" else "INFO",
+                )
+            ]
         return []
 
     # -- screens
@@ -409,6 +474,7 @@ class EventConverter:
 
 # --- rows → rerun ----------------------------------------------------------------------------------
 
+
 def default_blueprint() -> Any:
     """Bands on top, trials and screens in the middle, text logs at the bottom."""
     import rerun.blueprint as rrb
@@ -417,14 +483,25 @@ def default_blueprint() -> Any:
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.StateTimelineView(origin="/", contents=["session/phase", "robot/link", "screens/left",
-                                                         "screens/right"], name="phase · robot link · screens",
-                                  time_view=rrb.TimeAxis(view_range=whole)),
+            rrb.StateTimelineView(
+                origin="/",
+                contents=["session/phase", "robot/link", "screens/left", "screens/right"],
+                name="phase · robot link · screens",
+                time_view=rrb.TimeAxis(view_range=whole),
+            ),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="tasks/JATT", name="JATT trials (level; ◆ success, ✕ timeout)",
-                                   axis_y=levels, axis_x=rrb.TimeAxis(view_range=whole)),
-                rrb.TimeSeriesView(origin="tasks/NAME", name="NAME trials (level; ◆ success, ✕ timeout)",
-                                   axis_y=levels, axis_x=rrb.TimeAxis(view_range=whole)),
+                rrb.TimeSeriesView(
+                    origin="tasks/JATT",
+                    name="JATT trials (level; ◆ success, ✕ timeout)",
+                    axis_y=levels,
+                    axis_x=rrb.TimeAxis(view_range=whole),
+                ),
+                rrb.TimeSeriesView(
+                    origin="tasks/NAME",
+                    name="NAME trials (level; ◆ success, ✕ timeout)",
+                    axis_y=levels,
+                    axis_x=rrb.TimeAxis(view_range=whole),
+                ),
                 rrb.Spatial2DView(origin="screens/left", name="left screen"),
                 rrb.Spatial2DView(origin="screens/right", name="right screen"),
                 column_shares=[3, 3, 2, 2],
@@ -433,9 +510,12 @@ def default_blueprint() -> Any:
                 rrb.TextLogView(origin="robot", name="robot: speech, actions, link"),
                 rrb.TextLogView(origin="wizard", name="wizard inputs and prompts"),
                 rrb.TextLogView(origin="tasks", name="trials and task instances"),
-                rrb.Vertical(rrb.TextLogView(origin="/", contents=["session/**", "story/**", "events/**"],
-                                             name="session and story"),
-                             rrb.TextDocumentView(origin="profile", name="assessed profile")),
+                rrb.Vertical(
+                    rrb.TextLogView(
+                        origin="/", contents=["session/**", "story/**", "events/**"], name="session and story"
+                    ),
+                    rrb.TextDocumentView(origin="profile", name="assessed profile"),
+                ),
             ),
             row_shares=[3, 4, 4],
         ),
@@ -487,8 +567,10 @@ class RerunWriter:
             for row in rows:
                 self.stream.log(path, _static_archetype(kind, row.value), static=True)
             return
-        indexes = [rr.TimeColumn(SESSION_TIME, duration=np.array([r.t for r in rows], dtype=np.float64)),
-                   rr.TimeColumn(WALL_TIME, timestamp=np.array([r.wall_ns for r in rows], dtype="datetime64[ns]"))]
+        indexes = [
+            rr.TimeColumn(SESSION_TIME, duration=np.array([r.t for r in rows], dtype=np.float64)),
+            rr.TimeColumn(WALL_TIME, timestamp=np.array([r.wall_ns for r in rows], dtype="datetime64[ns]")),
+        ]
         self.stream.send_columns(path, indexes=indexes, columns=_columns(kind, [r.value for r in rows]))
 
 
@@ -528,6 +610,7 @@ def new_stream(recording_id: str) -> Any:
 
 # --- where the rows go -----------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Target:
     """Parsed `--rerun` spec: kind is spawn, connect or save."""
@@ -548,8 +631,10 @@ def viewer_url(address: str) -> str:
         text = f"rerun+http://{text}"
     parts = urlsplit(text)
     if parts.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not parts.hostname:
-        raise UserError(f"not a rerun viewer address: {address!r} (expected HOST:PORT or "
-                        f"rerun+http://HOST:PORT/proxy)", where="--rerun")
+        raise UserError(
+            f"not a rerun viewer address: {address!r} (expected HOST:PORT or rerun+http://HOST:PORT/proxy)",
+            where="--rerun",
+        )
     try:
         port = parts.port or 9876
     except ValueError:
@@ -568,12 +653,15 @@ def parse_target(spec: str, log_path: Path | None) -> Target:
     if kind == "save" and arg:
         if arg == "auto":
             if log_path is None:
-                raise UserError("save=auto puts the .rrd next to the session log, but this session "
-                                "writes no log; give save=PATH", where="--rerun")
+                raise UserError(
+                    "save=auto puts the .rrd next to the session log, but this session writes no log; give save=PATH",
+                    where="--rerun",
+                )
             return Target("save", path=log_path.with_suffix(".rrd"))
         return Target("save", path=Path(arg))
-    raise UserError(f"unknown rerun target {spec!r}: expected off, spawn, connect[=ADDR], save=PATH or "
-                    f"save=auto", where="--rerun")
+    raise UserError(
+        f"unknown rerun target {spec!r}: expected off, spawn, connect[=ADDR], save=PATH or save=auto", where="--rerun"
+    )
 
 
 def viewer_answers(url: str, timeout_s: float = PROBE_TIMEOUT_S) -> bool:
@@ -599,9 +687,17 @@ def viewer_spawn_options(port: int = SPAWN_PORT) -> dict[str, Any]:
     `rr.spawn` cannot say where the viewer binds (rerun issue #5882), so the viewer would listen on
     0.0.0.0: on every interface of the lab machine. The binding it calls takes extra viewer arguments.
     """
-    return {"port": port, "memory_limit": "75%", "server_memory_limit": "1GiB", "hide_welcome_screen": False,
-            "detach_process": True, "executable_name": "rerun", "executable_path": None,
-            "extra_args": ["--bind", SPAWN_BIND], "extra_env": [("RERUN_APP_ONLY", "true")]}
+    return {
+        "port": port,
+        "memory_limit": "75%",
+        "server_memory_limit": "1GiB",
+        "hide_welcome_screen": False,
+        "detach_process": True,
+        "executable_name": "rerun",
+        "executable_path": None,
+        "extra_args": ["--bind", SPAWN_BIND],
+        "extra_env": [("RERUN_APP_ONLY", "true")],
+    }
 
 
 def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
@@ -615,9 +711,11 @@ def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
     _ensure_viewer_on_path()
     try:
         pid: int | None = rerun_bindings.spawn(**viewer_spawn_options(port))
-    except TypeError as exc:   # a rerun whose binding takes no viewer arguments: never open 0.0.0.0
-        raise RuntimeError(f"this rerun cannot bind its viewer to {SPAWN_BIND} ({exc}); start "
-                           f"`rerun --bind {SPAWN_BIND}` yourself and use --rerun connect") from None
+    except TypeError as exc:  # a rerun whose binding takes no viewer arguments: never open 0.0.0.0
+        raise RuntimeError(
+            f"this rerun cannot bind its viewer to {SPAWN_BIND} ({exc}); start "
+            f"`rerun --bind {SPAWN_BIND}` yourself and use --rerun connect"
+        ) from None
     return pid
 
 

@@ -15,6 +15,7 @@ stderr and in the session log) and the session goes on with its MCAP log complet
 go (`Target`, `parse_target`, `attach_sinks`, `spawn_viewer`) is the converter module's too: replay
 uses it without any process.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -30,11 +31,19 @@ from pathlib import Path
 from typing import Any
 
 from runtime.core.events import Event
-from runtime.viewer.convert import (EventConverter, RerunWriter, Row, ScreenFrames, Target, attach_sinks, new_stream,
-                                   parse_target)
+from runtime.viewer.convert import (
+    EventConverter,
+    RerunWriter,
+    Row,
+    ScreenFrames,
+    Target,
+    attach_sinks,
+    new_stream,
+    parse_target,
+)
 
-BUFFER_EVENTS = 20_000          # events held for a slow viewer before the oldest are dropped
-DRAIN_INTERVAL_S = 0.2          # how often the background thread sends what has arrived (fewer, bigger calls)
+BUFFER_EVENTS = 20_000  # events held for a slow viewer before the oldest are dropped
+DRAIN_INTERVAL_S = 0.2  # how often the background thread sends what has arrived (fewer, bigger calls)
 CLOSE_TIMEOUT_FILE_S = 30.0
 CLOSE_TIMEOUT_NETWORK_S = 3.0
 
@@ -53,12 +62,12 @@ CLOSE_TIMEOUT_NETWORK_S = 3.0
 # The child reports on its stdout, one line each: ready, a problem, a warning, done.
 
 REPORT_PREFIX = "nao-session-rerun-view "
-CHUNK_EVENTS = 64               # records pickled per pipe write
-YIELD_EVERY = 4                 # events the feeder encodes (~40 µs holding the GIL) before it sleeps
-YIELD_S = 50e-6                 # that sleep: long enough for the session's thread to take the GIL
-READY_TIMEOUT_S = 20.0          # start() waits this long for the child's imports and pictures
-CHILD_NICE = 5                  # the child yields the CPU to the session and the robot processes
-_END_OF_DRAIN = None            # a pipe message: the chunks of one drain are complete, send them
+CHUNK_EVENTS = 64  # records pickled per pipe write
+YIELD_EVERY = 4  # events the feeder encodes (~40 µs holding the GIL) before it sleeps
+YIELD_S = 50e-6  # that sleep: long enough for the session's thread to take the GIL
+READY_TIMEOUT_S = 20.0  # start() waits this long for the child's imports and pictures
+CHILD_NICE = 5  # the child yields the CPU to the session and the robot processes
+_END_OF_DRAIN = None  # a pipe message: the chunks of one drain are complete, send them
 
 
 LoggedRecord = tuple[str, int, int, bytes]
@@ -71,7 +80,7 @@ def logged_json() -> json.JSONEncoder:
 
 
 def _log_ns(seconds: float) -> int:
-    return max(0, int(round(seconds * 1e9)))      # the recorder's log and publish times
+    return max(0, int(round(seconds * 1e9)))  # the recorder's log and publish times
 
 
 def encode_logged(event: Event, encoder: json.JSONEncoder | None = None) -> LoggedRecord:
@@ -126,8 +135,15 @@ def _child_env() -> dict[str, str]:
 class RerunView:
     """A bus subscriber that streams the session to rerun through a child process."""
 
-    def __init__(self, target: Target, metadata: dict[str, str], *, bus: Any = None,
-                 loop: asyncio.AbstractEventLoop | None = None, buffer_events: int = BUFFER_EVENTS) -> None:
+    def __init__(
+        self,
+        target: Target,
+        metadata: dict[str, str],
+        *,
+        bus: Any = None,
+        loop: asyncio.AbstractEventLoop | None = None,
+        buffer_events: int = BUFFER_EVENTS,
+    ) -> None:
         import pickle
         import subprocess
 
@@ -141,26 +157,29 @@ class RerunView:
         self._ready = threading.Event()
         self._finished = threading.Event()
         self.failure: str | None = None
-        self.sent_events = 0      # events handed to the child
-        self.rows = 0             # rows the child sent to rerun (known once it is done)
+        self.sent_events = 0  # events handed to the child
+        self.rows = 0  # rows the child sent to rerun (known once it is done)
         # Its own process group: a Ctrl-C at the terminal reaches the session only, which closes
         # the view; the child ends when its stdin closes, also when the session's process is
         # killed. Not its own session: with the kernel's autogroup scheduling, a new session is
         # a new group with a CPU share equal to the session's whole process, and `nice` would
         # count only inside it.
-        self._child = subprocess.Popen(_child_argv(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                       env=_child_env(), process_group=0)
+        self._child = subprocess.Popen(
+            _child_argv(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=_child_env(), process_group=0
+        )
         assert self._child.stdin is not None
         self._pipe = self._child.stdin.fileno()
-        config = {"target": (target.kind, target.address, str(target.path) if target.path else None),
-                  "metadata": self.metadata}
+        config = {
+            "target": (target.kind, target.address, str(target.path) if target.path else None),
+            "metadata": self.metadata,
+        }
         self._write(pickle.dumps(config, protocol=5))
         self._reader = threading.Thread(target=self._read_reports, name="rerun-view-reports", daemon=True)
         self._reader.start()
         self._thread = threading.Thread(target=self._feed, name="rerun-view", daemon=True)
 
     @classmethod
-    def start(cls, spec: str, bus: Any, metadata: dict[str, str], log_path: Path | None = None) -> "RerunView":
+    def start(cls, spec: str, bus: Any, metadata: dict[str, str], log_path: Path | None = None) -> RerunView:
         """Start the child and wait (bounded) until it has imported rerun and read the pictures, so
         that work is done before the session starts rather than during it."""
         target = parse_target(spec, log_path)
@@ -199,17 +218,21 @@ class RerunView:
         in_time = self._wait_child(max(0.0, deadline - time.monotonic()))
         self._open = False
         if not in_time:
-            _warn(f"the viewer did not take the last events within {timeout:g} s; "
-                  f"the MCAP log is complete (replay it with `nao-session replay`)")
+            _warn(
+                f"the viewer did not take the last events within {timeout:g} s; "
+                f"the MCAP log is complete (replay it with `nao-session replay`)"
+            )
         if self.dropped:
-            _warn(f"the live view dropped {self.dropped} events (the viewer was too slow); "
-                  f"the MCAP log has them all (replay it with `nao-session replay`)")
+            _warn(
+                f"the live view dropped {self.dropped} events (the viewer was too slow); "
+                f"the MCAP log has them all (replay it with `nao-session replay`)"
+            )
 
     def _wait_child(self, timeout: float) -> bool:
         """Wait for the child to exit; kill it after `timeout`. Whether it ended by itself."""
         import subprocess
 
-        if not self._thread.is_alive():   # else the feeder closes the pipe (never under its feet)
+        if not self._thread.is_alive():  # else the feeder closes the pipe (never under its feet)
             self._close_pipe()
         try:
             self._child.wait(timeout)
@@ -230,7 +253,7 @@ class RerunView:
                 if self.failure is not None or self._finished.is_set():
                     return
             self._pump()
-        except OSError:                       # the child went away: its report or exit says why
+        except OSError:  # the child went away: its report or exit says why
             pass
         finally:
             self._close_pipe()
@@ -265,7 +288,7 @@ class RerunView:
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
-            view = view[os.write(self._pipe, view):]
+            view = view[os.write(self._pipe, view) :]
 
     def _close_pipe(self) -> None:
         stdin = self._child.stdin
@@ -281,7 +304,7 @@ class RerunView:
             for line in stdout:
                 text = line.decode(errors="replace")
                 if text.startswith(REPORT_PREFIX):
-                    self._on_report(json.loads(text[len(REPORT_PREFIX):]))
+                    self._on_report(json.loads(text[len(REPORT_PREFIX) :]))
         if not self._finished.is_set() and not self._closing.is_set() and self.failure is None:
             self._give_up(f"live view stopped (its process exited with {self._child.wait()})")
         self._ready.set()
@@ -307,11 +330,13 @@ class RerunView:
             from runtime.core.events import SESSION as topic
 
             with contextlib.suppress(RuntimeError):
-                self._loop.call_soon_threadsafe(self._bus.publish, topic, {"kind": "warning",
-                                                                           "reason": f"rerun: {message}"})
+                self._loop.call_soon_threadsafe(
+                    self._bus.publish, topic, {"kind": "warning", "reason": f"rerun: {message}"}
+                )
 
 
 # --- the child process --------------------------------------------------------------------------------
+
 
 def _report(**fields: Any) -> None:
     """One line to the session's process; if it is gone, nobody listens (and nothing is printed)."""
@@ -320,7 +345,7 @@ def _report(**fields: Any) -> None:
         sys.stdout.flush()
     except OSError:
         devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())    # so that the exit-time flush has nowhere to fail
+        os.dup2(devnull, sys.stdout.fileno())  # so that the exit-time flush has nowhere to fail
         os.close(devnull)
 
 
@@ -329,8 +354,8 @@ def child_main() -> int:
     import pickle
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the session decides when the view ends
-    with contextlib.suppress(OSError):             # first, so that rerun's own threads inherit it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the session decides when the view ends
+    with contextlib.suppress(OSError):  # first, so that rerun's own threads inherit it
         os.nice(CHILD_NICE)
     source = sys.stdin.buffer
     try:
@@ -353,7 +378,7 @@ def _child_stream(target: Target, metadata: dict[str, str], source: Any) -> None
     stream = new_stream(metadata.get("session_id") or "session")
     converter = EventConverter(frames)
     writer = RerunWriter(stream)
-    writer.begin(metadata, converter.static_rows())   # rerun buffers it until a sink is attached
+    writer.begin(metadata, converter.static_rows())  # rerun buffers it until a sink is attached
     _report(ready=True)
     problems = attach_sinks(stream, [target])
     if problems:

@@ -5,6 +5,7 @@ The events are read back with `runtime.log.recorder.read_log` (which salvages wh
 log whose writer was killed) and fed to the same `EventConverter` and `RerunWriter` as the live
 view, so a replay shows exactly what the live viewer showed (or would have shown).
 """
+
 from __future__ import annotations
 
 import sys
@@ -30,8 +31,15 @@ class ReplayResult:
 def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect: str | None = None) -> ReplayResult:
     """Replay `log` into an .rrd file and/or a viewer. Raises UserError if nothing can receive it."""
     from runtime.log.recorder import read_log
-    from runtime.viewer.convert import (EventConverter, RerunWriter, ScreenFrames, Target, attach_sinks,
-                                       new_stream, parse_target)
+    from runtime.viewer.convert import (
+        EventConverter,
+        RerunWriter,
+        ScreenFrames,
+        Target,
+        attach_sinks,
+        new_stream,
+        parse_target,
+    )
 
     started = time.perf_counter()
     contents = read_log(log)
@@ -57,5 +65,13 @@ def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect:
     writer.write(converter.convert_all(contents.events))
     stream.flush(timeout_sec=30.0)
     stream.disconnect()
-    return ReplayResult(session_id, len(contents.events), writer.rows, time.perf_counter() - started,
-                        contents.damaged, contents.damage, save, problems)
+    return ReplayResult(
+        session_id,
+        len(contents.events),
+        writer.rows,
+        time.perf_counter() - started,
+        contents.damaged,
+        contents.damage,
+        save,
+        problems,
+    )
