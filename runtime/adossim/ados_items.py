@@ -163,10 +163,11 @@ def algorithm_scores(codes: np.ndarray) -> np.ndarray:
         return codes.astype(np.int16)
     lo, hi = int(codes.min()), int(codes.max())
     if lo >= 0 and hi <= 4:  # the common case (sampled vectors): no special codes
-        return np.minimum(codes, 2).astype(np.int16)
+        clipped: np.ndarray = np.minimum(codes, 2)  # numpy types a ufunc's result as Any
+        return clipped.astype(np.int16)
     if lo < 0 or hi > 9:
         raise ValueError(f"not an ADOS code: {lo if lo < 0 else hi}")
-    scores = _SCORE_OF_CODE[codes]
+    scores: np.ndarray = _SCORE_OF_CODE[codes]
     if (scores < 0).any():
         raise ValueError("not an ADOS code: 5 or 6")
     return scores
@@ -329,7 +330,7 @@ def load_severity_table(path: str | Path) -> SeverityTable:
         cells = next(csv.reader([line]))
         if len(cells) != len(columns):
             raise UserError(f"{len(cells)} cells, the header has {len(columns)}", file=path, where=f"line {n}")
-        cell = dict(zip(columns, cells))
+        cell = dict(zip(columns, cells, strict=True))  # lengths checked just above
         language = cell["language"].strip().lower()
         if language not in LANGUAGES:
             raise UserError(

@@ -193,7 +193,12 @@ def read_clinic_csv(path: str | Path) -> ClinicTable:
             raise UserError(
                 f"{len(cells)} cells, but the header has {len(columns)} columns", file=path, where=f"line {n}"
             )
-        rows.append([_parse_code(cells[i], label, mx, path, n) for i, label, mx in zip(feature_idx, labels, max_codes)])
+        rows.append(
+            [
+                _parse_code(cells[i], label, mx, path, n)
+                for i, label, mx in zip(feature_idx, labels, max_codes, strict=True)
+            ]
+        )
     if len(rows) < MIN_CHILDREN:
         raise UserError(
             f"{len(rows)} children; at least {MIN_CHILDREN} are needed (correlations from fewer are noise, "
@@ -309,7 +314,7 @@ class ProfileModel:
             "n_children": self.n_children,
             "features": [
                 {"label": label, "max_code": len(p) - 1, "marginal": [round(x, 12) for x in p]}
-                for label, p in zip(self.labels, self.marginals)
+                for label, p in zip(self.labels, self.marginals, strict=True)
             ],
             "correlation": {"method": "pearson", "matrix": np.round(self.correlation, 12).tolist()},
             "spearman": {"method": "spearman (reporting only)", "matrix": np.round(self.spearman, 12).tolist()},
@@ -332,7 +337,8 @@ def _correlations(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]
             c = np.corrcoef(values, rowvar=False)
         c = np.nan_to_num(c, nan=0.0)
         np.fill_diagonal(c, 1.0)
-        return np.clip((c + c.T) / 2, -1.0, 1.0)
+        clipped: np.ndarray = np.clip((c + c.T) / 2, -1.0, 1.0)
+        return clipped
 
     return corr(x), corr(np.apply_along_axis(rankdata, 0, x)), constant
 
@@ -539,7 +545,8 @@ def thresholds(marginal: np.ndarray) -> np.ndarray:
     from scipy.special import ndtri
 
     cumulative = np.cumsum(marginal)[:-1]
-    return ndtri(np.clip(cumulative, 0.0, 1.0))
+    cuts: np.ndarray = ndtri(np.clip(cumulative, 0.0, 1.0))  # a ufunc: typed as returning Any
+    return cuts
 
 
 def _moments(marginal: np.ndarray) -> tuple[float, float]:
@@ -563,7 +570,7 @@ def nearest_correlation(
         ds = x - r
         y_new = x.copy()
         np.fill_diagonal(y_new, 1.0)
-        if np.linalg.norm(y_new - y, "fro") <= tol * max(1.0, np.linalg.norm(y, "fro")):
+        if np.linalg.norm(y_new - y, "fro") <= tol * max(1.0, float(np.linalg.norm(y, "fro"))):
             y = y_new
             break
         y = y_new
@@ -572,7 +579,8 @@ def nearest_correlation(
     y = (v * w) @ v.T
     d = np.sqrt(np.diag(y))
     y = y / np.outer(d, d)
-    return (y + y.T) / 2
+    symmetric: np.ndarray = (y + y.T) / 2
+    return symmetric
 
 
 @dataclass(frozen=True)
@@ -608,7 +616,8 @@ def _pair_covariance_grid(
     k = np.clip(tj, -9.0, 9.0)[:, None, :, None]
     r = grid[None, None, None, :]
     phi2 = bvn_cdf(h, k, r)
-    return phi2.sum(axis=(1, 2)) - (fi.sum(axis=1) * fj.sum(axis=1))[:, None]
+    cov: np.ndarray = phi2.sum(axis=(1, 2)) - (fi.sum(axis=1) * fj.sum(axis=1))[:, None]
+    return cov
 
 
 def mean_mapping_params(
@@ -633,7 +642,7 @@ def mean_mapping_params(
         fi = np.array([cumul[i] for i, _ in group])
         fj = np.array([cumul[j] for _, j in group])
         covs = _pair_covariance_grid(ti, tj, fi, fj, grid)
-        for (i, j), cov in zip(group, covs):
+        for (i, j), cov in zip(group, covs, strict=True):  # covs has one row per pair of the group
             target = correlation[i, j] * sds[i] * sds[j]
             cov = np.maximum.accumulate(cov)  # monotone in r (Slepian); guards rounding
             if target <= cov[0] or target >= cov[-1]:
@@ -763,7 +772,7 @@ class TotalRange:
     def check_reachable(self, labels: Sequence[str], marginals: Sequence[np.ndarray]) -> None:
         """Raise `RareConstraintError` if no vector the marginals allow can satisfy ψ."""
         languages = ados.LANGUAGES if self.language == "auto" else (self.language,)
-        support = {label: np.flatnonzero(np.asarray(p) > 0) for label, p in zip(labels, marginals)}
+        support = {label: np.flatnonzero(np.asarray(p) > 0) for label, p in zip(labels, marginals, strict=True)}
         for language in languages:
             items = ados.algorithm_items(language)
             missing = [x for x in items if x not in support]
@@ -822,7 +831,7 @@ class SampleResult:
         return self.accepted_in_draws / self.drawn if self.drawn else 1.0
 
     def rows(self) -> list[dict[str, int]]:
-        return [dict(zip(self.labels, map(int, row))) for row in self.codes]
+        return [dict(zip(self.labels, map(int, row), strict=True)) for row in self.codes]
 
 
 def _as_rng(seed: int | np.random.Generator | None) -> np.random.Generator:
@@ -913,7 +922,8 @@ class KMeansResult:
 
 
 def _l1(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    return np.abs(points[:, None, :] - centres[None, :, :]).sum(axis=2)
+    distances: np.ndarray = np.abs(points[:, None, :] - centres[None, :, :]).sum(axis=2)
+    return distances
 
 
 def _kmeanspp(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -959,7 +969,8 @@ def kmeans_l1(
         cost = float(_l1(points, centres)[np.arange(len(points)), assign].sum())
         if best is None or cost < best[0] - 1e-12:
             best = (cost, centres.copy(), assign.copy())
-    cost, centres, assign = best  # type: ignore[misc]
+    assert best is not None  # the first of the max(1, trials) runs always sets it
+    cost, centres, assign = best
     order = np.lexsort((centres[:, 0], centres.sum(axis=1)))
     remap = np.empty(k, dtype=int)
     remap[order] = np.arange(k)
@@ -1022,7 +1033,11 @@ def receiver_profile_from_sample(
     try:
         row = ados.score_matrix(result.codes[:1], model.labels, scoring)[0]
         lang = ados.language_from_lang_code(vector["LANG"]) if scoring == "auto" else scoring
-        scored = {"language": lang, "total": int(row[0]), "subtotals": dict(zip(ados.SUBTOTALS, map(int, row[1:])))}
+        scored = {
+            "language": lang,
+            "total": int(row[0]),
+            "subtotals": dict(zip(ados.SUBTOTALS, map(int, row[1:]), strict=True)),
+        }
     except ValueError:
         pass  # the model lacks some scoring features (and there was no total range): no total to report
     return {

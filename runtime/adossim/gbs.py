@@ -40,6 +40,7 @@ class Candidate(Protocol):
 
 
 C = TypeVar("C", bound=Candidate)
+N = TypeVar("N", bound=Hashable)
 
 
 def check_channels(vector: str) -> str:
@@ -56,11 +57,11 @@ def channels_compatible(a: str, b: str) -> bool:
     return all(frozenset((u, v)) not in FORBIDDEN_PAIRS for u, v in zip(a, b, strict=True))
 
 
-def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph:
+def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph[str]:
     """Vertices: candidate ids (attribute `feature`); edges: compatible pairs of different features."""
     import networkx as nx
 
-    graph = nx.Graph()
+    graph: nx.Graph[str] = nx.Graph()
     for c in candidates:
         graph.add_node(c.id, feature=c.feature)
     for i, a in enumerate(candidates):
@@ -70,7 +71,7 @@ def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph:
     return graph
 
 
-def maximum_cliques(graph: nx.Graph) -> list[tuple[Hashable, ...]]:
+def maximum_cliques(graph: nx.Graph[N]) -> list[tuple[N, ...]]:
     """Every maximum clique of `graph`, each as a sorted tuple, in sorted order."""
     import networkx as nx
 

@@ -44,9 +44,8 @@ def assessed_profile(contents: LogContents) -> dict[str, int] | None:
         return None
     profile = records[-1]
     values = {task: profile.get(feature) for task, feature in FEATURE_OF_TASK.items()}
-    if not all(isinstance(v, int) and v >= 1 for v in values.values()):
-        return None
-    return values  # type: ignore[return-value]
+    levels = {task: v for task, v in values.items() if isinstance(v, int) and v >= 1}
+    return levels if len(levels) == len(values) else None
 
 
 def fit_rows(
@@ -185,7 +184,7 @@ def fit_table(fits: Mapping[str, Mapping[str, FitResult]]) -> list[str]:
             note = "" if fit.converged else "  (did not converge: the data separate the outcomes)"
             lines.append(f"{task}  {model}: n = {fit.n} trials, residual deviance d = {fit.deviance:.2f}{note}")
             lines.append(f"  {'predictor':<12}{'β':>9}{'s.e.':>9}{'p':>9}")
-            for name, w, se, p in zip(fit.predictors, fit.weights, fit.standard_errors, fit.p_values):
+            for name, w, se, p in zip(fit.predictors, fit.weights, fit.standard_errors, fit.p_values, strict=True):
                 lines.append(f"  {name:<12}{w:>9.3f}{se:>9.3f}{_p_text(p):>9} {_stars(p)}".rstrip())
             lines.append("")
     lines.append("* p < 0.05, ** p < 0.01 (two-sided Wald tests)")

@@ -138,11 +138,13 @@ def fit_logistic(
         return float(np.sum(np.logaddexp(0.0, z) - y * z))
 
     def grad(beta: np.ndarray) -> np.ndarray:
-        return x.T @ (special.expit(x @ beta) - y)
+        gradient: np.ndarray = x.T @ (special.expit(x @ beta) - y)  # expit is a ufunc: typed as returning Any
+        return gradient
 
     def hess(beta: np.ndarray) -> np.ndarray:
         p = special.expit(x @ beta)
-        return (x.T * (p * (1.0 - p))) @ x
+        hessian: np.ndarray = (x.T * (p * (1.0 - p))) @ x
+        return hessian
 
     res = optimize.minimize(
         nll, np.zeros(k), jac=grad, hess=hess, method="Newton-CG", options={"xtol": 1e-12, "maxiter": 500}

@@ -11,7 +11,7 @@ from pathlib import Path
 from runtime.core.security import README_NAME, generate
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     keys = sub.add_parser("keys", help="CURVE keys for ZeroMQ links on a lab network")
     actions = keys.add_subparsers(dest="keys_command", metavar="ACTION")
     gen = actions.add_parser("generate", help="create server and client key pairs in DIR (with a README)")

@@ -19,7 +19,7 @@ from runtime.log.recover import RECOVERED_SUFFIX, recover
 # --- inspect ----------------------------------------------------------------------------------
 
 
-def add_inspect(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("inspect", help="show a session log's phases, task instances and trials")
     p.add_argument("log", type=Path)
     out = p.add_mutually_exclusive_group()
@@ -47,7 +47,7 @@ def _inspect_command(args: argparse.Namespace) -> int:
 # --- replay -----------------------------------------------------------------------------------
 
 
-def add_replay(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("replay", help="replay a session log (MCAP) in rerun: to an .rrd file and/or a viewer")
     p.add_argument("log", type=Path, metavar="LOG.mcap")
     p.add_argument(
@@ -98,7 +98,7 @@ def _replay_command(args: argparse.Namespace) -> int:
 # --- recover ----------------------------------------------------------------------------------
 
 
-def add_recover(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_recover(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("recover", help="rewrite a damaged log (writer killed) into a valid MCAP")
     p.add_argument("log", type=Path, metavar="DAMAGED.mcap")
     p.add_argument(

@@ -14,6 +14,7 @@ import contextlib
 import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, NoReturn
 
 from runtime import __version__
 from runtime.cli import (
@@ -28,7 +29,8 @@ from runtime.cli import (
 )
 from runtime.core.errors import EXIT_USER_ERROR, UserError
 
-Subparsers = argparse._SubParsersAction  # type: ignore[type-arg]
+if TYPE_CHECKING:
+    Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]  # what every command's adder takes
 
 # The sub-commands, in the order they appear in `--help`; each adder adds its sub-parsers and sets
 # `handler=<callable(args) -> int>` on each. The command modules import their heavy libraries
@@ -50,7 +52,7 @@ COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
 class _Parser(argparse.ArgumentParser):
     """argparse that reports bad options with exit code 2 and our one-line style."""
 
-    def error(self, message: str) -> None:
+    def error(self, message: str) -> NoReturn:
         self.print_usage(sys.stderr)
         print(f"nao-session: error: {message}", file=sys.stderr)
         raise SystemExit(EXIT_USER_ERROR)
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nao-session", description="Session runtime for NAO in autism therapy research.")
     parser.add_argument("--version", action="version", version=f"nao-session {__version__}")
     parser.set_defaults(handler=None)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub: Subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in COMMANDS:
         add(sub)
     return parser

@@ -8,14 +8,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
+
+if TYPE_CHECKING:
+    from runtime.planning.oassistme import PlanResult, Problem, StudyParams, TaskParams
 
 _MODELS_HELP = "basic|trial|cost|repetition, or another model of the parameter file (default basic)"
 
 
-def add_commands(subparsers: Any) -> None:
+def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = subparsers.add_parser(
         "plan",
         help="optimal action sequence for a task and child profile (OAssistMe)",
@@ -42,7 +46,7 @@ def add_commands(subparsers: Any) -> None:
     p.set_defaults(handler=run_plan)
 
 
-def _float(text: str, option: str, expect: str = "a number", ok: Any = None) -> float:
+def _float(text: str, option: str, expect: str = "a number", ok: Callable[[float], bool] | None = None) -> float:
     """``text`` as a finite float for which ``ok(value)`` holds, else a UserError naming ``option``."""
     try:
         value = float(text)
@@ -64,14 +68,14 @@ def _int(text: str, option: str, low: int, high: int | None = None) -> int:
     return value
 
 
-def _floats(text: str, option: str, expect: str, ok: Any) -> list[float]:
+def _floats(text: str, option: str, expect: str, ok: Callable[[float], bool]) -> list[float]:
     items = [x.strip() for x in text.split(",")]
     if any(not x for x in items):
         raise UserError(f"expected a comma-separated list of numbers, got {text!r}", where=option)
     return [_float(x, f"{option} item {i + 1}", expect, ok) for i, x in enumerate(items)]
 
 
-def _problem(args: argparse.Namespace, study: Any, horizon: int) -> tuple[Any, dict[str, Any]]:
+def _problem(args: argparse.Namespace, study: StudyParams, horizon: int) -> tuple[Problem, dict[str, Any]]:
     """The planning problem the options describe, and the labels that go with it."""
     from runtime.planning import oassistme as planning
 
@@ -89,7 +93,7 @@ def _problem(args: argparse.Namespace, study: Any, horizon: int) -> tuple[Any, d
         raise UserError(
             f"--probs gives fixed probabilities, so the model must be basic, not {args.model!r}", where="--model"
         )
-    task = None
+    task: TaskParams | None = None
     if costs is None or probs is None:
         if not args.task:
             raise UserError("required (or give both --costs and --probs)", where="--task")
@@ -99,15 +103,19 @@ def _problem(args: argparse.Namespace, study: Any, horizon: int) -> tuple[Any, d
             raise UserError(exc.problem, file=args.params, where="--task") from None
     labels: dict[str, Any] = {"task": task.name if task else None}
     if probs is not None:
-        costs = costs if costs is not None else list(task.costs)
+        if costs is None:
+            assert task is not None  # without --costs the task was required above
+            costs, what = list(task.costs), f"task {task.name}"
+        else:
+            what = "--costs"
         if len(costs) != len(probs):
-            what = "--costs" if args.costs is not None else f"task {task.name}"
             raise UserError(f"{len(probs)} probabilities for {len(costs)} actions ({what})", where="--probs")
         labels["profile"] = None
         return planning.fixed_problem(costs, probs, horizon), labels
     if args.profile is None:
         raise UserError("required (1..4) unless --probs is given", where="--profile")
     profile = _int(args.profile, "--profile", 1, 4)
+    assert task is not None  # without --probs the task was required above
     if args.model not in task.models:
         known = ", ".join(task.models)
         raise UserError(f"task {task.name} has no model {args.model!r} (it has: {known})", where="--model")
@@ -148,7 +156,7 @@ def run_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def _text(out: dict[str, Any], result: Any) -> str:
+def _text(out: dict[str, Any], result: PlanResult) -> str:
     from runtime.planning import oassistme as planning
 
     head = []

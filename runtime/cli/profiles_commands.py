@@ -47,7 +47,7 @@ def _age(text: str) -> float:
     return value
 
 
-def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     profiles = subparsers.add_parser(
         "profiles",
         help="realistic simulated-child profiles from a clinic's ADOS data (DB-MMS)",
@@ -55,7 +55,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
         "sample realistic feature vectors from it with DB-MMS, or find data-driven classes. See docs/profiles.md.",
     )
     sub = profiles.add_subparsers(dest="profiles_command", metavar="SUBCOMMAND")
-    profiles.set_defaults(handler=lambda args: (profiles.print_help(), 2)[1])
+
+    def show_help(args: argparse.Namespace) -> int:  # `profiles` without a subcommand
+        profiles.print_help()
+        return 2
+
+    profiles.set_defaults(handler=show_help)
 
     fit = sub.add_parser(
         "fit",
@@ -259,7 +264,7 @@ def _sample(args: argparse.Namespace) -> int:
     if args.json:
         samples = result.rows()
         if scores is not None:
-            for row, s in zip(samples, scores):
+            for row, s in zip(samples, scores, strict=True):
                 row.update({"total": int(s[0]), "Comm.": int(s[1]), "Soc.": int(s[2]), "RRB": int(s[3])})
         payload = {
             "model": str(args.model),
@@ -305,10 +310,10 @@ def _sample(args: argparse.Namespace) -> int:
     widths = [max(len(h), 2) for h in header]
     if scores is not None:
         print(f"(totals scored with the '{lang}' algorithm)")
-    print(" ".join(h.rjust(w) for h, w in zip(header, widths)))
+    print(" ".join(h.rjust(w) for h, w in zip(header, widths, strict=True)))
     for i, row in enumerate(result.codes.tolist()):
         values = row + (scores[i].tolist() if scores is not None else [])
-        print(" ".join(str(v).rjust(w) for v, w in zip(values, widths)))
+        print(" ".join(str(v).rjust(w) for v, w in zip(values, widths, strict=True)))
     return 0
 
 
@@ -356,7 +361,7 @@ def _classes(args: argparse.Namespace) -> int:
                 "trials": args.trials,
                 "seed": args.seed,
                 "cost_l1": km.cost,
-                "classes": [{"centroid": c.tolist(), "size": s} for c, s in zip(km.centroids, km.sizes)],
+                "classes": [{"centroid": c.tolist(), "size": s} for c, s in zip(km.centroids, km.sizes, strict=True)],
             },
             sys.stdout,
         )
@@ -365,7 +370,7 @@ def _classes(args: argparse.Namespace) -> int:
     space = f"Comm./Soc./RRB space ({args.language})" if args.space == "subtotals" else f"{len(axes)}-feature space"
     print(f"K-means, L1 distance, k-means++ starts, best of {args.trials} trials: {args.k} classes in the {space}")
     print(f"data: {origin}; total L1 cost {km.cost:g}")
-    for c, (centroid, size) in enumerate(zip(km.centroids, km.sizes), start=1):
+    for c, (centroid, size) in enumerate(zip(km.centroids, km.sizes, strict=True), start=1):
         values = ", ".join(f"{v:g}" for v in centroid)
         print(f"class {c}: ⟨{values}⟩  ({size} points)")
     if args.space == "features":

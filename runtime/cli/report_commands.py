@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from runtime.log.recorder import LogContents
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _add_fit(sub)
     _add_report(sub)
     _add_simulate(sub)
@@ -43,7 +43,7 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
     out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per mode and task")
 
 
-def _add_fit(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "fit",
         help="fit the child-response model (eq. 3.14) to logged trials",
@@ -75,7 +75,7 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(handler=_fit_command)
 
 
-def _add_report(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _add_report(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "report",
         help="the study's metrics per mode and task (table 2.2) over session logs",
@@ -88,7 +88,7 @@ def _add_report(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-a
     p.set_defaults(handler=_report_command)
 
 
-def _add_simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "simulate",
         help="many whole sessions in virtual time with simulated children, then the report",
@@ -188,13 +188,13 @@ def _training_reports(logs: Sequence[LogContents]) -> dict[str, dict[str, Any]]:
     """The receiver-training part (runtime.receiver.training), per log that holds trainee codings."""
     from runtime.receiver.training import training_report
 
-    reports = {}
+    reports: dict[str, dict[str, Any]] = {}
     for contents in logs:
         if any(e.topic == TRAINING for e in contents.events):
             report = training_report(contents.events, as_json=True)
             if report:
                 reports[str(contents.path)] = report
-    return reports  # type: ignore[return-value]
+    return reports
 
 
 def _training_lines(logs: Sequence[LogContents]) -> list[str]:

@@ -19,7 +19,7 @@ from runtime.core.errors import UserError
 from runtime.robots.fake import WATCHDOG_S
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("fake-robot", help="run the fake robot as its own process (ZeroMQ)")
     p.add_argument("--bind", default="tcp://127.0.0.1:5590", help="ZeroMQ address to bind (loopback by default)")
     p.add_argument(

@@ -17,7 +17,7 @@ from runtime.screens.check import DEFAULT_WAIT_S, CheckOptions, CheckResult, che
 EXIT_INTERRUPTED = 130
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
     p.add_argument("scenario", type=Path)
     p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")

@@ -14,14 +14,16 @@ behave the same way in both; only the loop differs:
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextvars
 import heapq
 import selectors
 import time
 from collections.abc import Awaitable, Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, TypeVarTuple
 
 T = TypeVar("T")
+_Ts = TypeVarTuple("_Ts")
 
 _TWO_STAGE_MARGIN_S = 0.02
 
@@ -73,7 +75,7 @@ class _Handle(asyncio.Handle):
 
     def __init__(
         self,
-        callback: Callable[..., Any],
+        callback: Callable[..., object],
         args: tuple[Any, ...],
         loop: asyncio.AbstractEventLoop,
         context: contextvars.Context | None = None,
@@ -83,17 +85,18 @@ class _Handle(asyncio.Handle):
 
 def _init_handle(
     handle: asyncio.Handle,
-    callback: Callable[..., Any],
+    callback: Callable[..., object],
     args: tuple[Any, ...],
     loop: asyncio.AbstractEventLoop,
     context: contextvars.Context | None,
 ) -> None:
     """The fields asyncio.Handle.__init__ sets, without its per-handle debug lookup."""
+    # typeshed declares only _args and _cancelled of Handle's slots; the others are missing there.
     handle._context = contextvars.copy_context() if context is None else context  # type: ignore[attr-defined]
     handle._loop = loop  # type: ignore[attr-defined]
     handle._callback = callback  # type: ignore[attr-defined]
-    handle._args = args  # type: ignore[attr-defined]
-    handle._cancelled = False  # type: ignore[attr-defined]
+    handle._args = args
+    handle._cancelled = False
     handle._repr = None  # type: ignore[attr-defined]
     handle._source_traceback = None  # type: ignore[attr-defined]
 
@@ -104,7 +107,7 @@ class _TimerHandle(asyncio.TimerHandle):
     def __init__(
         self,
         when: float,
-        callback: Callable[..., Any],
+        callback: Callable[..., object],
         args: tuple[Any, ...],
         loop: asyncio.AbstractEventLoop,
         context: contextvars.Context | None = None,
@@ -117,6 +120,15 @@ class _TimerHandle(asyncio.TimerHandle):
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An asyncio loop whose clock is virtual and jumps to the next timer when idle."""
 
+    # asyncio's private loop state used below, set by BaseEventLoop.__init__ (typeshed leaves it
+    # out); the same in CPython 3.11 and 3.12. Declarations only: no class attributes are made.
+    _ready: collections.deque[asyncio.Handle]
+    _scheduled: list[asyncio.TimerHandle]
+    _stopping: bool
+    _closed: bool
+    _debug: bool
+    _timer_cancelled_count: int
+
     def __init__(self) -> None:
         self._vselector = _VirtualSelector()
         super().__init__(self._vselector)
@@ -127,33 +139,42 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     def time(self) -> float:
         return self._vselector.virtual_now
 
-    # asyncio's private loop state used below (_ready, _scheduled, _stopping, _closed, _debug,
-    # _timer_cancelled_count) is the same in CPython 3.11 and 3.12.
     def call_soon(
-        self, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+        self,
+        callback: Callable[[*_Ts], object],
+        *args: *_Ts,
+        context: contextvars.Context | None = None,
     ) -> asyncio.Handle:
         if self._debug:
             return super().call_soon(callback, *args, context=context)
         if self._closed:
             raise RuntimeError("Event loop is closed")
         handle = _Handle(callback, args, self, context)
-        self._ready.append(handle)  # type: ignore[attr-defined]
+        self._ready.append(handle)
         return handle
 
     def call_at(
-        self, when: float, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+        self,
+        when: float,
+        callback: Callable[[*_Ts], object],
+        *args: *_Ts,
+        context: contextvars.Context | None = None,
     ) -> asyncio.TimerHandle:
         if self._debug or when is None:
             return super().call_at(when, callback, *args, context=context)
         if self._closed:
             raise RuntimeError("Event loop is closed")
         timer = _TimerHandle(when, callback, args, self, context)
-        heapq.heappush(self._scheduled, timer)  # type: ignore[attr-defined]
+        heapq.heappush(self._scheduled, timer)
         timer._scheduled = True
         return timer
 
     def call_later(
-        self, delay: float, callback: Callable[..., Any], *args: Any, context: contextvars.Context | None = None
+        self,
+        delay: float,
+        callback: Callable[[*_Ts], object],
+        *args: *_Ts,
+        context: contextvars.Context | None = None,
     ) -> asyncio.TimerHandle:
         if self._debug or delay is None:
             return super().call_later(delay, callback, *args, context=context)
@@ -164,21 +185,24 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             super()._run_once()  # type: ignore[misc]
             return
         self._drop_cancelled_timers()
-        ready, scheduled = self._ready, self._scheduled  # type: ignore[attr-defined]
-        if ready or self._stopping:  # type: ignore[attr-defined]
+        # TimerHandle's _when and _scheduled slots are missing from typeshed (hence the ignores).
+        ready, scheduled = self._ready, self._scheduled
+        if ready or self._stopping:
             self._busy_passes += 1
             if self._busy_passes >= _BUSY_POLL_EVERY:
                 self._poll()
         elif scheduled:
             if not self._poll():  # no outside I/O: jump to the next timer
                 selector = self._vselector
-                selector.virtual_now += min(max(0, scheduled[0]._when - selector.virtual_now), _MAXIMUM_SELECT_TIMEOUT)
+                next_when = scheduled[0]._when  # type: ignore[attr-defined]
+                selector.virtual_now += min(max(0, next_when - selector.virtual_now), _MAXIMUM_SELECT_TIMEOUT)
         else:
             self._process_events(self._vselector.select(None))  # type: ignore[attr-defined]
         end_time = self._vselector.virtual_now + self._clock_resolution
-        while scheduled and scheduled[0]._when < end_time:
+        handle: asyncio.Handle | None
+        while scheduled and scheduled[0]._when < end_time:  # type: ignore[attr-defined]
             handle = heapq.heappop(scheduled)
-            handle._scheduled = False
+            handle._scheduled = False  # type: ignore[attr-defined]
             ready.append(handle)
         for _ in range(len(ready)):
             handle = ready.popleft()
@@ -204,16 +228,17 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     def _drop_cancelled_timers(self) -> None:
         """Exactly asyncio's clean-up of cancelled timers at the start of a pass."""
-        scheduled = self._scheduled  # type: ignore[attr-defined]
+        # TimerHandle's _scheduled slot is missing from typeshed (hence the ignores).
+        scheduled = self._scheduled
         count = len(scheduled)
         if (
             count > _MIN_SCHEDULED_TIMER_HANDLES
             and self._timer_cancelled_count / count > _MIN_CANCELLED_TIMER_HANDLES_FRACTION
         ):
-            kept = []
+            kept: list[asyncio.TimerHandle] = []
             for handle in scheduled:
                 if handle._cancelled:
-                    handle._scheduled = False
+                    handle._scheduled = False  # type: ignore[attr-defined]
                 else:
                     kept.append(handle)
             heapq.heapify(kept)
@@ -223,7 +248,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             while scheduled and scheduled[0]._cancelled:
                 self._timer_cancelled_count -= 1
                 handle = heapq.heappop(scheduled)
-                handle._scheduled = False
+                handle._scheduled = False  # type: ignore[attr-defined]
 
 
 class SessionClock:

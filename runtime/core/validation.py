@@ -18,11 +18,14 @@ import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from runtime.core.errors import UserError
+
+if TYPE_CHECKING:
+    from pydantic_core import ErrorDetails
 
 M = TypeVar("M", bound=BaseModel)
 SHOWN_MAX = 60  # characters of a wrong value quoted in a message
@@ -94,13 +97,13 @@ def validate(model: type[M], data: Any, file: Path) -> M:
 
 def describe_errors(model: type[BaseModel], exc: ValidationError) -> list[tuple[str, str]]:
     """Every problem of `exc` as (key path, plain words); the branches of a union at one key merged."""
-    by_place: dict[str, list[dict[str, Any]]] = {}
+    by_place: dict[str, list[ErrorDetails]] = {}
     for error in exc.errors():
         by_place.setdefault(key_path(tuple(error["loc"])), []).append(error)
     return [(where, _describe_place(model, errors)) for where, errors in by_place.items()]
 
 
-def _describe_place(model: type[BaseModel], errors: list[dict[str, Any]]) -> str:
+def _describe_place(model: type[BaseModel], errors: list[ErrorDetails]) -> str:
     literals = [e for e in errors if e["type"] == "literal_error"]
     if len(literals) > 1:
         allowed = [v for e in literals for v in _expected_values(e)]
@@ -108,12 +111,12 @@ def _describe_place(model: type[BaseModel], errors: list[dict[str, Any]]) -> str
     return describe_error(model, errors[0])
 
 
-def _expected_values(error: dict[str, Any]) -> list[str]:
+def _expected_values(error: ErrorDetails) -> list[str]:
     expected = str((error.get("ctx") or {}).get("expected", ""))
     return re.findall(r"'[^']*'", expected) or [expected]
 
 
-def describe_error(model: type[BaseModel], error: dict[str, Any]) -> str:
+def describe_error(model: type[BaseModel], error: ErrorDetails) -> str:
     """One pydantic error in plain words, with the value given when it helps."""
     kind = error["type"]
     ctx = error.get("ctx") or {}
@@ -162,7 +165,7 @@ _PLAIN = {
 }
 
 
-def _got(error: dict[str, Any]) -> str:
+def _got(error: ErrorDetails) -> str:
     if "input" not in error or isinstance(error["input"], (dict, list)):
         return ""
     return f", got {shown(error['input'])}"

@@ -44,7 +44,7 @@ _RECORD_LIMIT = 256 * 1024 * 1024  # refuse absurd record lengths in damaged fil
 
 
 def _ns(seconds: float) -> int:
-    return max(0, int(round(seconds * 1e9)))
+    return max(0, round(seconds * 1e9))
 
 
 class McapRecorder:
@@ -61,7 +61,7 @@ class McapRecorder:
     ) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(path, "wb")
+        self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 - open for the recorder's life; close() closes it
         self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"nao-session {__version__}")
         self._channels: dict[str, int] = {}
@@ -109,7 +109,7 @@ class McapRecorder:
         """Close the open chunk and push it to the OS (survives a killed process)."""
         if self.closed:
             return
-        self._writer.flush()
+        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap 1.6 leaves Writer.flush unannotated
         self._file.flush()
         self._unflushed = 0
         self._last_flush = time.monotonic()
@@ -122,7 +122,7 @@ class McapRecorder:
     def close(self) -> None:
         if self.closed:
             return
-        self._writer.finish()
+        self._writer.finish()  # type: ignore[no-untyped-call]  # mcap 1.6 leaves Writer.finish unannotated
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()

@@ -94,7 +94,7 @@ class _Rewriter:
                 "tool": f"nao-session {__version__}",
             },
         )
-        self.writer.finish()
+        self.writer.finish()  # type: ignore[no-untyped-call]  # mcap 1.6 leaves Writer.finish unannotated
 
 
 def default_output(source: Path) -> Path:

@@ -74,6 +74,9 @@ MAX_HISTORIES = 3_000_000
 ProbFn = Callable[[np.ndarray, "np.ndarray | None"], np.ndarray]
 #: A history feature of the executed prefix and the candidate action: float, or F floats.
 HistoryFeature = Callable[[tuple[int, ...], int], "float | Sequence[float]"]
+_FeatureValue = float | Sequence[float]  # what a HistoryFeature returns
+#: Numbers given as a sequence or as a 1-D numpy array (the objective functions take either).
+Floats = Sequence[float] | np.ndarray
 
 
 class UnreachableFailure(UserError):
@@ -221,10 +224,11 @@ def _parse_model(name: str, data: Any, file: str | None, where: str) -> ModelPar
     for key in ("p_values", "standard_errors"):
         optional[key] = None
         if data.get(key) is not None:
-            optional[key] = _number_list(data[key], file, f"{where}.{key}")
-            if len(optional[key]) != len(predictors):
+            values = _number_list(data[key], file, f"{where}.{key}")
+            optional[key] = values
+            if len(values) != len(predictors):
                 raise UserError(
-                    f"has {len(optional[key])} values for {len(predictors)} predictors",
+                    f"has {len(values)} values for {len(predictors)} predictors",
                     file=file,
                     where=f"{where}.{key}",
                 )
@@ -261,7 +265,8 @@ def _number_list(value: Any, file: str | None, where: str, *, positive: bool = F
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     e = np.exp(-np.abs(x))
-    return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    p: np.ndarray = np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    return p
 
 
 def success_probability(weights: Sequence[float], profile: float, level: Any, history: Any = None) -> Any:
@@ -354,7 +359,7 @@ class PlanResult:
         }
 
 
-def expected_cost(costs_along: Sequence[float], probs_along: Sequence[float], reward: float) -> float:
+def expected_cost(costs_along: Floats, probs_along: Floats, reward: float) -> float:
     """Eq. 3.5 for a sequence given the cost and success probability of each of its trials."""
     c = np.asarray(costs_along, dtype=float)
     p = np.asarray(probs_along, dtype=float)
@@ -366,12 +371,12 @@ def expected_cost(costs_along: Sequence[float], probs_along: Sequence[float], re
     return float(np.sum(success_at * (spent - reward)) + tail)
 
 
-def failure_probability(probs_along: Sequence[float]) -> float:
+def failure_probability(probs_along: Floats) -> float:
     """Π_t (1 − p(a_t)): the probability that the whole sequence runs without a success."""
     return float(np.prod(1.0 - np.asarray(probs_along, dtype=float)))
 
 
-def r_min(costs: Sequence[float], probs: Sequence[float]) -> float:
+def r_min(costs: Floats, probs: Floats) -> float:
     """R_min = min_a c(a)/p(a): R above it gives nondecreasing optimal sequences (theorem 4b)."""
     return float(np.min(np.asarray(costs, dtype=float) / np.asarray(probs, dtype=float)))
 
@@ -396,10 +401,12 @@ def _result(
 # --------------------------------------------------------------------------------------------
 
 
-def _select(values: np.ndarray, scale: float) -> np.ndarray:
-    """Index of the lowest action whose value is within the tie tolerance of the row minimum."""
+def _select(values: np.ndarray, scale: float) -> np.ndarray | np.intp:
+    """Index of the lowest action whose value is within the tie tolerance of the row minimum
+    (one index for a single row of values, an array of them for a stack of rows)."""
     best = values.min(axis=-1, keepdims=True)
-    return np.argmax(values <= best + _TIE_RTOL * (np.abs(best) + scale), axis=-1)
+    choice: np.ndarray | np.intp = np.argmax(values <= best + _TIE_RTOL * (np.abs(best) + scale), axis=-1)
+    return choice
 
 
 def _stage(
@@ -411,6 +418,7 @@ def _stage(
     """
     values = (1.0 - p) * follow + c[None, :] - p * reward
     choice = _select(values, scale)
+    assert isinstance(choice, np.ndarray)  # values is (M, N): one index per history
     return choice, values[np.arange(p.shape[0]), choice]
 
 
@@ -431,7 +439,7 @@ def _check_probs(p: np.ndarray, what: str) -> np.ndarray:
     return p
 
 
-def oassistme(costs: Sequence[float], probs: Sequence[float], horizon: int, reward: float) -> PlanResult:
+def oassistme(costs: Sequence[float], probs: Floats, horizon: int, reward: float) -> PlanResult:
     """Algorithm 1 (OAssistMe): the optimal sequence for fixed p(a), by eq. 3.7–3.8.
 
     The recursion x_k = min_a {(1 − p(a)) x_{k−1} + c(a) − p(a)R}, x_0 = 0, is a scalar iteration
@@ -582,7 +590,7 @@ def rs_oassistme(costs: Sequence[float], prob: ProbFn, horizon: int, reward: flo
     return _counts_dp(c, prob, _named_count_features(("repetitions",), c), int(horizon), float(reward), "repetition")
 
 
-def _feature_array(values: list[list[Any]]) -> np.ndarray:
+def _feature_array(values: Sequence[_FeatureValue] | Sequence[Sequence[_FeatureValue]]) -> np.ndarray:
     try:
         arr = np.asarray(values, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -641,7 +649,7 @@ def g_oassistme(
         shape = (len(prefixes), n)
         probs.append(_check_probs(np.broadcast_to(prob(levels[None, :], feats), shape), "probabilities"))
         if k < horizon - 1:
-            prefixes = [pre + (a,) for pre in prefixes for a in actions_1]
+            prefixes = [(*pre, a) for pre in prefixes for a in actions_1]
     choice: list[np.ndarray] = [np.empty(0, dtype=np.intp)] * horizon
     value_next = np.zeros(0)
     for k in range(horizon - 1, -1, -1):

@@ -21,7 +21,7 @@ NO_SUCCESS = 5
 
 
 def round_half_up(x: float) -> int:
-    return int(math.floor(x + 0.5))
+    return math.floor(x + 0.5)
 
 
 def _is_half(x: float) -> bool:

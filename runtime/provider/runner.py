@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +51,7 @@ from runtime.provider.scenario import LoadedScenario
 from runtime.provider.story import StoryPart
 from runtime.robots.port import Robot, RobotLinkError
 from runtime.screens.port import Screens
+from runtime.session.contracts import Outcome, SessionParts
 from runtime.session.wizard_control import Key, SimulatedOperator, input_record
 
 # The storytelling wizard's keys (README, "The wizard console").
@@ -120,7 +121,7 @@ class ActiveTrial:
 class Step:
     phase: str
     name: str
-    run: Callable[[], Awaitable[None]]
+    run: Callable[[], Coroutine[Any, Any, None]]
     instances: list[TaskInstance] = field(default_factory=list)
 
 
@@ -193,7 +194,7 @@ class StorytellingRunner:
             if cfg.assessment.first_screen == "counterbalanced"
             else cfg.assessment.first_screen
         )
-        for i, (part, screen) in enumerate(zip(parts[:n_assess], assessment_screens(n_assess, first))):
+        for i, (part, screen) in enumerate(zip(parts[:n_assess], assessment_screens(n_assess, first), strict=True)):
             steps.append(self._part_step("assessment", i + 1, part, "assess", screen))
         if cfg.theme.before_main and n_main:
             steps.append(Step("theme", "theme", self._theme))
@@ -218,7 +219,7 @@ class StorytellingRunner:
         return Step(phase, f"{phase} part {index} ({part.id})", run, [jatt, name])
 
     # --- running -------------------------------------------------------------------------------------
-    async def run(self) -> str:
+    async def run(self) -> Outcome:
         """Run every step; return "finished" or "aborted" (errors propagate)."""
         self.bus.publish(
             SESSION, {"kind": "start", "participant": self.participant, "steps": [s.name for s in self._steps]}
@@ -620,7 +621,8 @@ class StorytellingRunner:
         action = asyncio.create_task(self.scales[inst.task].perform(level, ctx))
         record: dict[str, Any] = {**base, "mode": inst.mode, "screen": inst.screen, "t_start": active.t_start}
         try:
-            await asyncio.wait({action, active.success}, return_when=asyncio.FIRST_COMPLETED)
+            first: set[asyncio.Future[None] | asyncio.Future[float]] = {action, active.success}
+            await asyncio.wait(first, return_when=asyncio.FIRST_COMPLETED)
             if action.done() and not active.success.done():
                 action.result()  # a robot failure surfaces here
                 record["action_done"] = done_at = self.clock.now()
@@ -628,7 +630,8 @@ class StorytellingRunner:
                 self.bus.publish(TASK_PROGRESS, {**base, "kind": "action_done", "deadline": deadline})
                 timer = asyncio.create_task(self.clock.sleep_until(deadline))
                 try:
-                    await asyncio.wait({timer, active.success}, return_when=asyncio.FIRST_COMPLETED)
+                    then: set[asyncio.Future[None] | asyncio.Future[float]] = {timer, active.success}
+                    await asyncio.wait(then, return_when=asyncio.FIRST_COMPLETED)
                 finally:
                     timer.cancel()
             succeeded = active.success.done()

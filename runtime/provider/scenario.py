@@ -56,9 +56,13 @@ class Assessment(Strict):
     first_screen: Literal["counterbalanced", "left", "right"] = "counterbalanced"
 
 
+def _default_modes() -> list[MainMode]:
+    return ["therapy", "explore"]
+
+
 class Main(Strict):
     parts: int = Field(default=8, ge=0, le=100, description="how many story parts after the assessment")
-    modes: list[MainMode] = Field(default_factory=lambda: ["therapy", "explore"], min_length=1)
+    modes: list[MainMode] = Field(default_factory=_default_modes, min_length=1)
     first_mode: Literal["counterbalanced"] | MainMode = "counterbalanced"
     max_same_screen_in_a_row: int = Field(default=2, ge=1)
     params: str | None = Field(default=None, description="planning parameter file for mode 'optimal'")

@@ -13,7 +13,6 @@ import asyncio
 import functools
 import json
 import math
-from collections.abc import Callable
 from importlib import resources
 from typing import Any
 
@@ -21,8 +20,7 @@ import numpy as np
 
 from runtime.core.bus import EventBus
 from runtime.core.events import TASK_PROGRESS, WIZARD_PROMPT, Event
-
-Press = Callable[..., Any]  # press(action, *, source, value=None)
+from runtime.session.wizard_control import Press
 
 DURING_ACTION_SHARE = 0.25  # share of successes that come while the robot still acts
 MIN_RESPONSE_S = 0.3

@@ -45,8 +45,10 @@ class ReceiverProfile:
 
 def parse_profile_spec(text: str, *, where: str = "--profile") -> ProfileSpec:
     spec = text.strip()
-    if spec in ("random", "customisations"):
-        return ProfileSpec(kind=spec, text=spec)  # type: ignore[arg-type]
+    if spec == "random":
+        return ProfileSpec(kind="random", text=spec)
+    if spec == "customisations":
+        return ProfileSpec(kind="customisations", text=spec)
     if spec.startswith("sampled:"):
         from runtime.adossim.dbmms import parse_sampled_profile
 

@@ -36,10 +36,10 @@ import asyncio
 import contextlib
 import json
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, TextIO, TypeVar
 
 import numpy as np
 
@@ -58,11 +58,12 @@ from runtime.receiver.scripts import load_perception_script
 from runtime.receiver.training import FEATURE_NAMES, SimulatedTrainee, TrainingLog, feedback_text
 from runtime.robots.perception import PERCEPTION_KINDS
 from runtime.robots.port import RobotLinkError
-from runtime.session.contracts import SessionParts
+from runtime.session.contracts import Outcome, SessionParts
 from runtime.session.wizard_control import Key, SimulatedOperator, input_record
 
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort", "mark")
 POLL_S = 0.1
+T = TypeVar("T")
 # What the simulated therapist does in each task: the levels of table 5.1, lowest first.
 THERAPIST_SCALES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("NAME", ("name_therapist", "name_familiar", "touch")),
@@ -199,7 +200,7 @@ class ReceiverRunner:
             self.bus.subscribe(ReceiverConsole())
 
     # --- the session ----------------------------------------------------------------------------------
-    async def run(self) -> str:
+    async def run(self) -> Outcome:
         self.bus.publish(
             SESSION,
             {
@@ -302,8 +303,8 @@ class ReceiverRunner:
         if self._stop.is_set():
             raise _Aborted
         for future in done:
-            if not future.cancelled() and future.exception() is not None:
-                raise future.exception()  # type: ignore[misc]
+            if not future.cancelled() and (error := future.exception()) is not None:
+                raise error
 
     async def _until_resumed(self) -> None:
         """Return at once unless paused; else when the operator resumes (_Aborted on an abort)."""
@@ -355,7 +356,7 @@ class ReceiverRunner:
         while not self._queue.empty():
             self._queue.get_nowait()
 
-    def _spawn(self, coro: Any) -> asyncio.Task[Any]:
+    def _spawn(self, coro: Coroutine[Any, Any, T]) -> asyncio.Task[T]:
         task = asyncio.create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
@@ -476,10 +477,13 @@ class ReceiverRunner:
         self._last_activity = self.clock.now()
         if data.get("kind") == "word":
             self._voice_heard()
-        elif data.get("kind") == "sound" and self.cfg.perception.voice_window_s > 0:
-            if self.recogniser.recognise(data)[0] is not None:  # not plainly a voice or too weak: wait
-                self._hold_sound(data, t)
-                return
+        elif (
+            data.get("kind") == "sound"
+            and self.cfg.perception.voice_window_s > 0
+            and self.recogniser.recognise(data)[0] is not None  # not plainly a voice or too weak: wait
+        ):
+            self._hold_sound(data, t)
+            return
         self._decide(data, t)
 
     def _hold_sound(self, data: dict[str, Any], t: float) -> None:

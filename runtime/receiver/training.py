@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable, Iterable, Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 from runtime.core.bus import EventBus
 from runtime.core.events import TRAINING, WIZARD_PROMPT, Event
+from runtime.session.wizard_control import Press
 
 if TYPE_CHECKING:
     import numpy as np
@@ -119,6 +120,14 @@ def feedback_text(result: Mapping[str, Any]) -> str:
     return f"robot {result['customisation']}: {result['correct']} of {result['total']} right — " + "; ".join(cells)
 
 
+@overload
+def training_report(events: Iterable[Event], *, as_json: Literal[False] = False) -> str: ...
+
+
+@overload
+def training_report(events: Iterable[Event], *, as_json: Literal[True]) -> dict[str, Any]: ...
+
+
 def training_report(events: Iterable[Event], *, as_json: bool = False) -> str | dict[str, Any]:
     """The training part of `nao-session report`: text lines, or a JSON-able dict.
 
@@ -184,7 +193,7 @@ class SimulatedTrainee:
         *,
         accuracy: float,
         delay_s: float,
-        press: Callable[..., bool],
+        press: Press,
         profile_of: Callable[[int], Mapping[str, int]],
         rng: np.random.Generator,
     ) -> None:

@@ -21,9 +21,10 @@ import secrets
 import signal
 import sys
 import time
+import weakref
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
 from runtime.robots.perception import validate_perception
@@ -36,6 +37,11 @@ DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "postu
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
 WATCHDOG_S = 1.0
+
+if TYPE_CHECKING:
+    import zmq.asyncio
+
+    from runtime.core.security import CurveKeys
 
 Sleep = Callable[[float], Awaitable[None]]
 
@@ -107,6 +113,7 @@ class FakeRobotCore:
         self._raw_sleep = sleep
         self.time_scale = time_scale  # < 1 makes every primitive faster (quick real-clock tests)
         self._running: set[asyncio.Task[Any]] = set()
+        self._interrupted: weakref.WeakSet[asyncio.Task[Any]] = weakref.WeakSet()  # cancelled by a safe stop
         self.perception: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
 
     async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -123,8 +130,8 @@ class FakeRobotCore:
             return await self._run(op, args)
         except asyncio.CancelledError:
             self._settle(op)
-            if task is not None and getattr(task, "_fake_robot_interrupt", False):
-                task._fake_robot_interrupt = False  # type: ignore[attr-defined]
+            if task is not None and task in self._interrupted:
+                self._interrupted.discard(task)
                 task.uncancel()
                 return {"status": "interrupted"}
             raise
@@ -188,7 +195,7 @@ class FakeRobotCore:
         """Stop speech and motion; keep standing and stiff (never remove stiffness standing)."""
         for task in list(self._running):
             if task is not asyncio.current_task():
-                task._fake_robot_interrupt = True  # type: ignore[attr-defined]
+                self._interrupted.add(task)
                 task.cancel()
         self.state.speaking = None
         self.state.moving.clear()
@@ -199,8 +206,10 @@ class FakeRobotCore:
             self.state.watchdog_stops += 1
         await asyncio.sleep(0)
 
-    def inject(self, event: dict[str, Any]) -> dict[str, Any]:
-        """Add a perception event (word heard, head touched, sound located) to the robot's world."""
+    def inject(self, event: object) -> dict[str, Any]:
+        """Add a perception event (word heard, head touched, sound located) to the robot's world.
+
+        `event` is checked here (a ValueError names the problem): the server passes on what a client sent."""
         clean = validate_perception(event)
         self.perception.put_nowait(clean)
         return clean
@@ -254,7 +263,7 @@ class FakeRobotServer:
     """Serves a `FakeRobotCore` on a ZeroMQ ROUTER socket (see docs/fake-robot-protocol.md)."""
 
     def __init__(
-        self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: Any = None, time_scale: float = 1.0
+        self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: CurveKeys | None = None, time_scale: float = 1.0
     ) -> None:
         import zmq
         import zmq.asyncio
@@ -422,7 +431,7 @@ class ZmqFakeRobot:
     name = "fake+tcp"
 
     def __init__(
-        self, address: str, *, connect_timeout_s: float = 3.0, curve: Any = None, role: str = "controller"
+        self, address: str, *, connect_timeout_s: float = 3.0, curve: CurveKeys | None = None, role: str = "controller"
     ) -> None:
         self.address = address
         self._connect_timeout = connect_timeout_s
@@ -437,6 +446,7 @@ class ZmqFakeRobot:
         self._welcome: asyncio.Future[dict[str, Any]] | None = None
         self._replies: dict[str, asyncio.Future[dict[str, Any]]] = {}
         self._boot: str | None = None  # the server's boot id: a new one means the robot restarted
+        self._sock: zmq.asyncio.Socket | None = None  # while connected
 
     async def connect(self) -> None:
         import zmq
@@ -469,10 +479,12 @@ class ZmqFakeRobot:
             self._tasks.append(asyncio.create_task(self._heartbeat()))
 
     async def _send(self, message: dict[str, Any]) -> None:
+        assert self._sock is not None, "not connected"
         await self._sock.send(json.dumps(message).encode())
 
     async def _receive(self) -> None:
         while True:
+            assert self._sock is not None, "not connected"
             try:
                 message = json.loads(await self._sock.recv())
             except ValueError:
@@ -579,7 +591,7 @@ class ZmqFakeRobot:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
         self._tasks.clear()
-        if getattr(self, "_sock", None) is not None:
+        if self._sock is not None:
             with contextlib.suppress(Exception):
                 async with asyncio.timeout(0.2):
                     await self._send({"type": "bye"})
@@ -591,13 +603,14 @@ class ZmqFakeRobot:
 # --- the fake robot as its own process (`nao-session fake-robot`) ---------------------------------
 
 
-async def serve(bind: str, watchdog_s: float, curve: Any, time_scale: float) -> int:
+async def serve(bind: str, watchdog_s: float, curve: CurveKeys | None, time_scale: float) -> int:
     """Serve the fake robot on `bind` until SIGINT/SIGTERM (or cancellation); returns the exit code."""
     server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale)
     loop = asyncio.get_running_loop()
     main = asyncio.current_task()
+    assert main is not None  # a coroutine the loop runs is always in a task
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, main.cancel)  # type: ignore[union-attr]
+        loop.add_signal_handler(sig, main.cancel)
     print(f"fake-robot: listening on {bind}", flush=True)
     with contextlib.suppress(asyncio.CancelledError):
         await server.run()

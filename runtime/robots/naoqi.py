@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import re
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from runtime.robots.fake import speech_duration
 from runtime.robots.places import Calibration
@@ -142,7 +143,7 @@ GESTURES: dict[str, list[tuple[float, Pose]]] = {
 
 
 def _mirror(pose: Pose) -> Pose:
-    return tuple(-v if flip else v for v, flip in zip(pose, _MIRRORED))  # type: ignore[return-value]
+    return _pose(*(-v if flip else v for v, flip in zip(pose, _MIRRORED, strict=True)))
 
 
 def arm_call(
@@ -195,7 +196,7 @@ def blink_lists(colour: int, duration_s: float) -> tuple[list[int], list[float]]
 def speech_text(text: str, speed: float) -> str:
     """The text for ALTextToSpeech: backslashes removed (no tag injection), speed as a `\\rspd=` tag."""
     clean = text.replace("\\", " ")
-    percent = int(round(_clamp(speed, (50.0, 200.0))))
+    percent = round(_clamp(speed, (50.0, 200.0)))
     return clean if percent == 100 else f"\\rspd={percent}\\{clean}"
 
 
@@ -278,7 +279,8 @@ async def _join(threads: Sequence[threading.Thread], timeout: float) -> None:
     """Wait (without blocking the loop) for closing threads: libqi aborts the process if the
     interpreter exits while a session is still closing."""
     deadline = time.monotonic() + timeout
-    while any(t.is_alive() for t in threads) and time.monotonic() < deadline:
+    # Polled: a thread's end is not awaitable (and joining it would block the loop).
+    while any(t.is_alive() for t in threads) and time.monotonic() < deadline:  # noqa: ASYNC110
         await asyncio.sleep(0.01)
 
 
@@ -392,7 +394,7 @@ class NaoqiRobot:
             ),
             return_exceptions=True,
         )
-        for name, result in zip(wanted, results):
+        for name, result in zip(wanted, results, strict=True):  # gather: one result per service
             if isinstance(result, BaseException):
                 if name in REQUIRED_SERVICES:
                     raise RobotLinkError(f"service {name} is not available: {result}")
@@ -417,7 +419,7 @@ class NaoqiRobot:
 
     async def _setup_perception(self, link: _Link) -> None:
         keys: dict[str, Callable[[Any], dict[str, Any] | None]] = {
-            key: (lambda value, key=key: touch_event(key, value)) for key in TOUCH_KEYS
+            key: functools.partial(touch_event, key) for key in TOUCH_KEYS
         }
         keys[WORD_KEY] = word_event
         keys[SOUND_KEY] = sound_event
@@ -515,7 +517,7 @@ class NaoqiRobot:
                 link = await self._open_link()
             except RobotLinkError:
                 continue
-            if self._closed:
+            if self._is_closed():  # close() may have run while the link was opening
                 await _close_and_wait(link, 2.0)
                 return
             self._link, self.link_up = link, True
@@ -523,6 +525,11 @@ class NaoqiRobot:
             self._head = None  # where the head points after the outage is unknown
             self._emit({"kind": "link_restored", "address": self.address, "attempts": attempt})
             return
+
+    def _is_closed(self) -> bool:
+        """Whether close() has run; a call, so that it is read afresh after an await (mypy keeps an
+        attribute's narrowing across awaits)."""
+        return self._closed
 
     async def _heartbeat(self) -> None:
         """A frozen robot keeps its TCP connection open: only a call that stops answering shows it."""
@@ -710,6 +717,7 @@ class NaoqiRobot:
         if colour_name not in COLOURS:
             raise ValueError(f"unknown LED colour {colour_name!r} (known: {', '.join(COLOURS)})")
         colour = COLOURS[colour_name]
+        args_of: tuple[object, ...]
         if pattern == "blink":
             rgb, times = blink_lists(colour, float(args.get("duration_s", 1.0)))
             method, args_of, timeout = "fadeListRGB", (rgb, times), times[-1] + CALL_MARGIN_S
@@ -738,7 +746,7 @@ class NaoqiRobot:
             return {"status": "failed", "error": f"the robot did not reach the posture {name}"}
         return {}
 
-    _HANDLERS: dict[str, Callable[..., Any]] = {
+    _HANDLERS: ClassVar[dict[str, Callable[[NaoqiRobot, _Link, dict[str, Any]], Awaitable[dict[str, Any]]]]] = {
         "say": _say,
         "look_at": _look_at,
         "point": _point,

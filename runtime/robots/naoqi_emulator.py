@@ -321,7 +321,8 @@ class ALMotion(_Service):
 
         def settle() -> None:
             with self.nao.lock:
-                self.nao.angles.update({j: float(v) for j, v in zip(joints, finals)})
+                # a client may send fewer or more angles than joints: the emulator sets those it can
+                self.nao.angles.update({j: float(v) for j, v in zip(joints, finals, strict=False)})
 
         return self.nao.activities.start(_max_time(times), joints, on_done=settle)
 

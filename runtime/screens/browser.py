@@ -65,6 +65,7 @@ from runtime.screens.spec import DEFAULT_HOST, DEFAULT_PORT, StoryMedia
 
 if TYPE_CHECKING:
     from aiohttp import web
+    from aiohttp.typedefs import Handler, Middleware
 
 
 TOKEN_ENV = "NAO_SCREENS_TOKEN"
@@ -246,6 +247,7 @@ class BrowserScreens:
         self._runner: web.AppRunner | None = None
         self._echo_n = 0
         self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
+        self._replies: set[asyncio.Task[None]] = set()  # pongs being sent (held so they are not collected)
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -376,10 +378,8 @@ class BrowserScreens:
         public = {k: v for k, v in args.items() if not k.startswith("_")}
         message = {"type": "cmd", "id": command_id, "op": op, "args": public, "restored": restored}
         message["sent_at"] = self.clock.now()
-        try:
+        with contextlib.suppress(ConnectionError, RuntimeError):  # the page is going away; its handler reports it
             await page.ws.send_str(json.dumps(message))
-        except (ConnectionError, RuntimeError):
-            pass  # the page is going away; its handler reports the disconnection
 
     async def _send_preload(self, screen: str, media: list[str]) -> None:
         page = self._pages.get(screen)
@@ -422,11 +422,11 @@ class BrowserScreens:
 
     # --- HTTP and WebSocket handlers --------------------------------------------------------------
     @property
-    def _guard(self) -> Any:
+    def _guard(self) -> Middleware:
         from aiohttp import web
 
         @web.middleware
-        async def guard(request: web.Request, handler: Any) -> web.StreamResponse:
+        async def guard(request: web.Request, handler: Handler) -> web.StreamResponse:
             needs_token = request.path.startswith(("/ws/", "/media/"))
             if (
                 needs_token
@@ -553,7 +553,9 @@ class BrowserScreens:
         kind = message.get("type")
         if kind == "ping":
             reply = {"type": "pong", "page_ms": message.get("page_ms"), "server_ms": self.clock.now() * 1000.0}
-            asyncio.ensure_future(_send_quietly(page, reply))
+            task = asyncio.ensure_future(_send_quietly(page, reply))
+            self._replies.add(task)
+            task.add_done_callback(self._replies.discard)
         elif kind == "echo":
             future = page.echo_waiters.get(int(message.get("n", -1)))
             if future is not None and not future.done():

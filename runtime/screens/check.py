@@ -21,10 +21,13 @@ import signal
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
 from runtime.screens.spec import ScreenSetup, StoryMedia
+
+if TYPE_CHECKING:
+    from runtime.screens.browser import BrowserScreens, EventCollector
 
 DEFAULT_WAIT_S = 300.0
 BLANK_WAIT_S = 2.0  # how long the exit path waits for the pages' black reports
@@ -82,11 +85,11 @@ class _StopOnSignals:
 
     def __init__(self) -> None:
         self.fired: str | None = None
-        self._work: asyncio.Future[Any] | None = None
+        self._work: asyncio.Future[None] | None = None
         self._loop = asyncio.get_running_loop()
         self._installed: list[signal.Signals] = []
 
-    def cancels(self, work: asyncio.Future[Any]) -> asyncio.Future[Any]:
+    def cancels(self, work: asyncio.Future[None]) -> asyncio.Future[None]:
         self._work = work
         if self.fired is not None:
             work.cancel()
@@ -113,7 +116,7 @@ class _StopOnSignals:
 
 
 class _Check:
-    def __init__(self, backend: Any, events: Any, options: CheckOptions) -> None:
+    def __init__(self, backend: BrowserScreens, events: EventCollector, options: CheckOptions) -> None:
         self.backend = backend
         self.events = events
         self.options = options
@@ -159,7 +162,7 @@ class _Check:
             reports = await asyncio.gather(
                 *(self._present(s, "black", {}, "black_shown", BLANK_WAIT_S) for s in screens)
             )
-            self.result.unblanked = [s for s, r in zip(screens, reports) if r is None]
+            self.result.unblanked = [s for s, r in zip(screens, reports, strict=True) if r is None]
 
     async def _present(
         self, screen: str, op: str, args: dict[str, Any], kind: str, timeout: float
@@ -195,7 +198,7 @@ class _Check:
     async def both(self, op: str, args: dict[str, Any], kind: str, label: str | None, quiet: bool = False) -> None:
         reports = await asyncio.gather(*(self.show(s, op, args, kind) for s in ("left", "right")))
         if label is not None and not quiet:
-            self._line(label, dict(zip(("left", "right"), reports)))
+            self._line(label, dict(zip(("left", "right"), reports, strict=True)))
 
     async def clip(self, screens: list[str], media: str, sound: str, duration_s: float) -> None:
         args = {"media": media, "muted": False, "loop": False, "sound": sound, "duration_s": duration_s}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 from collections import deque
+from collections.abc import Callable
 from typing import Any, TextIO
 
 from runtime.core.events import (
@@ -27,7 +28,7 @@ from runtime.core.events import (
 
 
 class SessionStatus:
-    def __init__(self, clock_now: Any) -> None:
+    def __init__(self, clock_now: Callable[[], float]) -> None:
         self._now = clock_now
         self.phase = "—"
         self.task: dict[str, Any] | None = None
@@ -130,7 +131,7 @@ class SessionStatus:
 
 
 def _prompt_text(data: dict[str, Any]) -> str:
-    kind = data["kind"]
+    kind: str = data["kind"]  # a string by the /wizard/prompt schema
     if data.get("text"):  # prompts that carry their own wording (receiver codings, feedback)
         return str(data["text"])
     if kind == "ask_name":

@@ -12,18 +12,20 @@ import asyncio
 import os
 import signal
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
 from runtime.session.console import SessionStatus
-from runtime.session.wizard_control import Key
+from runtime.session.wizard_control import Key, Press
 
-Submit = Callable[..., bool]  # submit(action, *, source, key, value) -> accepted
+if TYPE_CHECKING:
+    from prompt_toolkit.application import Application
+    from prompt_toolkit.key_binding import KeyPressEvent
 
 
 class KeyboardWizard:
     """A full-terminal console; `run()` until `stop()` is called at the end of the session."""
 
-    def __init__(self, status: SessionStatus, submit: Submit, title: str, keymap: tuple[Key, ...]) -> None:
+    def __init__(self, status: SessionStatus, submit: Press, title: str, keymap: tuple[Key, ...]) -> None:
         from prompt_toolkit.application import Application
         from prompt_toolkit.key_binding import KeyBindings
         from prompt_toolkit.layout import HSplit, Layout, Window
@@ -40,12 +42,12 @@ class KeyboardWizard:
         # stop as a SIGINT from outside (robot still and silent, screens black, exit 130).
         bindings.add("c-c")(lambda event: os.kill(os.getpid(), signal.SIGINT))
         body = Window(FormattedTextControl(self._render), wrap_lines=True)
-        self.app: Application[Any] = Application(
+        self.app: Application[None] = Application(
             layout=Layout(HSplit([body])), key_bindings=bindings, full_screen=False, refresh_interval=0.1
         )
 
-    def _handler(self, key: Key) -> Callable[[Any], None]:
-        def handle(event: Any) -> None:
+    def _handler(self, key: Key) -> Callable[[KeyPressEvent], None]:
+        def handle(event: KeyPressEvent) -> None:
             self._submit(key.action, source="keyboard", key=key.label, value=key.value)
 
         return handle

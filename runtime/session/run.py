@@ -20,7 +20,7 @@ import traceback
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -38,6 +38,9 @@ from runtime.screens.factory import make_screen_backend
 from runtime.screens.port import SCREEN_NAMES, ScreenBackend, Screens
 from runtime.session.console import LineConsole, SessionStatus
 from runtime.session.contracts import Runner, SessionOptions, SessionParts
+
+if TYPE_CHECKING:
+    from runtime.viewer.live import RerunView
 
 T = TypeVar("T")
 
@@ -91,10 +94,10 @@ class _Session:
         self.status = SessionStatus(self.clock.now)
         if options.wizard != "simulated":  # only the keyboard wizard's console reads it
             self.bus.subscribe(self.status)
-        self.tasks: list[asyncio.Task[Any]] = []
+        self.tasks: list[asyncio.Task[None]] = []
         self.recorder: McapRecorder | None = None
         self.done = asyncio.Event()
-        self.rerun: Any = None
+        self.rerun: RerunView | None = None
         self.pause: Callable[[str], None] | None = None  # the runner's, once it exists
 
     def metadata(self, backend: str) -> dict[str, str]:
@@ -139,7 +142,7 @@ class _Session:
         task.add_done_callback(self._report_death)
         self.tasks.append(task)
 
-    def _report_death(self, task: asyncio.Task[Any]) -> None:
+    def _report_death(self, task: asyncio.Task[None]) -> None:
         if task.cancelled() or task.exception() is None or self.done.is_set():
             return
         exc = task.exception()
@@ -349,7 +352,9 @@ async def _black_reported(screens: Screens, session: _Session) -> None:
         waiting.discard(event.data.get("screen"))
 
 
-def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task[Any] | None, session: _Session) -> Any:
+def _install_signal_handlers(
+    loop: asyncio.AbstractEventLoop, main: asyncio.Task[object] | None, session: _Session
+) -> Callable[[], None]:
     """SIGINT/SIGTERM end the session through the safe-stop path (a second signal is ignored)."""
     if main is None or session.clock.virtual:
         return lambda: None
@@ -362,7 +367,7 @@ def _install_signal_handlers(loop: asyncio.AbstractEventLoop, main: asyncio.Task
             session.bus.publish(SESSION, {"kind": "warning", "reason": f"{name} received"})
             main.cancel()
 
-    installed = []
+    installed: list[signal.Signals] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, on_signal, sig.name)

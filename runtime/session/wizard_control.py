@@ -9,13 +9,18 @@ runs of either kind.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from runtime.core.events import SESSION, TASK_PROGRESS, Event
 
-Press = Callable[..., Any]  # press(action, *, source, value=None)
+
+class Press(Protocol):
+    """Hands one wizard input to the runner (`Runner.wizard_input`); True if it was accepted."""
+
+    def __call__(
+        self, action: str, *, source: str = "keyboard", key: str | None = None, value: int | None = None
+    ) -> bool: ...
 
 
 @dataclass(frozen=True)

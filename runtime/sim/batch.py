@@ -41,6 +41,8 @@ from runtime.core.errors import UserError
 from runtime.core.events import FEATURE_OF_TASK, TASKS
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from runtime.provider.program import StorytellingProgram
     from runtime.provider.scenario import Scenario
 
@@ -61,7 +63,7 @@ class ProfileDistribution:
     weights: dict[str, tuple[float, ...]]  # task -> probabilities of LEVELS
     text: str = "uniform"
 
-    def draw(self, rng: Any) -> dict[str, int]:
+    def draw(self, rng: np.random.Generator) -> dict[str, int]:
         return {task: int(rng.choice(LEVELS, p=self.weights[task])) for task in TASKS}
 
 
@@ -192,7 +194,7 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
 # --- one child, a chunk of children -------------------------------------------------------
 
 
-def child_seeds(seed: int, index: int) -> tuple[Any, int]:
+def child_seeds(seed: int, index: int) -> tuple[np.random.Generator, int]:
     """Child `index`'s profile generator and session seed, from (seed, index) alone."""
     import numpy as np
 
@@ -230,7 +232,7 @@ def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: in
     )
     result = execute(options)
     facts = result.facts
-    assessed = None
+    assessed: dict[str, int] | None = None
     if facts.profile and facts.profile.get("assessed", True):
         assessed = {k: int(facts.profile[k]) for k in ("RJA", "RNA") if k in facts.profile}
     instances = [{k: inst[k] for k in _INSTANCE_KEYS if k in inst} for inst in facts.instances]
@@ -290,8 +292,10 @@ class SimulationResult:
         """Share of sessions whose assessed feature equals the child's true profile, per feature."""
         out: dict[str, float | None] = {}
         for task, feature in FEATURE_OF_TASK.items():
-            assessed = [c for c in self.children if c.assessed and feature in c.assessed]
-            same = sum(c.assessed[feature] == c.profile[task] for c in assessed)  # type: ignore[index]
+            assessed = [
+                (c.assessed[feature], c.profile[task]) for c in self.children if c.assessed and feature in c.assessed
+            ]
+            same = sum(found == true for found, true in assessed)
             out[feature] = same / len(assessed) if assessed else None
         return out
 

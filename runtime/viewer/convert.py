@@ -113,7 +113,7 @@ class Row:
 def _wall_ns(event: Event, at: float | None = None) -> int:
     """Wall-clock ns of session time `at` (default: the event's own time)."""
     shift = 0.0 if at is None else at - event.t
-    return int(round((event.wall + shift) * 1e9))
+    return round((event.wall + shift) * 1e9)
 
 
 # --- what the screens show --------------------------------------------------------------------------
@@ -201,7 +201,7 @@ def _first_video_frame(path: Path) -> bytes | None:
     try:
         with av.open(str(path)) as container:
             for frame in container.decode(video=0):
-                return _jpeg(frame.to_image())
+                return _jpeg(frame.to_image())  # type: ignore[no-untyped-call]  # av 18's stub leaves to_image unannotated
     except (av.FFmpegError, OSError, ValueError):
         return None
     return None
@@ -354,7 +354,7 @@ class EventConverter:
                 f"{d.get('phase', '?')} #{d.get('index', '?')} starts: {d.get('mode', '?')}, "
                 f"{d.get('screen', '?')} screen, plan {_levels(d.get('plan', []))}"
             )
-            return self._task_rows_style(task) + [self._text(event, f"tasks/{task}/log", text)]
+            return [*self._task_rows_style(task), self._text(event, f"tasks/{task}/log", text)]
         if kind == "trial_started":
             text = f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')} (level {d.get('level', '?')}) starts"
             return [self._text(event, f"tasks/{task}/log", text, "DEBUG")]
@@ -542,7 +542,8 @@ class RerunWriter:
         self.stream.send_recording_name(f"{title} · {metadata.get('session_id', '?')}")
         if metadata:
             values = {k: str(v) for k, v in sorted(metadata.items())}
-            self.stream.send_property("session", rr.AnyValues(**values))  # type: ignore[arg-type]
+            # the flag by name (its default), so that no metadata key can be taken for it
+            self.stream.send_property("session", rr.AnyValues(drop_untyped_nones=True, **values))
         self.write(static_rows)
 
     def write(self, rows: list[Row]) -> None:

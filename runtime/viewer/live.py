@@ -80,7 +80,7 @@ def logged_json() -> json.JSONEncoder:
 
 
 def _log_ns(seconds: float) -> int:
-    return max(0, int(round(seconds * 1e9)))  # the recorder's log and publish times
+    return max(0, round(seconds * 1e9))  # the recorder's log and publish times
 
 
 def encode_logged(event: Event, encoder: json.JSONEncoder | None = None) -> LoggedRecord:
