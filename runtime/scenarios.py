@@ -7,12 +7,13 @@ The one place that knows every kind; the session itself knows none (`runtime.ses
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from runtime.core.errors import UserError
 from runtime.core.validation import read_toml
-from runtime.provider.program import load_storytelling
-from runtime.receiver.program import load_receiver
-from runtime.session.contracts import Program
+
+if TYPE_CHECKING:
+    from runtime.session.contracts import Program
 
 KINDS = ("storytelling", "receiver")
 
@@ -22,10 +23,15 @@ def load_scenario(path: Path) -> Program:
     path = Path(path)
     raw = read_toml(path)
     kind = raw.get("kind", "storytelling")
+    # Each kind's code is imported only when a file of that kind is loaded.
     if kind == "receiver":  # the reversed tasks (robot as a simulated child)
+        from runtime.receiver.program import load_receiver
+
         return load_receiver(path, raw)
     if kind != "storytelling":
         raise UserError(
             f"unknown scenario kind {kind!r}: expected 'storytelling' or 'receiver'", file=path, where="kind"
         )
+    from runtime.provider.program import load_storytelling
+
     return load_storytelling(path, raw)

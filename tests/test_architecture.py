@@ -78,3 +78,19 @@ def test_python_m_runtime_cli_is_the_command() -> None:
     done = subprocess.run([sys.executable, "-m", "runtime.cli", "--version"], capture_output=True, text=True,
                           timeout=60, cwd=REPO)
     assert done.returncode == 0 and done.stdout.startswith("nao-session ")
+
+
+def test_parser_defaults_written_in_the_cli_match_the_library() -> None:
+    """Where a command names a library default without importing the library (start-up time)."""
+    from runtime.cli import robot_commands
+    from runtime.cli.main import build_parser
+    from runtime.robots import fake
+    from runtime.screens.check import CheckOptions
+
+    assert robot_commands.WATCHDOG_DEFAULT_S == fake.WATCHDOG_S
+    check = build_parser()._subparsers._group_actions[0].choices["screens-check"]  # type: ignore[union-attr]
+    helps = {action.option_strings[0]: action.help or "" for action in check._actions if action.option_strings}
+    defaults = CheckOptions()
+    for option, value in (("--pattern-s", defaults.pattern_s), ("--still-s", defaults.still_s),
+                          ("--wait-s", defaults.wait_s)):
+        assert helps[option].endswith(f"(default {value:g})"), (option, helps[option])

@@ -8,8 +8,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from runtime.core.security import README_NAME, generate
-
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     keys = sub.add_parser("keys", help="CURVE keys for ZeroMQ links on a lab network")
@@ -27,6 +25,8 @@ def _usage(parser: argparse.ArgumentParser) -> int:
 
 
 def _generate_command(args: argparse.Namespace) -> int:
+    from runtime.core.security import README_NAME, generate
+
     written = generate(args.dir, force=args.force)
     print(f"wrote {len(written)} files to {args.dir}:")
     for path in written:

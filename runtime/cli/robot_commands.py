@@ -7,16 +7,15 @@ The servers are `runtime.robots.fake.serve` (ZeroMQ) and `runtime.robots.naoqi_e
 from __future__ import annotations
 
 import argparse
-import asyncio
-import os
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
 from runtime.core.errors import UserError
-from runtime.robots.fake import WATCHDOG_S
+
+# The fake robot's own default (runtime.robots.fake.WATCHDOG_S), written here so that building the
+# parser imports no asyncio; tests/test_architecture.py keeps the two equal.
+WATCHDOG_DEFAULT_S = 1.0
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -25,7 +24,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument(
         "--watchdog",
         type=float,
-        default=WATCHDOG_S,
+        default=WATCHDOG_DEFAULT_S,
         help="seconds without the runtime's heartbeat before a safe stop (default %(default)s)",
     )
     p.add_argument("--curve-keys", metavar="DIR", help="require CURVE authentication with keys from DIR")
@@ -52,6 +51,8 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 
 def _fake_robot_command(args: argparse.Namespace) -> int:
+    import asyncio
+
     from runtime.robots.fake import serve
 
     curve = None
@@ -74,6 +75,10 @@ def _naoqi_emulator_command(args: argparse.Namespace) -> int:
         import qi  # noqa: F401
     except ImportError:
         raise UserError("the NAOqi emulator needs the 'qi' package; install nao-session[naoqi]") from None
+    import os
+    import signal
+    import threading
+
     from runtime.robots.naoqi_emulator import serve
 
     if not 0 < args.time_scale <= 100:

@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from runtime.core.errors import UserError
-from runtime.screens.check import DEFAULT_WAIT_S, CheckOptions, CheckResult, check_screens
+
+if TYPE_CHECKING:
+    from runtime.screens.check import CheckResult
 
 EXIT_INTERRUPTED = 130
 
@@ -21,10 +24,11 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p = sub.add_parser("screens-check", help="show the test pattern and play every media file on the screen pages")
     p.add_argument("scenario", type=Path)
     p.add_argument("--screens", default="browser", help="browser[:[HOST:]PORT] as for `run` (default port 8765)")
-    p.add_argument("--pattern-s", type=float, default=5.0, help="seconds the test pattern stays up")
-    p.add_argument("--still-s", type=float, default=2.0, help="seconds each still stays up")
+    # Defaults: runtime.screens.check.CheckOptions (None here: building the parser imports no asyncio).
+    p.add_argument("--pattern-s", type=float, default=None, help="seconds the test pattern stays up (default 5)")
+    p.add_argument("--still-s", type=float, default=None, help="seconds each still stays up (default 2)")
     p.add_argument("--clip-max-s", type=float, default=None, help="cut each clip after this many seconds")
-    p.add_argument("--wait-s", type=float, default=DEFAULT_WAIT_S, help="how long to wait for both pages")
+    p.add_argument("--wait-s", type=float, default=None, help="how long to wait for both pages (default 300)")
     p.set_defaults(handler=_screens_check_command)
 
 
@@ -40,15 +44,16 @@ def _screens_check_command(args: argparse.Namespace) -> int:
             raise UserError("must be between 0 and 3600 seconds", where=option)
     if not args.screens.startswith("browser"):
         raise UserError("the check drives browser pages: use browser[:[HOST:]PORT]", where="--screens")
-    options = CheckOptions(
-        screens=args.screens,
-        pattern_s=args.pattern_s,
-        still_s=args.still_s,
-        clip_max_s=args.clip_max_s,
-        wait_s=args.wait_s,
-    )
     from runtime.core.clock import run_with_clock
     from runtime.scenarios import load_scenario
+    from runtime.screens.check import CheckOptions, check_screens
+
+    given = {"pattern_s": args.pattern_s, "still_s": args.still_s, "wait_s": args.wait_s}
+    options = CheckOptions(
+        screens=args.screens,
+        clip_max_s=args.clip_max_s,
+        **{name: value for name, value in given.items() if value is not None},
+    )
 
     program = load_scenario(args.scenario)
     setup = program.screen_setup()

@@ -14,17 +14,17 @@ from typing import TYPE_CHECKING, Any
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
 from runtime.core.validation import file_at
-from runtime.provider.runner import StorytellingRunner
 from runtime.provider.scenario import LoadedScenario, Scenario, read_storytelling
 from runtime.robots.vocabulary import FALLBACK_VOCABULARY
 from runtime.screens.spec import ScreenSetup
-from runtime.session.contracts import KindOptions, SessionParts
 
 if TYPE_CHECKING:
     from behaviours.action_scales import ActionScale
     from runtime.core.security import CurveKeys
     from runtime.provider.modes import OptimalPlanner
+    from runtime.provider.runner import StorytellingRunner
     from runtime.robots.spec import RobotSpec
+    from runtime.session.contracts import KindOptions, SessionParts
 
 DEFAULT_CHILD_NAME = "friend"  # what the robot calls a child whose name was not given
 PLANNED_TASKS = TASKS
@@ -40,6 +40,8 @@ class StorytellingProgram(LoadedScenario):
         return program
 
     def build_runner(self, parts: SessionParts) -> StorytellingRunner:
+        from runtime.provider.runner import StorytellingRunner  # the runner's behaviours only when a session runs
+
         options = parts.options
         return StorytellingRunner(
             scenario=self,

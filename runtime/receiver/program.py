@@ -13,21 +13,23 @@ from typing import TYPE_CHECKING, Any
 from runtime.core.errors import UserError
 from runtime.core.validation import read_toml
 from runtime.receiver.profiles import profile_spec_for, sample_profile
-from runtime.receiver.runner import ReceiverRunner
 from runtime.receiver.scenario import LoadedReceiverScenario, read_receiver
 from runtime.receiver.scripts import load_perception_script
-from runtime.session.contracts import KindOptions, SessionParts
 
 if TYPE_CHECKING:
     from runtime.core.security import CurveKeys
+    from runtime.receiver.runner import ReceiverRunner
     from runtime.robots.spec import RobotSpec
     from runtime.screens.spec import ScreenSetup
+    from runtime.session.contracts import KindOptions, SessionParts
 
 
 class ReceiverProgram(LoadedReceiverScenario):
     """The loaded scenario, plus what a session of it needs: its runner and its option checks."""
 
     def build_runner(self, parts: SessionParts) -> ReceiverRunner:
+        from runtime.receiver.runner import ReceiverRunner  # the runner's behaviours only when a session runs
+
         return ReceiverRunner(self, parts)
 
     def screen_setup(self) -> ScreenSetup | None:

@@ -13,18 +13,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Protocol
 
-from runtime.core.bus import EventBus
-from runtime.robots.places import Calibration
-from runtime.robots.port import Robot
 from runtime.robots.spec import FAKE_ROBOT, RobotSpec
-from runtime.screens.port import Screens
-from runtime.screens.spec import FAKE_SCREENS, ScreenSetup, ScreensSpec
-from runtime.session.wizard_control import Key
+from runtime.screens.spec import FAKE_SCREENS, ScreensSpec
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # types only: loading a scenario (`validate`) must not start up the engine
     import numpy as np
 
+    from runtime.core.bus import EventBus
     from runtime.core.security import CurveKeys
+    from runtime.robots.places import Calibration
+    from runtime.robots.port import Robot
+    from runtime.screens.port import Screens
+    from runtime.screens.spec import ScreenSetup
+    from runtime.session.wizard_control import Key
 
 ScenarioKind = Literal["storytelling", "receiver"]
 Outcome = Literal["finished", "aborted"]
