@@ -16,8 +16,7 @@ if TYPE_CHECKING:
     from runtime.session.contracts import SessionOptions
     from runtime.session.run import SessionResult
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEMO_SCENARIO = REPO_ROOT / "scenarios" / "storytelling.toml"
+DEMO_SCENARIO = Path("scenarios") / "storytelling.toml"
 SIM_TASKS = TASKS
 DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
 DEMO_RERUN = "save=auto"
@@ -179,12 +178,32 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     )
 
 
+def bundled(relative: Path) -> Path:
+    """A file the project ships (a scenario, a story): from the checkout when run from one, else
+    from `<prefix>/share/nao-session/`, where the wheel installs them (pyproject's data-files)."""
+    import site
+    import sys
+    import sysconfig
+
+    package_root = Path(__file__).resolve().parents[2]  # the checkout, or site-packages
+    installed_under = package_root.parents[2:3]  # site-packages is <prefix>/lib/pythonX.Y/site-packages
+    user_base = [Path(site.USER_BASE)] if site.USER_BASE else []
+    prefixes = (*installed_under, Path(sys.prefix), Path(sysconfig.get_path("data")), *user_base)
+    for base in (package_root, *(prefix / "share" / "nao-session" for prefix in prefixes)):
+        if (base / relative).is_file():
+            return base / relative
+    raise UserError(
+        f"the bundled {relative} is not installed with this copy of nao-session "
+        f"(looked in {package_root} and {sys.prefix}/share/nao-session)"
+    )
+
+
 def _print_result(result: SessionResult, wall_s: float) -> None:
     print(f"session {result.session_id} ({result.outcome}, {wall_s:.2f} s wall time, seed {result.seed})")
     for line in result.facts.summary_lines():
         print(f"  {line}")
     if result.log_path is not None:
-        print(f"log: {result.log_path}")
+        print(f"log: {result.log_path.resolve()}")
 
 
 EXIT_CODES = {"finished": 0, "aborted": 0, "interrupted": 130, "error": 1}
@@ -212,7 +231,7 @@ def _demo_command(args: argparse.Namespace) -> int:
     from runtime.session.run import execute
 
     options = SessionOptions(
-        program=load_scenario(DEMO_SCENARIO),
+        program=load_scenario(bundled(DEMO_SCENARIO)),
         wizard="simulated",
         sim_child={"JATT": 2, "NAME": 3},
         child_name="Alex",
@@ -228,7 +247,7 @@ def _demo_command(args: argparse.Namespace) -> int:
     _print_result(result, time.perf_counter() - started)
     timeline = result.log_path.with_suffix(".rrd") if result.log_path is not None else None
     if options.rerun == DEMO_RERUN and timeline is not None and timeline.exists():
-        print(f"rerun timeline: {timeline} (open it with `rerun {timeline}`)")
+        print(f"rerun timeline: {timeline.resolve()} (open it with `rerun {timeline.resolve()}`)")
     return _exit_code(result)
 
 
