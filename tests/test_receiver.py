@@ -826,3 +826,17 @@ def test_receiver_on_the_naoqi_backend_with_the_emulator(tmp_path: Path) -> None
     assert rs[1].ops("look_at") == [{"yaw": SOUND_AZIMUTH, "pitch": 20.0}]
     spoken = [c for c in emulator.calls() if c["method"] == "say"]
     assert any("Yes?" in str(c["args"]) for c in spoken)
+
+
+def test_browser_screens_on_a_receiver_scenario_is_a_clear_error(tmp_path: Path) -> None:
+    """The reversed tasks have no screens: `--screens browser` is refused before anything starts
+    (it used to end in AttributeError: 'ReceiverProgram' object has no attribute 'story')."""
+    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--screens", "browser", "--log-dir",
+                       str(tmp_path))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert done.stderr.strip() == ("nao-session: error: --screens: receiver scenarios use no screens (the robot "
+                                   "alone plays the child): leave --screens out")
+    assert not list(tmp_path.glob("*.mcap"))
+    fake = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual", "--screens", "fake",
+                       "--profile", "RNA=1,RJA=1,LANG=1,PNT=1", "--log-dir", str(tmp_path), "--quiet")
+    assert fake.returncode == 0, fake.stderr
