@@ -29,6 +29,24 @@ def nao_session(*args: str, timeout: float = 120, **kw: object) -> subprocess.Co
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, **kw)  # type: ignore[call-overload]
 
 
+def nao_session_here(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
+    """The same command line, in this process: for commands that only read files and print
+    (validate, inspect, report), where a new interpreter is not the thing tested. Same exit code
+    and output as `nao_session` (argparse's exit 2 included)."""
+    import contextlib
+    import io
+
+    from runtime.cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess([*CLI, *args], code, out.getvalue(), err.getvalue())
+
+
 class FakeRobotProcess:
     def __init__(self, port: int, *extra: str) -> None:
         self.port = port

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SCENARIOS, STORY, free_port, nao_session
+from conftest import SCENARIOS, STORY, free_port, nao_session, nao_session_here
 
 STORY_DIR = STORY.parent
 
@@ -103,18 +103,18 @@ def assert_clear_error(done, *needles: str) -> None:  # type: ignore[no-untyped-
 def test_malformed_scenario(tmp_path: Path, case: str) -> None:
     edit, where, problem = SCENARIO_CASES[case]
     path = make_scenario(tmp_path, edit)
-    assert_clear_error(nao_session("validate", str(path)), "scenario.toml", where, problem)
+    assert_clear_error(nao_session_here("validate", str(path)), "scenario.toml", where, problem)
 
 
 def test_several_problems_are_all_named(tmp_path: Path) -> None:
     """Short problems share the first line; long ones (or a long file path) follow it, one line each."""
     edit = replace("horizon = 4", 'horizon = 0\nclip_end = "fade"')
-    done = nao_session("validate", str(make_scenario(tmp_path, edit)))
+    done = nao_session_here("validate", str(make_scenario(tmp_path, edit)))
     assert_clear_error(done, "scenario.toml", "timing.horizon: must be at least 1, got 0",
                        "timing.clip_end: must be one of 'hold', 'loop', got 'fade'")
     timing, lines = (replace("horizon = 4\n", 'horizon = 0\nclip_end = "fade"\nhorizont = 4\n'),
                      replace("narration_lines = 1 ", 'narration_lines = "two" '))
-    done = nao_session("validate", str(make_scenario(tmp_path, lambda text: lines(timing(text)))))
+    done = nao_session_here("validate", str(make_scenario(tmp_path, lambda text: lines(timing(text)))))
     assert_clear_error(done, "scenario.toml", "timing.horizon: must be at least 1, got 0",
                        "  timing.narration_lines: must be a whole number, got 'two'",
                        "  timing.clip_end: must be one of 'hold', 'loop', got 'fade'",
@@ -126,7 +126,7 @@ def test_several_problems_are_all_named(tmp_path: Path) -> None:
 def test_malformed_story(tmp_path: Path, case: str) -> None:
     edit, where, problem = STORY_CASES[case]
     path = make_scenario(tmp_path, edit_story=edit)
-    assert_clear_error(nao_session("validate", str(path)), "story.toml", where, problem)
+    assert_clear_error(nao_session_here("validate", str(path)), "story.toml", where, problem)
 
 
 def test_missing_scenario_file(tmp_path: Path) -> None:
@@ -135,13 +135,13 @@ def test_missing_scenario_file(tmp_path: Path) -> None:
 
 
 def test_scenario_is_a_directory(tmp_path: Path) -> None:
-    assert_clear_error(nao_session("validate", str(tmp_path)), "is a directory")
+    assert_clear_error(nao_session_here("validate", str(tmp_path)), "is a directory")
 
 
 def test_scenario_not_utf8(tmp_path: Path) -> None:
     path = tmp_path / "latin1.toml"
     path.write_bytes("title = 'caf\xe9'".encode("latin-1"))
-    assert_clear_error(nao_session("validate", str(path)), "latin1.toml", "not UTF-8")
+    assert_clear_error(nao_session_here("validate", str(path)), "latin1.toml", "not UTF-8")
 
 
 @pytest.mark.parametrize("args, needles", [
@@ -180,11 +180,11 @@ def test_unreachable_fake_robot(tmp_path: Path) -> None:
 def test_inspect_not_a_log(tmp_path: Path) -> None:
     bogus = tmp_path / "notes.mcap"
     bogus.write_text("these are not the logs you are looking for")
-    assert_clear_error(nao_session("inspect", str(bogus)), "notes.mcap", "not a readable MCAP")
-    assert_clear_error(nao_session("inspect", str(tmp_path / "absent.mcap")), "absent.mcap", "no such log")
+    assert_clear_error(nao_session_here("inspect", str(bogus)), "notes.mcap", "not a readable MCAP")
+    assert_clear_error(nao_session_here("inspect", str(tmp_path / "absent.mcap")), "absent.mcap", "no such log")
 
 
 def test_validate_accepts_the_shipped_scenarios() -> None:
     for name in ("storytelling.toml", "smoke.toml"):
-        done = nao_session("validate", str(SCENARIOS / name))
+        done = nao_session_here("validate", str(SCENARIOS / name))
         assert done.returncode == 0 and ": ok" in done.stdout, done.stderr

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SCENARIOS, nao_session
+from conftest import SCENARIOS, nao_session, nao_session_here
 from runtime.planning import oassistme as planning
 from runtime.cli.main import main as cli_main
 from runtime.core.errors import UserError
@@ -222,7 +222,7 @@ def test_report_reads_a_damaged_log_and_says_so(logs: list[Path], tmp_path: Path
     damaged = tmp_path / "cut.mcap"
     data = logs[0].read_bytes()
     damaged.write_bytes(data[: int(len(data) * 0.8)])
-    done = nao_session("report", str(damaged), "--json")
+    done = nao_session_here("report", str(damaged), "--json")
     assert done.returncode == 0, done.stderr
     assert "damaged" in done.stderr and "cut.mcap" in done.stderr
     assert json.loads(done.stdout)["metrics"]  # the intact part still counts
@@ -233,11 +233,11 @@ def test_report_shows_trainee_confusion_matrices(tmp_path: Path) -> None:
                       "--seed", "5", "--log-dir", str(tmp_path), "--quiet")
     assert run.returncode == 0, run.stderr
     (log,) = tmp_path.glob("*.mcap")
-    done = nao_session("report", str(log))
+    done = nao_session_here("report", str(log))
     assert done.returncode == 0, done.stderr
     assert "no task instances" in done.stdout
     assert "confusion matrices" in done.stdout and "training:" in done.stdout
-    as_json = json.loads(nao_session("report", str(log), "--json").stdout)
+    as_json = json.loads(nao_session_here("report", str(log), "--json").stdout)
     (training,) = as_json["training"].values()
     assert set(training["confusion"]) == {"RNA", "RJA", "LANG", "PNT"}
 
@@ -291,5 +291,5 @@ def test_too_few_trials_and_unwritable_outputs_are_user_errors(logs: list[Path],
     assert "cannot write" in capsys.readouterr().err
     assert cli_main(["report", str(logs[0]), "--csv", str(tmp_path / "missing" / "m.csv")]) == 2
     assert "cannot write" in capsys.readouterr().err
-    done = nao_session("report", str(logs[0]), "--json", "--csv", "x.csv")
+    done = nao_session_here("report", str(logs[0]), "--json", "--csv", "x.csv")
     assert done.returncode == 2 and "not allowed with" in done.stderr

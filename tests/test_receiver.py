@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from behaviours.receiver_behaviours import FEATURES, load_behaviours
-from conftest import SCENARIOS, nao_session
+from conftest import SCENARIOS, nao_session, nao_session_here
 from runtime.session.run import execute
 from runtime.core.errors import UserError
 from runtime.core.events import SCHEMAS, Event
@@ -557,15 +557,15 @@ def test_cli_runs_a_scripted_session_and_reports(tmp_path: Path) -> None:
     (path,) = (tmp_path / "logs").glob("*.mcap")
     robots = [d for d in read_log(path).topic("/receiver") if d["kind"] == "customisation"]
     assert robots[0]["profile"] == {"RNA": 1, "RJA": 2, "LANG": 0, "PNT": 3}
-    inspected = nao_session("inspect", str(path))
+    inspected = nao_session_here("inspect", str(path))
     assert inspected.returncode == 0, inspected.stderr
     assert "a receiver-training session" in inspected.stdout and f"`nao-session report {path}`" in inspected.stdout
     assert "phase      task" not in inspected.stdout  # no empty storytelling table
-    as_csv = nao_session("inspect", str(path), "--csv", str(tmp_path / "t.csv"))
+    as_csv = nao_session_here("inspect", str(path), "--csv", str(tmp_path / "t.csv"))
     assert as_csv.returncode == 0, as_csv.stderr
     assert as_csv.stdout.startswith(f"wrote 0 trials to {tmp_path / 't.csv'} (only the header: a receiver-training session")
     assert len((tmp_path / "t.csv").read_text().splitlines()) == 1
-    assert json.loads(nao_session("inspect", str(path), "--json").stdout)["kind"] == "receiver"
+    assert json.loads(nao_session_here("inspect", str(path), "--json").stdout)["kind"] == "receiver"
 
 
 def test_cli_bad_perception_script_exits_2_naming_file_and_line(tmp_path: Path) -> None:
@@ -635,7 +635,7 @@ def test_cli_perception_script_needs_the_fake_robot_and_a_receiver_scenario(tmp_
 
 
 def test_cli_validate_receiver_scenario() -> None:
-    done = nao_session("validate", str(SCENARIO))
+    done = nao_session_here("validate", str(SCENARIO))
     assert done.returncode == 0 and "ok" in done.stdout and "beyond table 5.2" in done.stdout
 
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import pytest
 
-from conftest import SCENARIOS, FakeRobotProcess, free_port, nao_session
+from conftest import SCENARIOS, FakeRobotProcess, free_port, nao_session, nao_session_here
 from runtime.core.clock import run_with_clock
 from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
 from runtime.robots.fake import ZmqFakeRobot
@@ -305,7 +305,7 @@ def receiver_with(tmp_path: Path, phrases: str) -> Path:
 def test_validate_refuses_phrases_the_recogniser_cannot_take(tmp_path: Path, phrases: str, where: str,
                                                              problem: str) -> None:
     bad = receiver_with(tmp_path, phrases)
-    proc = nao_session("validate", str(bad), timeout=60)
+    proc = nao_session_here("validate", str(bad))
     assert proc.returncode == 2, proc.stdout + proc.stderr
     [line] = proc.stderr.strip().splitlines()
     assert line.startswith(f"nao-session: error: {bad}: {where}") and problem in line, line
@@ -320,5 +320,5 @@ def test_a_fake_robot_run_refuses_bad_phrases_before_it_starts(tmp_path: Path) -
     [line] = proc.stderr.strip().splitlines()
     assert f"{bad}: phrases.look_at_that[1]: 'snake_case'" in line and "symbols" in line
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())    # no session began
-    good = nao_session("validate", str(SCENARIOS / "receiver_training.toml"), timeout=60)
+    good = nao_session_here("validate", str(SCENARIOS / "receiver_training.toml"))
     assert good.returncode == 0 and ": ok" in good.stdout, good.stderr

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SCENARIOS, STORY, nao_session
+from conftest import SCENARIOS, STORY, nao_session, nao_session_here
 from runtime.core.errors import UserError
 
 RECEIVER = SCENARIOS / "receiver_training.toml"
@@ -85,18 +85,18 @@ BOOLEAN_SCENARIOS = {
 def test_booleans_are_not_numbers_in_scenarios(tmp_path: Path, case: str) -> None:
     extra, expected = BOOLEAN_SCENARIOS[case]
     path = storytelling(tmp_path, extra, assessment_parts="true" if case == "assessment parts" else "1")
-    assert_one_line(nao_session("validate", str(path)), "scenario.toml", expected)
+    assert_one_line(nao_session_here("validate", str(path)), "scenario.toml", expected)
 
 
 def test_whole_numbers_pass_where_decimals_are_expected(tmp_path: Path) -> None:
     path = storytelling(tmp_path, "[timing]\ntrial_timeout_s = 2\n[calibration.child]\nyaw = 0\npitch = 5\n")
-    done = nao_session("validate", str(path))
+    done = nao_session_here("validate", str(path))
     assert done.returncode == 0 and ": ok" in done.stdout, done.stderr
 
 
 def test_booleans_are_not_numbers_in_stories(tmp_path: Path, story_dir: Path) -> None:
     story = story_variant(story_dir, "bool_duration", 'clip_duration_s = ', 'clip_duration_s = true #')
-    done = nao_session("validate", str(storytelling(tmp_path, story=story)))
+    done = nao_session_here("validate", str(storytelling(tmp_path, story=story)))
     assert_one_line(done, "bool_duration.toml: parts[0].clip_duration_s: must be a number, got true")
 
 
@@ -105,7 +105,7 @@ def test_booleans_are_not_numbers_in_stories(tmp_path: Path, story_dir: Path) ->
     ("[perception]\nmin_confidence = true\n", "perception.min_confidence: must be a number, got true"),
 ])
 def test_booleans_are_not_numbers_in_receiver_scenarios(tmp_path: Path, extra: str, expected: str) -> None:
-    assert_one_line(nao_session("validate", str(receiver(tmp_path, extra))), "receiver.toml", expected)
+    assert_one_line(nao_session_here("validate", str(receiver(tmp_path, extra))), "receiver.toml", expected)
 
 
 # --- 2. messages: every problem, plain words ---------------------------------------------------------
@@ -114,7 +114,7 @@ def test_every_problem_is_named_on_one_line_when_short(tmp_path: Path) -> None:
     path = storytelling(tmp_path, "[timing]\nhorizon = 0\n", session='[session]\nstory = "s.toml"\n')
     # Run from the scenario's folder: the one-line form depends on the message's length, and the
     # temporary folder's path is longer under pytest-xdist.
-    line = assert_one_line(nao_session("validate", path.name, cwd=tmp_path))
+    line = assert_one_line(nao_session_here("validate", path.name, cwd=tmp_path))
     assert "session.title: required key is missing" in line and "timing.horizon: must be at least 1, got 0" in line
 
 
@@ -122,7 +122,7 @@ def test_many_problems_get_a_line_each_after_a_self_contained_first_line(tmp_pat
     extra = ('first_mode = "optimal2"\n[timing]\nhorizon = 0\ntrial_timeout_s = -1\nclip_end = "fade"\n'
              "[calibration]\nchild = 4\n")  # first_mode is in the template's [main]
     path = storytelling(tmp_path, extra, session="session = 3\n")
-    lines = error_lines(nao_session("validate", str(path)))
+    lines = error_lines(nao_session_here("validate", str(path)))
     head, *rest = lines
     assert head.startswith(f"nao-session: error: {path}: session: must be a table with keys title, story")
     assert head.endswith("got 3 (and 5 more problems, below)"), head
@@ -137,19 +137,19 @@ def test_many_problems_get_a_line_each_after_a_self_contained_first_line(tmp_pat
 
 
 def test_unknown_keys_list_the_known_ones(tmp_path: Path) -> None:
-    done = nao_session("validate", str(storytelling(tmp_path, "[timing]\nhorizont = 4\n")))
+    done = nao_session_here("validate", str(storytelling(tmp_path, "[timing]\nhorizont = 4\n")))
     assert_one_line(done, 'timing.horizont: unknown key "horizont" (known: trial_timeout_s, horizon,')
 
 
 def test_story_placeholder_error_quotes_the_text_once(tmp_path: Path, story_dir: Path) -> None:
     story = story_variant(story_dir, "brace", '"This is Pip.",', '"This is {Pip.",')
-    line = assert_one_line(nao_session("validate", str(storytelling(tmp_path, story=story))),
+    line = assert_one_line(nao_session_here("validate", str(storytelling(tmp_path, story=story))),
                            "brace.toml: parts[0].narration[0]: bad placeholder in 'This is {Pip.'")
     assert line.count("This is {Pip.") == 1 and "got" not in line, line
 
 
 def test_profile_default_error_is_not_doubled(tmp_path: Path) -> None:
-    line = assert_one_line(nao_session("validate", str(receiver(tmp_path, '[profile]\ndefault = "RNA=9"\n'))),
+    line = assert_one_line(nao_session_here("validate", str(receiver(tmp_path, '[profile]\ndefault = "RNA=9"\n'))),
                            "profile.default: the value of RNA must be 0, 1, 2 or 3, got '9'")
     assert line.count("got") == 1, line
 
@@ -243,12 +243,12 @@ def test_validate_checks_the_params(tmp_path: Path, case: str) -> None:
     needle = {"no tasks": "p.json: tasks: missing", "unused but broken": "p.json: tasks: missing",
               "no NAME task": "p.json: unknown task 'NAME'", "reward true": "p.json: reward: must be a number"}[case]
     path = with_params(tmp_path, params, modes)
-    assert_one_line(nao_session("validate", str(path)), needle)
+    assert_one_line(nao_session_here("validate", str(path)), needle)
     assert_one_line(nao_session("run", str(path), *SIM, "--log-dir", str(tmp_path)), needle)  # the same, before starting
 
 
 def test_good_params_validate(tmp_path: Path) -> None:
-    done = nao_session("validate", str(with_params(tmp_path, study_params())))
+    done = nao_session_here("validate", str(with_params(tmp_path, study_params())))
     assert done.returncode == 0 and ": ok" in done.stdout, done.stderr
 
 
@@ -257,7 +257,7 @@ def test_simulate_checks_its_params_file_as_validate_checks_the_scenarios(tmp_pa
     """`simulate --params` gets the very error `[main] params` gets, before any session (and worker) starts,
     also when no mode plans with it."""
     path = with_params(tmp_path, {"x": 1}, '["therapy", "optimal"]' if modes else '["therapy", "explore"]')
-    expected = assert_one_line(nao_session("validate", str(path)), f"{tmp_path / 'p.json'}: tasks: missing")
+    expected = assert_one_line(nao_session_here("validate", str(path)), f"{tmp_path / 'p.json'}: tasks: missing")
     record = tmp_path / "logs"
     done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "4", "--jobs", "2",
                        "--params", str(tmp_path / "p.json"), "--record", str(record), *(["--modes", modes] if modes else []))
