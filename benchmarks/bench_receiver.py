@@ -52,7 +52,7 @@ def _script(tmp: Path) -> Path:
 
 
 def _latencies(log_path: Path) -> tuple[list[float], list[float]]:
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
 
     events = read_log(log_path).events
     injected: list[float] = []

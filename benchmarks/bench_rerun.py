@@ -92,7 +92,7 @@ def bench_replay(folder: Path, repeats: int = 5) -> None:
 
 
 def _count_events(log: Path) -> int:
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
 
     return len(read_log(log).events)
 

@@ -457,7 +457,7 @@ def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:
 def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
 
     port = free_port()
     robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()

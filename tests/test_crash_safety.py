@@ -24,7 +24,8 @@ from pathlib import Path
 import pytest
 
 from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port, wait_until
-from runtime.log.recorder import FLUSH_INTERVAL_S, intact_records, read_log
+from runtime.log.writer import FLUSH_INTERVAL_S
+from runtime.log.reader import intact_records, read_log
 
 WITNESS = REPO / "tests" / "_witness_run.py"
 KILLS = 20

@@ -12,7 +12,7 @@ import zmq
 
 from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, nao_session, wait_until
 from runtime.robots.fake import speech_duration
-from runtime.log.recorder import read_log
+from runtime.log.reader import read_log
 
 
 class RawClient:

@@ -25,7 +25,7 @@ from runtime.core.clock import SessionClock, run_with_clock
 from runtime.provider import simulated_child
 from runtime.session.console import LineConsole
 from runtime.core.events import SESSION, TASK_INSTANCE, TASK_PROGRESS, TASK_TRIAL, Event
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions, SessionParts
 from runtime.robots.factory import parse_robot
@@ -224,7 +224,7 @@ def test_nothing_lost_or_duplicated(faulty_session: Any) -> None:
 
 def test_the_name_stays_out_of_a_faulty_sessions_log_and_console(faulty_session: Any) -> None:
     result, _, _, console = faulty_session
-    from runtime.log.recorder import intact_records
+    from runtime.log.reader import intact_records
 
     data = result.log_path.read_bytes()
     records = [repr(vars(r)) for r in intact_records(data, [])]

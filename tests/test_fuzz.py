@@ -389,7 +389,7 @@ def apply_mutation(data: bytes, mutation: tuple[str, int, int, bytes]) -> bytes:
 
 
 def test_read_log_on_mutated_logs_raises_only_user_error(small_log: bytes, tmp_path: Path) -> None:
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
     from runtime.log.recover import recover
 
     path, count = tmp_path / "mutated.mcap", 0

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from conftest import SCENARIOS, nao_session
 from runtime.core.events import PHASE, PROFILE, SCHEMAS, SESSION, TASK_INSTANCE, TASK_TRIAL
-from runtime.log.recorder import INVALID, UNDECODABLE, UNKNOWN_TOPIC, compile_schema, read_log
+from runtime.log.reader import INVALID, UNDECODABLE, UNKNOWN_TOPIC, compile_schema, read_log
 
 WARNING = "nao-session: warning: "
 
@@ -420,7 +420,7 @@ def test_the_compiled_check_covers_more_than_our_schemas_use_and_never_fills_def
 def test_a_schema_that_does_not_compile_is_checked_by_jsonschema_itself(tmp_path: Path) -> None:
     from mcap.records import Schema
 
-    from runtime.log.recorder import LogContents, _LogReader
+    from runtime.log.reader import LogContents, _LogReader
 
     reader = _LogReader(LogContents(path=tmp_path / "x.mcap"))
     reader.channel(1, PHASE, "json", Schema(id=1, data=b"{}", encoding="jsonschema", name="nao_session.phase"))

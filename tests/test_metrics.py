@@ -14,7 +14,7 @@ from runtime.cli.main import main as cli_main
 from runtime.core.errors import UserError
 from runtime.core.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
 from runtime.analysis.metrics import MetricsTable, compute_metrics, format_table
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.analysis.fit_logs import fit_logs, fit_rows
 from runtime.cli.report_commands import simulated_profile
 from runtime.log.inspection import read_logs

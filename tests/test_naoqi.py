@@ -31,7 +31,7 @@ from runtime.robots.naoqi_emulator import read_calls, serve  # noqa: E402
 from runtime.robots.vocabulary import FALLBACK_VOCABULARY, check_vocabulary  # noqa: E402
 from runtime.robots.naoqi import (NaoqiRobot, sound_event,  # noqa: E402
                                  speech_text, word_event)
-from runtime.log.recorder import LogContents, read_log  # noqa: E402
+from runtime.log.reader import LogContents, read_log  # noqa: E402
 from runtime.robots.port import RobotLinkError  # noqa: E402
 from runtime.scenarios import load_scenario  # noqa: E402
 from runtime.session.contracts import SessionOptions  # noqa: E402

@@ -30,7 +30,7 @@ from runtime.receiver.profiles import customisations, parse_profile_spec
 from runtime.receiver.program import load_receiver
 from runtime.robots.factory import parse_robot
 from runtime.session.contracts import KindOptions
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
 from runtime.receiver.training import training_report

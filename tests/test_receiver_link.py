@@ -7,7 +7,7 @@ is frozen or killed in the middle of it; the heartbeat declares the link lost; t
 go or restarted. The session must pause and say why, log the cut response as interrupted (never
 as done), resume once the link is back (the simulated operator presses resume as the operator
 would) and respond again to perception events injected into the robot process over its own
-protocol. Every check reads the MCAP back with `runtime.log.recorder.read_log` and asks the robot
+protocol. Every check reads the MCAP back with `runtime.log.reader.read_log` and asks the robot
 process itself whether it is still and silent.
 
 Plus, in virtual time and deterministic: a response command that fails with RobotLinkError
@@ -32,7 +32,7 @@ import pytest
 from conftest import SCENARIOS, FakeRobotProcess, free_port
 from runtime.core.clock import run_with_clock
 from runtime.core.events import RECEIVER, ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.robots.port import RobotLinkError
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions

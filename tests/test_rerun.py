@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from runtime.core.events import PHASE, ROBOT_COMMAND, SCREEN_EVENT, SESSION, TASK_TRIAL, WIZARD
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 
 REPO = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "runtime.cli.main"]

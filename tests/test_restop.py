@@ -6,7 +6,7 @@ robot-side watchdog, so the fake robot process runs here with its watchdog out o
 a sentence of about 40 s, the heartbeat declares the link lost, SIGCONT brings it back, and a
 follower that commands the robot the moment it hears `link_restored` (as a runner resuming at
 once would) must find the stop sent first. Every check reads the MCAP log back with
-`runtime.log.recorder.read_log` and asks the robot itself (fake robot `state`, emulator state) whether
+`runtime.log.reader.read_log` and asks the robot itself (fake robot `state`, emulator state) whether
 it is silent. The same through libqi against the NAOqi emulator, and through a whole session.
 
 Also here (the other follow-up of the unconfirmed-stop work): a receiver scenario's `[phrases]`
@@ -30,7 +30,7 @@ from conftest import SCENARIOS, FakeRobotProcess, free_port, nao_session, nao_se
 from runtime.core.clock import run_with_clock
 from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SESSION, Event
 from runtime.robots.fake import ZmqFakeRobot
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.robots.port import Robot, RobotLinkError
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions

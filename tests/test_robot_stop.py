@@ -3,7 +3,7 @@
 Against the real fake robot process (`nao-session fake-robot`): a stop it answers is logged
 `done`; a stop sent to a killed process (before or after the heartbeat notices) or cut short by
 the caller is logged `unconfirmed` with the reason, plus a `/session` warning for the wizard
-console. Every check reads the MCAP log back with `runtime.log.recorder.read_log`.
+console. Every check reads the MCAP log back with `runtime.log.reader.read_log`.
 """
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ from runtime.core.bus import EventBus
 from runtime.core.clock import SessionClock, run_with_clock
 from runtime.core.events import ROBOT_COMMAND, ROBOT_EVENT, SCHEMAS, SESSION, TASK_PROGRESS, Event
 from runtime.robots.fake import ZmqFakeRobot
-from runtime.log.recorder import LogContents, McapRecorder, read_log
+from runtime.log.writer import McapRecorder
+from runtime.log.reader import LogContents, read_log
 from runtime.robots.port import STOP_CANCELLED, Robot
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from runtime.core.clock import SessionClock
-from runtime.log.recorder import read_log
+from runtime.log.reader import read_log
 from runtime.screens.port import waiting_text
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
 from tests.test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, VIEW, browser_test

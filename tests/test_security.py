@@ -293,7 +293,7 @@ def test_the_fake_robot_listens_on_loopback_only() -> None:
 
 def everything_in(log_path: Path) -> bytes:
     """The log's bytes on disk plus every record decompressed (chunks are zstd)."""
-    from runtime.log.recorder import intact_records
+    from runtime.log.reader import intact_records
 
     data = log_path.read_bytes()
     parts = [data]

@@ -14,7 +14,7 @@ from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
 from runtime.provider.modes import therapy_plan
 from runtime.provider.assessment import NO_SUCCESS, estimate_feature
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
 

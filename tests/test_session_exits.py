@@ -13,7 +13,7 @@ from typing import Any
 
 from conftest import CLI, REPO, SCENARIOS, wait_until
 
-from runtime.log.recorder import read_log
+from runtime.log.reader import read_log
 from runtime.session.run import _off_the_loop
 
 

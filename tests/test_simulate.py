@@ -16,7 +16,7 @@ from conftest import SCENARIOS, nao_session
 from runtime.cli.main import main as cli_main
 from runtime.core.clock import VirtualTimeLoop
 from runtime.core.errors import UserError
-from runtime.log.recorder import read_log
+from runtime.log.reader import read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
 from runtime.session.run import run_session

@@ -15,7 +15,7 @@ import pytest
 from conftest import SCENARIOS
 from runtime.session.run import execute
 from runtime.core.events import TASK_PROGRESS, Event
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions, SessionParts
 

@@ -38,7 +38,7 @@ def test_demo_runs_from_an_installed_wheel_outside_the_checkout(tmp_path: Path) 
     where = subprocess.run([str(env / "bin" / "python"), "-c", "import runtime; print(runtime.__file__)"],
                            cwd=elsewhere, capture_output=True, text=True, timeout=60)
     assert where.stdout.strip().startswith(str(site)), "the demo ran the installed copy"
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
 
     metadata = read_log(log).metadata["session"]
     assert metadata["scenario_path"].startswith(str(env / "share" / "nao-session" / "scenarios"))

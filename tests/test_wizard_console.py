@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO, SCENARIOS, wait_until
-from runtime.log.recorder import read_log
+from runtime.log.reader import read_log
 
 pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 

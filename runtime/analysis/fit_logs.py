@@ -27,7 +27,7 @@ from runtime.core.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TR
 
 if TYPE_CHECKING:
     from runtime.analysis.fitting import FitResult
-    from runtime.log.recorder import LogContents
+    from runtime.log.reader import LogContents
 
 FIT_OUTCOMES = ("success", "timeout")  # aborted trials were interrupted, not answered
 DEFAULT_FIT_MODES = ("explore",)  # the thesis fitted on Explore-mode trials (§3.5.2)

@@ -30,7 +30,7 @@ def add_inspect(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 def _inspect_command(args: argparse.Namespace) -> int:
     from runtime.log.inspection import as_json, is_receiver_session, load, receiver_note, table, write_csv
-    from runtime.log.recorder import printable
+    from runtime.log.reader import printable
 
     contents, facts = load(args.log)
     if args.json:

@@ -28,7 +28,7 @@ from runtime.core.errors import UserError
 from runtime.core.events import TASK_INSTANCE, TRAINING
 
 if TYPE_CHECKING:
-    from runtime.log.recorder import LogContents
+    from runtime.log.reader import LogContents
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -211,7 +211,7 @@ def _training_lines(logs: Sequence[LogContents]) -> list[str]:
 
 def _report_command(args: argparse.Namespace) -> int:
     from runtime.log.inspection import read_logs
-    from runtime.log.recorder import printable
+    from runtime.log.reader import printable
 
     logs = read_logs(args.logs)
     table = MetricsTable()

@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+SCHEMA_PREFIX = "nao_session"  # a topic's schema is named SCHEMA_PREFIX + the topic with dots: nao_session.session
+
 # --- topics -------------------------------------------------------------------------------
 SESSION = "/session"  # start, pause, resume, abort, end, link problems
 PHASE = "/phase"  # greeting, assessment, theme, main, farewell

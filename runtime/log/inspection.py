@@ -15,7 +15,7 @@ from typing import Any
 from runtime.core.errors import UserError
 from runtime.core.events import RECEIVER, TRAINING
 from runtime.core.facts import TRIAL_COLUMNS, SessionFacts
-from runtime.log.recorder import LogContents, read_log
+from runtime.log.reader import LogContents, read_log
 
 
 def receiver_note(path: Path) -> str:
@@ -58,7 +58,7 @@ def read_logs(paths: Sequence[Path]) -> list[LogContents]:
 
 
 def print_warnings(contents: LogContents) -> None:
-    """One stderr line per kind of bad message (runtime.log.recorder.LogContents.warning_lines)."""
+    """One stderr line per kind of bad message (runtime.log.reader.LogContents.warning_lines)."""
     for line in contents.warning_lines():
         print(f"nao-session: warning: {line}", file=sys.stderr)
 

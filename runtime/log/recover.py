@@ -2,7 +2,7 @@
 in runtime.cli.log_commands).
 
 A recorder killed mid-session leaves a file with no footer, no summary and perhaps a torn last
-record. The salvage path of `runtime.log.recorder` (`intact_records`) reads every intact record;
+record. The salvage path of `runtime.log.reader` (`intact_records`) reads every intact record;
 `recover` writes them again, byte for byte (schemas, channels, every message with its
 times, sequence number and data, the metadata, the attachments), into a new, finished MCAP
 with a summary and indexes, then adds a `recovery` metadata record saying what happened. The
@@ -104,7 +104,7 @@ def default_output(source: Path) -> Path:
 
 def recover(source: Path, output: Path | None = None, *, force: bool = False) -> Recovery:
     """Rewrite `source` into `output` (default: SOURCE.recovered.mcap) with every intact record."""
-    from runtime.log.recorder import intact_records, read_log  # here: `--help` reads RECOVERED_SUFFIX without mcap
+    from runtime.log.reader import intact_records, read_log  # here: `--help` reads RECOVERED_SUFFIX without mcap
 
     if source.is_dir():
         raise UserError("is a directory; give the damaged log file (e.g. DIR/NAME.mcap)", file=source)

@@ -31,7 +31,7 @@ from runtime.core.errors import UserError
 from runtime.core.events import SCREEN_EVENT, SESSION
 from runtime.core.facts import SessionFacts
 from runtime.core.security import CurveKeys
-from runtime.log.recorder import McapRecorder, sha256_of
+from runtime.log.writer import McapRecorder, sha256_of
 from runtime.robots.factory import make_robot_backend
 from runtime.robots.port import Robot, RobotBackend, RobotLinkError
 from runtime.screens.factory import make_screen_backend

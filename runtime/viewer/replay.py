@@ -1,7 +1,7 @@
 """A logged session in rerun, through the live view's own code (`runtime/viewer/convert.py`); the
 command `nao-session replay LOG.mcap` is in `runtime/cli/log_commands.py`.
 
-The events are read back with `runtime.log.recorder.read_log` (which salvages what it can from a
+The events are read back with `runtime.log.reader.read_log` (which salvages what it can from a
 log whose writer was killed) and fed to the same `EventConverter` and `RerunWriter` as the live
 view, so a replay shows exactly what the live viewer showed (or would have shown).
 """
@@ -30,7 +30,7 @@ class ReplayResult:
 
 def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect: str | None = None) -> ReplayResult:
     """Replay `log` into an .rrd file and/or a viewer. Raises UserError if nothing can receive it."""
-    from runtime.log.recorder import read_log
+    from runtime.log.reader import read_log
     from runtime.viewer.convert import (
         EventConverter,
         RerunWriter,
@@ -43,7 +43,7 @@ def replay(log: Path, *, save: Path | None = None, spawn: bool = False, connect:
 
     started = time.perf_counter()
     contents = read_log(log)
-    for line in contents.warning_lines():  # bad messages, left out (runtime.log.recorder)
+    for line in contents.warning_lines():  # bad messages, left out (runtime.log.reader)
         print(f"nao-session: warning: {line}", file=sys.stderr)
     targets: list[Target] = [Target("save", path=save)] if save is not None else []
     if spawn:

@@ -1,145 +1,28 @@
-"""The MCAP recorder (a bus subscriber) and the tolerant log reader.
+"""The tolerant log reader: every event of a session log, checked against the log contract.
 
-Writing: one MCAP file per session, one JSON channel per topic with its jsonschema schema,
-`log_time` = the event's session-clock time (ns), `publish_time` = wall clock (ns). The
-scenario and story files are attachments; a `session` metadata record holds the scenario's
-path and sha256, version, seed, participant, clock and robot backend.
-
-Crash safety: MCAP's writer keeps the open chunk in memory, so the recorder closes it
-(`Writer.flush()`) at least every `flush_interval_s` of wall time (default 0.25 s) and also
-every `flush_every` events. Every event is therefore in the file's bytes (the OS page cache,
-which survives a killed process) within 0.25 s of happening; `close()` also fsyncs.
-
-Reading: `read_log()` first tries the seeking reader (needs the footer); if the writer was
-killed it falls back to a streaming read of every intact record and says the log is damaged.
-Either way each message is checked against its topic's schema in runtime.core.events (the log
-contract): undecodable, schema-violating and unknown-topic messages are left out of `events`
-and counted per topic and kind in `problems`; a file that is not a nao-session log at all is a
-UserError (docs/safety.md, "Logs with bad content").
+`read_log()` first tries the seeking reader (needs the footer); if the writer was killed it
+falls back to a streaming read of every intact record (the salvage, also used by `recover`) and
+says the log is damaged. Either way each message is checked against its topic's schema in
+runtime.core.events (the log contract): undecodable, schema-violating and unknown-topic messages
+are left out of `events` and counted per topic and kind in `problems`; a file that is not a
+nao-session log at all is a UserError (docs/safety.md, "Logs with bad content").
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
 import io
 import json
 import math
-import os
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.writer import CompressionType, Writer
+from runtime.core.events import SCHEMA_PREFIX, SCHEMAS, Event
 
-from runtime import __version__
-from runtime.core.events import SCHEMAS, Event
-
-SCHEMA_PREFIX = "nao_session"
-FLUSH_INTERVAL_S = 0.25
-FLUSH_EVERY = 256
 _RECORD_LIMIT = 256 * 1024 * 1024  # refuse absurd record lengths in damaged files
 
-
-def _ns(seconds: float) -> int:
-    return max(0, round(seconds * 1e9))
-
-
-class McapRecorder:
-    """Writes every bus event to an MCAP file, crash-safe within `flush_interval_s`."""
-
-    def __init__(
-        self,
-        path: Path,
-        *,
-        metadata: dict[str, str],
-        attachments: dict[str, Path] | None = None,
-        flush_interval_s: float = FLUSH_INTERVAL_S,
-        flush_every: int = FLUSH_EVERY,
-    ) -> None:
-        self.path = path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 - open for the recorder's life; close() closes it
-        self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"nao-session {__version__}")
-        self._channels: dict[str, int] = {}
-        self._flush_interval = flush_interval_s
-        self._flush_every = flush_every
-        self._unflushed = 0
-        self._last_flush = time.monotonic()
-        self.count = 0
-        self.closed = False
-        self._writer.add_metadata("session", {k: str(v) for k, v in metadata.items()})
-        now = time.time_ns()
-        for name, file in (attachments or {}).items():
-            self._writer.add_attachment(
-                create_time=now, log_time=0, name=name, media_type=_media_type(file), data=file.read_bytes()
-            )
-        self.flush()
-
-    def _channel(self, topic: str) -> int:
-        channel = self._channels.get(topic)
-        if channel is None:
-            schema = SCHEMAS.get(topic, {"type": "object"})
-            name = SCHEMA_PREFIX + topic.replace("/", ".")
-            schema_id = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
-            channel = self._writer.register_channel(topic, "json", schema_id)
-            self._channels[topic] = channel
-        return channel
-
-    def on_event(self, event: Event) -> None:
-        if self.closed:
-            return
-        payload = {"t": event.t, "seq": event.seq, **event.data}
-        self._writer.add_message(
-            self._channel(event.topic),
-            log_time=_ns(event.t),
-            publish_time=_ns(event.wall),
-            data=json.dumps(payload, separators=(",", ":")).encode(),
-            sequence=event.seq,
-        )
-        self.count += 1
-        self._unflushed += 1
-        if self._unflushed >= self._flush_every or time.monotonic() - self._last_flush >= self._flush_interval:
-            self.flush()
-
-    def flush(self) -> None:
-        """Close the open chunk and push it to the OS (survives a killed process)."""
-        if self.closed:
-            return
-        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap 1.6 leaves Writer.flush unannotated
-        self._file.flush()
-        self._unflushed = 0
-        self._last_flush = time.monotonic()
-
-    def tick(self) -> None:
-        """Called periodically by the session: flush if events have waited too long."""
-        if self._unflushed and time.monotonic() - self._last_flush >= self._flush_interval:
-            self.flush()
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self._writer.finish()  # type: ignore[no-untyped-call]  # mcap 1.6 leaves Writer.finish unannotated
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        self.closed = True
-
-
-def _media_type(path: Path) -> str:
-    return {".toml": "application/toml", ".json": "application/json", ".txt": "text/plain"}.get(
-        path.suffix.lower(), "application/octet-stream"
-    )
-
-
-def sha256_of(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-# --- reading --------------------------------------------------------------------------------
 
 UNDECODABLE = "undecodable"
 INVALID = "invalid"
