@@ -152,12 +152,32 @@ def test_scenario_not_utf8(tmp_path: Path) -> None:
     (["--participant", "0"], ("--participant", "positive")),
     (["--clock", "virtual", "--robot", "fake+tcp://127.0.0.1:1"], ("--clock", "virtual time")),
     (["--screens", "projector"], ("--screens", "unknown screens")),
+    # issue 20, bug 1: a negative seed was numpy's traceback
+    (["--seed", "-5"], ("--seed", "from 0 up, got -5")),
+    # issue 20, bug 2: a fake robot address ZeroMQ cannot take was zmq's "Invalid argument" traceback
+    (["--clock", "real", "--robot", "fake+tcp://127.0.0.1"], ("--robot", "bad ZeroMQ address 'fake+tcp://127.0.0.1'")),
+    (["--clock", "real", "--robot", "fake+tcp://127.0.0.1:abc"], ("--robot", "bad port 'abc'")),
+    (["--clock", "real", "--robot", "fake+tcp://999.1.1.1:5590"], ("--robot", "'999.1.1.1'", "not an IPv4 address")),
 ])
 def test_bad_run_options(args: list[str], needles: tuple[str, ...]) -> None:
     done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
                        *args) if "--clock" not in args else \
         nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", *args)
     assert_clear_error(done, *needles)
+
+
+def test_demo_refuses_a_negative_seed(tmp_path: Path) -> None:
+    assert_clear_error(nao_session("demo", "--seed", "-5", "--log-dir", str(tmp_path)), "--seed", "from 0 up")
+    assert not list(tmp_path.glob("*.mcap"))
+
+
+@pytest.mark.parametrize("bind, needles", [
+    ("127.0.0.1:5595", ("--bind", "bad ZeroMQ address '127.0.0.1:5595'", "tcp://HOST:PORT")),
+    ("tcp://999.1.1.1:5595", ("--bind", "'999.1.1.1'", "not an IPv4 address")),
+    ("tcp://127.0.0.1:0", ("--bind", "bad port '0'")),
+])
+def test_fake_robot_refuses_an_address_zmq_cannot_bind(bind: str, needles: tuple[str, ...]) -> None:
+    assert_clear_error(nao_session("fake-robot", "--bind", bind), *needles)
 
 
 def test_virtual_clock_refused_for_a_person() -> None:

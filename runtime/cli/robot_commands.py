@@ -61,7 +61,9 @@ def _fake_robot_command(args: argparse.Namespace) -> int:
 
         curve = CurveKeys.load(args.curve_keys)
     from runtime.core.security import require_curve_off_loopback
+    from runtime.robots.factory import zmq_endpoint
 
+    zmq_endpoint(args.bind, where="--bind", expected="expected tcp://HOST:PORT or ipc://PATH")
     require_curve_off_loopback(args.bind, curve, where="--bind")
     if args.watchdog <= 0:
         raise UserError("must be a positive number of seconds", where="--watchdog")

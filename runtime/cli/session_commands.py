@@ -52,6 +52,12 @@ def check_child_name(name: str | None) -> str | None:
     return name.strip()
 
 
+def check_seed(seed: int | None) -> None:
+    """A seed reproduces a session: any whole number from 0 (numpy's seed sequences take no negative one)."""
+    if seed is not None and seed < 0:
+        raise UserError(f"must be a whole number from 0 up, got {seed}", where="--seed")
+
+
 def check_log_dir(path: Path) -> None:
     """The log folder must exist or be creatable, and be writable, before anything starts."""
     if path.exists() and not path.is_dir():
@@ -126,6 +132,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     if args.participant < 1:
         raise UserError("must be a positive number", where="--participant")
     robot = parse_robot(args.robot)
+    check_seed(args.seed)
     check_log_dir(args.log_dir)
     if args.rerun and args.rerun != "off":
         from runtime.viewer.convert import parse_target
@@ -225,6 +232,7 @@ def _run_command(args: argparse.Namespace) -> int:
 
 
 def _demo_command(args: argparse.Namespace) -> int:
+    check_seed(args.seed)
     check_log_dir(args.log_dir)
     from runtime.scenarios import load_scenario
     from runtime.session.contracts import SessionOptions

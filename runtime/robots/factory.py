@@ -9,6 +9,7 @@ own module here plus its scheme and construction in this file.
 
 from __future__ import annotations
 
+import ipaddress
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -38,14 +39,29 @@ def parse_robot(text: str) -> RobotSpec:
 
 def _zmq(spec: str) -> RobotSpec:
     address = spec.removeprefix("fake+")
+    host, port = zmq_endpoint(address, where="--robot", expected=EXPECTED, given=spec)
+    return RobotSpec("zmq", spec, address=address, host=host, port=port)
+
+
+def zmq_endpoint(address: str, *, where: str, expected: str, given: str = "") -> tuple[str, int]:
+    """`tcp://HOST:PORT` → (host, port), `ipc://PATH` → ("", 0); anything else is the user's
+    mistake, named before ZeroMQ sees it (its own message is a bare "Invalid argument"). `given`:
+    the option as the user wrote it, when it is more than the address."""
+    given = given or address
     if address.startswith("ipc://") and len(address) > len("ipc://"):
-        return RobotSpec("zmq", spec, address=address)
+        return "", 0
     host, sep, port = address.removeprefix("tcp://").rpartition(":")
-    if not address.startswith("tcp://") or not sep or not host.strip("[]"):
-        raise UserError(f"bad fake robot address {spec!r}: {EXPECTED}", where="--robot")
+    host = host.strip("[]")
+    if not address.startswith("tcp://") or not sep or not host:
+        raise UserError(f"bad ZeroMQ address {given!r}: {expected}", where=where)
     if not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise UserError(f"bad port {port!r} in {spec!r}: expected a number 1-65535", where="--robot")
-    return RobotSpec("zmq", spec, address=address, host=host.strip("[]"), port=int(port))
+        raise UserError(f"bad port {port!r} in {given!r}: expected a number 1-65535", where=where)
+    if host.replace(".", "").isdigit():  # meant as an IPv4 address: it must be one
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise UserError(f"{host!r} in {given!r} is not an IPv4 address", where=where) from None
+    return host, int(port)
 
 
 def make_robot_backend(
