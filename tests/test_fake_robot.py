@@ -178,9 +178,10 @@ def test_signal_stops_the_robot_and_closes_the_log(fake_robot: FakeRobotProcess,
 
 
 def test_fake_robot_bad_bind_address(fake_robot: FakeRobotProcess) -> None:
-    for address in ("tcp://127.0.0.1:port", fake_robot.address):  # not a port; already in use
+    for address, problem in (("tcp://127.0.0.1:port", "--bind: bad port 'port'"),  # named before ZeroMQ sees it
+                             (fake_robot.address, "cannot bind")):                # already in use
         done = nao_session("fake-robot", "--bind", address, timeout=30)
-        assert done.returncode == 2 and "cannot bind" in done.stderr and "Traceback" not in done.stderr
+        assert done.returncode == 2 and problem in done.stderr and "Traceback" not in done.stderr
 
 
 def _stuck_robot(address: str, stop: "threading.Event") -> None:

@@ -52,7 +52,15 @@ from runtime.provider.story import StoryPart
 from runtime.robots.port import Robot, RobotLinkError
 from runtime.screens.port import Screens
 from runtime.session.contracts import Outcome, SessionParts
-from runtime.session.wizard_control import Key, SimulatedOperator, input_record
+from runtime.session.wizard_control import (
+    ABORT_ACTIONS,
+    PAUSE_ACTIONS,
+    AbortConfirmation,
+    Key,
+    SimulatedOperator,
+    input_record,
+    pause_or_resume,
+)
 
 # The storytelling wizard's keys (README, "The wizard console").
 KEYMAP: tuple[Key, ...] = (
@@ -176,7 +184,7 @@ class StorytellingRunner:
         self._pause_reason = ""
         self._skip = False
         self._abort = False
-        self._abort_pending = False
+        self._abort_confirmation = AbortConfirmation("press the abort key again (or y) to confirm", self._confirm_abort)
         self.link_up = True
         self._waiting: dict[str, asyncio.Future[Any]] = {}
         self._steps = self._build_steps()
@@ -320,31 +328,16 @@ class StorytellingRunner:
             return False, "unknown action"
         if action == "mark":
             return True, ""
-        if action == "abort":
-            self._abort_pending = True
-            return True, "press the abort key again (or y) to confirm"
-        if action == "confirm_abort":
-            if not self._abort_pending:
-                return False, "no abort to confirm"
-            self._abort = True
-            self._cancel_step()
-            self._resumed.set()
-            return True, ""
-        if action == "cancel_abort":
-            self._abort_pending = False
-            return True, ""
-        if action == "pause":
-            if self._paused.is_set():
-                return False, "already paused"
-            self.request_pause("wizard")
-            return True, ""
-        if action == "resume":
-            if not self._paused.is_set():
-                return False, "not paused"
-            if not self.link_up:
-                return False, "the robot link is down: wait for it to come back"
-            self._resumed.set()
-            return True, ""
+        if action in ABORT_ACTIONS:
+            return self._abort_confirmation.handle(action)
+        if action in PAUSE_ACTIONS:
+            return pause_or_resume(
+                action,
+                paused=self._paused.is_set(),
+                link_up=self.link_up,
+                pause=lambda: self.request_pause("wizard"),
+                resume=self._resumed.set,
+            )
         if self._paused.is_set():
             return False, "session is paused"
         if action == "skip":
@@ -364,6 +357,11 @@ class StorytellingRunner:
             return False, "nothing is waiting for this input"
         future.set_result(value if action == "imitation" else action)
         return True, ""
+
+    def _confirm_abort(self) -> None:
+        self._abort = True
+        self._cancel_step()
+        self._resumed.set()
 
     def request_pause(self, reason: str) -> None:
         if self._paused.is_set():

@@ -59,7 +59,15 @@ from runtime.receiver.training import FEATURE_NAMES, SimulatedTrainee, TrainingL
 from runtime.robots.perception import PERCEPTION_KINDS
 from runtime.robots.port import RobotLinkError
 from runtime.session.contracts import Outcome, SessionParts
-from runtime.session.wizard_control import Key, SimulatedOperator, input_record
+from runtime.session.wizard_control import (
+    ABORT_ACTIONS,
+    PAUSE_ACTIONS,
+    AbortConfirmation,
+    Key,
+    SimulatedOperator,
+    input_record,
+    pause_or_resume,
+)
 
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort", "mark")
 POLL_S = 0.1
@@ -186,7 +194,7 @@ class ReceiverRunner:
         self._held_sound: tuple[dict[str, Any], float, asyncio.TimerHandle] | None = None
         self._end = asyncio.Event()
         self._stop = asyncio.Event()  # abort confirmed: leave now
-        self._abort_pending = False
+        self._abort_confirmation = AbortConfirmation("press y to confirm, n to cancel", self._confirm_abort)
         self._paused = False
         self._pause_reason = ""
         self._resumed = asyncio.Event()  # set while not paused
@@ -687,10 +695,16 @@ class ReceiverRunner:
             return False, "unknown action"
         if action == "mark":
             return True, ""
-        if action in ("abort", "confirm_abort", "cancel_abort"):
-            return self._abort_input(action)
-        if action in ("pause", "resume"):
-            return self._pause_input(action)
+        if action in ABORT_ACTIONS:
+            return self._abort_confirmation.handle(action)
+        if action in PAUSE_ACTIONS:
+            return pause_or_resume(
+                action,
+                paused=self._paused,
+                link_up=self.link_up,
+                pause=lambda: self.request_pause("operator"),
+                resume=self._resume,
+            )
         if action in ("end", "skip"):
             if self.current is None:
                 return False, "no robot customisation is running"
@@ -704,36 +718,17 @@ class ReceiverRunner:
             return False, "a coding is 0, 1, 2 or 3"
         return self._codings.code(value)
 
-    def _abort_input(self, action: str) -> tuple[bool, str]:
-        if action == "abort":
-            self._abort_pending = True
-            return True, "press y to confirm, n to cancel"
-        if action == "cancel_abort":
-            self._abort_pending = False
-            return True, ""
-        if not self._abort_pending:
-            return False, "no abort to confirm"
+    def _confirm_abort(self) -> None:
         self._stop.set()
         if self._response_task is not None:
             self._response_task.cancel()
-        return True, ""
 
-    def _pause_input(self, action: str) -> tuple[bool, str]:
-        if action == "pause":
-            if self._paused:
-                return False, "already paused"
-            self.request_pause("operator")
-            return True, ""
-        if not self._paused:
-            return False, "not paused"
-        if not self.link_up:
-            return False, "the robot link is down: wait for it to come back"
+    def _resume(self) -> None:
         self._paused = False
         self._resumed.set()
         self.bus.publish(SESSION, {"kind": "resume"})
         if self._responding:  # else the next robot's start goes to the idle itself
             self._start_robot_task(self._idle)
-        return True, ""
 
     def request_pause(self, reason: str) -> None:
         if self._paused:

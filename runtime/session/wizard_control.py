@@ -9,6 +9,7 @@ runs of either kind.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -92,3 +93,49 @@ class SimulatedOperator:
             self._press("confirm_abort", source="simulated")
         elif not self._press("resume", source="simulated"):  # refused while the link is down
             self._schedule()
+
+
+ABORT_ACTIONS = ("abort", "confirm_abort", "cancel_abort")
+PAUSE_ACTIONS = ("pause", "resume")
+LINK_DOWN = "the robot link is down: wait for it to come back"
+
+
+class AbortConfirmation:
+    """The two-step abort of every scenario kind: `abort` asks for a confirmation (`prompt` says
+    how), `confirm_abort` then ends the session (`on_confirmed`), `cancel_abort` forgets the request."""
+
+    def __init__(self, prompt: str, on_confirmed: Callable[[], None]) -> None:
+        self.prompt = prompt
+        self.pending = False
+        self._on_confirmed = on_confirmed
+
+    def handle(self, action: str) -> tuple[bool, str]:
+        """One of ABORT_ACTIONS → (accepted, reason), as logged on `/wizard`."""
+        if action == "abort":
+            self.pending = True
+            return True, self.prompt
+        if action == "cancel_abort":
+            self.pending = False
+            return True, ""
+        if not self.pending:
+            return False, "no abort to confirm"
+        self._on_confirmed()
+        return True, ""
+
+
+def pause_or_resume(
+    action: str, *, paused: bool, link_up: bool, pause: Callable[[], None], resume: Callable[[], None]
+) -> tuple[bool, str]:
+    """The wizard's pause and resume, whatever the kind: refused when already in that state, and a
+    resume refused while the robot link is down (the robot must be there, and stopped, first)."""
+    if action == "pause":
+        if paused:
+            return False, "already paused"
+        pause()
+        return True, ""
+    if not paused:
+        return False, "not paused"
+    if not link_up:
+        return False, LINK_DOWN
+    resume()
+    return True, ""
