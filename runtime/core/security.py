@@ -219,18 +219,3 @@ def require_curve_off_loopback(address: str, keys: CurveKeys | None, *, where: s
             f"keys (--curve-keys DIR; make them with `nao-session keys generate DIR`)",
             where=where,
         )
-
-
-def session_keys(options: Any, address: str) -> CurveKeys | None:
-    """The keys for a session's ZeroMQ link: --curve-keys, else the scenario's [security] curve_keys."""
-    keys: CurveKeys | None = None
-    if options.curve_keys:
-        keys = CurveKeys.load(options.curve_keys)
-    else:
-        program = options.scenario
-        security = getattr(getattr(program, "scenario", None), "security", None)
-        relative = getattr(security, "curve_keys", None)
-        if relative:
-            keys = CurveKeys.load(Path(program.path).parent / relative, file=program.path, where="security.curve_keys")
-    require_curve_off_loopback(address, keys, where="--robot")
-    return keys

@@ -463,7 +463,3 @@ def _salvage(data: bytes, reader: _LogReader) -> None:
         elif isinstance(record, Header):
             reader.library = record.library
     contents.damage += "".join(f"; {note}" for note in notes)
-
-
-def iter_events(path: Path) -> Iterator[Event]:
-    yield from read_log(path).events
