@@ -23,7 +23,8 @@ from typing import Any
 import pytest
 
 from runtime.screens.browser import (HEADLESS_CHROMIUM_FLAGS, BrowserScreens, EventCollector, ScreenState,
-                                     audio_for, find_chromium, is_loopback)
+                                     audio_for, find_chromium)
+from runtime.core.security import host_is_loopback
 from runtime.screens.factory import parse_screens_address
 from runtime.core.errors import UserError
 from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
@@ -172,8 +173,8 @@ def test_screens_address_parsing() -> None:
     for bad in ("browser:", "browser:port", "browser:70000", "browserx"):
         with pytest.raises(UserError):
             parse_screens_address(bad)
-    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
-    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
+    assert host_is_loopback("127.0.0.1") and host_is_loopback("::1") and host_is_loopback("localhost")
+    assert not host_is_loopback("0.0.0.0") and not host_is_loopback("192.168.1.20")
 
 
 def test_sound_routing_rules() -> None:

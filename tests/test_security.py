@@ -16,7 +16,7 @@ import pytest
 
 from conftest import SCENARIOS, STORY, FakeRobotProcess, free_port, nao_session
 from runtime.core.errors import UserError
-from runtime.core.security import AUTHORIZED_DIR, README_NAME, CurveKeys, generate, is_loopback
+from runtime.core.security import AUTHORIZED_DIR, README_NAME, CurveKeys, address_is_loopback, generate
 
 CHILD = "Quillon"  # a name that appears nowhere in the story or the code
 
@@ -253,10 +253,10 @@ def test_every_network_endpoint_defaults_to_loopback() -> None:
     for where, action in _all_options(build_parser()):
         if where.split()[-1] in NETWORK_OPTIONS and isinstance(action.default, str) and action.default:
             audited.append(where)
-            assert is_loopback(action.default), f"{where} defaults to {action.default}"
+            assert address_is_loopback(action.default), f"{where} defaults to {action.default}"
     assert any("fake-robot --bind" in a for a in audited)
     assert browser_screens.DEFAULT_HOST == "127.0.0.1"
-    assert is_loopback(rerun_convert.DEFAULT_VIEWER.replace("rerun+http", "tcp").removesuffix("/proxy"))
+    assert address_is_loopback(rerun_convert.DEFAULT_VIEWER.replace("rerun+http", "tcp").removesuffix("/proxy"))
 
 
 @pytest.mark.parametrize("address,loopback", [
@@ -264,7 +264,7 @@ def test_every_network_endpoint_defaults_to_loopback() -> None:
     ("tcp://0.0.0.0:5590", False), ("tcp://*:5590", False), ("tcp://192.168.1.20:5590", False),
     ("tcp://eth0:5590", False), ("tcp://[::]:5590", False)])
 def test_is_loopback(address: str, loopback: bool) -> None:
-    assert is_loopback(address) is loopback
+    assert address_is_loopback(address) is loopback
 
 
 def test_off_loopback_zeromq_needs_keys(tmp_path: Path) -> None:

@@ -373,7 +373,7 @@ def fit_model(
 
 
 @dataclass(frozen=True)
-class FitResult:
+class ClinicFit:
     model: ProfileModel
     table: ClinicTable
     preprocessing: Preprocessing
@@ -407,14 +407,14 @@ class FitResult:
         return lines
 
 
-def fit_csv(path: str | Path, *, seed: int | None = 0) -> FitResult:
+def fit_csv(path: str | Path, *, seed: int | None = 0) -> ClinicFit:
     """Read a clinic CSV, apply §4.2.1's handling, and fit the model (marginals + correlations)."""
     table = read_clinic_csv(path)
     codes, prep = replace_missing(table, seed)
     model = fit_model(
         codes, table.labels, preprocessing=prep.as_json(), source=Path(path).name, synthetic=table.synthetic
     )
-    return FitResult(model, table, prep)
+    return ClinicFit(model, table, prep)
 
 
 def _matrix(value: Any, m: int, path: Path, key: str) -> np.ndarray:

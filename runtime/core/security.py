@@ -199,21 +199,26 @@ def endpoint_host(address: str) -> str:
     return host.strip("[]")
 
 
-def is_loopback(address: str) -> bool:
-    host = endpoint_host(address)
-    if host == "":
-        return True  # ipc://, inproc://: never leaves the machine
+def host_is_loopback(host: str) -> bool:
+    """A host (name or address) that never leaves this machine; '*', an interface name or another
+    host name is reachable from the network."""
     if host == "localhost":
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False  # '*', an interface name, a host name: reachable from the network
+        return False
+
+
+def address_is_loopback(address: str) -> bool:
+    """A ZeroMQ address that never leaves this machine (loopback tcp://, ipc://, inproc://)."""
+    host = endpoint_host(address)
+    return host == "" or host_is_loopback(host)
 
 
 def require_curve_off_loopback(address: str, keys: CurveKeys | None, *, where: str) -> None:
     """A ZeroMQ link that can leave this machine must be authenticated."""
-    if keys is None and not is_loopback(address):
+    if keys is None and not address_is_loopback(address):
         raise UserError(
             f"{address} is reachable from the network: ZeroMQ links off loopback need CURVE "
             f"keys (--curve-keys DIR; make them with `nao-session keys generate DIR`)",

@@ -21,7 +21,7 @@ from runtime.robots.places import Calibration
 MainMode = Literal["therapy", "explore", "optimal"]
 
 
-class SessionSection(Strict):
+class StorytellingSessionSection(Strict):
     title: str = Field(min_length=1)
     story: str = Field(min_length=1, description="path of the story file, relative to the scenario")
     language: str = "English"
@@ -93,7 +93,7 @@ class Security(Strict):
 
 class Scenario(Strict):
     kind: Literal["storytelling"] = "storytelling"
-    session: SessionSection
+    session: StorytellingSessionSection
     timing: Timing = Timing()
     preconditions: Preconditions = Preconditions()
     greeting: Greeting = Greeting()

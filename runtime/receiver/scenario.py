@@ -32,7 +32,7 @@ def normalise_phrase(text: str) -> str:
     return " ".join(re.sub(r"[^\w\s]", " ", text.lower()).split())
 
 
-class SessionSection(Strict):
+class ReceiverSessionSection(Strict):
     title: str = Field(min_length=1)
     language: str = "English"
     speech_speed: float = Field(default=100.0, ge=50, le=200, description="percent of normal TTS speed")
@@ -116,7 +116,7 @@ class BehavioursSection(Strict):
 
 class ReceiverScenario(Strict):
     kind: Literal["receiver"]
-    session: SessionSection
+    session: ReceiverSessionSection
     profile: ProfileSection = ProfileSection()
     people: People = People()
     perception: Perception = Perception()

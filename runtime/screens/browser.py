@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import json
 import math
 import os
@@ -60,6 +59,7 @@ from typing import TYPE_CHECKING, Any
 
 from runtime.core.clock import SessionClock
 from runtime.core.errors import UserError
+from runtime.core.security import host_is_loopback
 from runtime.screens.port import SCREEN_NAMES, SCREEN_OPS
 from runtime.screens.spec import DEFAULT_HOST, DEFAULT_PORT, StoryMedia
 
@@ -123,15 +123,6 @@ def find_chromium() -> str | None:
         if found:
             return found
     return "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def media_kind(media: str) -> str:
@@ -237,7 +228,9 @@ class BrowserScreens:
         self.brightness = brightness
         self.jatt_sound = jatt_sound
         self.announce = announce
-        self.token = None if is_loopback(host) else (token or os.environ.get(TOKEN_ENV) or secrets.token_urlsafe(18))
+        self.token = (
+            None if host_is_loopback(host) else (token or os.environ.get(TOKEN_ENV) or secrets.token_urlsafe(18))
+        )
         self.state: dict[str, ScreenState] = {s: ScreenState() for s in SCREEN_NAMES}
         self._media = media.files
         self._pages: dict[str, _Page] = {}
