@@ -568,6 +568,19 @@ def test_cli_runs_a_scripted_session_and_reports(tmp_path: Path) -> None:
     assert json.loads(nao_session_here("inspect", str(path), "--json").stdout)["kind"] == "receiver"
 
 
+def test_report_prints_the_trainees_confusion_matrices_line_by_line(tmp_path: Path) -> None:
+    """Issue 20, bug 3: the report's training part was one line full of literal \\n."""
+    log = run(tmp_path, "customisations", None, seed=11)
+    done = nao_session_here("report", str(log.path))
+    assert done.returncode == 0, done.stderr
+    assert "\\n" not in done.stdout
+    expected = training_report(log.events)
+    assert isinstance(expected, str) and expected.count("\n") >= 8  # a multi-line report: the matrices
+    lines = done.stdout.splitlines()
+    start = lines.index(f"{log.path}:") + 1
+    assert lines[start:start + len(expected.splitlines())] == expected.splitlines()
+
+
 def test_cli_bad_perception_script_exits_2_naming_file_and_line(tmp_path: Path) -> None:
     script = tmp_path / "bad.jsonl"
     script.write_text('{"t": 0.5, "event": "touch"}\n{"t": 1, "event": "wave"}\n', encoding="utf-8")

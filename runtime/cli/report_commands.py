@@ -204,8 +204,8 @@ def _training_lines(logs: Sequence[LogContents]) -> list[str]:
     for contents in logs:
         if any(e.topic == TRAINING for e in contents.events):
             text = training_report(contents.events)
-            if text:
-                lines += ["", f"{contents.path}:", str(text)]
+            if text:  # line by line: each is escaped for the terminal on its own
+                lines += ["", f"{contents.path}:", *str(text).splitlines()]
     return lines
 
 
