@@ -228,6 +228,36 @@ def test_report_reads_a_damaged_log_and_says_so(logs: list[Path], tmp_path: Path
     assert json.loads(done.stdout)["metrics"]  # the intact part still counts
 
 
+def test_each_session_counts_once_whatever_copies_are_given(logs: list[Path], tmp_path: Path) -> None:
+    """Issue 20, bug 4: `recover` leaves X.recovered.mcap next to X.mcap, so `report logs/*.mcap`
+    counted one session twice (and `fit LOG LOG` too). By session_id, the complete copy is kept."""
+    damaged = tmp_path / "session.mcap"
+    data = logs[0].read_bytes()
+    damaged.write_bytes(data[: int(len(data) * 0.8)])
+    assert nao_session_here("recover", str(damaged)).returncode == 0
+    recovered = tmp_path / "session.recovered.mcap"
+    instances = len(read_log(logs[0]).topic(TASK_INSTANCE))
+    alone = json.loads(nao_session_here("report", str(logs[0]), str(logs[1]), "--json").stdout)
+    done = nao_session_here("report", str(damaged), str(recovered), str(logs[0]), str(logs[0]), str(logs[1]),
+                            "--json")
+    assert done.returncode == 0, done.stderr
+    document = json.loads(done.stdout)
+    assert document["metrics"] == alone["metrics"]            # two sessions, each counted once
+    assert document["logs"] == [str(logs[0]), str(logs[1])]   # the complete copy of the first one
+    skipped = [line for line in done.stderr.splitlines() if "skipped" in line]
+    assert len(skipped) == 3 and all(f"counted once, from {logs[0]}" in line for line in skipped)
+    assert {line.split(" is another copy")[0].removeprefix("nao-session: warning: ") for line in skipped} == \
+        {str(damaged), str(recovered), str(logs[0])}
+    assert sum(r["n"] for r in document["metrics"]) == instances + len(read_log(logs[1]).topic(TASK_INSTANCE))
+    some = [str(p) for p in logs[:30]]
+    once = nao_session_here("fit", *some, "--out", str(tmp_path / "once.json"))
+    twice = nao_session_here("fit", *some, str(logs[0]), "--out", str(tmp_path / "twice.json"))
+    assert once.returncode == 0 and twice.returncode == 0, twice.stderr
+    assert f"{logs[0]} is another copy" in twice.stderr
+    fit_once, fit_twice = (json.loads((tmp_path / name).read_text()) for name in ("once.json", "twice.json"))
+    assert fit_once["tasks"] == fit_twice["tasks"] and "30 log(s)" in fit_twice["source"]
+
+
 def test_report_shows_trainee_confusion_matrices(tmp_path: Path) -> None:
     run = nao_session("run", str(SCENARIOS / "receiver_training.toml"), "--wizard", "simulated", "--clock", "virtual",
                       "--seed", "5", "--log-dir", str(tmp_path), "--quiet")

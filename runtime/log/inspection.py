@@ -40,7 +40,10 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
 
 
 def read_logs(paths: Sequence[Path]) -> list[LogContents]:
-    """Read each log (tolerantly); say on stderr when one is damaged or has bad messages, use the valid rest."""
+    """Read each log (tolerantly); say on stderr when one is damaged or has bad messages, use the
+    valid rest. Each session counts once: copies of one session (the same file given twice, a log
+    and its `recover`ed copy) are told apart by their `session_id`; the complete copy with the
+    most events is kept, and the others are named on stderr as skipped."""
     logs = []
     for path in paths:
         if path.is_dir():
@@ -54,7 +57,27 @@ def read_logs(paths: Sequence[Path]) -> list[LogContents]:
             )
         print_warnings(contents)
         logs.append(contents)
-    return logs
+    return _one_copy_per_session(logs)
+
+
+def _one_copy_per_session(logs: list[LogContents]) -> list[LogContents]:
+    copies: dict[str, list[LogContents]] = {}
+    for contents in logs:
+        session_id = contents.metadata.get("session", {}).get("session_id")
+        copies.setdefault(session_id or f"file:{contents.path}", []).append(contents)
+    kept: list[LogContents] = []
+    for session_id, group in copies.items():
+        best = min(group, key=lambda c: (c.damaged, -len(c.events)))  # first given among equals
+        kept.append(best)
+        for other in group:
+            if other is not best:
+                print(
+                    f"nao-session: warning: {other.path} is another copy of session {session_id} "
+                    f"(counted once, from {best.path}); skipped",
+                    file=sys.stderr,
+                )
+    order = {id(contents): i for i, contents in enumerate(logs)}
+    return sorted(kept, key=lambda contents: order[id(contents)])
 
 
 def print_warnings(contents: LogContents) -> None:
