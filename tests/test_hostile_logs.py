@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,8 +50,10 @@ def bad_trials(n: int, start: float = 10.0, first_seq: int = 900_001) -> list[In
     return [Inject(TASK_TRIAL, payload(start + i, first_seq + i, task=5), start + i, first_seq + i) for i in range(n)]
 
 
-def write_copy(base: Path, out: Path, inject: Sequence[Inject] = ()) -> Path:
-    """`base`'s header, metadata, attachments, schemas, channels and messages, plus `inject`, to `out`."""
+def write_copy(base: Path, out: Path, inject: Sequence[Inject] = (),
+               alter: Callable[[str, bytes], bytes] = lambda name, data: data) -> Path:
+    """`base`'s header, metadata, attachments (through `alter`), schemas, channels and messages,
+    plus `inject`, to `out`: every record with a valid CRC."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
@@ -69,7 +71,7 @@ def write_copy(base: Path, out: Path, inject: Sequence[Inject] = ()) -> Path:
             writer.add_metadata(name, values)
         for a in attachments:
             writer.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name,
-                                  media_type=a.media_type, data=bytes(a.data))
+                                  media_type=a.media_type, data=alter(a.name, bytes(a.data)))
         channels = _Channels(writer, {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()})
         merged = [(m.log_time, m.sequence, topic, "json", None, m.data, m.publish_time) for topic, m in messages]
         merged += [(int(i.at * 1e9), i.seq, i.topic, i.encoding, i.schema, i.data, 0) for i in inject]
@@ -432,3 +434,24 @@ def test_a_schema_that_does_not_compile_is_checked_by_jsonschema_itself(tmp_path
     assert [(p.count, p.sequence, p.detail) for p in reader._problems.values()] == [(2, 2, "")]
     (problem,) = reader.finish().problems
     assert problem.detail == "phase: 3 is not of type 'string'"
+
+
+# --- attachments that are not what the session recorded (issue 20, bug 5) ----------------------------------
+
+def test_an_altered_attachment_is_named_by_every_reader_and_recover_keeps_it_visible(logs: list[Path],
+                                                                                     tmp_path: Path) -> None:
+    def flip(name: str, data: bytes) -> bytes:  # bytes flipped inside the story, its CRC valid again
+        return data.replace(b"Pip", b"Pop", 1) if name == "story.toml" else data
+
+    altered = write_copy(logs[0], tmp_path / "altered.mcap", alter=flip)
+    expected = (f"{altered}: the attached story file story.toml does not match its recorded sha256 "
+                "(the log's copy was altered)")
+    untouched = write_copy(logs[0], tmp_path / "copy.mcap")
+    assert not [w for w in warnings(ok("inspect", str(untouched)).stderr) if "sha256" in w]
+    for args in (("inspect", str(altered)), ("report", str(altered)),
+                 ("replay", str(altered), "--save", str(tmp_path / "view.rrd"))):
+        assert expected in warnings(ok(*args).stderr), args
+    recovered = ok("recover", str(altered))
+    assert "story.toml does not match its recorded sha256" in recovered.stderr and "stays visible" in recovered.stderr
+    copy = tmp_path / "altered.recovered.mcap"
+    assert any("story.toml does not match its recorded sha256" in w for w in warnings(ok("inspect", str(copy)).stderr))

@@ -122,4 +122,9 @@ def _recover_command(args: argparse.Namespace) -> int:
     )
     for note in result.notes:
         print(f"  {note}")
+    for mismatch in result.mismatches:  # copied as found, with the recorded hash: still visible in the copy
+        print(
+            f"nao-session: warning: {result.source}: {mismatch}; copied as it is, the mismatch stays visible",
+            file=sys.stderr,
+        )
     return 0

@@ -11,6 +11,7 @@ nao-session log at all is a UserError (docs/safety.md, "Logs with bad content").
 from __future__ import annotations
 
 import functools
+import hashlib
 import io
 import json
 import math
@@ -95,6 +96,25 @@ class LogContents:
     def left_out(self) -> int:
         return sum(p.count for p in self.problems)
 
+    def attachment_mismatches(self) -> list[str]:
+        """The attached files (scenario, story, behaviours) whose bytes are no longer those the
+        session recorded: the metadata's `<label>_sha256` against the attachment named by
+        `<label>_path` (a CRC only says the bytes were stored as written, not that they are these)."""
+        found = []
+        for key, recorded in self.session.items():
+            label = key.removesuffix("_sha256")
+            if not key.endswith("_sha256") or f"{label}_path" not in self.session:
+                continue
+            name = Path(self.session[f"{label}_path"]).name
+            data = self.attachments.get(name)
+            if data is None:
+                found.append(f"the {label} file {name} is not attached")
+            elif hashlib.sha256(data).hexdigest() != recorded:
+                found.append(
+                    f"the attached {label} file {name} does not match its recorded sha256 (the log's copy was altered)"
+                )
+        return found
+
     def warning_lines(self) -> list[str]:
         """One line per kind of problem (without the `nao-session: warning:` prefix), printable."""
         lines = (
@@ -102,6 +122,7 @@ class LogContents:
             if "session" in self.metadata
             else [f"{self.path}: no 'session' metadata record (session id, participant and seed are unknown)"]
         )
+        lines += [f"{self.path}: {mismatch}" for mismatch in self.attachment_mismatches()]
         return [printable(line) for line in lines + [p.line(self.path) for p in self.problems]]
 
 

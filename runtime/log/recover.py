@@ -31,6 +31,7 @@ class Recovery:
     attachments: int = 0
     notes: list[str] = field(default_factory=list)
     was_damaged: bool = True
+    mismatches: list[str] = field(default_factory=list)  # attachments that no longer match their sha256, kept so
 
 
 class _Rewriter:
@@ -116,7 +117,9 @@ def recover(source: Path, output: Path | None = None, *, force: bool = False) ->
     if output.exists() and not force:
         raise UserError("already exists (use --force to replace it)", file=output)
     before = read_log(source)  # UserError if nothing at all can be read
-    result = Recovery(source=source, output=output, was_damaged=before.damaged)
+    result = Recovery(
+        source=source, output=output, was_damaged=before.damaged, mismatches=before.attachment_mismatches()
+    )
     data = source.read_bytes()
     tmp = output.with_name(output.name + ".part")
     try:
