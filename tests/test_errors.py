@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SCENARIOS, STORY, free_port, nao_session, nao_session_here
+from conftest import REPO, SCENARIOS, STORY, free_port, nao_session, nao_session_here
 
 STORY_DIR = STORY.parent
 
@@ -208,3 +208,24 @@ def test_validate_accepts_the_shipped_scenarios() -> None:
     for name in ("storytelling.toml", "smoke.toml"):
         done = nao_session_here("validate", str(SCENARIOS / name))
         assert done.returncode == 0 and ": ok" in done.stdout, done.stderr
+
+
+@pytest.mark.parametrize("args, needles", [  # issue 20, rough edges
+    (["plan", "--task", "JATT", "--profile", "2", "--horizon", "100000"], ("--horizon", "1..50")),
+    (["run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual", "--child-name", "Ana\nBo"],
+     ("--child-name", "control character")),
+    (["run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual", "--child-name", "a" * 100],
+     ("--child-name", "100 characters", "at most 40")),
+    (["fake-robot", "--time-scale", "0"], ("--time-scale", "greater than 0")),
+])
+def test_rough_edges_are_named(args: list[str], needles: tuple[str, ...], tmp_path: Path) -> None:
+    assert_clear_error(nao_session(*args, "--log-dir", str(tmp_path)) if args[0] == "run" else nao_session(*args),
+                       *needles)
+
+
+def test_profiles_sample_names_total(tmp_path: Path) -> None:
+    model = tmp_path / "clinic.model.json"
+    fitted = nao_session_here("profiles", "fit", str(REPO / "examples" / "synthetic_clinic.csv"), "--out", str(model))
+    assert fitted.returncode == 0, fitted.stderr
+    done = nao_session_here("profiles", "sample", str(model), "--n", "2", "--language", "none", "--total", "200-300")
+    assert_clear_error(done, "--total", "within 0-28")

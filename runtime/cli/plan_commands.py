@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
+from runtime.core.events import MAX_HORIZON
 
 if TYPE_CHECKING:
     from runtime.planning.oassistme import PlanResult, Problem, StudyParams, TaskParams
@@ -132,7 +133,7 @@ def run_plan(args: argparse.Namespace) -> int:
     from runtime.planning import oassistme as planning
 
     study = planning.load_params(args.params)
-    horizon = _int(args.horizon, "--horizon", 1) if args.horizon is not None else study.horizon
+    horizon = _int(args.horizon, "--horizon", 1, MAX_HORIZON) if args.horizon is not None else study.horizon
     reward = (
         _float(args.reward, "--reward", "a number ≥ 0", lambda v: v >= 0) if args.reward is not None else study.reward
     )

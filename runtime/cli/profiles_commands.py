@@ -197,7 +197,10 @@ def _constraint(args: argparse.Namespace) -> tuple[Any, str | None]:
     if args.language is None:
         raise UserError("--total and --severity need --language none|some (which algorithm scores the total)")
     if args.total is not None:
-        return profiles.TotalRange(args.language, *profiles.parse_total_range(args.total)), None
+        try:
+            return profiles.TotalRange(args.language, *profiles.parse_total_range(args.total)), None
+        except UserError as exc:
+            raise UserError(exc.problem, where="--total") from None
     if args.age is None or args.conversion is None:
         raise UserError("--severity needs --age Y and --conversion TABLE.csv")
     if args.language == "auto":

@@ -68,7 +68,7 @@ def _fake_robot_command(args: argparse.Namespace) -> int:
     if args.watchdog <= 0:
         raise UserError("must be a positive number of seconds", where="--watchdog")
     if not 0 < args.time_scale <= 100:
-        raise UserError("must be between 0 and 100", where="--time-scale")
+        raise UserError(f"must be greater than 0 and at most 100, got {args.time_scale:g}", where="--time-scale")
     return asyncio.run(serve(args.bind, args.watchdog, curve, args.time_scale))
 
 
@@ -84,7 +84,7 @@ def _naoqi_emulator_command(args: argparse.Namespace) -> int:
     from runtime.robots.naoqi_emulator import serve
 
     if not 0 < args.time_scale <= 100:
-        raise UserError("must be between 0 and 100", where="--time-scale")
+        raise UserError(f"must be greater than 0 and at most 100, got {args.time_scale:g}", where="--time-scale")
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 DEMO_SCENARIO = Path("scenarios") / "storytelling.toml"
 SIM_TASKS = TASKS
 DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
+CHILD_NAME_MAX = 40  # characters: the robot says it in every NAME prompt
 DEMO_RERUN = "save=auto"
 
 
@@ -49,6 +50,12 @@ def check_child_name(name: str | None) -> str | None:
         raise UserError(
             "is empty: give the child's first name, or leave --child-name out for 'friend'", where="--child-name"
         )
+    if not name.isprintable():  # a newline or a terminal escape would be said, shown and logged
+        raise UserError("has a control character (a newline, a tab, an escape): give the name as it is said",
+                        where="--child-name")
+    if len(name.strip()) > CHILD_NAME_MAX:
+        raise UserError(f"is {len(name.strip())} characters long: a first name has at most {CHILD_NAME_MAX}",
+                        where="--child-name")
     return name.strip()
 
 

@@ -45,6 +45,8 @@ def _obj(required: dict[str, Any], **optional: Any) -> dict[str, Any]:
 # The provider session's two tasks (thesis ch. 2) and the child feature each one assesses.
 TASKS: tuple[str, ...] = ("JATT", "NAME")
 FEATURE_OF_TASK: dict[str, str] = {"JATT": "RJA", "NAME": "RNA"}
+# Trials in one task instance (the horizon T): the study has 4; beyond 50 is a mistake (scenarios, `plan`).
+MAX_HORIZON = 50
 
 TASK_KEYS = {
     "task": {"enum": list(TASKS)},

@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from runtime.core.errors import UserError
+from runtime.core.events import MAX_HORIZON
 from runtime.core.validation import Strict, file_at, validate
 from runtime.provider.story import LoadedStory, load_story
 from runtime.robots.places import Calibration
@@ -31,7 +32,7 @@ class StorytellingSessionSection(Strict):
 
 class Timing(Strict):
     trial_timeout_s: float = Field(default=3.5, gt=0, le=60)
-    horizon: int = Field(default=4, ge=1, le=50)
+    horizon: int = Field(default=4, ge=1, le=MAX_HORIZON)
     name_task_after_s: float = Field(default=5.0, ge=0, le=60)
     clip_end: Literal["hold", "loop"] = "hold"
     black_between_parts_s: float = Field(default=1.0, ge=0, le=10)
