@@ -51,11 +51,13 @@ def check_child_name(name: str | None) -> str | None:
             "is empty: give the child's first name, or leave --child-name out for 'friend'", where="--child-name"
         )
     if not name.isprintable():  # a newline or a terminal escape would be said, shown and logged
-        raise UserError("has a control character (a newline, a tab, an escape): give the name as it is said",
-                        where="--child-name")
+        raise UserError(
+            "has a control character (a newline, a tab, an escape): give the name as it is said", where="--child-name"
+        )
     if len(name.strip()) > CHILD_NAME_MAX:
-        raise UserError(f"is {len(name.strip())} characters long: a first name has at most {CHILD_NAME_MAX}",
-                        where="--child-name")
+        raise UserError(
+            f"is {len(name.strip())} characters long: a first name has at most {CHILD_NAME_MAX}", where="--child-name"
+        )
     return name.strip()
 
 
