@@ -229,3 +229,30 @@ def test_profiles_sample_names_total(tmp_path: Path) -> None:
     assert fitted.returncode == 0, fitted.stderr
     done = nao_session_here("profiles", "sample", str(model), "--n", "2", "--language", "none", "--total", "200-300")
     assert_clear_error(done, "--total", "within 0-28")
+
+
+def test_a_story_folder_and_a_key_file_are_named_as_what_they_are(tmp_path: Path) -> None:
+    """Issue 20, rough edges: `story` naming a folder, and `--curve-keys` naming a file."""
+    scenario = tmp_path / "s.toml"
+    (tmp_path / "mystory").mkdir()
+    scenario.write_text('[session]\ntitle = "t"\nstory = "mystory"\n', encoding="utf-8")
+    assert_clear_error(nao_session_here("validate", str(scenario)), str(scenario), "session.story",
+                       "mystory is a folder", "mystory/story.toml")
+    key_file = tmp_path / "keys.txt"
+    key_file.write_text("not a directory", encoding="utf-8")
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
+                       "fake+tcp://127.0.0.1:5999", "--curve-keys", str(key_file), "--log-dir", str(tmp_path))
+    assert_clear_error(done, "--curve-keys", "is a file")
+
+
+def test_the_summary_says_what_a_sample_of_5_means(tmp_path: Path) -> None:
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+                       "--sim-child", "JATT=4,NAME=4", "--seed", "2", "--quiet", "--log-dir", str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    assert "assessed profile: RJA=5 (samples [5])" in done.stdout   # a child who answered at no level
+    assert "a sample of 5: no success at any level" in done.stdout
+    from runtime.log.reader import read_log
+
+    (log,) = tmp_path.glob("*.mcap")
+    session = read_log(log).metadata["session"]
+    assert Path(session["scenario_path"]).is_absolute() and Path(session["story_path"]).is_absolute()

@@ -13,7 +13,8 @@ from conftest import SCENARIOS, nao_session
 from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
 from runtime.provider.modes import therapy_plan
-from runtime.provider.assessment import NO_SUCCESS, estimate_feature
+from runtime.core.events import NO_SUCCESS
+from runtime.provider.assessment import estimate_feature
 from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions

@@ -47,6 +47,8 @@ TASKS: tuple[str, ...] = ("JATT", "NAME")
 FEATURE_OF_TASK: dict[str, str] = {"JATT": "RJA", "NAME": "RNA"}
 # Trials in one task instance (the horizon T): the study has 4; beyond 50 is a mistake (scenarios, `plan`).
 MAX_HORIZON = 50
+# The level logged for an assessment instance without any success (a profile sample, thesis §2.1.4).
+NO_SUCCESS = 5
 
 TASK_KEYS = {
     "task": {"enum": list(TASKS)},

@@ -10,7 +10,7 @@ from collections import defaultdict
 from collections.abc import Iterable
 from typing import Any
 
-from runtime.core.events import PHASE, PROFILE, SESSION, TASK_INSTANCE, TASK_TRIAL, Event
+from runtime.core.events import NO_SUCCESS, PHASE, PROFILE, SESSION, TASK_INSTANCE, TASK_TRIAL, Event
 
 TRIAL_COLUMNS = (
     "session_id",
@@ -111,6 +111,8 @@ class SessionFacts:
                 f"assessed profile: RJA={self.profile.get('RJA')} (samples {samples.get('RJA')}), "
                 f"RNA={self.profile.get('RNA')} (samples {samples.get('RNA')})"
             )
+            if NO_SUCCESS in (*samples.get("RJA", ()), *samples.get("RNA", ())):
+                lines.append(f"  (a sample of {NO_SUCCESS}: no success at any level of that assessment instance)")
         else:
             lines.append("assessed profile: none (assessment not completed)")
         lines.append(f"outcome: {self.outcome}")

@@ -77,6 +77,12 @@ class CurveKeys:
     ) -> CurveKeys:
         """Read the keys in `directory` (`file`/`where` name where the directory was given)."""
         root = Path(directory)
+        if root.is_file():
+            raise UserError(
+                f"{root} is a file: give the CURVE key directory that `nao-session keys generate` made",
+                file=file,
+                where=where,
+            )
         if not root.is_dir():
             raise UserError(f"CURVE key directory not found: {root}", file=file, where=where)
         keys = cls(directory=root)

@@ -17,8 +17,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-NO_SUCCESS = 5
-
 
 def round_half_up(x: float) -> int:
     return math.floor(x + 0.5)

@@ -34,6 +34,7 @@ from behaviours.storytelling import tell_line
 from runtime.core.bus import EventBus
 from runtime.core.events import (
     FEATURE_OF_TASK,
+    NO_SUCCESS,
     PHASE,
     PROFILE,
     SESSION,
@@ -44,7 +45,7 @@ from runtime.core.events import (
     WIZARD,
     WIZARD_PROMPT,
 )
-from runtime.provider.assessment import NO_SUCCESS, estimate_feature
+from runtime.provider.assessment import estimate_feature
 from runtime.provider.counterbalance import assessment_screens, first_screen, main_screens, mode_order
 from runtime.provider.modes import OptimalPlanner, plan_for
 from runtime.provider.scenario import LoadedScenario

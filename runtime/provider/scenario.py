@@ -145,6 +145,13 @@ def read_storytelling(path: Path, raw: dict[str, Any]) -> tuple[Scenario, Loaded
     _refuse_a_story(raw, path)
     scenario = validate(Scenario, raw, path)
     story_path = file_at(path.parent, scenario.session.story)
+    if story_path is None and (path.parent / scenario.session.story).is_dir():
+        raise UserError(
+            f"{scenario.session.story} is a folder: name its story file (e.g. "
+            f"{Path(scenario.session.story) / 'story.toml'})",
+            file=path,
+            where="session.story",
+        )
     if story_path is None:
         raise UserError(
             f"story file not found: {scenario.session.story} "

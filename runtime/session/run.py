@@ -102,7 +102,7 @@ class _Session:
 
     def metadata(self, backend: str) -> dict[str, str]:
         scenario = self.options.program
-        files = {f"{label}_path": str(path) for label, path in scenario.attachments().items()}
+        files = {f"{label}_path": str(path.resolve()) for label, path in scenario.attachments().items()}
         hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
         return {
             "session_id": self.session_id,
