@@ -256,3 +256,11 @@ def test_the_summary_says_what_a_sample_of_5_means(tmp_path: Path) -> None:
     (log,) = tmp_path.glob("*.mcap")
     session = read_log(log).metadata["session"]
     assert Path(session["scenario_path"]).is_absolute() and Path(session["story_path"]).is_absolute()
+
+
+def test_curve_keys_with_the_in_process_robot_is_refused(tmp_path: Path) -> None:
+    """Issue 20: an option that has no effect is refused, not ignored."""
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+                       "--curve-keys", str(tmp_path), "--log-dir", str(tmp_path))
+    assert_clear_error(done, "--curve-keys", "only a fake robot over ZeroMQ")
+    assert not list(tmp_path.glob("*.mcap"))

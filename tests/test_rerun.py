@@ -377,9 +377,23 @@ def test_replay_into_an_unwritable_place_is_a_user_error(recorded: Recorded, tmp
     (tmp_path / "a-file").write_text("")
     log = recorded.log.path
     run = cli("replay", str(log), "--save", str(tmp_path / "a-file" / "out.rrd"))
-    assert run.returncode == 2 and "cannot write" in run.stderr and "Traceback" not in run.stderr, run.stderr
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr
+    assert f"--save: {tmp_path / 'a-file'} is a file, not a folder for out.rrd" in run.stderr  # issue 20
     wrong = cli("replay", str(log), "--save", str(tmp_path / "out.txt"))
     assert wrong.returncode == 2 and "--save" in wrong.stderr
+    # issue 20: no folder tree is created for a mistyped path; an existing recording needs --force
+    missing = cli("replay", str(log), "--save", str(tmp_path / "no" / "such" / "out.rrd"))
+    assert missing.returncode == 2 and "no folder" in missing.stderr and not (tmp_path / "no").exists()
+    first = cli("replay", str(log), "--save", str(tmp_path / "out.rrd"))
+    assert first.returncode == 0, first.stderr
+    again = cli("replay", str(log), "--save", str(tmp_path / "out.rrd"))
+    assert again.returncode == 2 and "already exists (use --force" in again.stderr
+    assert cli("replay", str(log), "--save", str(tmp_path / "out.rrd"), "--force").returncode == 0
+    session = cli("run", str(REPO / "scenarios" / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+                  "--rerun", f"save={tmp_path / 'nowhere' / 'x.rrd'}", "--log-dir", str(tmp_path / "logs"))
+    assert session.returncode == 2 and "--rerun: no folder" in session.stderr and not (tmp_path / "nowhere").exists()
+    recover_into = cli("recover", str(log), "-o", str(tmp_path))
+    assert recover_into.returncode == 2 and "is a folder: give the file to write" in recover_into.stderr
 
 
 def test_demo_writes_the_rrd_next_to_the_log(tmp_path: Path) -> None:

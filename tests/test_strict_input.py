@@ -261,7 +261,10 @@ def test_simulate_checks_its_params_file_as_validate_checks_the_scenarios(tmp_pa
     record = tmp_path / "logs"
     done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "4", "--jobs", "2",
                        "--params", str(tmp_path / "p.json"), "--record", str(record), *(["--modes", modes] if modes else []))
-    assert assert_one_line(done) == expected
+    if modes:
+        assert assert_one_line(done) == expected
+    else:  # issue 20: an option without effect is refused, not ignored
+        assert_one_line(done, "--params: no mode of this simulation plans with it (modes therapy, explore)")
     assert not list(record.glob("*")), "no session ran"
 
 

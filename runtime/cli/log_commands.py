@@ -65,6 +65,7 @@ def add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="ADDR",
         help="stream to a running viewer (default rerun+http://127.0.0.1:9876/proxy)",
     )
+    p.add_argument("--force", action="store_true", help="replace the --save file if it exists")
     p.set_defaults(handler=_replay_command)
 
 
@@ -78,6 +79,12 @@ def _replay_command(args: argparse.Namespace) -> int:
         save = args.log.with_suffix(".rrd")
     if save is not None and save.suffix.lower() != ".rrd":
         raise UserError(f"the rerun recording should end in .rrd, got {save.name!r}", where="--save")
+    if save is not None:
+        from runtime.viewer.convert import checked_rrd_path
+
+        checked_rrd_path(save, where="--save")
+        if args.save is not None and save.exists() and not args.force:
+            raise UserError("already exists (use --force to replace it)", file=save, where="--save")
     result = replay(args.log, save=save, spawn=args.spawn, connect=args.connect)
     if result.damaged:
         print(
@@ -114,6 +121,12 @@ def add_recover(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _recover_command(args: argparse.Namespace) -> int:
+    if args.output is not None and args.output.is_dir():
+        raise UserError(
+            f"{args.output} is a folder: give the file to write (e.g. "
+            f"{args.output / (args.log.stem + RECOVERED_SUFFIX)})",
+            where="-o",
+        )
     result = recover(args.log, args.output, force=args.force)
     state = "was damaged" if result.was_damaged else "was complete (rewritten anyway)"
     print(

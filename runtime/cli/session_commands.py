@@ -147,6 +147,10 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         from runtime.viewer.convert import parse_target
 
         parse_target(args.rerun, Path("session.mcap"))  # a bad value exits 2 before anything starts
+    if args.curve_keys is not None and robot.kind != "zmq":  # an option without effect is refused, not ignored
+        raise UserError(
+            "only a fake robot over ZeroMQ (--robot fake+tcp://HOST:PORT) uses CURVE keys", where="--curve-keys"
+        )
     screens = parse_screens(args.screens or "fake")
     if args.clock == "virtual" and (args.wizard != "simulated" or not robot.in_process):
         raise UserError(

@@ -181,6 +181,12 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     if spec.params is not None:
         if not spec.params.is_file():
             raise UserError("parameter file not found", file=spec.params, where="--params")
+        if "optimal" not in main["modes"]:  # an option without effect is refused, not ignored
+            raise UserError(
+                f"no mode of this simulation plans with it (modes {', '.join(main['modes'])}): "
+                "add optimal to --modes, or leave --params out",
+                where="--params",
+            )
         main["params"] = str(spec.params.resolve())
     try:
         new_main = Main.model_validate(main)

@@ -644,6 +644,19 @@ def viewer_url(address: str) -> str:
     return f"{scheme}://{parts.hostname}:{port}{parts.path or '/proxy'}"
 
 
+def checked_rrd_path(path: Path, *, where: str) -> Path:
+    """Where an .rrd may be written: into an existing folder (none is created: a mistyped path must
+    not become a new folder tree), and not over a folder."""
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise UserError(f"{parent} is a file, not a folder for {path.name}", where=where)
+    if not parent.is_dir():
+        raise UserError(f"no folder {parent} for {path.name} (create it first)", where=where)
+    if path.is_dir():
+        raise UserError(f"{path} is a folder: give the .rrd file to write", where=where)
+    return path
+
+
 def parse_target(spec: str, log_path: Path | None) -> Target:
     """spawn | connect | connect=ADDR | save=PATH | save=auto (next to the MCAP, same stem, .rrd)."""
     kind, sep, arg = spec.strip().partition("=")
@@ -659,7 +672,7 @@ def parse_target(spec: str, log_path: Path | None) -> Target:
                     where="--rerun",
                 )
             return Target("save", path=log_path.with_suffix(".rrd"))
-        return Target("save", path=Path(arg))
+        return Target("save", path=checked_rrd_path(Path(arg), where="--rerun"))
     raise UserError(
         f"unknown rerun target {spec!r}: expected off, spawn, connect[=ADDR], save=PATH or save=auto", where="--rerun"
     )
@@ -734,7 +747,6 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
         if target.kind == "save":
             assert target.path is not None
             try:
-                target.path.parent.mkdir(parents=True, exist_ok=True)
                 target.path.open("wb").close()  # rerun would only fail later, in set_sinks
             except OSError as exc:
                 problems.append(f"cannot write {target.path} ({exc.strerror or exc})")
