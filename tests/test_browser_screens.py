@@ -340,8 +340,8 @@ def screens_check_with_pages(story: Path, *options: str) -> Iterator[tuple[subpr
                              "--wait-s", "60", *options],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stderr is not None
-        assert "left screen page" in proc.stderr.readline()
+        assert proc.stdout is not None
+        assert "waiting for the left screen page" in proc.stdout.readline()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             pages = [browser.new_page(viewport=VIEW) for _ in range(2)]
@@ -451,6 +451,9 @@ def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:
     assert result.returncode == 2
     assert "the left screen page did not connect within 0.5 s" in result.stderr
     assert "Traceback" not in result.stderr
+    for screen in ("left", "right"):  # issue 20: each page's URL once, not twice in two formats
+        assert result.stdout.count(f"127.0.0.1:{port}/screen/{screen}") == 1, result
+    assert "screen page: http" not in result.stderr  # the session's announcement is not repeated here
 
 
 # --- a whole session with real screens ---------------------------------------------------------------
@@ -467,8 +470,8 @@ def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
                              "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stderr is not None
-        assert "left screen page" in proc.stderr.readline()
+        assert proc.stdout is not None
+        assert "waiting for the left screen page" in proc.stdout.readline()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             for screen in ("left", "right"):

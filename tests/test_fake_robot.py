@@ -1,6 +1,7 @@
 """The fake robot as its own process on a real socket: protocol, whole sessions, safe stop."""
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import subprocess
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 import zmq
 
-from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, nao_session, wait_until
+from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port, nao_session, wait_until
 from runtime.robots.fake import speech_duration
 from runtime.log.reader import read_log
 
@@ -268,3 +269,25 @@ def test_simulated_wizard_resumes_after_the_robot_comes_back(tmp_path: Path) -> 
     assert "link_lost" in kinds and "link_restored" in kinds and "pause" in kinds and "resume" in kinds
     resumes = [w for w in read_log(log_path).topic("/wizard") if w["action"] == "resume" and w["accepted"]]
     assert resumes and resumes[0]["source"] == "simulated"
+
+
+def test_the_fake_robot_says_when_a_runtime_connects_and_leaves() -> None:
+    """Issue 20: `fake-robot` printed nothing when a runtime connected or left."""
+    from runtime.robots.fake import ZmqFakeRobot
+
+    robot = FakeRobotProcess(free_port()).start()
+    try:
+        async def visit() -> None:
+            client = ZmqFakeRobot(robot.address)
+            await client.connect()
+            await client.close()
+
+        asyncio.run(visit())
+        robot.stop()
+        assert robot.proc is not None and robot.proc.stdout is not None
+        out = robot.proc.stdout.read()
+    finally:
+        robot.stop()
+    assert "fake-robot: a runtime connected and controls the robot" in out
+    assert "fake-robot: the runtime left (the robot stays still, silent, standing)" in out
+    assert out.index("connected") < out.index("left")

@@ -396,6 +396,22 @@ def test_replay_into_an_unwritable_place_is_a_user_error(recorded: Recorded, tmp
     assert recover_into.returncode == 2 and "is a folder: give the file to write" in recover_into.stderr
 
 
+def test_spawn_without_a_display_says_so(recorded: Recorded) -> None:
+    """Issue 20: rerun's own log had "DISPLAY is not set"; we said "the viewer did not take the last events"."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    done = subprocess.run([*CLI, "replay", str(recorded.log.path), "--spawn"], capture_output=True, text=True,
+                          timeout=120, cwd=REPO, env=env)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "there is no display here (DISPLAY and WAYLAND_DISPLAY are not set)" in done.stderr
+
+
+def test_a_session_names_the_rrd_it_saved(tmp_path: Path) -> None:
+    done = cli("run", str(REPO / "scenarios" / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+               "--rerun", f"save={tmp_path / 'view.rrd'}", "--log-dir", str(tmp_path), "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert f"rerun timeline: {tmp_path / 'view.rrd'}" in done.stdout and (tmp_path / "view.rrd").stat().st_size > 0
+
+
 def test_demo_writes_the_rrd_next_to_the_log(tmp_path: Path) -> None:
     run = cli("demo", "--log-dir", str(tmp_path))
     assert run.returncode == 0, run.stderr

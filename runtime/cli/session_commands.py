@@ -241,6 +241,7 @@ def _run_command(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     result = execute(options)
     _print_result(result, time.perf_counter() - started)
+    _print_timeline(options.rerun, result)
     return _exit_code(result)
 
 
@@ -266,10 +267,18 @@ def _demo_command(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     result = execute(options)
     _print_result(result, time.perf_counter() - started)
-    timeline = result.log_path.with_suffix(".rrd") if result.log_path is not None else None
-    if options.rerun == DEMO_RERUN and timeline is not None and timeline.exists():
-        print(f"rerun timeline: {timeline.resolve()} (open it with `rerun {timeline.resolve()}`)")
+    _print_timeline(options.rerun, result)
     return _exit_code(result)
+
+
+def _print_timeline(rerun: str, result: SessionResult) -> None:
+    """Name the .rrd a `--rerun save=…` session wrote, as the log is named."""
+    kind, _, where = rerun.partition("=")
+    if kind != "save":
+        return
+    timeline = result.log_path.with_suffix(".rrd") if where == "auto" and result.log_path else Path(where)
+    if timeline.exists():
+        print(f"rerun timeline: {timeline.resolve()} (open it with `rerun {timeline.resolve()}`)")
 
 
 def _validate_command(args: argparse.Namespace) -> int:

@@ -334,6 +334,9 @@ class FakeRobotServer:
             if message.get("role", "controller") == "controller":
                 self._controller, self._armed = ident, True
                 self._last_heartbeat = time.monotonic()
+                print("fake-robot: a runtime connected and controls the robot", flush=True)
+            else:
+                print(f"fake-robot: a client connected as {str(message.get('role'))[:40]!r} (no commands)", flush=True)
             await self._send(
                 ident,
                 {
@@ -379,6 +382,7 @@ class FakeRobotServer:
         elif kind == "bye":
             if ident == self._controller:
                 self._armed = False
+                print("fake-robot: the runtime left (the robot stays still, silent, standing)", flush=True)
         else:
             self.rejected += 1
             await self._send(ident, {"type": "error", "error": f"unknown message type {kind!r}"})

@@ -59,8 +59,14 @@ async def check_screens(setup: ScreenSetup, durations: Mapping[str, float], opti
 
     host, port = parse_screens_address(options.screens)
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
-    backend = BrowserScreens(
-        clock=clock, host=host, port=port, media=setup.media, brightness=setup.brightness, jatt_sound=setup.jatt_sound
+    backend = BrowserScreens(  # not announced: the check's own waiting lines name each page's URL once
+        announce=False,
+        clock=clock,
+        host=host,
+        port=port,
+        media=setup.media,
+        brightness=setup.brightness,
+        jatt_sound=setup.jatt_sound,
     )
     with _StopOnSignals() as stop:
         await backend.start()

@@ -722,6 +722,11 @@ def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
     """
     import rerun_bindings
 
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise RuntimeError(
+            "there is no display here (DISPLAY and WAYLAND_DISPLAY are not set), so no viewer window can open; "
+            "write an .rrd file instead, or connect to a viewer on a machine with a screen"
+        )
     _ensure_viewer_on_path()
     try:
         pid: int | None = rerun_bindings.spawn(**viewer_spawn_options(port))
