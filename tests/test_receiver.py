@@ -853,3 +853,19 @@ def test_browser_screens_on_a_receiver_scenario_is_a_clear_error(tmp_path: Path)
     fake = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual", "--screens", "fake",
                        "--profile", "RNA=1,RJA=1,LANG=1,PNT=1", "--log-dir", str(tmp_path), "--quiet")
     assert fake.returncode == 0, fake.stderr
+
+
+def test_the_console_names_every_perceived_event_even_the_unrecognised(tmp_path: Path) -> None:
+    """Issue 20: a toy sound that turned out to be a voice printed no console line."""
+    script = tmp_path / "s.jsonl"
+    write_script(script, [
+        {"t": 1.0, "event": "sound", "azimuth_deg": 0, "energy": 2.0},
+        {"t": 1.5, "event": "word", "text": "Look!", "azimuth_deg": -55},   # the sound was this voice
+        {"t": 9.0, "event": "word", "text": "bla", "azimuth_deg": -55},
+    ])
+    done = nao_session("run", str(SCENARIO), "--wizard", "simulated", "--clock", "virtual", "--profile",
+                       "RNA=1,RJA=1,LANG=1,PNT=1", "--perception-script", str(script), "--log-dir", str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    assert "sound at 0° (energy 2): not an action (the voice of the word that followed, not the object)" in done.stdout
+    assert "JATT level 1 look #1: ignored" in done.stdout
+    assert "word \"bla\" from -55°: not an action (not a phrase of table 5.1: 'bla')" in done.stdout

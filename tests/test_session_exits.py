@@ -107,3 +107,22 @@ def test_a_background_task_that_dies_is_reported_and_pauses_the_session(tmp_path
     assert pause[1]["reason"] == warning[1]["reason"] and pause[0] == warning[0]
     stops = [e.t for e in events if e.topic == ROBOT_COMMAND and e.data.get("op") == "stop"]
     assert any(pause[0] <= t < pause[0] + 1.0 for t in stops), "the pause stops the robot"
+
+
+def test_a_closed_output_pipe_neither_stops_the_session_nor_tears_its_log(tmp_path: Path) -> None:
+    """`nao-session run … 2>&1 | head -2`: the console's and the warnings' writes fail once head has
+    gone. They used to raise through the end of the session, so the log was never closed (torn,
+    0 intact events). Now the session ends as it would and its log is complete."""
+    import shlex
+
+    command = [*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--clock", "virtual",
+               "--seed", "3", "--log-dir", str(tmp_path)]
+    done = subprocess.run(["sh", "-c", f"{shlex.join(command)} 2>&1 | head -2"], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+    assert len(done.stdout.splitlines()) == 2
+    assert wait_until(lambda: any(tmp_path.glob("*.mcap")), timeout=30, interval=0.05)
+    (path,) = tmp_path.glob("*.mcap")
+    assert wait_until(lambda: not read_log(path).damaged, timeout=30, interval=0.2), "the log was left torn"
+    log = read_log(path)
+    assert [e.data for e in log.events if e.topic == "/session" and e.data.get("kind") == "end"] == \
+        [{"kind": "end", "outcome": "finished"}]

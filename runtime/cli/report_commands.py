@@ -209,6 +209,36 @@ def _training_lines(logs: Sequence[LogContents]) -> list[str]:
     return lines
 
 
+def _write_training_csv(metrics_csv: Path, logs: Sequence[LogContents]) -> None:
+    """Receiver-training logs: the trainee's codings and confusion matrices, in two files next to
+    the metrics (`<stem>.codings.csv`, `<stem>.confusion.csv`), for SPSS, Excel or pandas."""
+    import csv
+
+    from runtime.receiver.training import CODING_COLUMNS, CONFUSION_COLUMNS, coding_rows
+
+    codings: list[dict[str, Any]] = []
+    cells: list[dict[str, Any]] = []
+    for contents in logs:
+        rows, matrix = coding_rows(contents.session.get("session_id", contents.path.stem), contents.events)
+        codings += rows
+        cells += matrix
+    if not codings:
+        return
+    for suffix, columns, table in (
+        (".codings.csv", CODING_COLUMNS, codings),
+        (".confusion.csv", CONFUSION_COLUMNS, cells),
+    ):
+        path = metrics_csv.with_name(metrics_csv.stem + suffix)
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(table)
+        print(
+            f"wrote {len(table)} rows ({'trainee codings' if suffix == '.codings.csv' else 'confusion cells'}) "
+            f"to {path}"
+        )
+
+
 def _report_command(args: argparse.Namespace) -> int:
     from runtime.log.inspection import read_logs
     from runtime.log.reader import printable
@@ -231,6 +261,7 @@ def _report_command(args: argparse.Namespace) -> int:
     if args.csv is not None:
         write_csv(args.csv, rows)
         print(f"wrote {len(rows)} rows (mode × task) to {args.csv}")
+        _write_training_csv(args.csv, logs)
         return 0
     print(f"{len(logs)} log(s), {table.instances} task instances")
     print("\n".join(format_table(rows)))

@@ -13,6 +13,7 @@ asyncio, cancelled with its task.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import re
 import sys
 from collections.abc import Callable
@@ -84,6 +85,7 @@ class EventBus:
         self._waiters: list[tuple[Predicate, asyncio.Future[Event]]] = []
         self._seq = 0
         self.subscriber_errors = 0
+        self._failed: set[str] = set()
 
     def subscribe(self, subscriber: Subscriber) -> None:
         self._subscribers.append(subscriber)
@@ -110,9 +112,21 @@ class EventBus:
                 subscriber.on_event(event)
             except Exception as exc:  # a broken view must never stop a session
                 self.subscriber_errors += 1
-                print(f"nao-session: warning: subscriber {type(subscriber).__name__} failed: {exc!r}", file=sys.stderr)
+                self._report_failure(subscriber, exc)
         if self._waiters:
             self._wake_waiters(event)
+
+    def _report_failure(self, subscriber: Subscriber, exc: Exception) -> None:
+        """Once per subscriber (the rest are counted in `subscriber_errors`), and never raising: the
+        report itself may fail (stderr a closed pipe), which must not stop the session either."""
+        name = type(subscriber).__name__
+        if name in self._failed:
+            return
+        self._failed.add(name)
+        with contextlib.suppress(OSError):
+            print(
+                f"nao-session: warning: subscriber {name} failed: {exc!r} (further failures not shown)", file=sys.stderr
+            )
 
     def _wake_waiters(self, event: Event) -> None:
         still: list[tuple[Predicate, asyncio.Future[Event]]] = []

@@ -787,8 +787,21 @@ class ReceiverConsole:
         if event.topic == RECEIVER and d.get("kind") == "action":
             verdict = "responds: " + ", ".join(d["behaviours"]) if d["responds"] else f"ignored ({d['reason']})"
             text = f"{d['task']} level {d['level']} {d['action'].replace('_', ' ')} #{d['attempt']}: {verdict}"
+        elif event.topic == RECEIVER and d.get("kind") == "unrecognised":
+            text = f"{_perceived_text(d['perceived'])}: not an action ({d['reason']})"
         elif event.topic == WIZARD_PROMPT and d.get("kind") == "feedback":
             text = str(d["text"])
         else:
             return
         print(f"[{event.t:8.2f}] {text}", file=self._stream, flush=True)
+
+
+def _perceived_text(perceived: dict[str, Any]) -> str:
+    """'word "bla" from -55°', 'sound at 12° (energy 2)', 'touch head_front': what the robot perceived."""
+    kind = str(perceived.get("kind"))
+    if kind == "word":
+        where = f" from {perceived['azimuth_deg']:g}°" if "azimuth_deg" in perceived else ""
+        return f"word {json.dumps(str(perceived.get('text', '')), ensure_ascii=False)}{where}"
+    if kind == "sound":
+        return f"sound at {perceived.get('azimuth_deg', 0):g}° (energy {perceived.get('energy', 1):g})"
+    return f"{kind} {perceived.get('sensor', '')}".strip()

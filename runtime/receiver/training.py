@@ -216,3 +216,22 @@ class SimulatedTrainee:
         value = self.code(profile[str(event.data["feature"])])
         delay = self.delay * (0.5 + float(self.rng.random()))
         asyncio.get_running_loop().call_later(delay, lambda: self._press("code", source="simulated", value=value))
+
+
+CODING_COLUMNS = ("session_id", "customisation", "feature", "expected", "coded", "correct")
+CONFUSION_COLUMNS = ("session_id", "feature", "configured", "coded", "count")
+
+
+def coding_rows(session_id: str, events: Iterable[Event]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """A session's trainee codings as table rows (one per coded feature), and its confusion matrices
+    as rows (feature, configured value, coded value, count: every cell, zeros included)."""
+    codings = [e.data for e in events if e.topic == TRAINING and e.data.get("kind") == "coding"]
+    rows = [{"session_id": session_id, **{k: c[k] for k in CODING_COLUMNS[1:]}} for c in codings]
+    confusion = summarise(codings)["confusion"] if codings else {}
+    cells = [
+        {"session_id": session_id, "feature": f, "configured": i, "coded": j, "count": n}
+        for f, matrix in confusion.items()
+        for i, row in enumerate(matrix)
+        for j, n in enumerate(row)
+    ]
+    return rows, cells

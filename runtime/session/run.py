@@ -271,15 +271,17 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
         session.bus.publish(SESSION, {"kind": "error", "reason": f"{type(exc).__name__}: {exc}"})
         _write_crash_report(session, exc)
     finally:
-        await _safe_stop(robot, screens, session)
-        session.bus.publish(SESSION, {"kind": "end", "outcome": outcome})
-        session.done.set()
-        await session.cancel_tasks()
-        restore()
-        if session.rerun is not None:
-            await _off_the_loop(session, session.rerun.close)
-        if session.recorder is not None:
-            session.recorder.close()
+        try:
+            await _safe_stop(robot, screens, session)
+            session.bus.publish(SESSION, {"kind": "end", "outcome": outcome})
+            session.done.set()
+            await session.cancel_tasks()
+            restore()
+            if session.rerun is not None:
+                await _off_the_loop(session, session.rerun.close)
+        finally:  # whatever failed above (even the terminal gone), the log is closed and readable
+            if session.recorder is not None:
+                session.recorder.close()
     return SessionResult(
         session.session_id,
         outcome,
@@ -391,7 +393,8 @@ def _write_crash_report(session: _Session, exc: BaseException) -> None:
         path = Path(tempfile.gettempdir()) / path.name
         with contextlib.suppress(OSError):
             path.write_text(privacy.apply(text), encoding="utf-8")
-    print(
-        f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; details in {path}",
-        file=sys.stderr,
-    )
+    with contextlib.suppress(OSError):  # the terminal may be gone (a closed pipe): the report is in the file
+        print(
+            f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; details in {path}",
+            file=sys.stderr,
+        )
