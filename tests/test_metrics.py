@@ -270,6 +270,23 @@ def test_report_shows_trainee_confusion_matrices(tmp_path: Path) -> None:
     as_json = json.loads(nao_session_here("report", str(log), "--json").stdout)
     (training,) = as_json["training"].values()
     assert set(training["confusion"]) == {"RNA", "RJA", "LANG", "PNT"}
+    # issue 20: --csv wrote 0 rows for a receiver log; the codings and the matrices go next to it
+    as_csv = nao_session_here("report", str(log), "--csv", str(tmp_path / "m.csv"))
+    assert as_csv.returncode == 0, as_csv.stderr
+    codings = list(csv.DictReader((tmp_path / "m.codings.csv").open(encoding="utf-8")))
+    logged = [e for e in read_log(log).topic("/training") if e["kind"] == "coding"]
+    assert len(codings) == len(logged) > 0
+    assert [(int(c["customisation"]), c["feature"], int(c["expected"]), int(c["coded"])) for c in codings] == \
+        [(c["customisation"], c["feature"], c["expected"], c["coded"]) for c in logged]
+    cells = list(csv.DictReader((tmp_path / "m.confusion.csv").open(encoding="utf-8")))
+    assert len(cells) == 4 * 16  # every cell of the four 4x4 matrices, zeros included
+    for feature, matrix in training["confusion"].items():
+        for row, values in enumerate(matrix):
+            for column, count in enumerate(values):
+                assert {"feature": feature, "configured": str(row), "coded": str(column), "count": str(count)}.items() \
+                    <= next(c for c in cells if (c["feature"], c["configured"], c["coded"]) ==
+                            (feature, str(row), str(column))).items()
+    assert f"trainee codings) to {tmp_path / 'm.codings.csv'}" in as_csv.stdout
 
 
 # --- mistakes: one clear line, exit 2 ------------------------------------------------------------
