@@ -106,8 +106,10 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
     warnings = [r for _, r in session_reasons(log, "warning") if r.startswith("waiting for")]
     assert warnings[0] == (f"waiting for the left screen to connect; not connected: left screen {urls['left']}, "
                            f"right screen {urls['right']}")
-    # a main-phase JATT on the left may come while its page is closed: then only the left one is missing
-    assert set(warnings[1:]) <= {f"waiting for the left screen to connect; not connected: left screen {urls['left']}"}
+    # repeated every 5 s while pages are missing; a main-phase JATT on the left may come while its page
+    # is closed: then only the left one is missing
+    assert set(warnings[1:]) <= {warnings[0],
+                                 f"waiting for the left screen to connect; not connected: left screen {urls['left']}"}
     lost, restored = session_reasons(log, "screen_lost"), session_reasons(log, "screen_restored")
     assert [r for _, r in lost] == ["left screen"] and [r for _, r in restored] == ["left screen"]
     assert lost[0][0] <= restored[0][0]
@@ -115,3 +117,47 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
                    if e.topic == "/screen/event" and e.data["kind"] in ("connected", "disconnected")]
     assert sorted(page_events[:2]) == [("left", "connected"), ("right", "connected")]   # first connections
     assert page_events[2:] == [("left", "disconnected"), ("left", "connected")]
+
+
+def test_the_waiting_message_is_repeated_until_the_page_is_there() -> None:
+    """Issue 20: one warning at 8.5 s, then silence. Now every REMIND_S, with the URLs, until it connects."""
+    from runtime.core.bus import EventBus
+    from runtime.core.clock import SessionClock, run_with_clock
+    from runtime.screens.port import REMIND_S, Screens
+
+    class LatePage:  # a screens backend whose left page connects 12 s into the session
+        name = "late"
+
+        def __init__(self, clock: SessionClock) -> None:
+            self.clock = clock
+            self.up = asyncio.Event()
+
+        def url(self, screen: str) -> str | None:
+            return f"http://127.0.0.1:1/screen/{screen}"
+
+        def connected(self, screen: str) -> bool:
+            return self.up.is_set()
+
+        async def wait_connected(self, screen: str) -> None:
+            await self.up.wait()
+
+    async def main() -> list[tuple[float, str]]:
+        clock = SessionClock(asyncio.get_running_loop(), virtual=True)
+        bus = EventBus(clock)
+        seen: list[tuple[float, str]] = []
+
+        class Warnings:
+            def on_event(self, event: Any) -> None:
+                if event.topic == "/session" and event.data.get("kind") == "warning":
+                    seen.append((event.t, event.data["reason"]))
+
+        bus.subscribe(Warnings())
+        backend = LatePage(clock)
+        asyncio.get_running_loop().call_later(12.0, backend.up.set)
+        await Screens(backend, bus, {}).wait_connected("left")  # type: ignore[arg-type]
+        seen.append((clock.now(), "connected"))
+        return seen
+
+    seen = run_with_clock(main, virtual=True)
+    assert [round(t, 3) for t, _ in seen] == [0.0, REMIND_S, 2 * REMIND_S, 12.0]
+    assert all("http://127.0.0.1:1/screen/left" in reason for _, reason in seen[:-1])

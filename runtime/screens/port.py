@@ -17,6 +17,7 @@ recording-only backend (virtual clock, tests); `browser_screens.BrowserScreens` 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import AsyncIterator
 from typing import Any, Protocol
 
@@ -25,6 +26,7 @@ from runtime.core.clock import SessionClock
 from runtime.core.events import SCREEN_COMMAND, SCREEN_EVENT, SESSION
 
 SCREEN_NAMES = ("left", "right")
+REMIND_S = 5.0  # while a page the session needs is missing, the waiting message is repeated this often
 SCREEN_OPS = ("image", "clip", "unmute", "stop", "black", "preload")
 
 
@@ -91,11 +93,13 @@ class Screens:
             self.showing[screen] = {"op": op, **args}
 
     async def wait_connected(self, screen: str) -> None:
-        """Before a task that needs `screen`: wait for its page, telling the wizard why."""
-        if self.backend.connected(screen):
-            return
-        self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, screen)})
-        await self.backend.wait_connected(screen)  # the session logs the connection (runtime/session/run.py)
+        """Before a task that needs `screen`: wait for its page, telling the wizard why, and again
+        every `REMIND_S` with the pages' URLs until it is there (one message is easily missed)."""
+        while not self.backend.connected(screen):
+            self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, screen)})
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(REMIND_S):
+                    await self.backend.wait_connected(screen)  # the session logs the connection (session/run.py)
 
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))
