@@ -54,13 +54,11 @@ from runtime.robots.port import Robot, RobotLinkError
 from runtime.screens.port import Screens
 from runtime.session.contracts import Outcome, SessionParts
 from runtime.session.wizard_control import (
-    ABORT_ACTIONS,
-    PAUSE_ACTIONS,
     AbortConfirmation,
     Key,
     SimulatedOperator,
+    common_input,
     input_record,
-    pause_or_resume,
 )
 
 # The storytelling wizard's keys (README, "The wizard console").
@@ -325,20 +323,17 @@ class StorytellingRunner:
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:
-        if action not in WIZARD_ACTIONS:
-            return False, "unknown action"
-        if action == "mark":
-            return True, ""
-        if action in ABORT_ACTIONS:
-            return self._abort_confirmation.handle(action)
-        if action in PAUSE_ACTIONS:
-            return pause_or_resume(
-                action,
-                paused=self._paused.is_set(),
-                link_up=self.link_up,
-                pause=lambda: self.request_pause("wizard"),
-                resume=self._resumed.set,
-            )
+        common = common_input(
+            action,
+            known=WIZARD_ACTIONS,
+            abort=self._abort_confirmation,
+            paused=self._paused.is_set(),
+            link_up=self.link_up,
+            pause=lambda: self.request_pause("wizard"),
+            resume=self._resumed.set,
+        )
+        if common is not None:
+            return common
         if self._paused.is_set():
             return False, "session is paused"
         if action == "skip":

@@ -18,6 +18,7 @@ from runtime.core.events import MAX_HORIZON
 from runtime.core.validation import Strict, file_at, validate
 from runtime.provider.story import LoadedStory, load_story
 from runtime.robots.places import Calibration
+from runtime.session.contracts import ScenarioFile
 
 MainMode = Literal["therapy", "explore", "optimal"]
 
@@ -106,28 +107,18 @@ class Scenario(Strict):
     security: Security = Security()
 
 
-class LoadedScenario:
+class LoadedScenario(ScenarioFile):
     """A validated storytelling scenario with its story (the session runs it as a
     `runtime.provider.program.StorytellingProgram`)."""
 
     kind: Literal["storytelling"] = "storytelling"
 
+    scenario: Scenario
+
     def __init__(self, scenario: Scenario, path: Path, story: LoadedStory) -> None:
         self.scenario = scenario
         self.path = path
         self.story = story
-
-    @property
-    def title(self) -> str:
-        return self.scenario.session.title
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.scenario.calibration
-
-    @property
-    def language(self) -> str:
-        return self.scenario.session.language
 
     def resolve(self, relative: str) -> Path:
         return (self.path.parent / relative).resolve()

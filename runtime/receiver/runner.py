@@ -60,13 +60,11 @@ from runtime.robots.perception import PERCEPTION_KINDS
 from runtime.robots.port import RobotLinkError
 from runtime.session.contracts import Outcome, SessionParts
 from runtime.session.wizard_control import (
-    ABORT_ACTIONS,
-    PAUSE_ACTIONS,
     AbortConfirmation,
     Key,
     SimulatedOperator,
+    common_input,
     input_record,
-    pause_or_resume,
 )
 
 WIZARD_ACTIONS = ("code", "undo", "end", "skip", "pause", "resume", "abort", "confirm_abort", "cancel_abort", "mark")
@@ -691,20 +689,17 @@ class ReceiverRunner:
         return accepted
 
     def _handle(self, action: str, value: int | None) -> tuple[bool, str]:
-        if action not in WIZARD_ACTIONS:
-            return False, "unknown action"
-        if action == "mark":
-            return True, ""
-        if action in ABORT_ACTIONS:
-            return self._abort_confirmation.handle(action)
-        if action in PAUSE_ACTIONS:
-            return pause_or_resume(
-                action,
-                paused=self._paused,
-                link_up=self.link_up,
-                pause=lambda: self.request_pause("operator"),
-                resume=self._resume,
-            )
+        common = common_input(
+            action,
+            known=WIZARD_ACTIONS,
+            abort=self._abort_confirmation,
+            paused=self._paused,
+            link_up=self.link_up,
+            pause=lambda: self.request_pause("operator"),
+            resume=self._resume,
+        )
+        if common is not None:
+            return common
         if action in ("end", "skip"):
             if self.current is None:
                 return False, "no robot customisation is running"

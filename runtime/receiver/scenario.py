@@ -22,6 +22,7 @@ from runtime.core.validation import Strict, validate
 from runtime.receiver.profiles import Profile, parse_profile_spec
 from runtime.robots.places import Calibration
 from runtime.robots.vocabulary import check_vocabulary
+from runtime.session.contracts import ScenarioFile
 
 if TYPE_CHECKING:
     import numpy as np
@@ -131,28 +132,18 @@ class ReceiverScenario(Strict):
 # --- the loaded program ---------------------------------------------------------------------------------
 
 
-class LoadedReceiverScenario:
+class LoadedReceiverScenario(ScenarioFile):
     """A validated receiver scenario with its behaviour library (the session runs it as a
     `runtime.receiver.program.ReceiverProgram`)."""
 
     kind: Literal["receiver"] = "receiver"
 
+    scenario: ReceiverScenario
+
     def __init__(self, scenario: ReceiverScenario, path: Path, library: BehaviourLibrary) -> None:
         self.scenario = scenario
         self.path = path
         self.library = library
-
-    @property
-    def title(self) -> str:
-        return self.scenario.session.title
-
-    @property
-    def calibration(self) -> Calibration:
-        return self.scenario.calibration
-
-    @property
-    def language(self) -> str:
-        return self.scenario.session.language
 
     def attachments(self) -> dict[str, Path]:
         return {"scenario": self.path, "behaviours": self.library.path}

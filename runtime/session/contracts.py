@@ -115,6 +115,42 @@ class Program(Protocol):
     def build_runner(self, parts: SessionParts) -> Runner: ...
 
 
+class _SessionSettings(Protocol):
+    @property
+    def title(self) -> str: ...
+
+    @property
+    def language(self) -> str: ...
+
+
+class _ScenarioSettings(Protocol):
+    @property
+    def session(self) -> _SessionSettings: ...
+
+    @property
+    def calibration(self) -> Calibration: ...
+
+
+class ScenarioFile:
+    """What every loaded scenario kind reads the same way from its file's `[session]` and
+    `[calibration]` (a base of the kinds' loaded scenarios, for the `Program` properties)."""
+
+    scenario: _ScenarioSettings
+    path: Path
+
+    @property
+    def title(self) -> str:
+        return self.scenario.session.title
+
+    @property
+    def calibration(self) -> Calibration:
+        return self.scenario.calibration
+
+    @property
+    def language(self) -> str:
+        return self.scenario.session.language
+
+
 @dataclass
 class SessionOptions:
     program: Program

@@ -139,3 +139,26 @@ def pause_or_resume(
         return False, LINK_DOWN
     resume()
     return True, ""
+
+
+def common_input(
+    action: str,
+    *,
+    known: tuple[str, ...],
+    abort: AbortConfirmation,
+    paused: bool,
+    link_up: bool,
+    pause: Callable[[], None],
+    resume: Callable[[], None],
+) -> tuple[bool, str] | None:
+    """The inputs every kind handles alike: unknown ones refused, a mark accepted, the abort and the
+    pause/resume; (accepted, reason), or None for an input of the kind's own."""
+    if action not in known:
+        return False, "unknown action"
+    if action == "mark":
+        return True, ""
+    if action in ABORT_ACTIONS:
+        return abort.handle(action)
+    if action in PAUSE_ACTIONS:
+        return pause_or_resume(action, paused=paused, link_up=link_up, pause=pause, resume=resume)
+    return None
