@@ -26,8 +26,15 @@ def receiver_note(path: Path) -> str:
 
 
 def load(path: Path) -> tuple[LogContents, SessionFacts]:
+    contents = read_with_warnings(path, hint="give one log file (e.g. DIR/NAME.mcap)")
+    return contents, SessionFacts.from_events(contents.events)
+
+
+def read_with_warnings(path: Path, *, hint: str) -> LogContents:
+    """Read one log tolerantly; say on stderr when it is damaged or has bad messages (the valid
+    rest is used). A folder is refused with `hint`."""
     if path.is_dir():
-        raise UserError("is a directory; give one log file (e.g. DIR/NAME.mcap)", file=path)
+        raise UserError(f"is a directory; {hint}", file=path)
     contents = read_log(path)
     if contents.damaged:
         print(
@@ -36,7 +43,7 @@ def load(path: Path) -> tuple[LogContents, SessionFacts]:
             file=sys.stderr,
         )
     print_warnings(contents)
-    return contents, SessionFacts.from_events(contents.events)
+    return contents
 
 
 def read_logs(paths: Sequence[Path]) -> list[LogContents]:
@@ -44,19 +51,7 @@ def read_logs(paths: Sequence[Path]) -> list[LogContents]:
     valid rest. Each session counts once: copies of one session (the same file given twice, a log
     and its `recover`ed copy) are told apart by their `session_id`; the complete copy with the
     most events is kept, and the others are named on stderr as skipped."""
-    logs = []
-    for path in paths:
-        if path.is_dir():
-            raise UserError("is a directory; give the log files (e.g. DIR/*.mcap)", file=path)
-        contents = read_log(path)
-        if contents.damaged:
-            print(
-                f"nao-session: warning: {path} is damaged: {contents.damage.strip('; ')}; "
-                f"reading its {len(contents.events)} intact events anyway",
-                file=sys.stderr,
-            )
-        print_warnings(contents)
-        logs.append(contents)
+    logs = [read_with_warnings(path, hint="give the log files (e.g. DIR/*.mcap)") for path in paths]
     return _one_copy_per_session(logs)
 
 
