@@ -470,8 +470,8 @@ def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
                              "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout is not None
-        assert "waiting for the left screen page" in proc.stdout.readline()
+        assert proc.stderr is not None  # a session announces its pages on stderr
+        assert "left screen page" in proc.stderr.readline()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             for screen in ("left", "right"):

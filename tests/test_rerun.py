@@ -396,13 +396,20 @@ def test_replay_into_an_unwritable_place_is_a_user_error(recorded: Recorded, tmp
     assert recover_into.returncode == 2 and "is a folder: give the file to write" in recover_into.stderr
 
 
-def test_spawn_without_a_display_says_so(recorded: Recorded) -> None:
-    """Issue 20: rerun's own log had "DISPLAY is not set"; we said "the viewer did not take the last events"."""
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    done = subprocess.run([*CLI, "replay", str(recorded.log.path), "--spawn"], capture_output=True, text=True,
-                          timeout=120, cwd=REPO, env=env)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert "there is no display here (DISPLAY and WAYLAND_DISPLAY are not set)" in done.stderr
+def test_no_display_is_told_apart() -> None:
+    """Issue 20: a live view spawned where there is no display ends with that reason, not only
+    "the viewer did not take the last events" (runtime.viewer.live)."""
+    from runtime.viewer import convert
+
+    saved = {k: os.environ.pop(k) for k in ("DISPLAY", "WAYLAND_DISPLAY") if k in os.environ}
+    try:
+        assert convert.no_display() is sys.platform.startswith("linux")
+        os.environ["DISPLAY"] = ":0"
+        assert not convert.no_display()
+    finally:
+        os.environ.pop("DISPLAY", None)
+        os.environ.update(saved)
+    assert "DISPLAY and WAYLAND_DISPLAY are not set" in convert.NO_DISPLAY
 
 
 def test_a_session_names_the_rrd_it_saved(tmp_path: Path) -> None:

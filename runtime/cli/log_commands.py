@@ -121,7 +121,9 @@ def add_recover(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _recover_command(args: argparse.Namespace) -> int:
-    if args.output is not None and args.output.is_dir():
+    from runtime.core.paths import is_folder
+
+    if args.output is not None and is_folder(args.output):
         raise UserError(
             f"{args.output} is a folder: give the file to write (e.g. "
             f"{args.output / (args.log.stem + RECOVERED_SUFFIX)})",

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.core.errors import UserError
+from runtime.core.paths import is_file, is_folder
 
 SERVER = "server"
 CLIENT = "client"
@@ -77,13 +78,13 @@ class CurveKeys:
     ) -> CurveKeys:
         """Read the keys in `directory` (`file`/`where` name where the directory was given)."""
         root = Path(directory)
-        if root.is_file():
+        if is_file(root):
             raise UserError(
                 f"{root} is a file: give the CURVE key directory that `nao-session keys generate` made",
                 file=file,
                 where=where,
             )
-        if not root.is_dir():
+        if not is_folder(root):
             raise UserError(f"CURVE key directory not found: {root}", file=file, where=where)
         keys = cls(directory=root)
         keys.server_public, keys.server_secret = _read_pair(root, SERVER)

@@ -15,6 +15,7 @@ from pydantic import Field, model_validator
 
 from runtime.core.errors import UserError
 from runtime.core.events import MAX_HORIZON
+from runtime.core.paths import is_folder
 from runtime.core.validation import Strict, file_at, validate
 from runtime.provider.story import LoadedStory, load_story
 from runtime.robots.places import Calibration
@@ -136,7 +137,7 @@ def read_storytelling(path: Path, raw: dict[str, Any]) -> tuple[Scenario, Loaded
     _refuse_a_story(raw, path)
     scenario = validate(Scenario, raw, path)
     story_path = file_at(path.parent, scenario.session.story)
-    if story_path is None and (path.parent / scenario.session.story).is_dir():
+    if story_path is None and is_folder(path.parent / scenario.session.story):
         raise UserError(
             f"{scenario.session.story} is a folder: name its story file (e.g. "
             f"{Path(scenario.session.story) / 'story.toml'})",

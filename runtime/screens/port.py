@@ -17,7 +17,6 @@ recording-only backend (virtual clock, tests); `browser_screens.BrowserScreens` 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from collections.abc import AsyncIterator
 from typing import Any, Protocol
 
@@ -95,11 +94,16 @@ class Screens:
     async def wait_connected(self, screen: str) -> None:
         """Before a task that needs `screen`: wait for its page, telling the wizard why, and again
         every `REMIND_S` with the pages' URLs until it is there (one message is easily missed)."""
-        while not self.backend.connected(screen):
+        if self.backend.connected(screen):
+            return
+        while True:  # ends when the backend's own wait does (its notion of "connected" may lag `connected()`)
             self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, screen)})
-            with contextlib.suppress(TimeoutError):
+            try:
                 async with asyncio.timeout(REMIND_S):
                     await self.backend.wait_connected(screen)  # the session logs the connection (session/run.py)
+                return
+            except TimeoutError:
+                continue
 
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))

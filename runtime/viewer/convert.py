@@ -64,6 +64,7 @@ from runtime.core.events import (
     WIZARD_PROMPT,
     Event,
 )
+from runtime.core.paths import is_file, is_folder
 
 APPLICATION_ID = "nao_session"
 SESSION_TIME = "session_time"
@@ -648,11 +649,11 @@ def checked_rrd_path(path: Path, *, where: str) -> Path:
     """Where an .rrd may be written: into an existing folder (none is created: a mistyped path must
     not become a new folder tree), and not over a folder."""
     parent = path.parent
-    if parent.exists() and not parent.is_dir():
+    if is_file(parent):
         raise UserError(f"{parent} is a file, not a folder for {path.name}", where=where)
-    if not parent.is_dir():
+    if not is_folder(parent):
         raise UserError(f"no folder {parent} for {path.name} (create it first)", where=where)
-    if path.is_dir():
+    if is_folder(path):
         raise UserError(f"{path} is a folder: give the .rrd file to write", where=where)
     return path
 
@@ -714,6 +715,17 @@ def viewer_spawn_options(port: int = SPAWN_PORT) -> dict[str, Any]:
     }
 
 
+NO_DISPLAY = (
+    "there is no display here (DISPLAY and WAYLAND_DISPLAY are not set), so the spawned viewer cannot open its "
+    "window; write an .rrd file instead, or connect to a viewer on a machine with a screen"
+)
+
+
+def no_display() -> bool:
+    """Whether a spawned viewer has no display to open its window on (Linux without X or Wayland)."""
+    return sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
     """Start the `rerun` viewer listening on 127.0.0.1:`port` only; its pid (None: one was already there).
 
@@ -722,11 +734,6 @@ def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
     """
     import rerun_bindings
 
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise RuntimeError(
-            "there is no display here (DISPLAY and WAYLAND_DISPLAY are not set), so no viewer window can open; "
-            "write an .rrd file instead, or connect to a viewer on a machine with a screen"
-        )
     _ensure_viewer_on_path()
     try:
         pid: int | None = rerun_bindings.spawn(**viewer_spawn_options(port))

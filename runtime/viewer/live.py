@@ -32,6 +32,7 @@ from typing import Any
 
 from runtime.core.events import Event
 from runtime.viewer.convert import (
+    NO_DISPLAY,
     EventConverter,
     RerunWriter,
     Row,
@@ -39,6 +40,7 @@ from runtime.viewer.convert import (
     Target,
     attach_sinks,
     new_stream,
+    no_display,
     parse_target,
 )
 
@@ -218,8 +220,9 @@ class RerunView:
         in_time = self._wait_child(max(0.0, deadline - time.monotonic()))
         self._open = False
         if not in_time:
+            why = f"{NO_DISPLAY}; " if self.target.kind == "spawn" and no_display() else ""
             _warn(
-                f"the viewer did not take the last events within {timeout:g} s; "
+                f"{why}the viewer did not take the last events within {timeout:g} s; "
                 f"the MCAP log is complete (replay it with `nao-session replay`)"
             )
         if self.dropped:
