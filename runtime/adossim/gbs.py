@@ -11,23 +11,39 @@ body motion, gaze, speech, emotional expression — each one of
 Two behaviours are compatible when no channel holds one of the forbidden pairs {n, p}, {n, a},
 {p, a}. For a task, the candidates are the behaviours of each relevant feature's configured
 value; the compatibility graph joins compatible candidates of *different* features (one
-behaviour per feature, so the graph is k-partite), and GBS returns a maximum clique of it,
-found with networkx. When several cliques are maximum, `rng` picks one (reproducible from the
-session seed); without `rng` the first in a fixed order is taken.
+behaviour per feature, so the graph is k-partite), and GBS returns a maximum clique of it.
+
+How the maximum clique is found (exact, not a heuristic). Under the rule above a set of
+behaviours is pairwise compatible exactly when, on every channel, its non-``x`` values are all
+the same letter. So every clique has a *signature*: per channel the common non-``x`` letter, or
+``x`` when all its members leave the channel unspecified (4⁴ = 256 signatures). For each
+signature the maximum cliques with exactly that signature are counted in closed form
+(inclusion–exclusion over the channels the signature requires), and one clique is *unranked*
+from a single uniform draw over all of them. The choice is therefore uniform over the maximum
+cliques, costs microseconds where enumerating them (networkx `find_cliques`, kept below as
+`maximum_cliques` for the tests that check GBS against it) grows with the product of the
+candidates per feature — 3¹¹ cliques for an eleven-feature ADOS task. `rng` (the session's
+seeded stream) makes the draw; without it, or with a single maximum clique, rank 0 is taken and
+no random number is consumed.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Hashable, Sequence
 from typing import TYPE_CHECKING, Protocol, TypeVar
 
+import numpy as np
+
 if TYPE_CHECKING:
     import networkx as nx
-    import numpy as np
 
 CHANNELS = ("body", "gaze", "speech", "emotion")
 CHANNEL_VALUES = frozenset("xapn")
 FORBIDDEN_PAIRS = frozenset({frozenset("np"), frozenset("na"), frozenset("pa")})
+CONTENT = "apn"  # the values that say something about a channel
+WORLDS: tuple[str, ...] = tuple("".join(w) for w in itertools.product(CONTENT, repeat=len(CHANNELS)))
+SIGNATURES: tuple[str, ...] = tuple("".join(s) for s in itertools.product("x" + CONTENT, repeat=len(CHANNELS)))
 
 
 class Candidate(Protocol):
@@ -57,6 +73,24 @@ def channels_compatible(a: str, b: str) -> bool:
     return all(frozenset((u, v)) not in FORBIDDEN_PAIRS for u, v in zip(a, b, strict=True))
 
 
+def fits(channels: str, signature: str) -> bool:
+    """Whether a behaviour can belong to a clique of this signature (or be chosen in this world:
+    a signature without ``x``): each channel unspecified or equal to the signature's letter."""
+    return all(v == "x" or v == s for v, s in zip(channels, signature, strict=True))
+
+
+def worlds_of(channels: str) -> int:
+    """The worlds (signatures without ``x``, as a bit set over `WORLDS`) a behaviour fits.
+
+    A set of behaviours is pairwise compatible exactly when some world fits them all, so a
+    choice of one behaviour per feature exists when the features' world sets intersect.
+    """
+    return sum(1 << i for i, world in enumerate(WORLDS) if fits(channels, world))
+
+
+# --------------------------------------------------------------------------- the graph view (algorithm 6)
+
+
 def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph[str]:
     """Vertices: candidate ids (attribute `feature`); edges: compatible pairs of different features."""
     import networkx as nx
@@ -72,7 +106,8 @@ def compatibility_graph(candidates: Sequence[Candidate]) -> nx.Graph[str]:
 
 
 def maximum_cliques(graph: nx.Graph[N]) -> list[tuple[N, ...]]:
-    """Every maximum clique of `graph`, each as a sorted tuple, in sorted order."""
+    """Every maximum clique of `graph`, each as a sorted tuple, in sorted order (by enumeration:
+    the reference that `gbs` is tested against, exponential in the number of features)."""
     import networkx as nx
 
     if graph.number_of_nodes() == 0:
@@ -82,21 +117,134 @@ def maximum_cliques(graph: nx.Graph[N]) -> list[tuple[N, ...]]:
     return sorted({c for c in cliques if len(c) == size}, key=lambda c: tuple(map(str, c)))
 
 
+# --------------------------------------------------------------------------- counting and unranking
+
+
+_LETTER = {"x": 0, "a": 1, "p": 2, "n": 3}
+_CODE = {s: i for i, s in enumerate(SIGNATURES)}  # a channel vector's row in `_Tables.fit` (base 4 over x, a, p, n)
+
+
+def _code(channels: str) -> int:
+    try:
+        return _CODE[channels]
+    except KeyError:
+        check_channels(channels)  # raises, naming the problem
+        raise
+
+
+class _Tables:
+    """Constant tables over the 256 channel vectors and the 256 signatures (both in `SIGNATURES` order).
+
+    fit[v, s]       vector v fits signature s
+    relaxed[s, t]   s with the channels of subset t (bit set over the 4 channels) set to x
+    sign[s, t]      (-1)^|t| when t lies within the channels s requires, else 0 (inclusion–exclusion)
+    """
+
+    def __init__(self) -> None:
+        letters = np.array([[_LETTER[v] for v in s] for s in SIGNATURES], dtype=np.int8)  # (256, 4)
+        vec, sig = letters[:, None, :], letters[None, :, :]
+        self.fit: np.ndarray = ((vec == 0) | (vec == sig)).all(axis=2)
+        subsets = np.array([[(t >> c) & 1 for c in range(len(CHANNELS))] for t in range(16)], dtype=bool)  # (16, 4)
+        relaxed_letters = np.where(subsets[None, :, :], 0, letters[:, None, :])  # (256, 16, 4)
+        weights = 4 ** np.arange(len(CHANNELS) - 1, -1, -1)
+        self.relaxed: np.ndarray = (relaxed_letters * weights).sum(axis=2)
+        inside = ~(subsets[None, :, :] & (letters[:, None, :] == 0)).any(axis=2)
+        self.sign: np.ndarray = np.where(inside, (-1) ** subsets.sum(axis=1)[None, :], 0).astype(np.int64)
+        self.is_world: np.ndarray = (letters != 0).all(axis=1)
+        self.fit_count: np.ndarray = self.fit.astype(np.int64)
+        self.specified: np.ndarray = ((letters != 0) * (1 << np.arange(len(CHANNELS)))).sum(
+            axis=1
+        )  # bit c: channel c not x
+
+
+_OR = np.bitwise_or.outer(np.arange(16), np.arange(16))  # _OR[seen, witnessed]: the channels seen after
+_TABLES = _Tables()  # read-only constants, built once at import (about a millisecond)
+
+
+class _Groups:
+    """The candidates grouped by feature (in order of first appearance), with their fit counts."""
+
+    def __init__(self, candidates: Sequence[Candidate]) -> None:
+        group_of: dict[str, int] = {}
+        self.index: list[list[int]] = []
+        groups: list[int] = []
+        for pos, c in enumerate(candidates):
+            g = group_of.setdefault(c.feature, len(group_of))
+            if g == len(self.index):
+                self.index.append([])
+            self.index[g].append(pos)
+            groups.append(g)
+        self.codes = [_code(c.channels) for c in candidates]
+        self.masks = [int(_TABLES.specified[code]) for code in self.codes]
+        self.fitting: np.ndarray = np.zeros((len(self.index), len(SIGNATURES)), dtype=np.int64)
+        np.add.at(self.fitting, groups, _TABLES.fit_count[self.codes])  # candidates of each feature fitting s
+
+    def counts(self) -> tuple[int, np.ndarray]:
+        """The size of a maximum clique, and per signature the number of maximum cliques with
+        exactly that signature (every required letter present), by inclusion–exclusion."""
+        present = self.fitting > 0
+        sizes = present.sum(axis=0)
+        size = int(sizes[_TABLES.is_world].max())
+        columns = np.flatnonzero(sizes == size)  # only these signatures can hold a maximum clique
+        relaxed = self.fitting[:, _TABLES.relaxed[columns]]  # (features, columns, 16)
+        if float(np.prod(self.fitting.max(axis=1), dtype=float)) > 2.0**62:  # products could overflow int64
+            relaxed = relaxed.astype(object)
+        products = np.where(present[:, columns, None], relaxed, 1).prod(axis=0)  # (columns, 16)
+        exact = np.zeros(len(SIGNATURES), dtype=products.dtype)
+        exact[columns] = (products * _TABLES.sign[columns]).sum(axis=1)
+        return size, exact
+
+    def unrank(self, signature: str, rank: int) -> list[int]:
+        """The `rank`-th clique (candidate positions) of exact `signature`, over the features present.
+
+        Features in order, within one the candidates in order; a backward table counts the ways
+        to finish with every required letter witnessed (state: the bit set of witnessed channels).
+        """
+        column = _code(signature)
+        required = sum(1 << c for c, letter in enumerate(signature) if letter != "x")
+        groups = [
+            [(pos, self.masks[pos] & required) for pos in positions if _TABLES.fit[self.codes[pos], column]]
+            for positions in self.index
+        ]
+        groups = [g for g in groups if g]
+        ways = np.zeros((len(groups) + 1, 16), dtype=object)  # exact integers: counts can be large
+        ways[-1, required] = 1
+        for i in range(len(groups) - 1, -1, -1):
+            witnessed = np.bincount([w for _, w in groups[i]], minlength=16)
+            ways[i] = (ways[i + 1][_OR] * witnessed[None, :]).sum(axis=1)
+        chosen: list[int] = []
+        seen = 0
+        for i, group in enumerate(groups):
+            for pos, wit in group:
+                n = int(ways[i + 1, seen | wit])
+                if rank < n:
+                    chosen.append(pos)
+                    seen |= wit
+                    break
+                rank -= n
+        return chosen
+
+
 def gbs(candidates: Sequence[C], rng: np.random.Generator | None = None) -> list[C]:
     """Algorithm 6: one behaviour per feature, all pairwise compatible (a maximum clique).
 
     The result covers every feature among the candidates whenever a fully compatible
-    combination exists; callers that need full coverage check it (see `covers`).
+    combination exists; callers that need full coverage check it (see `covers`). The clique is
+    drawn uniformly among all maximum cliques with `rng`; rank 0 without it.
     """
     ids = [c.id for c in candidates]
     if len(set(ids)) != len(ids):
         raise ValueError("candidate ids must be unique")
-    cliques = maximum_cliques(compatibility_graph(candidates))
-    if not cliques:
+    if not candidates:
         return []
-    chosen = cliques[int(rng.integers(len(cliques)))] if rng is not None and len(cliques) > 1 else cliques[0]
-    by_id = {c.id: c for c in candidates}
-    return sorted((by_id[str(i)] for i in chosen), key=lambda c: ids.index(c.id))
+    groups = _Groups(candidates)
+    _, counts = groups.counts()
+    total = int(counts.sum())
+    rank = int(rng.integers(total)) if rng is not None and total > 1 else 0
+    cumulative = np.cumsum(counts)
+    s = int(np.searchsorted(cumulative, rank, side="right"))
+    before = int(cumulative[s - 1]) if s else 0
+    return [candidates[pos] for pos in sorted(groups.unrank(SIGNATURES[s], rank - before))]
 
 
 def covers(selection: Sequence[Candidate], candidates: Sequence[Candidate]) -> bool:
