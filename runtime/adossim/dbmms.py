@@ -847,12 +847,15 @@ def db_mms(
     seed: int | np.random.Generator | None = None,
     max_draws: int = DEFAULT_MAX_DRAWS,
     params: MeanMappingParams | None = None,
+    first_batch: int | None = None,
 ) -> SampleResult:
     """Algorithm 5: m feature vectors with the model's correlations that satisfy ψ.
 
     Draws in batches sized from the running acceptance rate. Raises `RareConstraintError` when ψ
     is impossible under the marginals, or when (after a pilot of `PILOT_DRAWS`) reaching m would
-    take more than `max_draws` draws — instead of looping.
+    take more than `max_draws` draws — instead of looping. `first_batch` sizes the first draw
+    (default: enough for thousands of samples); ADOS-Sim, which wants one vector at a time, draws
+    a small first batch and lets the running acceptance rate size the next ones.
     """
     if m < 1:
         raise UserError(f"the number of samples must be at least 1, not {m}")
@@ -874,7 +877,7 @@ def db_mms(
     head_labels = [labels[j] for j in head]
     kept: list[np.ndarray] = []
     accepted = drawn = 0
-    batch = min(max(4 * m, 20_000), 250_000, max_draws)
+    batch = min(first_batch or max(4 * m, 20_000), 250_000, max_draws)
     while accepted < m:
         e_head, codes_head = staged.draw_head(batch, rng)
         ok = np.asarray(psi(codes_head.T, head_labels), dtype=bool)

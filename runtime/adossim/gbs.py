@@ -30,6 +30,7 @@ no random number is consumed.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Hashable, Sequence
 from typing import TYPE_CHECKING, Protocol, TypeVar
 
@@ -176,6 +177,7 @@ class _Groups:
             groups.append(g)
         self.codes = [_code(c.channels) for c in candidates]
         self.masks = [int(_TABLES.specified[code]) for code in self.codes]
+        self.small = math.prod(len(positions) for positions in self.index) < 2**62  # clique counts fit in int64
         self.fitting: np.ndarray = np.zeros((len(self.index), len(SIGNATURES)), dtype=np.int64)
         np.add.at(self.fitting, groups, _TABLES.fit_count[self.codes])  # candidates of each feature fitting s
 
@@ -187,7 +189,7 @@ class _Groups:
         size = int(sizes[_TABLES.is_world].max())
         columns = np.flatnonzero(sizes == size)  # only these signatures can hold a maximum clique
         relaxed = self.fitting[:, _TABLES.relaxed[columns]]  # (features, columns, 16)
-        if float(np.prod(self.fitting.max(axis=1), dtype=float)) > 2.0**62:  # products could overflow int64
+        if not self.small:
             relaxed = relaxed.astype(object)
         products = np.where(present[:, columns, None], relaxed, 1).prod(axis=0)  # (columns, 16)
         exact = np.zeros(len(SIGNATURES), dtype=products.dtype)
@@ -207,7 +209,7 @@ class _Groups:
             for positions in self.index
         ]
         groups = [g for g in groups if g]
-        ways = np.zeros((len(groups) + 1, 16), dtype=object)  # exact integers: counts can be large
+        ways = np.zeros((len(groups) + 1, 16), dtype=np.int64 if self.small else object)
         ways[-1, required] = 1
         for i in range(len(groups) - 1, -1, -1):
             witnessed = np.bincount([w for _, w in groups[i]], minlength=16)
