@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 from runtime import __version__
 from runtime.cli import (
+    adossim_commands,
     keys_commands,
     log_commands,
     plan_commands,
@@ -42,6 +43,7 @@ COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
     plan_commands.add_commands,  # plan
     report_commands.add_commands,  # fit, report, simulate
     profiles_commands.add_commands,  # profiles
+    adossim_commands.add_commands,  # ados-sim
     screens_commands.add_commands,  # screens-check
     log_commands.add_replay,  # replay
     keys_commands.add_commands,  # keys
