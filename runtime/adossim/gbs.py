@@ -137,20 +137,12 @@ class _Tables:
     """Constant tables over the 256 channel vectors and the 256 signatures (both in `SIGNATURES` order).
 
     fit[v, s]       vector v fits signature s
-    relaxed[s, t]   s with the channels of subset t (bit set over the 4 channels) set to x
-    sign[s, t]      (-1)^|t| when t lies within the channels s requires, else 0 (inclusion–exclusion)
     """
 
     def __init__(self) -> None:
         letters = np.array([[_LETTER[v] for v in s] for s in SIGNATURES], dtype=np.int8)  # (256, 4)
         vec, sig = letters[:, None, :], letters[None, :, :]
         self.fit: np.ndarray = ((vec == 0) | (vec == sig)).all(axis=2)
-        subsets = np.array([[(t >> c) & 1 for c in range(len(CHANNELS))] for t in range(16)], dtype=bool)  # (16, 4)
-        relaxed_letters = np.where(subsets[None, :, :], 0, letters[:, None, :])  # (256, 16, 4)
-        weights = 4 ** np.arange(len(CHANNELS) - 1, -1, -1)
-        self.relaxed: np.ndarray = (relaxed_letters * weights).sum(axis=2)
-        inside = ~(subsets[None, :, :] & (letters[:, None, :] == 0)).any(axis=2)
-        self.sign: np.ndarray = np.where(inside, (-1) ** subsets.sum(axis=1)[None, :], 0).astype(np.int64)
         self.is_world: np.ndarray = (letters != 0).all(axis=1)
         self.fit_count: np.ndarray = self.fit.astype(np.int64)
         self.specified: np.ndarray = ((letters != 0) * (1 << np.arange(len(CHANNELS)))).sum(
@@ -168,32 +160,47 @@ class _Groups:
     def __init__(self, candidates: Sequence[Candidate]) -> None:
         group_of: dict[str, int] = {}
         self.index: list[list[int]] = []
-        groups: list[int] = []
         for pos, c in enumerate(candidates):
             g = group_of.setdefault(c.feature, len(group_of))
             if g == len(self.index):
                 self.index.append([])
             self.index[g].append(pos)
-            groups.append(g)
         self.codes = [_code(c.channels) for c in candidates]
         self.masks = [int(_TABLES.specified[code]) for code in self.codes]
         self.small = math.prod(len(positions) for positions in self.index) < 2**62  # clique counts fit in int64
-        self.fitting: np.ndarray = np.zeros((len(self.index), len(SIGNATURES)), dtype=np.int64)
-        np.add.at(self.fitting, groups, _TABLES.fit_count[self.codes])  # candidates of each feature fitting s
+        rows = _TABLES.fit_count[self.codes]
+        self.fitting: np.ndarray = np.stack([rows[positions].sum(axis=0) for positions in self.index])
+        # fitting[g, s]: how many candidates of feature g fit signature s
 
     def counts(self) -> tuple[int, np.ndarray]:
         """The size of a maximum clique, and per signature the number of maximum cliques with
-        exactly that signature (every required letter present), by inclusion–exclusion."""
+        exactly that signature (every required letter present).
+
+        A signature holds a maximum clique only if `size` features have candidates fitting it;
+        those features are the clique's. For each such set of features P, the choices from P that
+        fit a signature s (F(s), a product of fit counts) are those of every exact signature below
+        s (s with some letters turned to x); inclusion–exclusion undoes that sum. Channels are
+        independent, so it runs one channel at a time (a Möbius transform on a 4×4×4×4 array).
+        """
         present = self.fitting > 0
         sizes = present.sum(axis=0)
         size = int(sizes[_TABLES.is_world].max())
-        columns = np.flatnonzero(sizes == size)  # only these signatures can hold a maximum clique
-        relaxed = self.fitting[:, _TABLES.relaxed[columns]]  # (features, columns, 16)
-        if not self.small:
-            relaxed = relaxed.astype(object)
-        products = np.where(present[:, columns, None], relaxed, 1).prod(axis=0)  # (columns, 16)
-        exact = np.zeros(len(SIGNATURES), dtype=products.dtype)
-        exact[columns] = (products * _TABLES.sign[columns]).sum(axis=1)
+        exact = np.zeros(len(SIGNATURES), dtype=np.int64 if self.small else object)
+        candidates = sizes == size  # only these signatures can hold a maximum clique
+        if size == len(self.index):  # the common case: a clique of every feature exists
+            patterns = [np.ones(size, dtype=bool)]
+        else:
+            patterns = list(np.unique(present[:, candidates], axis=1).T)
+        for pattern in patterns:
+            fitting = self.fitting[pattern] if self.small else self.fitting[pattern].astype(object)
+            cube = fitting.prod(axis=0).reshape((4,) * len(CHANNELS))
+            for axis in range(len(CHANNELS)):  # letters a, p, n of this channel minus its x
+                letters = [slice(None)] * len(CHANNELS)
+                blank = list(letters)
+                letters[axis], blank[axis] = slice(1, None), slice(0, 1)
+                cube[tuple(letters)] -= cube[tuple(blank)]
+            here = candidates & (present == pattern[:, None]).all(axis=0)
+            exact[here] = cube.reshape(-1)[here]
         return size, exact
 
     def unrank(self, signature: str, rank: int) -> list[int]:
