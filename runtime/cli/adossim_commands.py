@@ -100,8 +100,9 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
 
 
 def _ados_sim(args: argparse.Namespace) -> int:
+    descriptors = {"age": args.age, "severity": args.severity, "speech": args.speech}
     if args.serve is not None:
-        given = [name for name in ("age", "severity", "speech") if getattr(args, name) is not None]
+        given = [name for name, value in descriptors.items() if value is not None]
         if given or args.json or args.features:
             extra = (
                 [f"--{n}" for n in given]
@@ -112,7 +113,7 @@ def _ados_sim(args: argparse.Namespace) -> int:
         return _serve(args)
     if args.host != "127.0.0.1" or args.allow_network:
         raise UserError("--host and --allow-network go with --serve")
-    missing = [f"--{name}" for name in ("age", "severity", "speech") if getattr(args, name) is None]
+    missing = [f"--{name}" for name, value in descriptors.items() if value is None]
     if missing:
         raise UserError(f"missing {', '.join(missing)} (or use --serve for the page)")
     import numpy as np
