@@ -17,10 +17,11 @@ How the maximum clique is found (exact, not a heuristic). Under the rule above a
 behaviours is pairwise compatible exactly when, on every channel, its non-``x`` values are all
 the same letter. So every clique has a *signature*: per channel the common non-``x`` letter, or
 ``x`` when all its members leave the channel unspecified (4⁴ = 256 signatures). For each
-signature the maximum cliques with exactly that signature are counted in closed form
-(inclusion–exclusion over the channels the signature requires), and one clique is *unranked*
-from a single uniform draw over all of them. The choice is therefore uniform over the maximum
-cliques, costs microseconds where enumerating them (networkx `find_cliques`, kept below as
+signature the maximum cliques with exactly that signature are counted in closed form (a
+product of per-feature fit counts, corrected by inclusion–exclusion over the letters the
+signature requires), and one clique is *unranked* from a single uniform draw over all of them.
+The choice is therefore uniform over the maximum cliques, and costs well under a millisecond
+where enumerating them (networkx `find_cliques`, kept below as
 `maximum_cliques` for the tests that check GBS against it) grows with the product of the
 candidates per feature — 3¹¹ cliques for an eleven-feature ADOS task. `rng` (the session's
 seeded stream) makes the draw; without it, or with a single maximum clique, rank 0 is taken and
@@ -136,7 +137,9 @@ def _code(channels: str) -> int:
 class _Tables:
     """Constant tables over the 256 channel vectors and the 256 signatures (both in `SIGNATURES` order).
 
-    fit[v, s]       vector v fits signature s
+    fit[v, s]        vector v fits signature s (`fits`); fit_count the same as integers
+    is_world[s]      s has no x
+    specified[v]     bit set of the channels vector v does not leave x
     """
 
     def __init__(self) -> None:
@@ -145,9 +148,7 @@ class _Tables:
         self.fit: np.ndarray = ((vec == 0) | (vec == sig)).all(axis=2)
         self.is_world: np.ndarray = (letters != 0).all(axis=1)
         self.fit_count: np.ndarray = self.fit.astype(np.int64)
-        self.specified: np.ndarray = ((letters != 0) * (1 << np.arange(len(CHANNELS)))).sum(
-            axis=1
-        )  # bit c: channel c not x
+        self.specified: np.ndarray = ((letters != 0) * (1 << np.arange(len(CHANNELS)))).sum(axis=1)
 
 
 _OR = np.bitwise_or.outer(np.arange(16), np.arange(16))  # _OR[seen, witnessed]: the channels seen after

@@ -106,7 +106,7 @@ class BehaviourDatabase:
         return list(self._by_value.get((feature, value), []))
 
 
-def _read_behaviours(path: Path, data: Mapping[str, Any]) -> tuple[list[Behaviour], list[tuple[str, str]]]:
+def _read_behaviours(data: Mapping[str, Any]) -> tuple[list[Behaviour], list[tuple[str, str]]]:
     """Every well-formed behaviour of the file, and (where, problem) for everything else."""
     problems: list[tuple[str, str]] = []
     behaviours: list[Behaviour] = []
@@ -234,7 +234,7 @@ def load_behaviour_database(path: str | Path | None = None, tasks: Sequence[Task
         raise UserError("not a UTF-8 text file", file=path) from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"not valid TOML ({exc})", file=path) from None
-    behaviours, problems = _read_behaviours(path, data)
+    behaviours, problems = _read_behaviours(data)
     if problems:
         (where, problem), *also = problems
         raise UserError(problem, file=path, where=where, also=also)
