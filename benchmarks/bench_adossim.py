@@ -3,7 +3,9 @@
 * `adossim.simulate` — one run of the fig. 4.8 pipeline with a prepared `Simulator` (default
   model fitted on the SYNTHETIC clinic table, illustrative conversion table, shipped behaviour
   database): a total drawn in the range, one DB-MMS vector, ten GBS selections. Goal p99 ≤ 20 ms.
-  Beside it, its two parts measured alone in the same run (`…dbmms_one_vector`, `…gbs_ten_tasks`).
+  Beside it, its two parts measured alone in the same run (`…dbmms_one_vector`, `…gbs_ten_tasks`),
+  and the same runs in CPU time (`…cpu_time`): on a shared machine the difference is time spent
+  waiting for a core.
 * `adossim.page_answer` — `POST /simulate` to the page's server (real aiohttp server and client,
   loopback, keep-alive), next to `adossim.http_roundtrip_baseline`: `GET /health` on the same
   server, interleaved with it. Goal p99 ≤ 100 ms.
@@ -43,12 +45,13 @@ def _in_process(simulator: Any) -> None:
     from runtime.adossim import dbmms
 
     rng = np.random.default_rng(1)
-    whole, draw, select = [], [], []
+    whole, cpu, draw, select = [], [], [], []
     for i in range(N_SIM):
         age, severity, language = _descriptors(i)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim = simulator.simulate(age, severity, language, rng)
         whole.append((time.perf_counter() - t0) * 1000)
+        cpu.append((time.process_time() - c0) * 1000)
         t0 = time.perf_counter()
         psi = dbmms.TotalRange(language, sim.total, sim.total)
         dbmms.db_mms(simulator.model, 1, psi, seed=rng, params=simulator.params, first_batch=2048)
@@ -58,6 +61,7 @@ def _in_process(simulator: Any) -> None:
             simulator._observe(task, sim.features, rng)  # noqa: SLF001 - the GBS part alone
         select.append((time.perf_counter() - t0) * 1000)
     _emit("adossim.simulate", whole, GOALS_P99_MS["simulate"])
+    _emit("adossim.simulate.cpu_time", cpu)  # the same runs in CPU time: what is left is waiting for a core
     _emit("adossim.simulate.part.dbmms_one_vector", draw)
     _emit("adossim.simulate.part.gbs_ten_tasks", select)
 
