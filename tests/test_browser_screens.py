@@ -36,6 +36,8 @@ BRIGHTNESS = 0.5
 VIEW: Any = {"width": 320, "height": 180}
 CHROMIUM_FLAGS = list(HEADLESS_CHROMIUM_FLAGS)
 CHROMIUM = find_chromium()
+TOKEN = "test-session-token"  # a session's screens token, known to a test through NAO_SCREENS_TOKEN
+TOKEN_ENV = {**os.environ, "NAO_SCREENS_TOKEN": TOKEN}
 NO_BROWSER = ("no chromium binary (apt-get install chromium)" if CHROMIUM is None else
               "no playwright package" if importlib.util.find_spec("playwright") is None else "")
 
@@ -338,7 +340,7 @@ def screens_check_with_pages(story: Path, *options: str) -> Iterator[tuple[subpr
     port = free_port()
     proc = subprocess.Popen([*CLI, "screens-check", str(scenario_for(story)), "--screens", f"browser:{port}",
                              "--wait-s", "60", *options],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOKEN_ENV)
     try:
         assert proc.stdout is not None
         assert "waiting for the left screen page" in proc.stdout.readline()
@@ -346,7 +348,7 @@ def screens_check_with_pages(story: Path, *options: str) -> Iterator[tuple[subpr
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             pages = [browser.new_page(viewport=VIEW) for _ in range(2)]
             for page, screen in zip(pages, ("left", "right")):
-                page.goto(f"http://127.0.0.1:{port}/screen/{screen}")
+                page.goto(f"http://127.0.0.1:{port}/screen/{screen}?token={TOKEN}")
             try:
                 yield proc, pages
             finally:
@@ -468,14 +470,14 @@ def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
     proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
                              f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
                              "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOKEN_ENV)
     try:
         assert proc.stderr is not None  # a session announces its pages on stderr
         assert "left screen page" in proc.stderr.readline()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             for screen in ("left", "right"):
-                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}")
+                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}?token={TOKEN}")
             out, err = proc.communicate(timeout=150)
             browser.close()
     finally:

@@ -7,6 +7,7 @@ A page's first connection is not a restoration: `screen_restored` follows a `scr
 from __future__ import annotations
 
 import asyncio
+import os
 import queue
 import subprocess
 import threading
@@ -74,11 +75,14 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
     from playwright.sync_api import sync_playwright
 
     port = free_port()
-    urls = {s: f"http://127.0.0.1:{port}/screen/{s}" for s in ("left", "right")}
+    token = "status-test-token"  # the session's token, known to the test through NAO_SCREENS_TOKEN
+    opened = {s: f"http://127.0.0.1:{port}/screen/{s}?token={token}" for s in ("left", "right")}
+    urls = {s: f"http://127.0.0.1:{port}/screen/{s}?token=… (printed at start)" for s in ("left", "right")}
     robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()   # its own process, 4× faster
     proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
                              f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}", "--log-dir", str(tmp_path),
-                             "--seed", "3"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--seed", "3"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "NAO_SCREENS_TOKEN": token})
     try:
         assert proc.stdout is not None
         lines = Lines(proc.stdout)
@@ -87,12 +91,12 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             left = browser.new_page(viewport=VIEW)
-            left.goto(urls["left"])
-            browser.new_page(viewport=VIEW).goto(urls["right"])
+            left.goto(opened["left"])
+            browser.new_page(viewport=VIEW).goto(opened["right"])
             lines.wait_for("JATT assessment #1")   # the session went on past the wait, both pages are up
             left.close()
             lines.wait_for("session screen_lost: left screen")
-            browser.new_page(viewport=VIEW).goto(urls["left"])
+            browser.new_page(viewport=VIEW).goto(opened["left"])
             lines.wait_for("session screen_restored: left screen")
             out, err = proc.communicate(timeout=150)
             browser.close()

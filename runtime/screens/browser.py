@@ -20,6 +20,13 @@ Protocol (JSON text frames):
                   {"type": "log", "level", "text", "media"?}
                   {"type": "echo", "n"}
 
+Who may connect: every route is behind `PageGuard` (runtime/screens/guard.py): the Host must name
+this server, a browser's Origin must be this server, and the session's token must be in the
+query — on loopback too (the printed URLs carry it). What a page sends is validated against
+runtime/screens/messages.py before it reaches the bus: known types and report kinds only, typed
+and bounded fields, command ids this screen was sent, the story's media names, and a per-page
+message budget (the excess dropped, counted and logged once).
+
 The page keeps its own clock (`performance.now()`) in step with the session clock by NTP-style
 pings (the offset of the fastest of the last pings), so it reports `presented_at` directly on
 the session clock and `latency_ms` from the command's `sent_at` (taken just before the frame
@@ -38,8 +45,10 @@ closed, blacks out at once (black, clips paused and muted, reports dropped) and 
 so a killed or hung runtime never leaves a still or a sounding clip on a screen. A page that
 (re)connects gets the current state again: the still, black, or the clip at the
 position it should have reached (held if it was stopped or has ended). One page per screen: a
-newer page for the same screen replaces the older one; a page's own connection attempts that
-arrive late (queued while the runtime hung) are refused in favour of its newest.
+newer page for the same screen replaces the older one (it has the token too: strangers cannot),
+and the operator is told; the replaced page keeps asking, as a standby (`?standby=1`), and takes
+the screen back as soon as it is free again. A page's own connection attempts that arrive late
+(queued while the runtime hung) are refused in favour of its newest.
 """
 
 from __future__ import annotations
@@ -48,7 +57,6 @@ import asyncio
 import contextlib
 import json
 import math
-import os
 import secrets
 import socket
 import sys
@@ -59,16 +67,27 @@ from typing import TYPE_CHECKING, Any
 
 from runtime.core.clock import SessionClock
 from runtime.core.errors import UserError
-from runtime.core.security import host_is_loopback
+from runtime.screens.guard import TOKEN_ENV, PageGuard
+from runtime.screens.messages import (
+    Echo,
+    InvalidPageMessage,
+    Log,
+    Ping,
+    RateLimit,
+    Report,
+    parse_page_message,
+    printable,
+    report_fields,
+)
 from runtime.screens.port import SCREEN_NAMES, SCREEN_OPS
 from runtime.screens.spec import DEFAULT_HOST, DEFAULT_PORT, StoryMedia
 
 if TYPE_CHECKING:
     from aiohttp import web
-    from aiohttp.typedefs import Handler, Middleware
 
 
-TOKEN_ENV = "NAO_SCREENS_TOKEN"
+__all__ = ["TOKEN_ENV", "BrowserScreens", "EventCollector"]
+
 CLOSE_REPLACED = 4001  # a newer page took this screen: the old page must not reconnect
 CLOSE_STALE = 4002  # an older connection attempt of the page already attached
 BEAT_S = 0.5  # the runtime's heartbeat to each page (the page's watchdog: 1.5 s)
@@ -76,28 +95,7 @@ HEARTBEAT_S = 2.0  # WebSocket ping interval; a page silent for ~1.5x this is dr
 MAX_PAGE_VIDEOS = 6  # preloaded clips a page keeps decoded (least recently used go first)
 DUPLICATE_SOUND_WINDOW_S = 1.0
 SCREEN_PAGE_OPS = (*SCREEN_OPS, "pattern")
-REPORT_KINDS = (
-    "image_shown",
-    "black_shown",
-    "clip_started",
-    "clip_ended",
-    "clip_stopped",
-    "clip_unmuted",
-    "pattern_shown",
-)
-_REPORT_EXTRAS = (
-    "media",
-    "muted",
-    "paused",
-    "loop",
-    "pan",
-    "position_s",
-    "restored",
-    "sound_blocked",
-    "page_ms",
-    "frame_source",
-    "sync_rtt_ms",
-)
+PUBLIC_PATHS = ("/static/", "/favicon.ico")  # the page's script and style: no secret in them
 
 
 # How tests and benchmarks start Debian's chromium (never a downloaded browser build).
@@ -184,11 +182,17 @@ def _same_sound_just_started(args: dict[str, Any], other: ScreenState, now: floa
 class _Page:
     """One connected page."""
 
-    def __init__(self, ws: web.WebSocketResponse, page_id: str = "", conn: int = 0) -> None:
+    def __init__(
+        self, ws: web.WebSocketResponse, page_id: str = "", conn: int = 0, *, standby: bool = False, remote: str = ""
+    ) -> None:
         self.ws = ws
         self.page_id = page_id  # the page's random id ("" for clients that send none)
         self.conn = conn  # its connection attempt number
+        self.standby = standby  # a replaced page asking whether the screen is free again
+        self.remote = remote  # the peer's address, to tell the operator who took a screen
         self.echo_waiters: dict[int, asyncio.Future[float]] = {}
+        self.budget = RateLimit()
+        self.refused = 0  # messages that failed validation (the first one is logged)
 
     def older_than(self, other: _Page) -> bool:
         """Is this an earlier connection of the same page as `other` (so this one is stale)?"""
@@ -219,6 +223,7 @@ class BrowserScreens:
         jatt_sound: str = "screen_speakers",
         host: str = DEFAULT_HOST,
         token: str | None = None,
+        allowed_hosts: tuple[str, ...] = (),
         announce: bool = True,
     ) -> None:
         self.clock = clock
@@ -228,15 +233,15 @@ class BrowserScreens:
         self.brightness = brightness
         self.jatt_sound = jatt_sound
         self.announce = announce
-        self.token = (
-            None if host_is_loopback(host) else (token or os.environ.get(TOKEN_ENV) or secrets.token_urlsafe(18))
-        )
+        self.guard = PageGuard(host, token=token, allowed_names=allowed_hosts)
+        self.token = self.guard.token
         self.state: dict[str, ScreenState] = {s: ScreenState() for s in SCREEN_NAMES}
         self._media = media.files
         self._pages: dict[str, _Page] = {}
         self._locks = {s: asyncio.Lock() for s in SCREEN_NAMES}
         self._connected = {s: asyncio.Event() for s in SCREEN_NAMES}
         self._events: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._issued: dict[str, set[int]] = {s: set() for s in SCREEN_NAMES}  # command ids each screen was sent
         self._runner: web.AppRunner | None = None
         self._echo_n = 0
         self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
@@ -246,7 +251,7 @@ class BrowserScreens:
     async def start(self) -> None:
         from aiohttp import web
 
-        app = web.Application(middlewares=[self._guard])
+        app = web.Application(middlewares=[self.guard.middleware(public=PUBLIC_PATHS)])
         app.router.add_get("/", self._index)
         app.router.add_get("/favicon.ico", _no_content)
         app.router.add_get("/screen/{screen}", self._page)
@@ -258,6 +263,7 @@ class BrowserScreens:
         sock = self._bind()
         await web.SockSite(self._runner, sock).start()
         self.port = int(sock.getsockname()[1])
+        self.guard.bound(self.port)
         if self.announce:
             for screen in SCREEN_NAMES:
                 print(f"nao-session: {screen} screen page: {self.url(screen)}", file=sys.stderr, flush=True)
@@ -280,8 +286,7 @@ class BrowserScreens:
     def url(self, screen: str) -> str:
         host = self.host if self.host not in ("0.0.0.0", "::") else socket.gethostname()
         host = f"[{host}]" if ":" in host else host
-        query = f"?token={self.token}" if self.token else ""
-        return f"http://{host}:{self.port}/screen/{screen}{query}"
+        return f"http://{host}:{self.port}{self.guard.link(f'/screen/{screen}')}"
 
     def connected(self, screen: str) -> bool:
         return screen in self._pages
@@ -301,6 +306,7 @@ class BrowserScreens:
                 await self._send_preload(screen, [str(args["media"])])
                 return
             page_args = self._page_args(screen, op, args)
+            self._issued[screen].add(command_id)
             self._remember(screen, op, page_args, command_id)
             page = self._pages.get(screen)
             if page is not None:
@@ -414,27 +420,10 @@ class BrowserScreens:
         return state.op, dict(state.args)
 
     # --- HTTP and WebSocket handlers --------------------------------------------------------------
-    @property
-    def _guard(self) -> Middleware:
-        from aiohttp import web
-
-        @web.middleware
-        async def guard(request: web.Request, handler: Handler) -> web.StreamResponse:
-            needs_token = request.path.startswith(("/ws/", "/media/"))
-            if (
-                needs_token
-                and self.token
-                and not secrets.compare_digest(request.query.get("token", "").encode(), self.token.encode())
-            ):
-                raise web.HTTPForbidden(text="a screen page needs the session's ?token=")
-            return await handler(request)
-
-        return guard
-
     async def _index(self, request: web.Request) -> web.StreamResponse:
         from aiohttp import web
 
-        links = "".join(f'<li><a href="{self.url(s)}">{s} screen</a></li>' for s in SCREEN_NAMES)
+        links = "".join(f'<li><a href="{self.guard.link(f"/screen/{s}")}">{s} screen</a></li>' for s in SCREEN_NAMES)
         return web.Response(
             text=f"<!doctype html><title>nao-session screens</title><ul>{links}</ul>", content_type="text/html"
         )
@@ -468,11 +457,13 @@ class BrowserScreens:
         screen = request.match_info["screen"]
         if screen not in SCREEN_NAMES:
             raise web.HTTPNotFound()
-        if not _same_origin(request):
-            raise web.HTTPForbidden(text="cross-origin screen connection refused")
+        standby = request.query.get("standby") == "1"
+        if standby and screen in self._pages:
+            raise web.HTTPConflict(text="this screen has a page; a replaced page waits until it is free")
         ws = web.WebSocketResponse(heartbeat=HEARTBEAT_S, compress=False, max_msg_size=1 << 16)
         await ws.prepare(request)
-        page = _Page(ws, request.query.get("page", "")[:32], _int_or_zero(request.query.get("conn", "")))
+        page_id = request.query.get("page", "")[:32]
+        page = _Page(ws, page_id, _int_or_zero(request.query.get("conn", "")), standby=standby, remote=_peer(request))
         beat = asyncio.ensure_future(_beat(page))
         try:
             if await self._attach(screen, page):
@@ -492,10 +483,22 @@ class BrowserScreens:
             if old is not None and page.older_than(old):
                 await page.ws.close(code=CLOSE_STALE, message=b"a newer connection of this page is attached")
                 return False
+            if old is not None and page.standby:  # taken again while this standby page was connecting
+                await page.ws.close(code=CLOSE_REPLACED, message=b"this screen has a page")
+                return False
             self._pages[screen] = page
             await self._greet(screen, page)
         if old is not None:
             own = old.page_id == page.page_id and bool(page.page_id)
+            if not own:
+                self._events.put_nowait(
+                    {
+                        "screen": screen,
+                        "kind": "replaced",
+                        "reason": f"a new page{f' from {page.remote}' if page.remote else ''} took the {screen} "
+                        "screen; the page it replaced waits to take it back",
+                    }
+                )
             with contextlib.suppress(Exception):
                 await old.ws.close(
                     code=CLOSE_STALE if own else CLOSE_REPLACED,
@@ -509,6 +512,10 @@ class BrowserScreens:
     def _detach(self, screen: str, page: _Page) -> None:
         for future in page.echo_waiters.values():
             future.cancel()
+        if page.budget.dropped:
+            self._events.put_nowait(
+                {"screen": screen, "kind": "page_flood", "reason": f"{page.budget.dropped} messages over the budget"}
+            )
         if self._pages.get(screen) is not page:
             return
         del self._pages[screen]
@@ -535,50 +542,53 @@ class BrowserScreens:
             await self._command(page, self.state[screen].command_id, op, args, restored=True)
 
     def _on_message(self, screen: str, page: _Page, text: str) -> None:
+        """One frame from a page: within its budget, valid, then acted on; anything else dropped, never fatal."""
+        if not page.budget.allow():
+            if page.budget.dropped == 1:  # logged once per connection; the count when it goes
+                self._events.put_nowait(
+                    {"screen": screen, "kind": "page_flood", "reason": "the page sends more than its budget: dropping"}
+                )
+            return
         try:
-            message = json.loads(text)
-            if isinstance(message, dict):
-                self._dispatch(screen, page, message)
-        except (ValueError, TypeError, KeyError):
-            return  # a garbled message from a page is dropped, never fatal
+            message = parse_page_message(text)
+        except InvalidPageMessage as exc:
+            page.refused += 1
+            if page.refused == 1:
+                self._events.put_nowait({"screen": screen, "kind": "page_refused", "reason": printable(str(exc))})
+            return
+        self._dispatch(screen, page, message)
 
-    def _dispatch(self, screen: str, page: _Page, message: dict[str, Any]) -> None:
-        kind = message.get("type")
-        if kind == "ping":
-            reply = {"type": "pong", "page_ms": message.get("page_ms"), "server_ms": self.clock.now() * 1000.0}
+    def _dispatch(self, screen: str, page: _Page, message: Ping | Echo | Report | Log) -> None:
+        if isinstance(message, Ping):
+            reply = {"type": "pong", "page_ms": message.page_ms, "server_ms": self.clock.now() * 1000.0}
             task = asyncio.ensure_future(_send_quietly(page, reply))
             self._replies.add(task)
             task.add_done_callback(self._replies.discard)
-        elif kind == "echo":
-            future = page.echo_waiters.get(int(message.get("n", -1)))
+        elif isinstance(message, Echo):
+            future = page.echo_waiters.get(message.n)
             if future is not None and not future.done():
                 future.set_result(self.clock.now())
-        elif kind == "report":
-            self._on_report(screen, message)
-        elif kind == "log":
-            self._events.put_nowait(
-                {
-                    "screen": screen,
-                    "kind": "page_" + str(message.get("level", "info"))[:16],
-                    "reason": str(message.get("text", ""))[:500],
-                    **({"media": str(message["media"])} if "media" in message else {}),
-                }
-            )
+        elif isinstance(message, Report):
+            self._on_report(screen, page, message)
+        elif message.media is None or message.media in self._media:
+            event = {"screen": screen, "kind": f"page_{message.level}", "reason": printable(message.text)}
+            self._events.put_nowait({**event, **({"media": message.media} if message.media else {})})
 
-    def _on_report(self, screen: str, message: dict[str, Any]) -> None:
-        kind = message.get("kind")
-        presented_at: Any = message.get("presented_at")
-        latency: Any = message.get("latency_ms")
-        if kind not in REPORT_KINDS or not _finite(presented_at) or not _finite(latency):
+    def _on_report(self, screen: str, page: _Page, report: Report) -> None:
+        """A valid report, if it is about a command this screen was sent and media of the story."""
+        problem = (
+            f"command_id: {report.command_id} was never sent to the {screen} screen"
+            if report.command_id not in self._issued[screen]
+            else f"media: not a media file of this story: {report.media[:80]!r}"
+            if report.media is not None and report.media not in self._media
+            else None
+        )
+        if problem is not None:
+            page.refused += 1
+            if page.refused == 1:
+                self._events.put_nowait({"screen": screen, "kind": "page_refused", "reason": printable(problem)})
             return
-        event: dict[str, Any] = {
-            "screen": screen,
-            "kind": kind,
-            "presented_at": float(presented_at),
-            "latency_ms": float(latency),
-            "command_id": int(message.get("command_id") or 0),
-        }
-        event.update({k: message[k] for k in _REPORT_EXTRAS if k in message})
+        event: dict[str, Any] = {"screen": screen, **report_fields(report)}
         self._track_report(screen, event)
         self._events.put_nowait(event)
 
@@ -612,6 +622,11 @@ def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _peer(request: web.Request) -> str:
+    peer = request.transport.get_extra_info("peername") if request.transport else None
+    return f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) and len(peer) >= 2 else ""
+
+
 def _other(screen: str) -> str:
     return "right" if screen == "left" else "left"
 
@@ -619,17 +634,6 @@ def _other(screen: str) -> str:
 def _unmuted_sound(args: dict[str, Any]) -> str:
     sound = str(args.get("sound", "stereo"))
     return "stereo" if sound == "none" else sound
-
-
-def _same_origin(request: web.Request) -> bool:
-    """Browsers send Origin on WebSocket upgrades: refuse pages of other sites (no Origin: not a browser)."""
-    origin = request.headers.get("Origin")
-    if not origin:
-        return True
-    from yarl import URL
-
-    parsed = URL(origin)
-    return f"{parsed.host}:{parsed.port}" == f"{request.url.host}:{request.url.port}"
 
 
 def _page_file(name: str) -> Path:

@@ -176,6 +176,9 @@ async def _follow_robot(robot: Robot, runner: Runner) -> None:
             runner.on_link(True, str(event.get("address", "")))
 
 
+SCREEN_WARNINGS = ("replaced", "page_refused", "page_flood")  # see runtime/screens/browser.py
+
+
 async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
     """Log the pages' reports; `screen_lost` when a page drops, `screen_restored` only when a lost one is back.
 
@@ -193,6 +196,8 @@ async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
         elif kind == "connected" and screen in lost:
             lost.discard(screen)
             session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
+        elif kind in SCREEN_WARNINGS:  # the operator is told who took a screen, and of refused page data
+            session.bus.publish(SESSION, {"kind": "warning", "reason": f"{screen} screen: {event.get('reason', kind)}"})
 
 
 def execute(options: SessionOptions) -> SessionResult:

@@ -7,9 +7,10 @@ const TOKEN = new URLSearchParams(location.search).get("token") || "";
 const QUERY = TOKEN ? `?token=${encodeURIComponent(TOKEN)}` : "";
 const IMAGE_EXT = /\.(png|jpe?g|webp|gif)$/i;
 const SYNC_SAMPLES = 30;        // the fastest of the last 30 pings (about half a minute) sets the offset
-const NO_RECONNECT = new Set([4001]);   // replaced by a newer page for this screen
+const REPLACED = 4001;          // a newer page took this screen: wait as a standby until it is free
 const WATCHDOG_MS = 1500;       // the runtime beats every 0.5 s: silent this long = gone, go black
 const RECONNECT_MS = 1000;
+const STANDBY_MS = 2000;        // how often a replaced page asks whether the screen is free again
 const PAGE_ID = Math.random().toString(36).slice(2, 10);   // tells the runtime which connections are ours
 
 const stage = document.getElementById("stage");
@@ -33,7 +34,7 @@ const page = {
   heardAt: 0,         // performance.now() of the last message from the runtime (or of the attempt)
   watchedAt: 0,       // the watchdog's previous tick
   live: false,        // showing what the runtime commands (false: blacked out, waiting for it)
-  retired: false,     // replaced by a newer page: never reconnect
+  retired: false,     // replaced by a newer page: ask as a standby (taken back only when the screen is free)
   lost: null,         // why and when we blacked out, told to the runtime once it is back
   lastCommand: null,  // { op, id } of the last command received
 };
@@ -44,9 +45,9 @@ const page = {
 // black, every clip paused and muted, pending reports dropped — and keeps reconnecting; the
 // runtime restores the current state when it is back.
 function connect() {
-  if (page.retired) return;
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const query = `${QUERY ? `${QUERY}&` : "?"}page=${PAGE_ID}&conn=${++page.conn}`;
+  const standby = page.retired ? "&standby=1" : "";
+  const query = `${QUERY ? `${QUERY}&` : "?"}page=${PAGE_ID}&conn=${++page.conn}${standby}`;
   const ws = new WebSocket(`${proto}://${location.host}/ws/${SCREEN}${query}`);
   page.ws = ws;
   page.heardAt = performance.now();   // an attempt that hangs counts as silence too
@@ -66,8 +67,8 @@ function connect() {
     page.ws = null;
     blackout(`the connection to the runtime closed (code ${ev.code})`);
     if (ev.code === 1000 || ev.code === 1001) page.lost = null;   // an orderly end: nothing to tell
-    if (NO_RECONNECT.has(ev.code)) page.retired = true;
-    else setTimeout(connect, RECONNECT_MS);
+    if (ev.code === REPLACED) page.retired = true;
+    setTimeout(connect, page.retired ? STANDBY_MS : RECONNECT_MS);
   };
 }
 
@@ -164,6 +165,7 @@ function handle(msg, now) {
 }
 
 function onHello(msg) {
+  page.retired = false;                // the screen is ours (again)
   if (page.config.instance && page.config.instance !== msg.instance) dropCache();   // a new session
   page.config = { ...page.config, ...msg };
   dim.style.opacity = String(Math.max(0, Math.min(1, 1 - Number(msg.brightness))));
