@@ -1,0 +1,341 @@
+"""Nobody gets in through the screens server (issue 18): the token is never handed out, a page at
+another name (DNS rebinding, in a real Chromium whose resolver maps evil.example to 127.0.0.1) is
+refused, only a page with the token may replace another and the replaced page comes back, and what
+a page sends is validated before it reaches the bus. Real server, real sockets, real Chromium.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from runtime.screens.browser import BrowserScreens, EventCollector
+from tests.conftest import CLI, REPO, free_port
+from tests.test_browser_screens import (BRIGHTNESS, CHROMIUM, CHROMIUM_FLAGS, STILL_A, VIEW, assert_colour, browser_test,
+                                        dimmed, pixels, scenario_for, story_path)
+
+__all__ = ["story_path"]  # the fixture, shared with the browser tests
+
+EVIL = "evil.example"
+
+
+@dataclass
+class Server:
+    backend: BrowserScreens
+    events: EventCollector
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.backend.port}"
+
+    def kinds(self, since: int = 0) -> list[str]:
+        return [e["kind"] for e in self.events.events[since:]]
+
+
+@asynccontextmanager
+async def server(story: Path, **options: Any) -> AsyncIterator[Server]:
+    from runtime.core.clock import SessionClock
+    from runtime.provider.story import load_story
+
+    clock = SessionClock(asyncio.get_running_loop(), virtual=False)
+    options.setdefault("brightness", BRIGHTNESS)
+    backend = BrowserScreens(clock=clock, port=0, media=load_story(story).screen_media(), announce=False, **options)
+    await backend.start()
+    events = EventCollector(backend).start()
+    try:
+        yield Server(backend, events)
+    finally:
+        events.stop()
+        await backend.close()
+
+
+@asynccontextmanager
+async def chromium(*extra_flags: str) -> AsyncIterator[Any]:
+    from playwright.async_api import async_playwright
+
+    async with async_playwright() as p:
+        browser = await p.chromium.launch(executable_path=CHROMIUM, args=[*CHROMIUM_FLAGS, *extra_flags],
+                                          headless=True)
+        try:
+            yield browser
+        finally:
+            await browser.close()
+
+
+def run(body: Any) -> None:
+    asyncio.run(asyncio.wait_for(body(), 120))
+
+
+# --- the token is never handed out -----------------------------------------------------------------
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_nothing_is_served_without_the_token_and_the_index_never_shows_it(story_path: Path, host: str) -> None:
+    """Before: GET / needed no token and listed the page links with ?token=…; on loopback there was none."""
+    async def body() -> None:
+        import aiohttp
+
+        async with server(story_path, host=host) as s, aiohttp.ClientSession() as http:
+            token = s.backend.token
+            assert token and f"?token={token}" in s.backend.url("left"), "the printed URL carries the token"
+            for path in ("/", "/screen/left", "/ws/left", "/media/media/a.png", f"/ws/left?token={token[:-1]}x"):
+                async with http.get(s.base + path) as resp:
+                    text = await resp.text()
+                    assert resp.status == 403, path
+                    assert token not in text, path
+            async with http.get(f"{s.base}/?token={token}") as resp:
+                assert resp.status == 200 and "/screen/left?token=" in await resp.text()
+            async with http.get(f"{s.base}/media/media/a.png?token={token}") as resp:
+                assert resp.status == 200
+            async with http.get(s.base + "/static/page.js") as resp:   # public: no secret in the script
+                assert resp.status == 200
+
+    run(body)
+
+
+# --- DNS rebinding in a real Chromium ----------------------------------------------------------------
+ATTACK = """
+async () => {
+  const out = {};
+  const base = location.origin;
+  try { const r = await fetch(`${base}/?token=${window.LEAKED}`); out.index = r.status; out.index_text = await r.text(); }
+  catch (e) { out.index = "failed"; }
+  const stolen = window.LEAKED;
+  try { out.media = (await fetch(`${base}/media/media/a.png?token=${stolen}`)).status; }
+  catch (e) { out.media = "failed"; }
+  out.ws = await new Promise((resolve) => {
+    const ws = new WebSocket(`ws://${location.host}/ws/left?token=${stolen}`);
+    ws.onopen = () => {
+      ws.send(JSON.stringify({type: "report", kind: "image_shown", command_id: 1, presented_at: 1,
+                              latency_ms: 1, media: "media/a.png"}));
+      setTimeout(() => resolve("open"), 500);
+    };
+    ws.onerror = () => resolve("refused");
+  });
+  return out;
+}
+"""
+
+
+async def _attack_from(browser: Any, url: str, leaked: str) -> dict[str, Any]:
+    """The attacker's script running in the origin of `url` (as after the name re-resolved to this
+    machine: the document is whatever this server answered, a refusal included), reaching for the
+    index, a media file and the left screen's WebSocket."""
+    page = await browser.new_page(viewport=VIEW)
+    await page.goto(url)
+    await page.evaluate(f"window.LEAKED = {json.dumps(leaked)}")
+    result: dict[str, Any] = await page.evaluate(ATTACK)
+    await page.close()
+    return result
+
+
+@browser_test
+def test_dns_rebinding_is_refused_in_chromium(story_path: Path) -> None:
+    """A page at evil.example:PORT (the resolver maps the name to 127.0.0.1) could read /, fetch media,
+    open /ws/left and forge a report: its Origin equals its Host, so the old Origin check passed."""
+    async def body() -> None:
+        async with server(story_path) as s, chromium(f"--host-resolver-rules=MAP {EVIL} 127.0.0.1") as browser:
+            port, token = s.backend.port, s.backend.token
+            attacked = await _attack_from(browser, f"http://{EVIL}:{port}/", leaked=token)
+            # even with a leaked token: the Host names another server
+            assert attacked["index"] == 403 and token not in attacked.get("index_text", "")
+            assert attacked["media"] == 403 and attacked["ws"] == "refused", attacked
+            assert not s.backend.connected("left") and s.kinds() == []
+            # the control: the same probe from the server's own origin gets in (the probe is sensitive)
+            own = await _attack_from(browser, f"http://127.0.0.1:{port}/static/page.css", leaked=token)
+            assert own["index"] == 200 and own["media"] == 200 and own["ws"] == "open", own
+            await s.events.wait_for(10, screen="left", kind="connected")
+            # and a name the operator allows is served (NAO_SCREENS_HOSTS / allowed_hosts)
+        async with server(story_path, allowed_hosts=("screens.lab",)) as s, \
+                chromium(f"--host-resolver-rules=MAP screens.lab 127.0.0.1") as browser:
+            page = await browser.new_page(viewport=VIEW)
+            await page.goto(f"http://screens.lab:{s.backend.port}/screen/left?token={s.backend.token}")
+            await s.events.wait_for(20, screen="left", kind="connected")
+
+    run(body)
+
+
+def test_host_and_origin_rules() -> None:
+    from runtime.screens.guard import PageGuard
+
+    loop = PageGuard("127.0.0.1", token="t")
+    loop.bound(8765)
+    assert loop.host_ok("127.0.0.1:8765") and loop.host_ok("localhost:8765") and loop.host_ok("[::1]:8765")
+    for bad in ("evil.example:8765", "127.0.0.1:8766", "127.0.0.1", "", None, "[::1", "10.0.0.5:8765"):
+        assert not loop.host_ok(bad), bad
+    anywhere = PageGuard("0.0.0.0", token="t", allowed_names=("Screens.Lab",))
+    anywhere.bound(8765)
+    assert anywhere.host_ok("192.168.1.20:8765") and anywhere.host_ok("screens.lab:8765")
+    assert not anywhere.host_ok("evil.example:8765")
+    assert PageGuard.origin_ok(None, "127.0.0.1:1") and PageGuard.origin_ok("http://127.0.0.1:1", "127.0.0.1:1")
+    for origin in ("null", "http://evil.example:1", "file://", "http://127.0.0.1:2"):
+        assert not PageGuard.origin_ok(origin, "127.0.0.1:1"), origin
+
+
+# --- a second page -----------------------------------------------------------------------------------------
+@browser_test
+def test_only_a_page_with_the_token_replaces_a_screen_and_the_replaced_page_comes_back(story_path: Path) -> None:
+    """Before: any second connection retired the real page for good (it never reconnected)."""
+    async def body() -> None:
+        import aiohttp
+
+        async with server(story_path) as s, chromium() as browser, aiohttp.ClientSession() as http:
+            real = await browser.new_page(viewport=VIEW)
+            await real.goto(s.backend.url("left"))
+            await s.events.wait_for(20, screen="left", kind="connected")
+            await s.backend.send("left", "image", {"media": "media/a.png"}, 1)
+            await s.events.wait_for(20, screen="left", kind="image_shown", command_id=1)
+            for intruder in ("/ws/left", "/ws/left?token=wrong"):     # no token: cannot take the screen
+                with pytest.raises(aiohttp.WSServerHandshakeError):
+                    await http.ws_connect(s.base + intruder)
+            with pytest.raises(aiohttp.WSServerHandshakeError):       # a foreign site's page, token or not
+                await http.ws_connect(s.backend.url("left").replace("/screen/", "/ws/"),
+                                      headers={"Origin": "http://evil.example"})
+            assert "replaced" not in s.kinds() and (await real.evaluate("window.screenState()"))["connected"]
+
+            mark = s.events.mark()
+            second = await http.ws_connect(s.backend.url("left").replace("/screen/", "/ws/"))   # with the token
+            reading = asyncio.ensure_future(_drain(second))   # answers the server's pings, as a page would
+            replaced = await s.events.wait_for(10, since=mark, screen="left", kind="replaced")
+            assert "took the left screen" in replaced["reason"] and "127.0.0.1:" in replaced["reason"]
+            await asyncio.sleep(3)   # the real page asks as a standby and is refused while the screen is taken
+            state = await real.evaluate("window.screenState()")
+            assert state["retired"] and not state["connected"] and s.backend.connected("left")
+            mark = s.events.mark()
+            await second.close()
+            await reading
+            back = await s.events.wait_for(15, since=mark, screen="left", kind="image_shown", restored=True)
+            assert back["command_id"] == 1
+            assert (await real.evaluate("window.screenState()"))["retired"] is False
+            assert_colour(await pixels(real), dimmed(STILL_A), "the real page is back with its still")
+
+    run(body)
+
+
+async def _drain(ws: Any) -> None:
+    async for _ in ws:
+        pass
+
+
+# --- what a page sends ----------------------------------------------------------------------------------------
+FORGED = [
+    {"type": "report", "kind": "clip_started", "command_id": 4242, "presented_at": 1.0, "latency_ms": 1.0,
+     "media": "media/a.webm"},                                                        # never issued
+    {"type": "report", "kind": "image_shown", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0,
+     "media": "media/FORGED.png"},                                                    # not the story's
+    {"type": "report", "kind": "clip_started", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0,
+     "position_s": "not-a-number"},
+    {"type": "report", "kind": "image_shown\x1b[2J", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0},
+    {"type": "report", "kind": "image_shown", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0,
+     "extra": [[[]]]},                                                                 # an unknown field
+    {"type": "report", "kind": "image_shown", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0,
+     "media": "media/a.png" * 100},
+    {"type": "log", "level": "\x1b[31mhacked", "text": "x"},
+    {"type": "hello"},
+    [1, 2, 3],
+]
+NESTED = ('{"type": "report", "kind": "image_shown", "command_id": 1, "presented_at": 1.0, "latency_ms": 1.0,'
+          ' "media": "media/a.png", "sync_rtt_ms": ' + "[" * 500 + "]" * 500 + "}")
+HUGE_NUMBERS = ['{"type": "echo", "n": 1e999}',
+                '{"type": "report", "kind": "image_shown", "command_id": 1e999, "presented_at": 1, "latency_ms": 1}',
+                '{"type": "ping", "page_ms": 1e999}', "[" * 30000 + "]" * 30000]
+
+
+def test_forged_reports_are_refused_and_counted_once(story_path: Path) -> None:
+    """Before: anything on /ws/* was logged (a never-issued command id, forged media, a string position,
+    ESC characters in the kind); a 500-deep list raised RecursionError in the privacy filter."""
+    async def body() -> None:
+        import aiohttp
+
+        async with server(story_path) as s, aiohttp.ClientSession() as http:
+            await s.backend.send("left", "image", {"media": "media/a.png"}, 1)
+            ws = await http.ws_connect(s.backend.url("left").replace("/screen/", "/ws/"))
+            await s.events.wait_for(10, screen="left", kind="connected")
+            mark = s.events.mark()
+            for message in [*(json.dumps(m) for m in FORGED), NESTED, *HUGE_NUMBERS]:
+                await ws.send_str(message)
+            good = {"type": "report", "kind": "image_shown", "command_id": 1, "presented_at": 2.5, "latency_ms": 3,
+                    "media": "media/a.png", "restored": True}
+            await ws.send_str(json.dumps(good))                               # the control gets through
+            shown = await s.events.wait_for(10, since=mark, kind="image_shown")
+            assert shown == {"screen": "left", "kind": "image_shown", "command_id": 1, "presented_at": 2.5,
+                             "latency_ms": 3.0, "media": "media/a.png", "restored": True}
+            await ws.send_str(json.dumps({"type": "log", "level": "warning", "text": "\x1b[2Jbad\x07 news" * 100}))
+            logged = await s.events.wait_for(10, since=mark, kind="page_warning")
+            assert "\x1b" not in logged["reason"] and "\x07" not in logged["reason"] and len(logged["reason"]) == 500
+            await ws.send_str(json.dumps({"type": "echo", "n": 7}))  # still answering after all that
+            assert not ws.closed
+            seen = s.events.events[mark:]
+            assert [e["kind"] for e in seen] == ["page_refused", "image_shown", "page_warning"], seen
+            assert "4242" in seen[0]["reason"], "the first refusal is named"
+            await ws.close()
+
+    run(body)
+
+
+def test_a_flooding_page_is_held_to_its_budget(story_path: Path) -> None:
+    """Before: 5,739 log messages of 45 KB in 3 s all went to the log (841 KB → 261 MB)."""
+    from runtime.screens.messages import BURST, RATE_PER_S
+
+    async def body() -> None:
+        import aiohttp
+
+        async with server(story_path) as s, aiohttp.ClientSession() as http:
+            ws = await http.ws_connect(s.backend.url("left").replace("/screen/", "/ws/"))
+            await s.events.wait_for(10, screen="left", kind="connected")
+            mark = s.events.mark()
+            flood = json.dumps({"type": "log", "level": "info", "text": "x" * 1900})
+            sent, started = 3000, time.monotonic()
+            for _ in range(sent):
+                await ws.send_str(flood)
+            await ws.close()
+            await s.events.wait_for(10, since=mark, kind="disconnected")
+            took = time.monotonic() - started
+            kinds = s.kinds(mark)
+            floods = [e for e in s.events.events[mark:] if e["kind"] == "page_flood"]
+            assert kinds.count("page_info") <= BURST + RATE_PER_S * took + 1, (kinds.count("page_info"), took)
+            assert len(floods) == 2, floods                         # once when it starts, and the count at the end
+            dropped = int(floods[-1]["reason"].split()[0])
+            assert dropped + kinds.count("page_info") == sent
+
+    run(body)
+
+
+def test_huge_numbers_and_deep_nesting_print_no_traceback(story_path: Path) -> None:
+    """Before: {"type":"echo","n":1e999} printed an aiohttp traceback on the wizard's terminal."""
+    port = free_port()
+    token = "numbers-token"
+    proc = subprocess.Popen([*CLI, "screens-check", str(scenario_for(story_path)), "--screens", f"browser:{port}",
+                             "--wait-s", "30"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "NAO_SCREENS_TOKEN": token})
+
+    async def probe() -> None:
+        import aiohttp
+
+        async with aiohttp.ClientSession() as http:
+            ws = await http.ws_connect(f"http://127.0.0.1:{port}/ws/left?token={token}")
+            for message in HUGE_NUMBERS + [NESTED]:
+                await ws.send_str(message)
+            await ws.send_str(json.dumps({"type": "ping", "page_ms": 1}))
+            answer = json.loads((await ws.receive(5)).data)
+            while answer["type"] != "pong":
+                answer = json.loads((await ws.receive(5)).data)
+            await ws.close()
+
+    try:
+        assert proc.stdout is not None and "waiting for the left screen page" in proc.stdout.readline()
+        asyncio.run(asyncio.wait_for(probe(), 30))
+        time.sleep(0.5)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    assert "Traceback" not in err and "Error handling request" not in err, err
+    assert proc.returncode == 130, out + err
