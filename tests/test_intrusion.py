@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from runtime.screens.browser import BrowserScreens, EventCollector
-from tests.conftest import CLI, REPO, free_port
+from tests.conftest import CLI, REPO, FakeRobotProcess, free_port
 from tests.test_browser_screens import (BRIGHTNESS, CHROMIUM, CHROMIUM_FLAGS, STILL_A, VIEW, assert_colour, browser_test,
                                         dimmed, pixels, scenario_for, story_path)
 
@@ -339,3 +339,170 @@ def test_huge_numbers_and_deep_nesting_print_no_traceback(story_path: Path) -> N
         out, err = proc.communicate(timeout=30)
     assert "Traceback" not in err and "Error handling request" not in err, err
     assert proc.returncode == 130, out + err
+
+
+def test_the_privacy_filter_takes_any_depth() -> None:
+    """Before: a ~1 KB report nesting 500 lists raised RecursionError inside bus.publish."""
+    from runtime.core.bus import EventBus, PrivacyFilter
+    from runtime.core.clock import SessionClock
+
+    deep: Any = "Quillon waved"
+    for _ in range(50_000):
+        deep = [deep]
+    privacy = PrivacyFilter("Quillon", keep_name=False)
+    cleaned = privacy.apply({"kind": "x", "extra": deep, "media": "Quillon.png", "pair": ("Quillon", 1)})
+    inner = cleaned["extra"]
+    for _ in range(50_000):
+        inner = inner[0]
+    assert inner == "[Name] waved" and cleaned["media"] == "Quillon.png" and cleaned["pair"] == ["[Name]", 1]
+
+    async def publish() -> Any:
+        bus = EventBus(SessionClock(asyncio.get_running_loop(), virtual=True), privacy)
+        return bus.publish("/screen/event", {"screen": "left", "kind": "page_info", "reason": deep})
+
+    assert asyncio.run(publish()).data["kind"] == "page_info"
+
+
+# --- the fake robot: no takeover by a stranger ---------------------------------------------------------
+class Dealer:
+    """A stranger's DEALER on the robot's port (asyncio), speaking the protocol by hand."""
+
+    def __init__(self, address: str) -> None:
+        import zmq
+        import zmq.asyncio
+
+        self.ctx = zmq.asyncio.Context()
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(address)
+
+    async def send(self, message: dict[str, Any] | bytes) -> None:
+        await self.sock.send(message if isinstance(message, bytes) else json.dumps(message).encode())
+
+    async def answer(self, kind: str, timeout: float = 3.0) -> dict[str, Any]:
+        async with asyncio.timeout(timeout):
+            while True:
+                message = json.loads(await self.sock.recv())
+                if message.get("type") == kind:
+                    return message  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        self.sock.close(0)
+        self.ctx.term()
+
+
+def test_a_strangers_hello_does_not_take_the_robot_and_stop_is_always_obeyed() -> None:
+    """Before: one {"type":"hello"} from another client, then heartbeats, and the session's own
+    commands (its stop too) were refused as "not the controlling client"."""
+    from runtime.robots.fake import ZmqFakeRobot
+
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+
+    async def main() -> dict[str, Any]:
+        runtime = ZmqFakeRobot(robot.address)
+        await runtime.connect()
+        stranger = Dealer(robot.address)
+        try:
+            await stranger.send({"type": "hello"})
+            hello = await stranger.answer("refused")
+            for _ in range(4):
+                await stranger.send({"type": "heartbeat", "t": 1})
+                await asyncio.sleep(0.1)
+            said = await runtime.execute("say", {"text": "still mine"})
+            await stranger.send({"type": "command", "id": 7, "op": "say", "args": {"text": "I am in"}})
+            theirs = await stranger.answer("reply")
+            await stranger.send({"type": "command", "id": 8, "op": "stop", "args": {}})
+            their_stop = await stranger.answer("reply")
+            ours_stop = await runtime.safe_stop()
+            return {"hello": hello, "said": said, "theirs": theirs, "their_stop": their_stop, "ours": ours_stop}
+        finally:
+            stranger.close()
+            await runtime.close()
+
+    try:
+        result = asyncio.run(asyncio.wait_for(main(), 30))
+        state = robot.state()["state"]
+    finally:
+        robot.stop()
+    assert result["hello"]["error"] == "another client controls the robot"
+    assert result["said"]["status"] == "done"
+    assert result["theirs"]["status"] == "error" and "not the controlling client" in result["theirs"]["error"]
+    assert result["their_stop"]["status"] == "done", "stop is obeyed from anyone who got through"
+    assert result["ours"] == {"status": "done"}
+    assert state["commands"] == 1 and state["speaking"] is None   # only our say ran (stops are not counted)
+    assert state["safe_stops"] >= 2
+
+
+def test_the_runtime_takes_control_back_after_it_was_lost() -> None:
+    """A runtime that hung past the robot's watchdog while a stranger said hello gets the robot back
+    once the stranger's heartbeat lapses (a hello until welcomed), instead of failing every command."""
+    import threading
+
+    from runtime.robots.fake import ZmqFakeRobot
+
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+
+    def stranger_takes_over() -> None:
+        import zmq
+
+        ctx = zmq.Context()
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(robot.address)
+        time.sleep(1.5)                      # the hung runtime's heartbeat has lapsed by now
+        sock.send(json.dumps({"type": "hello"}).encode())
+        for _ in range(3):
+            sock.send(json.dumps({"type": "heartbeat", "t": 1}).encode())
+            time.sleep(0.1)
+        sock.close(0)
+        ctx.term()
+
+    async def main() -> dict[str, Any]:
+        runtime = ZmqFakeRobot(robot.address)
+        await runtime.connect()
+        try:
+            thread = threading.Thread(target=stranger_takes_over)
+            thread.start()
+            time.sleep(2.2)                  # the runtime hangs (its loop blocked: no heartbeat)
+            thread.join()
+            async with asyncio.timeout(5):
+                while not runtime.link_up:
+                    await asyncio.sleep(0.05)
+            return await runtime.execute("say", {"text": "back"})
+        finally:
+            await runtime.close()
+
+    try:
+        said = asyncio.run(asyncio.wait_for(main(), 30))
+    finally:
+        robot.stop()
+    assert said["status"] == "done"
+
+
+def test_an_oversized_message_is_not_read_or_echoed() -> None:
+    """Before: the ROUTER had no MAXMSGSIZE, and a 64 MB heartbeat was read and echoed back."""
+    from runtime.robots.fake import ZmqFakeRobot
+
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+
+    async def main() -> tuple[bool, dict[str, Any]]:
+        stranger = Dealer(robot.address)
+        runtime = ZmqFakeRobot(robot.address)
+        await runtime.connect()
+        try:
+            await stranger.send(b'{"type": "heartbeat", "t": "' + b"x" * (64 << 20) + b'"}')
+            try:
+                await stranger.answer("heartbeat_ack", timeout=3.0)
+                echoed = True
+            except TimeoutError:
+                echoed = False
+            return echoed, await runtime.execute("say", {"text": "fine"})
+        finally:
+            stranger.close()
+            await runtime.close()
+
+    try:
+        echoed, said = asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        robot.stop()
+    assert not echoed and said["status"] == "done"

@@ -65,15 +65,36 @@ class PrivacyFilter:
         self._pattern = re.compile(rf"\b{re.escape(name)}\b", re.IGNORECASE) if name and not keep_name else None
 
     def apply(self, value: Any) -> Any:
+        """`value` with the name replaced in every string, however deep (a loop with its own stack,
+        never recursion: a page's 500 nested lists must not raise RecursionError inside publish)."""
         if self._pattern is None:
             return value
-        if isinstance(value, str):
-            return self._pattern.sub(self.PLACEHOLDER, value)
-        if isinstance(value, dict):
-            return {k: v if k in self.STRUCTURAL_KEYS else self.apply(v) for k, v in value.items()}
-        if isinstance(value, (list, tuple)):
-            return [self.apply(v) for v in value]
-        return value
+        if not isinstance(value, (dict, list, tuple)):
+            return self._pattern.sub(self.PLACEHOLDER, value) if isinstance(value, str) else value
+        root = self._shell(value)
+        stack: list[tuple[Any, dict[Any, Any] | list[Any]]] = [(value, root)]
+        while stack:
+            source, copy = stack.pop()
+            items = source.items() if isinstance(source, dict) else enumerate(source)
+            for key, item in items:
+                keep = isinstance(source, dict) and key in self.STRUCTURAL_KEYS
+                if keep or not isinstance(item, (str, dict, list, tuple)):
+                    new: Any = item
+                elif isinstance(item, str):
+                    new = self._pattern.sub(self.PLACEHOLDER, item)
+                else:
+                    new = self._shell(item)
+                    stack.append((item, new))
+                if isinstance(copy, dict):
+                    copy[key] = new
+                else:
+                    copy.append(new)
+        return root
+
+    @staticmethod
+    def _shell(value: dict[Any, Any] | list[Any] | tuple[Any, ...]) -> dict[Any, Any] | list[Any]:
+        """An empty container of the kind `value` becomes (tuples become lists, as JSON has them)."""
+        return {} if isinstance(value, dict) else []
 
 
 class EventBus:

@@ -37,6 +37,8 @@ DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "postu
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
 WATCHDOG_S = 1.0
+MAX_MESSAGE_BYTES = 256 * 1024  # ZeroMQ drops a peer that sends more (the longest say is a few KB)
+NOT_CONTROLLER = "not the controlling client (send hello first)"
 
 if TYPE_CHECKING:
     import zmq.asyncio
@@ -275,6 +277,7 @@ class FakeRobotServer:
         self._sock = self._ctx.socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)  # a 64 MB "heartbeat" must not stall the loop
         self._curve = curve
         if curve is not None:
             curve.apply_server(self._sock, self._ctx)
@@ -289,6 +292,7 @@ class FakeRobotServer:
         self.rejected = 0
         self.boot = secrets.token_hex(4)  # changes with every start: clients notice a restarted robot
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._refused: set[bytes] = set()  # clients refused as a second controller (told on the terminal once)
 
     async def run(self) -> None:
         watchdog = asyncio.create_task(self._watchdog())
@@ -331,43 +335,59 @@ class FakeRobotServer:
             return
         self._clients[ident] = time.monotonic()
         if kind == "hello":
-            if message.get("role", "controller") == "controller":
-                self._controller, self._armed = ident, True
-                self._last_heartbeat = time.monotonic()
-                print("fake-robot: a runtime connected and controls the robot", flush=True)
-            else:
-                print(f"fake-robot: a client connected as {str(message.get('role'))[:40]!r} (no commands)", flush=True)
-            await self._send(
-                ident,
-                {
-                    "type": "welcome",
-                    "robot": "fake",
-                    "protocol": PROTOCOL_VERSION,
-                    "boot": self.boot,
-                    "state": asdict(self.core.state),
-                },
-            )
+            await self._hello(ident, message)
         elif kind == "heartbeat":
             if ident == self._controller:
                 self._last_heartbeat = time.monotonic()
             await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
         elif kind == "command":
-            if ident != self._controller:
+            # `stop` is always obeyed, from anyone who got through (CURVE off loopback): stopping is never a risk.
+            if ident != self._controller and message.get("op") != "stop":
                 self.rejected += 1
                 await self._send(
-                    ident,
-                    {
-                        "type": "reply",
-                        "id": message.get("id"),
-                        "status": "error",
-                        "error": "not the controlling client (send hello first)",
-                    },
+                    ident, {"type": "reply", "id": message.get("id"), "status": "error", "error": NOT_CONTROLLER}
                 )
                 return
             task = asyncio.create_task(self._command(ident, message))
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
-        elif kind == "inject":
+        else:
+            await self._other(ident, kind, message)
+
+    def _controlled_by_another(self, ident: bytes) -> bool:
+        """Is a live controller (armed, its heartbeat fresh) someone other than `ident`?"""
+        fresh = time.monotonic() - self._last_heartbeat <= self.watchdog_s
+        return self._armed and fresh and self._controller is not None and self._controller != ident
+
+    async def _hello(self, ident: bytes, message: dict[str, Any]) -> None:
+        role = message.get("role", "controller")
+        if role == "controller" and self._controlled_by_another(ident):
+            # A stranger's hello must not take the robot from a runtime that is still driving it.
+            self.rejected += 1
+            if ident not in self._refused:  # once per client: a stranger repeating hello cannot flood the terminal
+                self._refused.add(ident)
+                print("fake-robot: refused a second controller while the runtime's heartbeat is alive", flush=True)
+            await self._send(ident, {"type": "refused", "error": "another client controls the robot"})
+            return
+        if role == "controller":
+            self._controller, self._armed = ident, True
+            self._last_heartbeat = time.monotonic()
+            print("fake-robot: a runtime connected and controls the robot", flush=True)
+        else:
+            print(f"fake-robot: a client connected as {str(role)[:40]!r} (no commands but stop)", flush=True)
+        await self._send(
+            ident,
+            {
+                "type": "welcome",
+                "robot": "fake",
+                "protocol": PROTOCOL_VERSION,
+                "boot": self.boot,
+                "state": asdict(self.core.state),
+            },
+        )
+
+    async def _other(self, ident: bytes, kind: Any, message: dict[str, Any]) -> None:
+        if kind == "inject":
             try:
                 event = self.core.inject(message.get("event"))
                 await self._send(ident, {"type": "injected", "event": event})
@@ -459,16 +479,13 @@ class ZmqFakeRobot:
         self._ctx = zmq.asyncio.Context()
         self._sock = self._ctx.socket(zmq.DEALER)
         self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         if self._curve is not None:
             self._curve.apply_client(self._sock)
         self._sock.connect(self.address)
-        loop = asyncio.get_running_loop()
-        self._welcome = loop.create_future()
         self._tasks.append(asyncio.create_task(self._receive()))
-        await self._send({"type": "hello", "role": self._role})
         try:
-            async with asyncio.timeout(self._connect_timeout):
-                await asyncio.shield(self._welcome)
+            await self._say_hello(self._connect_timeout)
         except TimeoutError:
             await self.close()
             raise RobotLinkError(
@@ -476,11 +493,32 @@ class ZmqFakeRobot:
                 f"(no answer in {self._connect_timeout:g} s; is `nao-session fake-robot` running "
                 f"there, with the same CURVE keys if it uses them?)"
             ) from None
+        assert self._welcome is not None  # set by _say_hello
         self._boot = self._welcome.result().get("boot")
         self.link_up = True
         self._last_ack = time.monotonic()
         if self._role == "controller":
             self._tasks.append(asyncio.create_task(self._heartbeat()))
+
+    async def _say_hello(self, timeout_s: float) -> None:
+        """`hello` until welcomed (TimeoutError after `timeout_s`). A robot refuses a controller while
+        another one's heartbeat is alive — our own previous connection after a quick reconnect, or a
+        stranger — so the hello is repeated until that heartbeat has lapsed."""
+        self._welcome = asyncio.get_running_loop().create_future()
+        async with asyncio.timeout(timeout_s):
+            while not self._welcome.done():
+                await self._send({"type": "hello", "role": self._role})
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(HEARTBEAT_S):
+                        await asyncio.shield(self._welcome)
+
+    async def _reassert(self) -> bool:
+        """Take control again (after the robot said we are not its controller); did it work?"""
+        try:
+            await self._say_hello(WATCHDOG_S + LINK_TIMEOUT_S)
+        except TimeoutError:
+            return False
+        return True
 
     async def _send(self, message: dict[str, Any]) -> None:
         assert self._sock is not None, "not connected"
@@ -506,7 +544,7 @@ class ZmqFakeRobot:
                 if not self.link_up:
                     self._boot = message.get("boot")
                     self.link_up = True
-                    await self._send({"type": "hello", "role": self._role})
+                    self._tasks.append(asyncio.create_task(self._reassert()))  # a hello until welcomed
                     self._events.put_nowait({"kind": "link_restored", "address": self.address})
             elif kind == "event":
                 self._events.put_nowait(message.get("event", {}))
@@ -534,6 +572,17 @@ class ZmqFakeRobot:
         self._events.put_nowait({"kind": "link_lost", "address": self.address, "reason": how})
 
     async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        reply = await self._execute_once(op, args)
+        # The robot lost us as its controller (its watchdog fired while we were slow, and another client
+        # said hello meanwhile): take control back and send the command once more.
+        lost_control = reply.get("status") == "error" and reply.get("error") == NOT_CONTROLLER
+        if lost_control and self._role == "controller" and await self._reassert():
+            reply = await self._execute_once(op, args)
+        if reply.get("status") == "error":
+            raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
+        return {k: v for k, v in reply.items() if k not in ("type", "id")}
+
+    async def _execute_once(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
         if not self.link_up:
             raise RobotLinkError(f"link to the fake robot at {self.address} is down")
         self._next_id += 1
@@ -552,16 +601,12 @@ class ZmqFakeRobot:
                 future.cancel()
             elif not future.cancelled():
                 future.exception()  # seen: a link loss in the same pass as a pause must not surface later
-        if done:
-            reply = future.result()
-        else:
+        if not done:
             raise RobotLinkError(
                 f"the fake robot at {self.address} did not finish {op} within {deadline:.0f} s "
                 f"(it answers heartbeats but not this command)"
             ) from None
-        if reply.get("status") == "error":
-            raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
-        return {k: v for k, v in reply.items() if k not in ("type", "id")}
+        return future.result()
 
     async def request(self, message: dict[str, Any], expect: str, timeout_s: float = 2.0) -> dict[str, Any]:
         """Send a non-command message (state, inject) and await its answer."""
