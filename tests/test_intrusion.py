@@ -506,3 +506,113 @@ def test_an_oversized_message_is_not_read_or_echoed() -> None:
     finally:
         robot.stop()
     assert not echoed and said["status"] == "done"
+
+
+# --- private files ---------------------------------------------------------------------------------------
+def _mode(path: Path) -> int:
+    import stat
+
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def test_logs_are_private_in_a_folder_made_private(tmp_path: Path) -> None:
+    """Before: the log was 0644 in a 0755 folder (the umask's)."""
+    from tests.conftest import SCENARIOS, nao_session
+
+    made = tmp_path / "new" / "logs"
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot", "fake", "--clock",
+                       "virtual", "--log-dir", str(made), "--seed", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    log = next(made.glob("*.mcap"))
+    assert _mode(log) == 0o600 and _mode(made) == 0o700 and _mode(made.parent) == 0o700
+    shared = tmp_path / "shared"
+    shared.mkdir(mode=0o755)
+    shared.chmod(0o755)
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot", "fake", "--clock",
+                       "virtual", "--log-dir", str(shared), "--seed", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert _mode(next(shared.glob("*.mcap"))) == 0o600 and _mode(shared) == 0o755, "the user's folder is left alone"
+    recovered = nao_session("recover", str(log), "-o", str(tmp_path / "copy.mcap"))
+    assert recovered.returncode == 0, recovered.stderr
+    assert _mode(tmp_path / "copy.mcap") == 0o600
+
+
+def test_a_crash_report_is_private(tmp_path: Path) -> None:
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.session.run import execute
+    from tests.conftest import SCENARIOS
+
+    def break_the_driver(parts: Any, runner: Any) -> None:
+        async def broken(op: str, args: dict[str, Any]) -> dict[str, Any]:
+            raise RuntimeError("a driver bug")
+
+        parts.robot.backend.execute = broken
+
+    logs = tmp_path / "made" / "logs"
+    result = execute(SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+                                    clock="virtual", log_dir=logs, console=False, on_start=break_the_driver))
+    assert result.outcome == "error"
+    report = next(logs.glob("*.crash.txt"))
+    assert _mode(report) == 0o600 and _mode(logs) == 0o700 and "a driver bug" in report.read_text()
+
+
+# --- keys generate -----------------------------------------------------------------------------------------
+def test_keys_generate_never_writes_through_a_planted_link(tmp_path: Path) -> None:
+    """Before: `server.key` planted as a link to another file had that file overwritten."""
+    from tests.conftest import nao_session
+
+    folder = tmp_path / "keys"
+    folder.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (folder / "server.key").symlink_to(victim)
+    done = nao_session("keys", "generate", str(folder))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "server.key" in done.stderr and "already exist" in done.stderr
+    assert victim.read_text() == "precious\n"
+    forced = nao_session("keys", "generate", str(folder), "--force")   # replaces the link, not its target
+    assert forced.returncode == 0, forced.stderr
+    assert victim.read_text() == "precious\n" and not (folder / "server.key").is_symlink()
+    (folder / "authorized_clients" / "client.key").unlink()
+    (folder / "authorized_clients" / "client.key").symlink_to(victim)
+    again = nao_session("keys", "generate", str(folder), "--force")
+    assert again.returncode == 0 and victim.read_text() == "precious\n"
+
+
+def test_keys_generate_leaves_a_folder_it_did_not_make_alone(tmp_path: Path) -> None:
+    """Before: an existing folder (here 0755) was chmodded to 0700."""
+    from tests.conftest import nao_session
+
+    existing = tmp_path / "mine"
+    existing.mkdir()
+    existing.chmod(0o755)
+    assert nao_session("keys", "generate", str(existing)).returncode == 0
+    assert _mode(existing) == 0o755 and _mode(existing / "server.key_secret") == 0o600
+    made = tmp_path / "new" / "keys"
+    assert nao_session("keys", "generate", str(made)).returncode == 0
+    assert _mode(made) == 0o700 and _mode(made / "authorized_clients") == 0o700
+    assert _mode(made / "client.key_secret") == 0o600
+
+
+# --- the CURVE rule is an allow-list ---------------------------------------------------------------------------
+@pytest.mark.parametrize("address,local", [
+    ("ipc:///tmp/robot", True), ("inproc://robot", True), ("tcp://127.0.0.1:5590", True), ("tcp://[::1]:1", True),
+    ("tipc://{5560,0,0}", False), ("udp://127.0.0.1:5590", False), ("ws://127.0.0.1:5590", False),
+    ("pgm://eth0;239.192.1.1:5555", False), ("vmci://1:5590", False), ("tcp://127.0.0.1;192.168.1.20:5590", False),
+    ("127.0.0.1:5590", False)])
+def test_only_ipc_inproc_and_loopback_tcp_go_without_keys(address: str, local: bool) -> None:
+    """Before: the rule listed schemes that need keys, so tipc:// (and udp://, ws://) passed as loopback."""
+    from runtime.core.security import address_is_loopback
+
+    assert address_is_loopback(address) is local
+
+
+def test_a_tipc_link_without_keys_is_refused() -> None:
+    """The command line takes only tcp:// and ipc:// today; the rule itself must not let a new one through."""
+    from runtime.core.errors import UserError
+    from runtime.core.security import require_curve_off_loopback
+
+    with pytest.raises(UserError, match="need CURVE"):
+        require_curve_off_loopback("tipc://{5560,0,0}", None, where="--bind")
+    require_curve_off_loopback("ipc:///tmp/robot", None, where="--bind")

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
+from runtime.core.paths import make_private_folder
 
 if TYPE_CHECKING:
     from runtime.session.contracts import SessionOptions
@@ -72,7 +73,7 @@ def check_log_dir(path: Path) -> None:
     if path.exists() and not path.is_dir():
         raise UserError(f"{path} is a file, not a folder", where="--log-dir")
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        make_private_folder(path)  # 0700 when made here: the logs are about a child
     except OSError as exc:
         raise UserError(f"cannot create the log folder {path}: {exc.strerror or exc}", where="--log-dir") from None
     if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,36 +171,97 @@ def _read_authorized(folder: Path) -> dict[bytes, Path]:
 
 
 def generate(directory: Path, *, force: bool = False) -> list[Path]:
-    """Create server and client key pairs in `directory` (see the module docstring)."""
-    import zmq.auth
+    """Create server and client key pairs in `directory` (see the module docstring).
 
-    existing = [p for p in (directory / f"{SERVER}.key_secret", directory / f"{CLIENT}.key_secret") if p.exists()]
+    Every file is created exclusively and without following a symbolic link (a `server.key`
+    planted as a link to another file makes this refuse, never write through it); `--force`
+    removes the old entries first (a link itself, not its target). Folders this creates are
+    0700; a folder that already existed keeps its mode (it is the user's), with a warning when
+    other users may write into it. Secret files are 0600.
+    """
+    import zmq
+
+    authorized = directory / AUTHORIZED_DIR
+    server_public, server_secret = zmq.curve_keypair()
+    client_public, client_secret = zmq.curve_keypair()
+    files = [
+        (directory / f"{SERVER}.key", _certificate(server_public), 0o644),
+        (directory / f"{SERVER}.key_secret", _certificate(server_public, server_secret), 0o600),
+        (directory / f"{CLIENT}.key", _certificate(client_public), 0o644),
+        (directory / f"{CLIENT}.key_secret", _certificate(client_public, client_secret), 0o600),
+        (authorized / f"{CLIENT}.key", _certificate(client_public), 0o644),
+        (directory / README_NAME, README_TEXT, 0o644),
+    ]
+    existing = [path for path, _, _ in files if os.path.lexists(path)]
     if existing and not force:
         raise UserError("keys already exist here (use --force to replace them)", file=existing[0])
     try:
-        (directory / AUTHORIZED_DIR).mkdir(parents=True, exist_ok=True)
-        os.chmod(directory, 0o700)
-        written: list[Path] = []
-        for name in (SERVER, CLIENT):
-            public, secret = (Path(p) for p in zmq.auth.create_certificates(directory, name))
-            os.chmod(secret, 0o600)
-            written += [public, secret]
-        authorized = directory / AUTHORIZED_DIR / f"{CLIENT}.key"
-        authorized.write_bytes((directory / f"{CLIENT}.key").read_bytes())
-        readme = directory / README_NAME
-        readme.write_text(README_TEXT, encoding="utf-8")
+        _private_folder(directory)
+        _private_folder(authorized)
+        for path in existing:
+            path.unlink()  # a symbolic link is removed, its target untouched
+        for path, text, mode in files:
+            _create_exclusively(path, text, mode)
+    except FileExistsError as exc:
+        raise UserError("appeared while writing the keys (something else writes here)", file=exc.filename) from None
     except OSError as exc:
-        raise UserError(f"cannot write keys: {exc.strerror or exc}", file=directory) from None
-    return [*written, authorized, readme]
+        raise UserError(f"cannot write keys: {exc.strerror or exc}", file=exc.filename or directory) from None
+    return [path for path, _, _ in files]
+
+
+def _certificate(public: bytes, secret: bytes | None = None) -> str:
+    """A ZeroMQ certificate file (the format `zmq.auth.load_certificate` reads)."""
+    kind = "Secret" if secret is not None else "Public"
+    lines = [
+        f"#   ZeroMQ CURVE {kind} Certificate (made by `nao-session keys generate`)",
+        "#   KEEP PRIVATE: never copy this file to a machine that does not need it" if secret else "#",
+        "",
+        "metadata",
+        "curve",
+        f'    public-key = "{public.decode()}"',
+        *([f'    secret-key = "{secret.decode()}"'] if secret is not None else []),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _private_folder(folder: Path) -> None:
+    """Create `folder` (and missing parents) 0700; leave an existing one's mode alone, but refuse a
+    symbolic link and warn when others may write into it."""
+    if folder.is_symlink():
+        raise UserError("is a symbolic link: give the key folder itself", file=folder)
+    if folder.exists() and not folder.is_dir():
+        raise UserError("is a file, not a folder for keys", file=folder)
+    if folder.is_dir():
+        if folder.stat().st_mode & 0o022:
+            print(
+                f"nao-session: warning: {folder} can be written by other users: they could replace the public keys",
+                file=sys.stderr,
+            )
+        return
+    missing = [folder, *(p for p in folder.parents if not p.exists())]
+    for path in reversed(missing):
+        path.mkdir(mode=0o700)
+        os.chmod(path, 0o700)  # a folder we just made (mkdir's mode is cut by the umask)
+
+
+def _create_exclusively(path: Path, text: str, mode: int) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode)
+    with os.fdopen(fd, "w", encoding="utf-8") as out:
+        out.write(text)
+    os.chmod(path, mode)  # our own new file (os.open's mode is cut by the umask)
 
 
 # --- the loopback rule --------------------------------------------------------------------------
 
 
+LOCAL_SCHEMES = ("ipc", "inproc")  # never leave this machine: no keys needed
+
+
 def endpoint_host(address: str) -> str:
-    """The host part of a ZeroMQ address ('' for ipc:// and inproc://)."""
+    """The host part of a tcp:// ZeroMQ address (its destination for `tcp://source;dest:port`);
+    '' for any other scheme."""
     scheme, sep, rest = address.partition("://")
-    if not sep or scheme not in ("tcp", "ws", "wss", "udp", "http", "https"):
+    if not sep or scheme != "tcp":
         return ""
     host = rest.rsplit(":", 1)[0] if ":" in rest else rest
     host = host.split(";")[-1]  # tcp://source;dest
@@ -218,9 +280,15 @@ def host_is_loopback(host: str) -> bool:
 
 
 def address_is_loopback(address: str) -> bool:
-    """A ZeroMQ address that never leaves this machine (loopback tcp://, ipc://, inproc://)."""
-    host = endpoint_host(address)
-    return host == "" or host_is_loopback(host)
+    """A ZeroMQ address that never leaves this machine: ipc://, inproc:// or tcp:// to a loopback
+    host. An allow-list: every other transport (tipc://, udp://, pgm://, ws://, vmci://, a scheme
+    ZeroMQ adds later) counts as reachable from the network and needs CURVE keys."""
+    scheme, sep, _ = address.partition("://")
+    if not sep:
+        return False
+    if scheme in LOCAL_SCHEMES:
+        return True
+    return scheme == "tcp" and host_is_loopback(endpoint_host(address))
 
 
 def require_curve_off_loopback(address: str, keys: CurveKeys | None, *, where: str) -> None:

@@ -18,6 +18,7 @@ from typing import Any, BinaryIO
 
 from runtime import __version__
 from runtime.core.errors import UserError
+from runtime.core.paths import open_private
 
 RECOVERED_SUFFIX = ".recovered.mcap"
 
@@ -123,7 +124,7 @@ def recover(source: Path, output: Path | None = None, *, force: bool = False) ->
     data = source.read_bytes()
     tmp = output.with_name(output.name + ".part")
     try:
-        with tmp.open("wb") as stream:
+        with open_private(tmp) as stream:
             rewriter = _Rewriter(stream, result)
             for record in intact_records(data, result.notes):
                 rewriter.take(record)

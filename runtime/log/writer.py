@@ -25,6 +25,7 @@ from mcap.writer import CompressionType, Writer
 
 from runtime import __version__
 from runtime.core.events import SCHEMA_PREFIX, SCHEMAS, Event
+from runtime.core.paths import make_private_folder, open_private
 
 FLUSH_INTERVAL_S = 0.25
 FLUSH_EVERY = 256
@@ -47,8 +48,8 @@ class McapRecorder:
         flush_every: int = FLUSH_EVERY,
     ) -> None:
         self.path = path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 - open for the recorder's life; close() closes it
+        make_private_folder(path.parent)
+        self._file: BinaryIO = open_private(path)  # the child's session: 0600; open for the recorder's life
         self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"nao-session {__version__}")
         self._channels: dict[str, int] = {}

@@ -30,6 +30,7 @@ from runtime.core.clock import SessionClock, run_with_clock
 from runtime.core.errors import UserError
 from runtime.core.events import SCREEN_EVENT, SESSION
 from runtime.core.facts import SessionFacts
+from runtime.core.paths import make_private_folder, open_private
 from runtime.core.security import CurveKeys
 from runtime.log.writer import McapRecorder, sha256_of
 from runtime.robots.factory import make_robot_backend
@@ -391,13 +392,15 @@ def _write_crash_report(session: _Session, exc: BaseException) -> None:
     text = "".join(traceback.format_exception(exc))
     privacy = PrivacyFilter(session.options.child_name, keep_name=session.options.log_child_name)
     path = session.options.log_dir / f"{session.session_id}.crash.txt"
+    report = privacy.apply(text).encode("utf-8")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(privacy.apply(text), encoding="utf-8")
+        make_private_folder(path.parent)
+        with open_private(path) as out:  # a traceback can quote what was said to the child: 0600
+            out.write(report)
     except OSError:  # the log folder went away: keep the report anyway
         path = Path(tempfile.gettempdir()) / path.name
-        with contextlib.suppress(OSError):
-            path.write_text(privacy.apply(text), encoding="utf-8")
+        with contextlib.suppress(OSError), open_private(path) as out:
+            out.write(report)
     with contextlib.suppress(OSError):  # the terminal may be gone (a closed pipe): the report is in the file
         print(
             f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; details in {path}",
