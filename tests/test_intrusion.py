@@ -6,6 +6,7 @@ a page sends is validated before it reaches the bus. Real server, real sockets, 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -616,3 +617,52 @@ def test_a_tipc_link_without_keys_is_refused() -> None:
     with pytest.raises(UserError, match="need CURVE"):
         require_curve_off_loopback("tipc://{5560,0,0}", None, where="--bind")
     require_curve_off_loopback("ipc:///tmp/robot", None, where="--bind")
+
+
+# --- --rerun spawn streams only to a viewer of ours --------------------------------------------------------------
+def test_spawn_refuses_a_stranger_listening_on_the_viewer_port(tmp_path: Path) -> None:
+    """Before: `--rerun spawn` (and `replay --spawn`) streamed into whatever already listened on 9876."""
+    import socket
+    import threading
+
+    from runtime.viewer.convert import SPAWN_PORT
+    from tests.conftest import SCENARIOS, nao_session
+
+    recorded = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot", "fake",
+                           "--clock", "virtual", "--log-dir", str(tmp_path), "--seed", "1", "--quiet")
+    assert recorded.returncode == 0, recorded.stderr
+    stranger = socket.socket()
+    try:
+        stranger.bind(("127.0.0.1", SPAWN_PORT))
+    except OSError:
+        stranger.close()
+        pytest.skip(f"something already listens on the viewer's port {SPAWN_PORT}")
+    stranger.listen(8)
+    stranger.settimeout(0.2)
+    received: list[bytes] = []
+    done = threading.Event()
+
+    def listen() -> None:
+        while not done.is_set():
+            try:
+                conn, _ = stranger.accept()
+            except TimeoutError:
+                continue
+            conn.settimeout(2.0)
+            with contextlib.suppress(OSError):
+                received.append(conn.recv(65536))
+            conn.close()
+
+    thread = threading.Thread(target=listen)
+    thread.start()
+    try:
+        replayed = nao_session("replay", str(next(tmp_path.glob("*.mcap"))), "--spawn", "--save",
+                               str(tmp_path / "copy.rrd"), timeout=120)
+    finally:
+        done.set()
+        thread.join()
+        stranger.close()
+    assert replayed.returncode == 0, replayed.stderr
+    assert f"not streaming to port {SPAWN_PORT}" in replayed.stdout + replayed.stderr, replayed
+    assert "not a rerun viewer" in replayed.stdout + replayed.stderr
+    assert b"".join(received) == b"", "the session's events went to a stranger's server"

@@ -726,6 +726,30 @@ def no_display() -> bool:
     return sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def foreign_listener(port: int) -> str | None:
+    """Why what listens on TCP `port` is not a rerun viewer of ours; None when nothing listens there or
+    it is a `rerun` process of this user (one a previous `--rerun spawn` started, say). A stranger's
+    server on that port would otherwise receive the session's events (`rr.spawn` reuses whatever
+    listens)."""
+    import psutil
+
+    for conn in psutil.net_connections("tcp"):
+        if conn.status != psutil.CONN_LISTEN or tuple(conn.laddr)[1:2] != (port,):  # laddr: (ip, port) or ()
+            continue
+        if conn.pid is None:
+            return "a process of another user listens there"
+        try:
+            process = psutil.Process(conn.pid)
+            name, uid = process.name(), process.uids().real
+        except psutil.Error:
+            return f"process {conn.pid} listens there and cannot be checked"
+        if uid != os.getuid():
+            return f"{name} (pid {conn.pid}) of another user listens there"
+        if not name.startswith("rerun"):
+            return f"{name} (pid {conn.pid}) listens there, not a rerun viewer (stop it, or use --rerun connect=ADDR)"
+    return None
+
+
 def spawn_viewer(port: int = SPAWN_PORT) -> int | None:
     """Start the `rerun` viewer listening on 127.0.0.1:`port` only; its pid (None: one was already there).
 
@@ -766,6 +790,10 @@ def attach_sinks(stream: Any, targets: list[Target]) -> list[str]:
             sinks.append(rr.FileSink(str(target.path)))
             continue
         if target.kind == "spawn":
+            foreign = foreign_listener(SPAWN_PORT)
+            if foreign is not None:  # the session's events must not go to whatever took the port first
+                problems.append(f"not streaming to port {SPAWN_PORT}: {foreign}")
+                continue
             try:
                 spawn_viewer(SPAWN_PORT)
             except (RuntimeError, OSError) as exc:
