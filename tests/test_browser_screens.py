@@ -459,33 +459,43 @@ def test_screens_check_without_pages_fails_clearly(story_path: Path) -> None:
 
 
 # --- a whole session with real screens ---------------------------------------------------------------
-@browser_test
-def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
+def smoke_session_with_pages(port: int, robot: str, log_dir: Path, *options: str,
+                             token: str = TOKEN) -> subprocess.CompletedProcess[str]:
+    """The smoke scenario run to its end on the fake robot at `robot`, with both pages open in Chromium
+    (the session's token given by NAO_SCREENS_TOKEN); the first stderr line, the announcement, is kept."""
     from playwright.sync_api import sync_playwright
 
-    from runtime.log.reader import read_log
-
-    port = free_port()
-    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
     proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
-                             f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
-                             "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOKEN_ENV)
+                             f"fake+{robot}", "--clock", "real", "--screens", f"browser:{port}",
+                             "--log-dir", str(log_dir), "--quiet", "--seed", "3", *options],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "NAO_SCREENS_TOKEN": token})
     try:
         assert proc.stderr is not None  # a session announces its pages on stderr
-        assert "left screen page" in proc.stderr.readline()
+        announced = proc.stderr.readline()
+        assert "left screen page" in announced
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             for screen in ("left", "right"):
-                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}?token={TOKEN}")
+                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}?token={token}")
             out, err = proc.communicate(timeout=150)
             browser.close()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, announced + err)
+@browser_test
+def test_smoke_session_logs_what_the_screens_presented(tmp_path: Path) -> None:
+    from runtime.log.reader import read_log
+
+    port = free_port()
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    try:
+        done = smoke_session_with_pages(port, robot.address, tmp_path)
+    finally:
         robot.stop()
-    assert proc.returncode == 0, out + err
+    assert done.returncode == 0, done.stdout + done.stderr
     log = read_log(next(tmp_path.glob("*.mcap")))
     commands = {e.data["id"]: e for e in log.events if e.topic == "/screen/command"}
     reports = [e for e in log.events if e.topic == "/screen/event" and "presented_at" in e.data]

@@ -156,7 +156,7 @@ def test_dns_rebinding_is_refused_in_chromium(story_path: Path) -> None:
             await s.events.wait_for(10, screen="left", kind="connected")
             # and a name the operator allows is served (NAO_SCREENS_HOSTS / allowed_hosts)
         async with server(story_path, allowed_hosts=("screens.lab",)) as s, \
-                chromium(f"--host-resolver-rules=MAP screens.lab 127.0.0.1") as browser:
+                chromium("--host-resolver-rules=MAP screens.lab 127.0.0.1") as browser:
             page = await browser.new_page(viewport=VIEW)
             await page.goto(f"http://screens.lab:{s.backend.port}/screen/left?token={s.backend.token}")
             await s.events.wait_for(20, screen="left", kind="connected")
@@ -666,3 +666,94 @@ def test_spawn_refuses_a_stranger_listening_on_the_viewer_port(tmp_path: Path) -
     assert f"not streaming to port {SPAWN_PORT}" in replayed.stdout + replayed.stderr, replayed
     assert "not a rerun viewer" in replayed.stdout + replayed.stderr
     assert b"".join(received) == b"", "the session's events went to a stranger's server"
+
+
+# --- held up: keep it so ----------------------------------------------------------------------------------------
+TRAVERSALS = [
+    "../story.toml", "..%2fstory.toml", "%2e%2e/story.toml", "%2e%2e%2fstory.toml", "media/../story.toml",
+    "media/..%2fstory.toml", "media/%2e%2e/story.toml", "media/../../../../etc/passwd", "/etc/passwd",
+    "%2fetc%2fpasswd", "media//../story.toml", "media\\..\\story.toml", "..\\story.toml", "media/a.png%00.toml",
+    "%252e%252e%252fstory.toml", "....//story.toml", "media/a.png/../../story.toml", "story.toml",
+    "media/%c0%ae%c0%ae/story.toml", "~/.bashrc",
+]
+
+
+async def _raw_get(port: int, target: str) -> tuple[int, bytes]:
+    """One HTTP/1.1 request with the path sent exactly as written (no client normalising it)."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {target} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n".encode())
+    await writer.drain()
+    data = await reader.read()
+    writer.close()
+    status = int(data.split(b" ", 2)[1]) if data.startswith(b"HTTP/") else 0
+    return status, data
+
+
+def test_held_up_no_path_traversal_on_media(story_path: Path) -> None:
+    async def body() -> None:
+        async with server(story_path) as s:
+            token = s.backend.token
+            secret = story_path.read_bytes()
+            assert len(TRAVERSALS) == 20
+            for variant in TRAVERSALS:
+                status, data = await _raw_get(s.backend.port, f"/media/{variant}?token={token}")
+                assert status in (400, 403, 404), (variant, status)
+                assert secret not in data and b"root:" not in data, variant
+            status, data = await _raw_get(s.backend.port, f"/media/media/a.png?token={token}")
+            assert status == 200 and data.split(b"\r\n\r\n", 1)[1] == (story_path.parent / "media/a.png").read_bytes()
+
+    run(body)
+
+
+def test_held_up_frames_and_origins(story_path: Path) -> None:
+    async def body() -> None:
+        import aiohttp
+
+        async with server(story_path) as s, aiohttp.ClientSession() as http:
+            ws_url = s.backend.url("left").replace("/screen/", "/ws/")
+            for origin in ("null", "http://evil.example", f"http://localhost:{s.backend.port + 1}"):
+                with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+                    await http.ws_connect(ws_url, headers={"Origin": origin})
+                assert refused.value.status == 403, origin
+            ws = await http.ws_connect(ws_url, headers={"Origin": f"http://127.0.0.1:{s.backend.port}"})
+            await ws.send_bytes(b"\x00\x01binary")
+            await ws.send_str("{not json")
+            await ws.send_str("")
+            await ws.send_str(json.dumps({"type": "ping", "page_ms": 5}))
+            while (answer := json.loads((await ws.receive(5)).data))["type"] != "pong":
+                pass
+            assert answer["page_ms"] == 5 and not ws.closed, "binary and invalid frames are ignored"
+            await ws.send_str("x" * 70_000)
+            while (await ws.receive(5)).type not in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED):
+                pass
+            assert ws.close_code == 1009
+
+    run(body)
+
+
+@browser_test
+def test_held_up_no_token_or_secret_key_in_the_log(tmp_path: Path) -> None:
+    """A whole session with CURVE keys and browser screens: the token and the secret keys are nowhere in the
+    log's bytes or its decompressed records (the name is checked in test_security.py)."""
+    from tests.conftest import nao_session
+    from tests.test_browser_screens import smoke_session_with_pages
+    from tests.test_security import everything_in
+
+    keys = tmp_path / "keys"
+    assert nao_session("keys", "generate", str(keys)).returncode == 0
+    token = "held-up-token-9f2c"
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25", "--curve-keys", str(keys)).start()
+    try:
+        done = smoke_session_with_pages(free_port(), robot.address, tmp_path / "logs", "--curve-keys", str(keys),
+                                        token=token)
+    finally:
+        robot.stop()
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"?token={token}" in done.stderr.splitlines()[0], "the operator's terminal shows the token"
+    content = everything_in(next((tmp_path / "logs").glob("*.mcap")))
+    assert b"/screen/event" in content and b"image_shown" in content, "the pages' reports are in the log"
+    assert token.encode() not in content
+    for secret_file in ("server.key_secret", "client.key_secret"):
+        secret = [line.split(b'"')[1] for line in (keys / secret_file).read_bytes().splitlines()
+                  if b"secret-key" in line][0]
+        assert secret not in content, secret_file
