@@ -757,3 +757,32 @@ def test_held_up_no_token_or_secret_key_in_the_log(tmp_path: Path) -> None:
         secret = [line.split(b'"')[1] for line in (keys / secret_file).read_bytes().splitlines()
                   if b"secret-key" in line][0]
         assert secret not in content, secret_file
+
+
+def test_a_runtime_that_hung_once_is_still_watched() -> None:
+    """Before: a watchdog stop disarmed the robot until a new hello, so a runtime that stalled once past
+    the watchdog and died later left the robot speaking: nobody watched it any more."""
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+
+    async def main() -> dict[str, Any]:
+        runtime = Dealer(robot.address)   # the runtime's side of the protocol, by hand
+        try:
+            await runtime.send({"type": "hello"})
+            await runtime.answer("welcome")
+            await asyncio.sleep(1.6)      # hung past the 1 s watchdog: one watchdog stop
+            for _ in range(4):            # back: beating again
+                await runtime.send({"type": "heartbeat", "t": 1})
+                await asyncio.sleep(0.2)
+            await runtime.send({"type": "command", "id": 1, "op": "say", "args": {"text": "a long story " * 40}})
+            await asyncio.sleep(0.3)      # then it dies (no bye, no heartbeat)
+        finally:
+            runtime.close()
+        await asyncio.sleep(2.0)
+        return robot.state()
+
+    try:
+        state = asyncio.run(asyncio.wait_for(main(), 30))
+    finally:
+        robot.stop()
+    assert state["state"]["watchdog_stops"] == 2, state
+    assert state["still_and_silent"] and state["state"]["speaking"] is None, state

@@ -289,6 +289,7 @@ class FakeRobotServer:
         self._controller: bytes | None = None
         self._last_heartbeat = time.monotonic()
         self._armed = False
+        self._left = False  # the controller said bye: its late heartbeats do not re-arm the watchdog
         self.rejected = 0
         self.boot = secrets.token_hex(4)  # changes with every start: clients notice a restarted robot
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -339,6 +340,9 @@ class FakeRobotServer:
         elif kind == "heartbeat":
             if ident == self._controller:
                 self._last_heartbeat = time.monotonic()
+                # A controller that stalled past the watchdog and beats again is watched again: else a
+                # runtime that hung once and later died would leave the robot unwatched.
+                self._armed = self._armed or not self._left
             await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
         elif kind == "command":
             # `stop` is always obeyed, from anyone who got through (CURVE off loopback): stopping is never a risk.
@@ -370,7 +374,7 @@ class FakeRobotServer:
             await self._send(ident, {"type": "refused", "error": "another client controls the robot"})
             return
         if role == "controller":
-            self._controller, self._armed = ident, True
+            self._controller, self._armed, self._left = ident, True, False
             self._last_heartbeat = time.monotonic()
             print("fake-robot: a runtime connected and controls the robot", flush=True)
         else:
@@ -401,7 +405,7 @@ class FakeRobotServer:
             )
         elif kind == "bye":
             if ident == self._controller:
-                self._armed = False
+                self._armed, self._left = False, True
                 print("fake-robot: the runtime left (the robot stays still, silent, standing)", flush=True)
         else:
             self.rejected += 1
