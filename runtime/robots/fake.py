@@ -581,6 +581,12 @@ class ZmqFakeRobot:
         # said hello meanwhile): take control back and send the command once more.
         lost_control = reply.get("status") == "error" and reply.get("error") == NOT_CONTROLLER
         if lost_control and self._role == "controller" and await self._reassert():
+            if self._welcome is not None and self._welcome.result().get("boot") != self._boot:
+                # Not lost control: a restarted robot that knows nobody. Its state is gone, so this is
+                # the link's "restarted", as a heartbeat would have told a moment later; never a quiet retry.
+                if self.link_up:  # a heartbeat may have told it first
+                    self._link_lost("restarted")
+                raise RobotLinkError(f"link to the fake robot at {self.address} restarted")
             reply = await self._execute_once(op, args)
         if reply.get("status") == "error":
             raise RobotLinkError(f"fake robot refused {op}: {reply.get('error')}")
