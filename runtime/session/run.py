@@ -30,6 +30,7 @@ from runtime.core.clock import SessionClock, run_with_clock
 from runtime.core.errors import UserError
 from runtime.core.events import SCREEN_EVENT, SESSION
 from runtime.core.facts import SessionFacts
+from runtime.core.paths import make_private_folder, open_private
 from runtime.core.security import CurveKeys
 from runtime.log.writer import McapRecorder, sha256_of
 from runtime.robots.factory import make_robot_backend
@@ -176,6 +177,9 @@ async def _follow_robot(robot: Robot, runner: Runner) -> None:
             runner.on_link(True, str(event.get("address", "")))
 
 
+SCREEN_WARNINGS = ("replaced", "page_refused", "page_flood")  # see runtime/screens/browser.py
+
+
 async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
     """Log the pages' reports; `screen_lost` when a page drops, `screen_restored` only when a lost one is back.
 
@@ -193,6 +197,8 @@ async def _follow_screens(backend: ScreenBackend, session: _Session) -> None:
         elif kind == "connected" and screen in lost:
             lost.discard(screen)
             session.bus.publish(SESSION, {"kind": "screen_restored", "reason": f"{screen} screen"})
+        elif kind in SCREEN_WARNINGS:  # the operator is told who took a screen, and of refused page data
+            session.bus.publish(SESSION, {"kind": "warning", "reason": f"{screen} screen: {event.get('reason', kind)}"})
 
 
 def execute(options: SessionOptions) -> SessionResult:
@@ -386,13 +392,15 @@ def _write_crash_report(session: _Session, exc: BaseException) -> None:
     text = "".join(traceback.format_exception(exc))
     privacy = PrivacyFilter(session.options.child_name, keep_name=session.options.log_child_name)
     path = session.options.log_dir / f"{session.session_id}.crash.txt"
+    report = privacy.apply(text).encode("utf-8")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(privacy.apply(text), encoding="utf-8")
+        make_private_folder(path.parent)
+        with open_private(path) as out:  # a traceback can quote what was said to the child: 0600
+            out.write(report)
     except OSError:  # the log folder went away: keep the report anyway
         path = Path(tempfile.gettempdir()) / path.name
-        with contextlib.suppress(OSError):
-            path.write_text(privacy.apply(text), encoding="utf-8")
+        with contextlib.suppress(OSError), open_private(path) as out:
+            out.write(report)
     with contextlib.suppress(OSError):  # the terminal may be gone (a closed pipe): the report is in the file
         print(
             f"nao-session: internal error ({type(exc).__name__}); the robot was stopped safely; details in {path}",
