@@ -16,7 +16,7 @@ import pytest
 
 from conftest import SCENARIOS, STORY, FakeRobotProcess, free_port, nao_session
 from runtime.core.errors import UserError
-from runtime.core.security import AUTHORIZED_DIR, README_NAME, CurveKeys, address_is_loopback, generate
+from runtime.core.security import AUTHORIZED_DIR, README_NAME, CurveKeys, address_is_loopback, generate, host_is_loopback
 
 CHILD = "Quillon"  # a name that appears nowhere in the story or the code
 
@@ -253,7 +253,8 @@ def test_every_network_endpoint_defaults_to_loopback() -> None:
     for where, action in _all_options(build_parser()):
         if where.split()[-1] in NETWORK_OPTIONS and isinstance(action.default, str) and action.default:
             audited.append(where)
-            assert address_is_loopback(action.default), f"{where} defaults to {action.default}"
+            loopback = address_is_loopback if "://" in action.default else host_is_loopback
+            assert loopback(action.default), f"{where} defaults to {action.default}"
     assert any("fake-robot --bind" in a for a in audited)
     assert browser_screens.DEFAULT_HOST == "127.0.0.1"
     assert address_is_loopback(rerun_convert.DEFAULT_VIEWER.replace("rerun+http", "tcp").removesuffix("/proxy"))
