@@ -23,6 +23,7 @@ class ActionLevel:
     say: str | None = None
     point: str | None = None
     video: str | None = None
+    still: bool = False
     lights: str | None = None
     wave: bool = False
 
@@ -36,6 +37,7 @@ class ActionContext:
     target_screen: str  # "left" | "right"
     child_name: str
     clip: str  # the part's clip, for the video elements
+    still: str | None = None  # the part's still (the clip's first frame), for the `still` element
     clip_loops: bool = False
     speech_options: dict[str, Any] | None = None
 
@@ -55,6 +57,8 @@ class ActionScale:
 
     async def perform(self, level: int, ctx: ActionContext) -> None:
         spec = self.levels[min(level, self.top)]
+        if spec.still:
+            await _show_still(ctx)
         if spec.gaze:
             await ctx.robot.look_at(ctx.place(spec.gaze))
         together: list[Any] = []
@@ -77,6 +81,17 @@ class ActionScale:
         if spec.wave:
             together.append(ctx.robot.wave("right"))
         await run_together(together)
+
+
+async def _show_still(ctx: ActionContext) -> None:
+    """Table 2.1, levels 1-2: a static picture on both screens. The other screen already shows the
+    part's still (a clip only ever plays on the target screen); the target screen may still play
+    the clip an earlier, higher level of the instance started: the still replaces (stops) it."""
+    if ctx.still is None:
+        return
+    showing = ctx.screens.showing[ctx.target_screen]
+    if showing.get("op") != "image" or showing.get("media") != ctx.still:
+        await ctx.screens.image(ctx.target_screen, ctx.still)
 
 
 async def run_together(awaitables: list[Any]) -> None:

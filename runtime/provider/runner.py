@@ -609,6 +609,7 @@ class StorytellingRunner:
             target_screen=inst.screen,
             child_name=self.child_name,
             clip=inst.part.clip,
+            still=inst.part.still,
             clip_loops=self._clip_loops(),
             speech_options=self._speech,
         )

@@ -1,0 +1,153 @@
+"""The study protocol, exactly (issue 13), read back from the MCAP logs of whole sessions.
+
+* JATT levels 1-2 show the part's still on both screens (table 2.1): a clip an earlier trial
+  started is replaced by the still before a level without a clip starts.
+"""
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from conftest import SCENARIOS
+from runtime.core.events import WIZARD_PROMPT, Event
+from runtime.log.reader import LogContents, read_log
+from runtime.scenarios import load_scenario
+from runtime.session.contracts import SessionOptions, SessionParts
+from runtime.session.run import execute
+
+STORY = (SCENARIOS.parent / "stories" / "pip-learns-to-fly" / "story.toml").resolve()
+
+
+def explore_scenario(tmp_path: Path, parts: int = 6) -> Path:
+    """smoke.toml with every main part in Explore (the mode that draws levels down and up)."""
+    text = (SCENARIOS / "smoke.toml").read_text()
+    text = text.replace('story = "../stories/pip-learns-to-fly/story.toml"', f'story = "{STORY}"')
+    text = text.replace('parts = 2\nmodes = ["therapy", "explore"]\nfirst_mode = "therapy"',
+                        f'parts = {parts}\nmodes = ["explore"]\nfirst_mode = "explore"')
+    path = tmp_path / "explore.toml"
+    path.write_text(text)
+    return path
+
+
+class _Greeter:
+    """Answers the greeting, codes imitations and confirms preconditions; never a task success."""
+
+    def __init__(self, runner: Any, codes: list[int | None]) -> None:
+        self.runner = runner
+        self.codes = list(codes)
+
+    def on_event(self, event: Event) -> None:
+        if event.topic != WIZARD_PROMPT:
+            return
+        kind = event.data["kind"]
+        if kind == "imitation":
+            code = self.codes.pop(0) if self.codes else 2
+            if code is None:
+                return  # left uncoded: the coding window passes
+            press: tuple[str, int | None] = ("imitation", code)
+        else:
+            press = ({"ask_name": "child_answered", "precondition": "confirm"}[kind], None)
+        asyncio.get_running_loop().call_later(
+            0.1, lambda: self.runner.wizard_input(press[0], source="simulated", value=press[1])
+        )
+
+
+def never_succeeding(codes: list[int | None] = ()) -> Any:  # type: ignore[assignment]
+    def on_start(parts: SessionParts, runner: Any) -> None:
+        runner.attach_simulated_wizard = lambda parts: parts.bus.subscribe(_Greeter(runner, list(codes)))
+
+    return on_start
+
+
+def run_session(scenario: Path, tmp_path: Path, seed: int, **kw: Any) -> LogContents:
+    options = SessionOptions(program=load_scenario(scenario), wizard="simulated", clock="virtual",
+                             log_dir=tmp_path, console=False, seed=seed, **kw)
+    result = execute(options)
+    assert result.outcome == "finished" and result.log_path is not None
+    return read_log(result.log_path)
+
+
+# --- 1. JATT levels 1-2: the still on both screens ------------------------------------------------
+
+# A seed whose Explore JATT plans contain every direction below (the test checks that it does).
+LEVELS_SEED = 1
+
+
+@pytest.fixture(scope="module")
+def explore_log(tmp_path_factory: pytest.TempPathFactory) -> LogContents:
+    tmp = tmp_path_factory.mktemp("explore")
+    return run_session(explore_scenario(tmp), tmp, LEVELS_SEED, on_start=never_succeeding())
+
+
+def _screen_commands_during(log: LogContents, trial: dict[str, Any]) -> list[dict[str, Any]]:
+    """The screen commands sent from the trial's start until its action had finished."""
+    end = trial.get("action_done", trial["t_end"])
+    return [e.data for e in log.events if e.topic == "/screen/command" and trial["t_start"] <= e.t <= end]
+
+
+def _screen_state_before(log: LogContents, t: float, screen: str) -> dict[str, Any]:
+    last: dict[str, Any] = {"op": "black"}
+    for e in log.events:
+        if e.t >= t:
+            break
+        if e.topic == "/screen/command" and e.data["screen"] == screen and e.data["op"] not in ("preload",):
+            last = e.data
+    return last
+
+
+def _transitions(log: LogContents, before: int, after: int) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    trials = [t for t in log.topic("/task/trial") if t["task"] == "JATT" and t["phase"] == "main"]
+    by_instance: dict[int, list[dict[str, Any]]] = {}
+    for t in trials:
+        by_instance.setdefault(t["index"], []).append(t)
+    return [(a, b) for ts in by_instance.values() for a, b in zip(ts, ts[1:], strict=False)
+            if (a["level"], b["level"]) == (before, after)]
+
+
+@pytest.mark.parametrize(("before", "after"), [(4, 1), (3, 2)])
+def test_a_level_without_a_clip_after_a_clip_shows_the_still_again(
+    explore_log: LogContents, before: int, after: int
+) -> None:
+    story = load_scenario(SCENARIOS / "smoke.toml").story  # type: ignore[attr-defined]
+    pairs = _transitions(explore_log, before, after)
+    assert pairs, f"seed {LEVELS_SEED} no longer plans {before}→{after}: pick another"
+    for first, second in pairs:
+        part = story.part(next(i["part"] for i in explore_log.topic("/task/instance")
+                               if (i["task"], i["phase"], i["index"]) == ("JATT", "main", second["index"])))
+        target, other = second["screen"], "right" if second["screen"] == "left" else "left"
+        playing = _screen_state_before(explore_log, second["t_start"], target)
+        assert (playing["op"], playing["args"]["media"]) == ("clip", part.clip)  # the earlier level's clip
+        sent = _screen_commands_during(explore_log, second)
+        assert [(c["screen"], c["op"], c["args"]) for c in sent] == [(target, "image", {"media": part.still})]
+        assert _screen_state_before(explore_log, second["t_start"], other)["args"] == {"media": part.still}
+        # The still goes up before the robot starts the level (its gaze shift).
+        after_start = [e for e in explore_log.events if e.t >= second["t_start"]]
+        first_of = [e.topic for e in after_start if e.topic in ("/robot/command", "/screen/command")]
+        assert first_of[0] == "/screen/command"
+
+
+def test_a_muted_level_after_a_sounding_one_mutes_the_clip(explore_log: LogContents) -> None:
+    """4→3: the clip plays on, muted (table 2.1 level 3), on the target screen only."""
+    pairs = _transitions(explore_log, 4, 3)
+    assert pairs, f"seed {LEVELS_SEED} no longer plans 4→3: pick another"
+    for _, second in pairs:
+        sent = _screen_commands_during(explore_log, second)
+        assert [(c["screen"], c["op"], c["args"]["muted"], c["args"]["sound"]) for c in sent] == [
+            (second["screen"], "clip", True, "none")
+        ]
+
+
+def test_a_clip_level_after_a_still_level_starts_the_clip_with_sound(explore_log: LogContents) -> None:
+    """1→4: level 1 leaves the still alone (it is up already); level 4 starts the clip with its sound."""
+    pairs = _transitions(explore_log, 1, 4)
+    assert pairs, f"seed {LEVELS_SEED} no longer plans 1→4: pick another"
+    for first, second in pairs:
+        assert _screen_state_before(explore_log, first["t_start"], first["screen"])["op"] == "image"
+        assert _screen_commands_during(explore_log, first) == []
+        sent = _screen_commands_during(explore_log, second)
+        assert [(c["screen"], c["op"], c["args"]["muted"], c["args"]["sound"]) for c in sent] == [
+            (second["screen"], "clip", False, "localised")
+        ]
