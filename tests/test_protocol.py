@@ -2,16 +2,18 @@
 
 * JATT levels 1-2 show the part's still on both screens (table 2.1): a clip an earlier trial
   started is replaced by the still before a level without a clip starts.
+* Counterbalancing (§2.3.3), crossed: participants 1-4 get the four (first screen, first mode).
 """
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, nao_session_here
 from runtime.core.events import WIZARD_PROMPT, Event
 from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
@@ -151,3 +153,54 @@ def test_a_clip_level_after_a_still_level_starts_the_clip_with_sound(explore_log
         assert [(c["screen"], c["op"], c["args"]["muted"], c["args"]["sound"]) for c in sent] == [
             (second["screen"], "clip", False, "localised")
         ]
+
+
+# --- 2. Counterbalancing, crossed -----------------------------------------------------------------
+
+CROSSED = {1: ("left", "therapy"), 2: ("right", "explore"), 3: ("left", "explore"), 4: ("right", "therapy")}
+
+
+@pytest.fixture(scope="module")
+def participant_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[int, LogContents]:
+    tmp = tmp_path_factory.mktemp("participants")
+    scenario = tmp / "two-modes.toml"  # smoke.toml with both factors counterbalanced
+    scenario.write_text((SCENARIOS / "smoke.toml").read_text()
+                        .replace('story = "../stories/', f'story = "{SCENARIOS.parent}/stories/')
+                        .replace('first_mode = "therapy"', 'first_mode = "counterbalanced"')
+                        .replace("[assessment]\nparts = 1", "[assessment]\nparts = 2"))
+    return {p: run_session(scenario, tmp / str(p), seed=5, participant=p, sim_child={"JATT": 2, "NAME": 2})
+            for p in range(1, 9)}
+
+
+def _first_screen_and_mode(log: LogContents) -> tuple[str, str]:
+    jatt = [i for i in log.topic("/task/instance") if i["task"] == "JATT"]
+    assess = [i["screen"] for i in jatt if i["phase"] == "assessment"]
+    assert assess[1] != assess[0]  # the assessment alternates from the first screen
+    return assess[0], next(i["mode"] for i in jatt if i["phase"] == "main")
+
+
+def test_participants_1_to_4_get_the_four_combinations(participant_logs: dict[int, LogContents]) -> None:
+    seen = {p: _first_screen_and_mode(participant_logs[p]) for p in range(1, 9)}
+    assert {p: seen[p] for p in range(1, 5)} == CROSSED
+    assert {p: seen[p + 4] for p in range(1, 5)} == CROSSED  # and so on every four
+    for block in ((1, 2), (3, 4)):  # two consecutive participants balance each factor on its own
+        assert {seen[p][0] for p in block} == {"left", "right"}
+        assert {seen[p][1] for p in block} == {"therapy", "explore"}
+
+
+def test_the_log_and_inspect_name_first_screen_and_first_mode(participant_logs: dict[int, LogContents]) -> None:
+    for p, (screen, mode) in CROSSED.items():
+        log = participant_logs[p]
+        start = next(s for s in log.topic("/session") if s["kind"] == "start")
+        assert start["counterbalancing"] == {"first_screen": screen, "first_mode": mode, "fixed": []}
+        shown = nao_session_here("inspect", str(log.path))
+        assert shown.returncode == 0, shown.stderr
+        assert f"counterbalancing: first screen {screen} (assessment), first mode {mode} (main phase)" in shown.stdout
+        as_json = json.loads(nao_session_here("inspect", "--json", str(log.path)).stdout)
+        assert as_json["counterbalancing"]["first_mode"] == mode
+
+
+def test_inspect_says_when_the_scenario_fixed_a_factor(tmp_path: Path) -> None:
+    log = run_session(SCENARIOS / "smoke.toml", tmp_path, seed=5, participant=2)  # smoke fixes first_mode
+    shown = nao_session_here("inspect", str(log.path)).stdout
+    assert "first screen right (assessment), first mode therapy (main phase) (first mode fixed by the scenario)" in shown

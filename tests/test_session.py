@@ -100,7 +100,7 @@ def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[
     (profile,) = log.topic("/profile")
     main = [i for i in log.topic("/task/instance") if i["phase"] == "main"]
     modes = [i["mode"] for i in main if i["task"] == "JATT"]
-    assert modes == ["therapy", "explore"] * 4  # participant 3 is odd: therapy first
+    assert modes == ["explore", "therapy"] * 4  # participant 3: left screen, Explore first (docs/design.md)
     for inst in main:
         feature = profile["RJA"] if inst["task"] == "JATT" else profile["RNA"]
         if inst["mode"] == "therapy":

@@ -70,6 +70,25 @@ class SessionFacts:
                 return str(item.get("outcome", "finished"))
         return "unfinished"
 
+    @property
+    def counterbalancing(self) -> dict[str, Any] | None:
+        """The start record's (first screen, first mode) of a storytelling session (§2.3.3)."""
+        for item in self.session_events:
+            if item.get("kind") == "start" and isinstance(item.get("counterbalancing"), dict):
+                return dict(item["counterbalancing"])
+        return None
+
+    def counterbalancing_line(self) -> str | None:
+        cb = self.counterbalancing
+        if cb is None:
+            return None
+        fixed = cb.get("fixed") or []
+        note = f" ({', '.join(str(f).replace('_', ' ') for f in fixed)} fixed by the scenario)" if fixed else ""
+        return (
+            f"counterbalancing: first screen {cb.get('first_screen', '?')} (assessment), "
+            f"first mode {cb.get('first_mode', '?')} (main phase){note}"
+        )
+
     def successes_per_mode(self) -> dict[str, dict[str, tuple[int, int]]]:
         """mode → task → (instances with a success, instances)."""
         table: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0]))
@@ -98,6 +117,9 @@ class SessionFacts:
         lines = [f"phases: {' → '.join(p for p, _ in self.phases)}  ({self.end_t:.1f} s on the session clock)"]
         if not self.instances and self.profile is None:  # not a provider session (e.g. receiver training)
             return [*lines, f"outcome: {self.outcome}"]
+        counterbalancing = self.counterbalancing_line()
+        if counterbalancing:
+            lines.append(counterbalancing)
         per_phase: dict[str, int] = defaultdict(int)
         for inst in self.instances:
             per_phase[inst["phase"]] += 1

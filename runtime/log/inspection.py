@@ -94,6 +94,7 @@ def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
         "damaged": contents.damaged,
         "outcome": facts.outcome,
         "phases": [{"phase": p, "t": t} for p, t in facts.phases],
+        "counterbalancing": facts.counterbalancing,
         "profile": facts.profile,
         "instances": facts.instances,
         "trials": facts.trials,

@@ -201,12 +201,22 @@ class StorytellingRunner:
             if cfg.assessment.first_screen == "counterbalanced"
             else cfg.assessment.first_screen
         )
+        self.counterbalancing: dict[str, Any] = {"first_screen": first}
         for i, (part, screen) in enumerate(zip(parts[:n_assess], assessment_screens(n_assess, first), strict=True)):
             steps.append(self._part_step("assessment", i + 1, part, "assess", screen))
         if cfg.theme.before_main and n_main:
             steps.append(Step("theme", "theme", self._theme))
         screens = main_screens(n_main, self.rng, cfg.main.max_same_screen_in_a_row)
         modes = mode_order(list(cfg.main.modes), n_main, self.participant, cfg.main.first_mode)
+        self.counterbalancing.update(
+            first_mode=mode_order(list(cfg.main.modes), 1, self.participant, cfg.main.first_mode)[0],
+            # which of the two was the scenario's own choice rather than the participant's number
+            fixed=[
+                k
+                for k, v in (("first_screen", cfg.assessment.first_screen), ("first_mode", cfg.main.first_mode))
+                if v != "counterbalanced"
+            ],
+        )
         for i, part in enumerate(parts[n_assess : n_assess + n_main]):
             steps.append(self._part_step("main", i + 1, part, modes[i], screens[i]))
         steps.append(Step("farewell", "farewell", self._farewell))
@@ -229,7 +239,13 @@ class StorytellingRunner:
     async def run(self) -> Outcome:
         """Run every step; return "finished" or "aborted" (errors propagate)."""
         self.bus.publish(
-            SESSION, {"kind": "start", "participant": self.participant, "steps": [s.name for s in self._steps]}
+            SESSION,
+            {
+                "kind": "start",
+                "participant": self.participant,
+                "steps": [s.name for s in self._steps],
+                "counterbalancing": self.counterbalancing,
+            },
         )
         # Preparing the robot and screens is a step like the others: a robot fault there pauses too.
         prepare = Step(self.phase, "prepare the robot and the screens", self._prepare)
