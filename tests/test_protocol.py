@@ -3,6 +3,8 @@
 * JATT levels 1-2 show the part's still on both screens (table 2.1): a clip an earlier trial
   started is replaced by the still before a level without a clip starts.
 * Counterbalancing (§2.3.3), crossed: participants 1-4 get the four (first screen, first mode).
+* The imitation feature IMIT (§2.4.2): eq. 2.1 over the coded prompts, a /profile record, shown
+  by inspect, report and the rerun view.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import pytest
 from conftest import SCENARIOS, nao_session_here
 from runtime.core.events import WIZARD_PROMPT, Event
 from runtime.log.reader import LogContents, read_log
+from runtime.provider.assessment import estimate_feature
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions, SessionParts
 from runtime.session.run import execute
@@ -204,3 +207,69 @@ def test_inspect_says_when_the_scenario_fixed_a_factor(tmp_path: Path) -> None:
     log = run_session(SCENARIOS / "smoke.toml", tmp_path, seed=5, participant=2)  # smoke fixes first_mode
     shown = nao_session_here("inspect", str(log.path)).stdout
     assert "first screen right (assessment), first mode therapy (main phase) (first mode fixed by the scenario)" in shown
+
+
+# --- 3. The imitation feature (§2.4.2) ------------------------------------------------------------
+
+
+def full_story_scenario(tmp_path: Path) -> Path:
+    """smoke.toml's quick timing over the study's 4 + 8 parts (the four imitation prompts)."""
+    text = (SCENARIOS / "smoke.toml").read_text().replace('story = "../stories/', f'story = "{SCENARIOS.parent}/stories/')
+    text = text.replace("[assessment]\nparts = 1", "[assessment]\nparts = 4").replace("[main]\nparts = 2", "[main]\nparts = 8")
+    path = tmp_path / "full.toml"
+    path.write_text(text)
+    return path
+
+
+def _imitation_log(tmp_path: Path, codes: list[int | None]) -> LogContents:
+    return run_session(full_story_scenario(tmp_path), tmp_path, seed=2, on_start=never_succeeding(codes))
+
+
+@pytest.mark.parametrize(
+    ("codes", "imit"),
+    [
+        ([1, None, 3, 2], 2),  # an uncoded prompt is left out: mean of [1, 3, 2]
+        ([2, 1, 1, 2], 1),  # mean 1.5: eq. 2.1 drops the first sample, (1 + 1 + 2) / 3 → 1 (rounding 1.5 would give 2)
+        ([3, 3, 3, 3], 3),
+    ],
+)
+def test_imit_is_eq_2_1_of_the_coded_prompts(tmp_path: Path, codes: list[int | None], imit: int) -> None:
+    log = _imitation_log(tmp_path, codes)
+    coded = [c for c in codes if c is not None]
+    given = [s["coding"] for s in log.topic("/story") if s["kind"] == "imitation" and "coding" in s]
+    assert given == codes  # the codes the wizard gave, prompt by prompt
+    first, last = log.topic("/profile")
+    assert "IMIT" not in first  # the assessment's record, before any prompt (they are in the main phase)
+    assert last["IMIT"] == imit == estimate_feature(coded)
+    assert last["samples"]["IMIT"] == coded
+    assert last["imitation"] == {"prompts": 4, "given": 4, "coded": len(coded)}
+    assert (last["RJA"], last["RNA"], last["samples"]["RJA"]) == (first["RJA"], first["RNA"], first["samples"]["RJA"])
+    # It comes once the last prompt is coded, before the session goes on.
+    t_last_prompt = [e.t for e in log.events if e.topic == "/story" and "coding" in e.data][-1]
+    profile_t = [e.t for e in log.events if e.topic == "/profile"][-1]
+    assert t_last_prompt <= profile_t < max(e.t for e in log.events if e.topic == "/task/trial")
+
+
+def test_imit_in_inspect_report_and_the_rerun_view(tmp_path: Path) -> None:
+    from test_rerun import rrd_rows, timed
+
+    log = _imitation_log(tmp_path, [1, None, 3, 2])
+    expected = "imitation: IMIT=2 (samples [1, 3, 2], 3 of 4 prompts coded)"
+    shown = nao_session_here("inspect", str(log.path))
+    assert shown.returncode == 0 and expected in shown.stdout, shown.stdout
+    reported = nao_session_here("report", str(log.path))
+    assert reported.returncode == 0 and f"session {log.session['session_id']} (participant 1): RJA=" in reported.stdout and expected in reported.stdout
+    as_json = json.loads(nao_session_here("report", "--json", str(log.path)).stdout)
+    assert as_json["profiles"][str(log.path)]["IMIT"] == 2
+    rrd = tmp_path / "replay.rrd"
+    replayed = nao_session_here("replay", str(log.path), "--save", str(rrd))
+    assert replayed.returncode == 0, replayed.stderr
+    rows = rrd_rows(rrd)
+    assert [v for _, v in timed(rows, "/profile/IMIT", "Scalars:scalars")] == [2.0]
+    doc = timed(rows, "/profile", "TextDocument:text")[-1][1]
+    assert "| IMIT | 2 | 1-3-2 |" in doc and "3 of 4 prompts coded" in doc
+
+
+def test_no_prompt_coded_logs_imit_none(tmp_path: Path) -> None:
+    last = _imitation_log(tmp_path, [None, None, None, None]).topic("/profile")[-1]
+    assert last["IMIT"] is None and last["samples"]["IMIT"] == [] and last["imitation"]["coded"] == 0

@@ -187,10 +187,14 @@ def test_session_text_link_profile_and_story(recorded: Recorded) -> None:
     texts = [text for _, text in timed(recorded.replay, "/session/events", "TextLog:text")]
     assert texts[0] == "start" and texts[-1] == "end: finished" and len(texts) == len(session)
     assert [s for _, s in timed(recorded.replay, "/robot/link", "StateChange:state")] == ["up"]
-    (profile,) = [e for e in recorded.log.events if e.topic == "/profile"]
-    (doc,) = timed(recorded.replay, "/profile", "TextDocument:text")
-    assert doc[0] == _rerun_ns(profile.t) and f"| RJA | {profile.data['RJA']} |" in doc[1]
-    assert timed(recorded.replay, "/profile/RNA", "Scalars:scalars") == [(_rerun_ns(profile.t), float(profile.data["RNA"]))]
+    # The assessment's profile, then the same with IMIT once the imitation prompts are coded.
+    profiles = [e for e in recorded.log.events if e.topic == "/profile"]
+    docs = timed(recorded.replay, "/profile", "TextDocument:text")
+    assert len(docs) == len(profiles) == 2 and "IMIT" in profiles[-1].data and "IMIT" not in profiles[0].data
+    for profile, doc in zip(profiles, docs, strict=True):
+        assert doc[0] == _rerun_ns(profile.t) and f"| RJA | {profile.data['RJA']} |" in doc[1]
+    assert timed(recorded.replay, "/profile/RNA", "Scalars:scalars") == [
+        (_rerun_ns(p.t), float(p.data["RNA"])) for p in profiles]
     assert len(timed(recorded.replay, "/story", "TextLog:text")) == len(recorded.log.topic("/story"))
 
 

@@ -85,19 +85,21 @@ def test_timeout_runs_from_the_end_of_the_action(session: tuple[SessionResult, L
 
 def test_profile_is_eq_2_1_of_the_assessment_samples(session: tuple[SessionResult, LogContents]) -> None:
     _, log = session
-    (profile,) = log.topic("/profile")
+    profile, with_imitation = log.topic("/profile")  # the assessment's, then the same with IMIT
+    assert {k: with_imitation[k] for k in profile} == {**profile, "samples": with_imitation["samples"]}
     samples = {"JATT": [], "NAME": []}
     for inst in log.topic("/task/instance"):
         if inst["phase"] == "assessment":
             samples[inst["task"]].append(inst["success_level"] or NO_SUCCESS)
     assert profile["samples"] == {"RJA": samples["JATT"], "RNA": samples["NAME"]}
+    assert with_imitation["samples"] == {**profile["samples"], "IMIT": with_imitation["samples"]["IMIT"]}
     assert profile["RJA"] == estimate_feature(samples["JATT"])
     assert profile["RNA"] == estimate_feature(samples["NAME"])
 
 
 def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[SessionResult, LogContents]) -> None:
     _, log = session
-    (profile,) = log.topic("/profile")
+    profile = log.topic("/profile")[0]
     main = [i for i in log.topic("/task/instance") if i["phase"] == "main"]
     modes = [i["mode"] for i in main if i["task"] == "JATT"]
     assert modes == ["explore", "therapy"] * 4  # participant 3: left screen, Explore first (docs/design.md)
@@ -230,7 +232,7 @@ def test_optimal_mode_uses_oassistme(tmp_path: Path) -> None:
                              console=False, seed=5)
     result = execute(options)
     log = read_log(result.log_path)
-    (profile,) = log.topic("/profile")
+    profile = log.topic("/profile")[0]  # the assessment's (a second one adds IMIT)
     params = planning.load_params()
     optimal = [i for i in log.topic("/task/instance") if i["mode"] == "optimal"]
     assert len(optimal) == 8

@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
 from runtime.analysis.metrics import Metrics, MetricsTable, format_table, write_csv
 from runtime.core.errors import UserError
-from runtime.core.events import TASK_INSTANCE, TRAINING
+from runtime.core.events import PROFILE, TASK_INSTANCE, TRAINING
+from runtime.core.facts import imitation_text
 
 if TYPE_CHECKING:
     from runtime.log.reader import LogContents
@@ -239,6 +240,28 @@ def _write_training_csv(metrics_csv: Path, logs: Sequence[LogContents]) -> None:
         )
 
 
+def _profiles(logs: Sequence[LogContents]) -> dict[str, dict[str, Any]]:
+    """Per log (by path), its last /profile: the assessed RJA and RNA and, once coded, IMIT (§2.4.2)."""
+    return {str(c.path): dict(c.topic(PROFILE)[-1]) for c in logs if c.topic(PROFILE)}
+
+
+def _profile_lines(logs: Sequence[LogContents]) -> list[str]:
+    """A line per log, named by its session id and participant (what a study's tables key on)."""
+    lines: list[str] = []
+    for contents in logs:
+        if not contents.topic(PROFILE):
+            continue
+        record = contents.topic(PROFILE)[-1]
+        imitation = imitation_text(record) or "imitation: not logged"
+        assessed = "" if record.get("assessed", True) else " (assessment incomplete)"
+        session = contents.session
+        lines.append(
+            f"session {session.get('session_id', contents.path.stem)} (participant {session.get('participant', '?')}): "
+            f"RJA={record.get('RJA')} RNA={record.get('RNA')}{assessed}; {imitation}"
+        )
+    return ["", "profiles per log:", *lines] if lines else []
+
+
 def _report_command(args: argparse.Namespace) -> int:
     from runtime.log.inspection import read_logs
     from runtime.log.reader import printable
@@ -256,6 +279,9 @@ def _report_command(args: argparse.Namespace) -> int:
         training = _training_reports(logs)
         if training:
             document["training"] = training
+        profiles = _profiles(logs)
+        if profiles:
+            document["profiles"] = profiles
         print(json.dumps(document, indent=2))
         return 0
     if args.csv is not None:
@@ -265,6 +291,9 @@ def _report_command(args: argparse.Namespace) -> int:
         return 0
     print(f"{len(logs)} log(s), {table.instances} task instances")
     print("\n".join(format_table(rows)))
+    profile_lines = _profile_lines(logs)
+    if profile_lines:
+        print("\n".join(printable(line) for line in profile_lines))
     training_lines = _training_lines(logs)
     if training_lines:
         print("\n".join(printable(line) for line in training_lines))

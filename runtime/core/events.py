@@ -20,7 +20,7 @@ STORY = "/story"  # narration segments, questions, imitation prompts
 TASK_TRIAL = "/task/trial"  # one per executed (or aborted) trial
 TASK_INSTANCE = "/task/instance"  # one per finished task instance
 TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (drives console and simulated child)
-PROFILE = "/profile"  # the assessed profile after assessment
+PROFILE = "/profile"  # the assessed profile after assessment; again with IMIT once the imitation prompts are coded
 WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
@@ -115,7 +115,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         deadline=_NUM,
     ),
     WIZARD_PROMPT: _obj({"kind": _STR}),
-    PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}}),
+    PROFILE: _obj(
+        {"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}},
+        IMIT=_NULLABLE_INT,  # eq. 2.1 over the coded imitation prompts (§2.4.2); null: none coded
+        imitation=_obj({"prompts": {"type": "integer"}, "given": {"type": "integer"}, "coded": {"type": "integer"}}),
+    ),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
     # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:

@@ -89,6 +89,10 @@ class SessionFacts:
             f"first mode {cb.get('first_mode', '?')} (main phase){note}"
         )
 
+    def imitation_line(self) -> str | None:
+        """'imitation: IMIT=2 (samples [1, 2, 3], 3 of 4 prompts coded)' once the log has it."""
+        return imitation_text(self.profile)
+
     def successes_per_mode(self) -> dict[str, dict[str, tuple[int, int]]]:
         """mode → task → (instances with a success, instances)."""
         table: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0]))
@@ -135,7 +139,25 @@ class SessionFacts:
             )
             if NO_SUCCESS in (*samples.get("RJA", ()), *samples.get("RNA", ())):
                 lines.append(f"  (a sample of {NO_SUCCESS}: no success at any level of that assessment instance)")
+            imitation = self.imitation_line()
+            if imitation:
+                lines.append(imitation)
         else:
             lines.append("assessed profile: none (assessment not completed)")
         lines.append(f"outcome: {self.outcome}")
         return lines
+
+
+def imitation_text(profile: dict[str, Any] | None) -> str | None:
+    """The imitation feature of a /profile record (§2.4.2), or None before it was logged."""
+    if not profile or "imitation" not in profile:
+        return None
+    counts = profile["imitation"] if isinstance(profile["imitation"], dict) else {}
+    samples = profile.get("samples", {}).get("IMIT", []) if isinstance(profile.get("samples"), dict) else []
+    value = profile.get("IMIT")
+    given, prompts = counts.get("given"), counts.get("prompts")
+    reached = "" if given == prompts else f"; {given} of {prompts} prompts given"
+    return (
+        f"imitation: IMIT={value if value is not None else 'none'} (samples {samples}, "
+        f"{counts.get('coded', len(samples))} of {given} prompts coded{reached})"
+    )

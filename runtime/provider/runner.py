@@ -174,6 +174,11 @@ class StorytellingRunner:
         self.optimal = optimal
         self.samples: dict[str, list[int]] = {"JATT": [], "NAME": []}
         self.profile: dict[str, int] = {}
+        self._assessment_record: dict[str, Any] | None = None  # the /profile of the assessment, once estimated
+        # Imitation (§2.4.2): the code of each prompt given (None: left uncoded), by story part.
+        self.imitation_codes: dict[str, int | None] = {}
+        self._imitation_done = False  # every prompt given has its code (or its window passed)
+        self._imitation_logged = False  # a /profile record carries IMIT
         self.instances: list[TaskInstance] = []
         self.phase = "start"
         self.trial: ActiveTrial | None = None
@@ -220,6 +225,8 @@ class StorytellingRunner:
         for i, part in enumerate(parts[n_assess : n_assess + n_main]):
             steps.append(self._part_step("main", i + 1, part, modes[i], screens[i]))
         steps.append(Step("farewell", "farewell", self._farewell))
+        played = parts[: n_assess + n_main]
+        self._imitation_parts = [p.id for p in played if p.imitation is not None]
         return steps
 
     def _part_step(self, phase: str, index: int, part: StoryPart, mode: str, screen: str) -> Step:
@@ -254,6 +261,11 @@ class StorytellingRunner:
                 await self._run_step(step)
         except SessionAborted:
             return "aborted"
+        finally:
+            # Prompts given but the last one never reached (abort, skip, Ctrl-C): the feature of
+            # the prompts that were, so a shortened session still logs what was coded.
+            if self.imitation_codes and not self._imitation_logged:
+                self._publish_imitation(at_end=True)
         return "finished"
 
     async def _prepare(self) -> None:
@@ -467,6 +479,8 @@ class StorytellingRunner:
         if part.imitation is not None and not progress["imitation"]:
             await self._imitation(part)
             progress["imitation"] = 1
+            if part.id == self._imitation_parts[-1]:
+                self._publish_imitation()
         if part.question and not progress["question"]:
             await self._say(part.question, part.id, "question")
             await self.clock.sleep(2.0)  # time for the child to answer
@@ -492,6 +506,7 @@ class StorytellingRunner:
                 "text": "coded" if code else "not coded",
             },
         )
+        self.imitation_codes[part.id] = code
         await self._say(part.imitation.praise, part.id)
 
     async def _theme(self) -> None:
@@ -682,12 +697,35 @@ class StorytellingRunner:
     def _estimate_profile(self) -> None:
         rja, rna = estimate_feature(self.samples["JATT"]), estimate_feature(self.samples["NAME"])
         self.profile = {k: v for k, v in (("RJA", rja), ("RNA", rna)) if v is not None}
-        self.bus.publish(
-            PROFILE,
-            {
-                "RJA": rja if rja is not None else 0,
-                "RNA": rna if rna is not None else 0,
-                "samples": {"RJA": self.samples["JATT"], "RNA": self.samples["NAME"]},
-                "assessed": rja is not None and rna is not None,
-            },
+        self._assessment_record = {
+            "RJA": rja if rja is not None else 0,
+            "RNA": rna if rna is not None else 0,
+            "samples": {"RJA": self.samples["JATT"], "RNA": self.samples["NAME"]},
+            "assessed": rja is not None and rna is not None,
+        }
+        self.bus.publish(PROFILE, self._profile_record())
+
+    def _publish_imitation(self, *, at_end: bool = False) -> None:
+        """The imitation feature is known: a /profile record with it. Before the assessment's own
+        record it waits for that one (which then carries it); after, it repeats RJA and RNA so
+        that the last /profile of a log is always the whole profile."""
+        self._imitation_done = True
+        if at_end or self._assessment_record is not None or self.phase not in ("start", "greeting", "assessment"):
+            self.bus.publish(PROFILE, self._profile_record())
+
+    def _profile_record(self) -> dict[str, Any]:
+        record: dict[str, Any] = dict(
+            self._assessment_record or {"RJA": 0, "RNA": 0, "samples": {"RJA": [], "RNA": []}, "assessed": False}
         )
+        if self._imitation_done:
+            self._imitation_logged = True
+            # Eq. 2.1 over the coded prompts, the same code as RJA and RNA; an uncoded prompt is left out.
+            coded = [c for c in self.imitation_codes.values() if c is not None]
+            record["samples"] = {**record["samples"], "IMIT": coded}
+            record["IMIT"] = estimate_feature(coded)
+            record["imitation"] = {
+                "prompts": len(self._imitation_parts),
+                "given": len(self.imitation_codes),
+                "coded": len(coded),
+            }
+        return record

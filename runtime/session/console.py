@@ -119,7 +119,8 @@ class SessionStatus:
             f"plan: {self.plan_text() if task else '—'}    trial: {self.trial or '—'}    timeout: {self.countdown()}",
         ]
         if self.profile:
-            out.append(f"profile: RJA {self.profile.get('RJA')}  RNA {self.profile.get('RNA')}")
+            imit = f"  IMIT {self.profile.get('IMIT')}" if "imitation" in self.profile else ""
+            out.append(f"profile: RJA {self.profile.get('RJA')}  RNA {self.profile.get('RNA')}{imit}")
         if self.paused is not None:
             where = " at the start of the interrupted trial" if task and self.trial else ""  # receiver tasks have none
             out.append(f"PAUSED ({self.paused}) — press r to resume{where}")
@@ -165,7 +166,7 @@ class LineConsole:
             )
             text = f"{d['task']} {d['phase']} #{d['index']} {d['mode']} {d['screen']} plan {d['plan']}: {result}"
         elif event.topic == PROFILE:
-            text = f"profile RJA={d['RJA']} RNA={d['RNA']}"
+            text = f"profile RJA={d['RJA']} RNA={d['RNA']}" + (f" IMIT={d.get('IMIT')}" if "imitation" in d else "")
         else:
             text = f"session {d['kind']}" + (f": {d['reason']}" if d.get("reason") else "")
         print(f"[{event.t:8.2f}] {text}", file=self._stream, flush=True)

@@ -27,7 +27,7 @@ Entities (timelines `session_time`, a duration since the session started, and `w
   robot/link               StateChange band + TextLog: up / lost
   screens/left|right       EncodedImage (what the screen shows, downscaled; a clip shows its part's
                            still, i.e. its first frame) + StateChange band (still / clip / black)
-  profile                  TextDocument (the assessed profile) and profile/RJA, profile/RNA scalars
+  profile                  TextDocument (the assessed profile) and profile/RJA, profile/RNA, profile/IMIT scalars
   events/<topic>           TextLog of any other topic (receiver tasks, training), as JSON
 """
 
@@ -366,12 +366,17 @@ class EventConverter:
         samples = d.get("samples", {}) if isinstance(d.get("samples"), dict) else {}
         lines = ["## Assessed profile", "", "| feature | value | samples |", "|---|---|---|"]
         lines += [f"| {f} | {d.get(f, '?')} | {_levels(samples.get(f, []))} |" for f in ("RJA", "RNA")]
+        counts = d.get("imitation")
+        if isinstance(counts, dict):  # the imitation feature (§2.4.2), logged once its prompts were coded
+            value = d.get("IMIT")
+            lines.append(f"| IMIT | {value if value is not None else 'none'} | {_levels(samples.get('IMIT', []))} |")
+            lines += ["", f"_imitation: {counts.get('coded', '?')} of {counts.get('given', '?')} prompts coded_"]
         if d.get("assessed") is False:
             lines += ["", "_not every assessment instance ran: the profile is incomplete_"]
         rows = [self._at(event, "profile", DOC, "\n".join(lines))]
         rows += [
             self._at(event, f"profile/{f}", SCALAR, float(d[f]))
-            for f in ("RJA", "RNA")
+            for f in ("RJA", "RNA", "IMIT")
             if isinstance(d.get(f), (int, float))
         ]
         return rows
