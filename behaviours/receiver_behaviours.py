@@ -84,9 +84,16 @@ class BehaviourLibrary:
     def ids(self) -> list[str]:
         return [b.id for b in self.behaviours]
 
-    def candidates(self, feature: str, value: int, pinned: Sequence[str] = ()) -> list[ReceiverBehaviour]:
-        """The variants of (feature, value); only the pinned ones if any of them are pinned."""
-        found = [b for b in self.behaviours if b.feature == feature and b.value == value]
+    def candidates(
+        self, feature: str, value: int, pinned: Sequence[str] = (), *, variants: bool = True
+    ) -> list[ReceiverBehaviour]:
+        """The behaviours of (feature, value): table 5.2's (`thesis`) and, with `variants`, the others;
+        only the pinned ones if any of them are pinned (a pinned variant counts even without `variants`)."""
+        found = [
+            b
+            for b in self.behaviours
+            if b.feature == feature and b.value == value and (b.thesis or variants or b.id in pinned)
+        ]
         chosen = [b for b in found if b.id in pinned]
         return chosen or found
 

@@ -5,6 +5,7 @@
 * Counterbalancing (§2.3.3), crossed: participants 1-4 get the four (first screen, first mode).
 * The imitation feature IMIT (§2.4.2): eq. 2.1 over the coded prompts, a /profile record, shown
   by inspect, report and the rerun view.
+* The receiver robot shows the 16 behaviours of table 5.2 unless a scenario asks for variants.
 """
 from __future__ import annotations
 
@@ -273,3 +274,59 @@ def test_imit_in_inspect_report_and_the_rerun_view(tmp_path: Path) -> None:
 def test_no_prompt_coded_logs_imit_none(tmp_path: Path) -> None:
     last = _imitation_log(tmp_path, [None, None, None, None]).topic("/profile")[-1]
     assert last["IMIT"] is None and last["samples"]["IMIT"] == [] and last["imitation"]["coded"] == 0
+
+
+# --- 4. The receiver robot: table 5.2's 16 behaviours by default ----------------------------------
+
+RECEIVER = SCENARIOS / "receiver_training.toml"
+
+
+def _receiver_log(tmp_path: Path, scenario: Path, profiles: str, seed: int) -> LogContents:
+    return run_session(scenario, tmp_path, seed=seed, profile=profiles)
+
+
+def _shown(log: LogContents) -> set[str]:
+    return {i for d in log.topic("/receiver") if d["kind"] == "customisation" for ids in d["selection"].values()
+            for i in ids}
+
+
+# Profiles whose values have a variant of ours (RNA 0, LANG 0 and 3, PNT 0 and 3), LANG × PNT crossed.
+WITH_VARIANTS = "RNA=0,RJA=0,LANG=0,PNT=0;RNA=0,RJA=1,LANG=0,PNT=3;RNA=0,RJA=2,LANG=3,PNT=0;RNA=0,RJA=3,LANG=3,PNT=3"
+
+
+def test_the_receiver_robot_shows_only_table_5_2_by_default(tmp_path: Path) -> None:
+    from behaviours.receiver_behaviours import load_behaviours
+
+    thesis = {b.id for b in load_behaviours(None).behaviours if b.thesis}
+    assert len(thesis) == 16
+    shown: set[str] = set()
+    for seed in range(1, 6):  # GBS's ties would be broken by the seed: there must be none to break
+        shown |= _shown(_receiver_log(tmp_path / str(seed), RECEIVER, WITH_VARIANTS, seed))
+    assert shown <= thesis and {"RNA0", "LANG0", "LANG3", "PNT0", "PNT3"} <= shown
+
+
+def test_variants_only_when_the_scenario_asks(tmp_path: Path) -> None:
+    asked = tmp_path / "variants.toml"
+    asked.write_text(RECEIVER.read_text().replace("\nvariants = false\n", "\nvariants = true\n"))
+    shown: set[str] = set()
+    for seed in range(1, 9):
+        shown |= _shown(_receiver_log(tmp_path / str(seed), asked, WITH_VARIANTS, seed))
+    assert {"LANG0-delighted", "PNT3-flat"} & shown  # GBS chose among them
+    pinned = tmp_path / "pinned.toml"
+    pinned.write_text(RECEIVER.read_text().replace("pinned = []", 'pinned = ["RNA0-second-call"]'))
+    assert "RNA0-second-call" in _shown(_receiver_log(tmp_path / "pinned", pinned, WITH_VARIANTS, 1))
+    assert "\nvariants = false\n" in RECEIVER.read_text()  # the shipped scenario says so
+
+
+def test_a_behaviour_file_without_table_5_2_for_a_value_is_refused_by_name(tmp_path: Path) -> None:
+    from behaviours.receiver_behaviours import default_behaviours_path
+
+    text = default_behaviours_path().read_text()
+    mine = tmp_path / "mine.toml"  # RNA0 (table 5.2) removed: only the variant is left for RNA=0
+    start = text.index('[[behaviour]]\nid = "RNA0"')
+    mine.write_text(text[:start] + text[text.index("[[behaviour]]", start + 5):])
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(RECEIVER.read_text().replace("\nvariants = false\n", '\nvariants = false\nfile = "mine.toml"\n'))
+    done = nao_session_here("validate", str(scenario))
+    assert done.returncode == 2
+    assert "no behaviour for RNA=0 among those of table 5.2" in done.stderr and "variants = true" in done.stderr

@@ -446,8 +446,8 @@ def test_customisations_show_every_behaviour_once_and_are_reproducible(tmp_path:
     assert customisations(np.random.default_rng(4)) == customisations(np.random.default_rng(4))
 
 
-def test_gbs_selection_is_real_and_never_pairs_incompatible_variants() -> None:
-    program = load_scenario(SCENARIO)
+def test_gbs_selection_is_real_and_never_pairs_incompatible_variants(tmp_path: Path) -> None:
+    program = load_scenario(scenario_copy(tmp_path, replace={"\nvariants = false\n": "\nvariants = true\n"}))
     seen: set[tuple[str, ...]] = set()
     for seed in range(200):
         chosen = program.select({"RNA": 0, "RJA": 0, "LANG": 0, "PNT": 3}, np.random.default_rng(seed))  # type: ignore[attr-defined]

@@ -113,6 +113,10 @@ class SimulatedTraineeSection(Strict):
 class BehavioursSection(Strict):
     file: str | None = Field(default=None, description="behaviour file, relative to the scenario")
     pinned: list[str] = Field(default_factory=list)
+    # false: only the 16 behaviours of table 5.2 (`thesis = true`), one per feature value, as the
+    # thesis's raters saw them; true: our variants too, GBS choosing among them. A pinned
+    # behaviour is used either way (pinning is asking for it).
+    variants: bool = False
 
 
 class ReceiverScenario(Strict):
@@ -167,10 +171,23 @@ class LoadedReceiverScenario(ScenarioFile):
 
     def select(self, profile: Profile, rng: np.random.Generator | None = None) -> dict[str, list[Any]]:
         """GBS per task: the compatible behaviours this profile shows in NAME, JATT and SNACK."""
-        pinned = self.scenario.behaviours.pinned
+        pinned, variants = self.scenario.behaviours.pinned, self.scenario.behaviours.variants
         selection: dict[str, list[Any]] = {}
         for task, features in TASK_FEATURES.items():
-            candidates = [b for f in features for b in self.library.candidates(f, profile[f], pinned)]
+            candidates = []
+            for f in features:
+                found = self.library.candidates(f, profile[f], pinned, variants=variants)
+                if not found:
+                    raise UserError(
+                        f"no behaviour for {f}={profile[f]}"
+                        + (
+                            ""
+                            if variants
+                            else " among those of table 5.2 (thesis = true): set [behaviours] variants = true to use the others"
+                        ),
+                        file=self.library.path,
+                    )
+                candidates += found
             chosen = gbs(candidates, rng)
             if not covers(chosen, candidates):
                 raise UserError(
@@ -187,7 +204,8 @@ class LoadedReceiverScenario(ScenarioFile):
         return [
             f"{self.path}: ok — {cfg.session.title}",
             f"  behaviours: {self.library.path} ({len(self.library.behaviours)} behaviours, "
-            f"{variants} beyond table 5.2; pinned: {', '.join(cfg.behaviours.pinned) or 'none'})",
+            f"{variants} beyond table 5.2, {'used' if cfg.behaviours.variants else 'not used'}; "
+            f"pinned: {', '.join(cfg.behaviours.pinned) or 'none'})",
             f"  profile: {cfg.profile.default} (blind: {str(cfg.profile.blind).lower()}); "
             f"familiar person on the {cfg.people.familiar_side}",
             f"  training codings: {str(cfg.training.codings).lower()}, feedback {cfg.training.feedback}",
