@@ -6,6 +6,8 @@
 * The imitation feature IMIT (§2.4.2): eq. 2.1 over the coded prompts, a /profile record, shown
   by inspect, report and the rerun view.
 * The receiver robot shows the 16 behaviours of table 5.2 unless a scenario asks for variants.
+* What is the thesis's and what is ours: praise after every imitation prompt; one rule for an
+  assessed profile of 5 in `fit` and the planner.
 """
 from __future__ import annotations
 
@@ -330,3 +332,36 @@ def test_a_behaviour_file_without_table_5_2_for_a_value_is_refused_by_name(tmp_p
     done = nao_session_here("validate", str(scenario))
     assert done.returncode == 2
     assert "no behaviour for RNA=0 among those of table 5.2" in done.stderr and "variants = true" in done.stderr
+
+
+# --- 6. One rule each: praise, an assessed 5 --------------------------------------------------------
+
+
+def test_praise_follows_every_imitation_prompt_whatever_its_code(tmp_path: Path) -> None:
+    story = load_scenario(SCENARIOS / "smoke.toml").story  # type: ignore[attr-defined]
+    log = _imitation_log(tmp_path, [3, None, 1, 2])
+    story_events = log.topic("/story")
+    codings = [i for i, s in enumerate(story_events) if "coding" in s]
+    assert [story_events[i]["coding"] for i in codings] == [3, None, 1, 2]
+    for i in codings:  # the next thing the robot says is the part's praise, coded or not
+        part = story.part(story_events[i]["part"])
+        assert story_events[i + 1]["text"] == part.imitation.praise
+
+
+def test_an_assessed_5_is_profile_4_for_fit_and_for_the_planner(explore_log: LogContents) -> None:
+    from runtime.analysis.fit_logs import fit_rows
+    from runtime.planning.oassistme import load_params, model_profile
+    from runtime.provider.modes import plan_for
+
+    import numpy as np
+
+    profile = explore_log.topic("/profile")[-1]
+    assert (profile["RJA"], profile["RNA"]) == (5, 5)  # the child never succeeded: 5 is what the log keeps
+    params = load_params()
+    costs = {t: params.task(t).costs for t in ("JATT", "NAME")}
+    rows = fit_rows(explore_log, modes=["explore"], costs=costs)
+    assert rows and {r["profile"] for r in rows} == {4}
+    planned: list[int] = []
+    plan_for("optimal", "NAME", feature=5, horizon=4, rng=np.random.default_rng(0),
+             optimal=lambda task, p, horizon: planned.append(p) or [4] * horizon)
+    assert planned == [4] == [model_profile(5)]

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
 from runtime.core.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TRIAL
+from runtime.planning.oassistme import model_profile
 
 if TYPE_CHECKING:
     from runtime.analysis.fitting import FitResult
@@ -44,7 +45,8 @@ def assessed_profile(contents: LogContents) -> dict[str, int] | None:
         return None
     profile = records[-1]
     values = {task: profile.get(feature) for task, feature in FEATURE_OF_TASK.items()}
-    levels = {task: v for task, v in values.items() if isinstance(v, int) and v >= 1}
+    # An assessed 5 (no success at all) is fitted as 4, the rule the planner uses (model_profile).
+    levels = {task: model_profile(v) for task, v in values.items() if isinstance(v, int) and v >= 1}
     return levels if len(levels) == len(values) else None
 
 

@@ -13,6 +13,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from runtime.planning.oassistme import model_profile
+
 LEVELS = 4
 
 OptimalPlanner = Callable[[str, int, int], list[int]]  # (task, profile 1..4, horizon) -> sequence
@@ -53,5 +55,5 @@ def plan_for(
     if mode == "optimal":
         if optimal is None:
             raise ValueError("mode 'optimal' needs a planner")
-        return optimal(task, min(max(f, 1), LEVELS), horizon)
+        return optimal(task, model_profile(f), horizon)
     raise ValueError(f"unknown mode {mode!r}")
