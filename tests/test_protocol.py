@@ -365,3 +365,68 @@ def test_an_assessed_5_is_profile_4_for_fit_and_for_the_planner(explore_log: Log
     plan_for("optimal", "NAME", feature=5, horizon=4, rng=np.random.default_rng(0),
              optimal=lambda task, p, horizon: planned.append(p) or [4] * horizon)
     assert planned == [4] == [model_profile(5)]
+
+
+# --- 5. The first still is loaded on both pages before the session begins (real Chromium) --------
+
+
+def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path: Path) -> None:
+    """A real session on real pages: the left page cannot fetch the first clip, so the session
+    names it and waits; a fresh left page loads it and the greeting begins only then."""
+    import subprocess
+
+    from conftest import CLI, REPO, FakeRobotProcess, free_port
+    from test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, NO_BROWSER, VIEW
+    from test_screen_status import Lines
+
+    if NO_BROWSER:
+        pytest.skip(NO_BROWSER)
+    from playwright.sync_api import sync_playwright
+
+    story = load_scenario(SCENARIOS / "smoke.toml").story  # type: ignore[attr-defined]
+    first = story.story.parts[0]
+    port = free_port()
+    urls = {s: f"http://127.0.0.1:{port}/screen/{s}" for s in ("left", "right")}
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
+                             f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
+                             "--log-dir", str(tmp_path), "--seed", "3"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        lines = Lines(proc.stdout)
+        lines.wait_for("waiting for the left screen to connect")
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            broken = browser.new_page(viewport=VIEW)
+            broken.route(f"**/media/{first.clip}*", lambda route: route.abort())
+            broken.goto(urls["left"])
+            browser.new_page(viewport=VIEW).goto(urls["right"])
+            waiting = lines.wait_for("waiting for the screens to load the first part's media")
+            assert f"not loaded yet: left screen {first.clip}" in waiting and "right screen" not in waiting
+            browser.new_page(viewport=VIEW).goto(urls["left"])  # replaces the broken page
+            out, err = proc.communicate(timeout=150)
+            browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        robot.stop()
+    assert proc.returncode == 0, "".join(lines.seen) + out + err
+    log = read_log(next(tmp_path.glob("*.mcap")))
+    events = log.events
+    greeting = next(i for i, e in enumerate(events) if e.topic == "/robot/command" and e.data["op"] == "say")
+    first_image = next(i for i, e in enumerate(events) if e.topic == "/screen/command" and e.data["op"] == "image")
+    loaded: dict[tuple[str, str], list[int]] = {}
+    for i, e in enumerate(events):
+        if e.topic == "/screen/event" and e.data["kind"] == "media_loaded":
+            loaded.setdefault((e.data["screen"], e.data["media"]), []).append(i)
+    for screen in ("left", "right"):
+        for media in (first.still, first.clip):
+            assert loaded[(screen, media)][0] < first_image < greeting  # loaded, then the still, then the greeting
+    error = next(i for i, e in enumerate(events) if e.topic == "/screen/event" and e.data["kind"] == "page_error")
+    assert events[error].data["media"] == first.clip  # the broken page could not fetch it …
+    assert error < loaded[("left", first.clip)][0] < first_image  # … so the session waited for the page replacing it
+    assert events[first_image].data["args"] == {"media": first.still}
+    shown = [e.data for e in events if e.topic == "/screen/event" and e.data["kind"] == "image_shown"]
+    assert {d["screen"] for d in shown if d["media"] == first.still} == {"left", "right"}

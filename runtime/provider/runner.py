@@ -270,6 +270,9 @@ class StorytellingRunner:
 
     async def _prepare(self) -> None:
         await self.robot.posture("Stand")
+        parts = self.story.story.parts
+        if parts:  # the greeting waits until both pages can show the first part at once (no load left)
+            await self.screens.wait_first_media([parts[0].still, parts[0].clip])
         await self._show_still_both(self._first_part_still())
 
     def _first_part_still(self) -> str | None:

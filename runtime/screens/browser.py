@@ -18,6 +18,7 @@ Protocol (JSON text frames):
   page → runtime  {"type": "ping", "page_ms"}
                   {"type": "report", "kind", "command_id", "presented_at", "latency_ms", ...}
                   {"type": "log", "level", "text", "media"?}
+                  {"type": "loaded", "media"}                         a preloaded medium is fetched and decoded
                   {"type": "echo", "n"}
 
 The page keeps its own clock (`performance.now()`) in step with the session clock by NTP-style
@@ -189,6 +190,7 @@ class _Page:
         self.page_id = page_id  # the page's random id ("" for clients that send none)
         self.conn = conn  # its connection attempt number
         self.echo_waiters: dict[int, asyncio.Future[float]] = {}
+        self.loaded: set[str] = set()  # media this page reported fetched and decoded (ready to show at once)
 
     def older_than(self, other: _Page) -> bool:
         """Is this an earlier connection of the same page as `other` (so this one is stale)?"""
@@ -241,6 +243,7 @@ class BrowserScreens:
         self._echo_n = 0
         self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
         self._replies: set[asyncio.Task[None]] = set()  # pongs being sent (held so they are not collected)
+        self._media_loaded = asyncio.Event()  # set (and replaced) whenever a page reports a medium loaded
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -292,6 +295,18 @@ class BrowserScreens:
     async def events(self) -> Any:
         while True:
             yield await self._events.get()
+
+    def missing_media(self, screen: str, media: list[str]) -> list[str]:
+        page = self._pages.get(screen)
+        loaded = page.loaded if page is not None else set()
+        return [m for m in media if m not in loaded]
+
+    async def wait_media(self, screen: str, media: list[str]) -> None:
+        while True:
+            changed = self._media_loaded
+            if not self.missing_media(screen, media):
+                return
+            await changed.wait()
 
     async def send(self, screen: str, op: str, args: dict[str, Any], command_id: int) -> None:
         if screen not in SCREEN_NAMES or op not in SCREEN_PAGE_OPS:
@@ -555,6 +570,13 @@ class BrowserScreens:
                 future.set_result(self.clock.now())
         elif kind == "report":
             self._on_report(screen, message)
+        elif kind == "loaded":
+            media = message.get("media")
+            if isinstance(media, str) and media in self._media:
+                page.loaded.add(media)
+                changed, self._media_loaded = self._media_loaded, asyncio.Event()
+                changed.set()
+                self._events.put_nowait({"screen": screen, "kind": "media_loaded", "media": media})
         elif kind == "log":
             self._events.put_nowait(
                 {

@@ -26,6 +26,8 @@ from runtime.core.events import SCREEN_COMMAND, SCREEN_EVENT, SESSION
 
 SCREEN_NAMES = ("left", "right")
 REMIND_S = 5.0  # while a page the session needs is missing, the waiting message is repeated this often
+# Loading the first part's media takes 0.1-0.2 s on a working page: only a longer wait is worth a message.
+MEDIA_GRACE_S = 1.0
 SCREEN_OPS = ("image", "clip", "unmute", "stop", "black", "preload")
 
 
@@ -46,6 +48,15 @@ class ScreenBackend(Protocol):
         """Return once `screen` has a page connected (at once for backends without pages)."""
         ...
 
+    def missing_media(self, screen: str, media: list[str]) -> list[str]:
+        """Which of `media` the screen's page has not reported loaded and decoded (all of them
+        without a page; none for backends without pages)."""
+        ...
+
+    async def wait_media(self, screen: str, media: list[str]) -> None:
+        """Return once the screen's page has reported every one of `media` loaded and decoded."""
+        ...
+
     async def close(self) -> None: ...
 
 
@@ -59,6 +70,12 @@ def waiting_text(backend: ScreenBackend, screen: str) -> str:
         f"{s} screen" + (f" {_without_token(url(s))}" if url else "") for s in SCREEN_NAMES if not backend.connected(s)
     ]
     return f"waiting for the {screen} screen to connect; not connected: " + ", ".join(missing)
+
+
+def media_waiting_text(missing: dict[str, list[str]]) -> str:
+    """'waiting for the screens to load the first part's media; not loaded yet: left screen media/p01.webm'."""
+    parts = [f"{screen} screen {', '.join(media)}" for screen, media in missing.items() if media]
+    return "waiting for the screens to load the first part's media; not loaded yet: " + "; ".join(parts)
 
 
 def _without_token(url: str) -> str:
@@ -105,6 +122,36 @@ class Screens:
             except TimeoutError:
                 continue
 
+    async def wait_first_media(self, media: list[str]) -> None:
+        """Before the session begins: wait until both pages are connected and have loaded and
+        decoded `media` (the first part's still and clip), so that the first still is shown as
+        fast as every later one. The waiting message names what is missing: the pages not
+        connected (at once, as before a task), the media not loaded yet (after MEDIA_GRACE_S),
+        and again every REMIND_S."""
+        patience = 0.0
+        while True:
+            absent = [s for s in SCREEN_NAMES if not self.backend.connected(s)]
+            missing = {s: self.backend.missing_media(s, media) for s in SCREEN_NAMES}
+            if not absent and not any(missing.values()):
+                return
+            waits = [self.backend.wait_connected(s) for s in absent] or [
+                self.backend.wait_media(s, m) for s, m in missing.items() if m
+            ]
+            if absent and patience == 0.0:
+                self.bus.publish(SESSION, {"kind": "warning", "reason": waiting_text(self.backend, absent[0])})
+            try:
+                async with asyncio.timeout(patience or (REMIND_S if absent else MEDIA_GRACE_S)):
+                    await asyncio.gather(*waits)
+            except TimeoutError:
+                self.bus.publish(SESSION, {"kind": "warning", "reason": self._first_media_missing(media)})
+                patience = REMIND_S
+
+    def _first_media_missing(self, media: list[str]) -> str:
+        absent = [s for s in SCREEN_NAMES if not self.backend.connected(s)]
+        if absent:
+            return waiting_text(self.backend, absent[0])
+        return media_waiting_text({s: self.backend.missing_media(s, media) for s in SCREEN_NAMES})
+
     async def both(self, op: str, **args: Any) -> None:
         await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))
 
@@ -144,6 +191,12 @@ class FakeScreens:
         return True
 
     async def wait_connected(self, screen: str) -> None:
+        return None
+
+    def missing_media(self, screen: str, media: list[str]) -> list[str]:
+        return []
+
+    async def wait_media(self, screen: str, media: list[str]) -> None:
         return None
 
     async def send(self, screen: str, op: str, args: dict[str, Any], command_id: int) -> None:

@@ -450,6 +450,8 @@ class EventConverter:
         args = command.get("args", {}) if isinstance(command.get("args"), dict) else {}
         media = d.get("media") or args.get("media")
         path = f"screens/{screen}"
+        if kind == "media_loaded":  # a page's cache, not what the screen shows
+            return []
         if kind in CLIP_CHANGES:
             base = self._screen_state.get(screen, f"clip {_media_name(media)}").split(" · ")[0]
             return [self._at(event, path, STATE, self._set_state(screen, f"{base} · {CLIP_CHANGES[kind]}"), at)]

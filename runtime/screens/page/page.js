@@ -241,11 +241,19 @@ function loadedVideo(url) {
   });
 }
 
+// Each preloaded medium is reported once it is fetched and decoded (again to every new
+// connection that asks for it): the session waits for the first part's before its greeting.
+// Loading starts after the next two frames (or 100 ms, for a page that is not being painted): the
+// runtime sends a command's preloads right after the command, and their fetching and decoding
+// must not delay the paint that presents it.
 function preload(media, keep) {
   if (keep) page.config.keep = keep;
-  for (const m of media || []) {
-    if (m) load(m).catch((e) => log("error", `preload: ${e.message}`, m));
-  }
+  const start = () => {
+    for (const m of media || []) {
+      if (m) load(m).then(() => send({ type: "loaded", media: m }), (e) => log("error", `preload: ${e.message}`, m));
+    }
+  };
+  Promise.race([afterPaint(), new Promise((resolve) => setTimeout(resolve, 100))]).then(start);
 }
 
 function forget(item) {
