@@ -14,6 +14,12 @@ the left screen page at 1280x720. For each command the benchmark records:
 Goals: still image p99 ≤ 50 ms, pre-loaded clip's first frame p99 ≤ 100 ms. Baseline in the
 same run: a bare WebSocket round trip to the page and back (no rendering). Commands are paced
 30–80 ms apart after each report, alternating two stills / two pre-loaded clips.
+
+The first still of a session (issue 13): a fresh page connects, the runtime waits as a session
+does until the page reports the first part's still and clip loaded and decoded (`wait_media`),
+then shows the still, and the session's next preloads follow (`screens.first_still.presented`,
+goal p99 ≤ 50 ms). Raw baseline in the same run: the first still sent as soon as a fresh page has
+connected, without waiting (`screens.first_still_unwaited.presented`, what sessions did before).
 """
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ STORY = Path(__file__).resolve().parent.parent / "stories" / "pip-learns-to-fly"
 N_ECHO = 300
 N_IMAGE = 200
 N_CLIP = 100
+N_FIRST = 30  # fresh pages for the first still (waited), and as many for the unwaited baseline
 VIEWPORT: Any = {"width": 1280, "height": 720}
 GOALS_P99_MS = {"image": 50.0, "clip_first_frame": 100.0}
 
@@ -73,6 +80,29 @@ class _Bench:
         return presented, reported
 
 
+async def _first_stills(browser: Any, backend: Any, events: Any, *, wait: bool, n: int) -> list[float]:
+    """The page-measured latency of the first still on `n` fresh pages (each a new browser context)."""
+    still, clip = backend.media.parts[0]
+    samples = []
+    command_id = 10_000 if wait else 20_000
+    for _ in range(n):
+        context = await browser.new_context(viewport=VIEWPORT)
+        page = await context.new_page()
+        mark = events.mark()
+        await page.goto(backend.url("left"))
+        await events.wait_for(30, since=mark, screen="left", kind="connected")
+        if wait:
+            await backend.wait_media("left", [still, clip])
+        command_id += 1
+        mark = events.mark()
+        await backend.send("left", "image", {"media": still}, command_id)
+        report = await events.wait_for(30, since=mark, screen="left", command_id=command_id, kind="image_shown")
+        samples.append(float(report["latency_ms"]))
+        await context.close()
+        await asyncio.sleep(0.2)
+    return samples
+
+
 async def _main(chromium: str) -> None:
     from playwright.async_api import async_playwright
 
@@ -90,7 +120,7 @@ async def _main(chromium: str) -> None:
             page = await browser.new_page(viewport=VIEWPORT)
             await page.goto(backend.url("left"))
             await events.wait_for(30, screen="left", kind="connected")
-            for media in ("media/p02.png", "media/p02.webm"):
+            for media in ("media/p02.png", "media/p02.webm", "media/theme.webm"):
                 await backend.send("left", "preload", {"media": media}, 0)
             await page.wait_for_function("window.screenState().cached.length >= 5", timeout=30000)
             bench = _Bench(backend, events)
@@ -103,6 +133,11 @@ async def _main(chromium: str) -> None:
                                        muted=True, loop=False, sound="none", duration_s=12.0)
             _emit("screens.clip_first_frame.presented", clips[0], GOALS_P99_MS["clip_first_frame"])
             _emit("screens.clip_first_frame.report", clips[1])
+            await page.close()
+            unwaited = await _first_stills(browser, backend, events, wait=False, n=N_FIRST)
+            _emit("screens.first_still_unwaited.presented", unwaited)
+            waited = await _first_stills(browser, backend, events, wait=True, n=N_FIRST)
+            _emit("screens.first_still.presented", waited, GOALS_P99_MS["image"])
             await browser.close()
     finally:
         events.stop()

@@ -107,9 +107,11 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
     assert warnings[0] == (f"waiting for the left screen to connect; not connected: left screen {urls['left']}, "
                            f"right screen {urls['right']}")
     # repeated every 5 s while pages are missing; a main-phase JATT on the left may come while its page
-    # is closed: then only the left one is missing
-    assert set(warnings[1:]) <= {warnings[0],
-                                 f"waiting for the left screen to connect; not connected: left screen {urls['left']}"}
+    # is closed: then only the left one is missing; before the greeting the session waits for both
+    # pages (and their first media, issue 13), so the right one may be the one still missing
+    allowed = {warnings[0], f"waiting for the left screen to connect; not connected: left screen {urls['left']}",
+               f"waiting for the right screen to connect; not connected: right screen {urls['right']}"}
+    assert {w for w in warnings[1:] if not w.startswith("waiting for the screens to load")} <= allowed
     lost, restored = session_reasons(log, "screen_lost"), session_reasons(log, "screen_restored")
     assert [r for _, r in lost] == ["left screen"] and [r for _, r in restored] == ["left screen"]
     assert lost[0][0] <= restored[0][0]

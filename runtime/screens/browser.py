@@ -404,11 +404,12 @@ class BrowserScreens:
         return None
 
     def _following(self, media: str) -> list[str]:
-        """What to preload once `media` is shown: its part's clip, then the next part's still and clip."""
+        """What to preload once `media` is shown: its part's clip, then the next part's still and clip,
+        and the theme clip (kept; a page that has it only reports it again)."""
         parts = self.media.parts
         for i, (still, clip) in enumerate(parts):
             if media in (still, clip):
-                upcoming = [clip, *(parts[i + 1] if i + 1 < len(parts) else ())]
+                upcoming = [clip, *(parts[i + 1] if i + 1 < len(parts) else ()), self.media.theme_clip]
                 return [m for m in upcoming if m != media]
         return []
 
@@ -416,10 +417,13 @@ class BrowserScreens:
         return [self.media.theme_clip]
 
     def _first_media(self, screen: str) -> list[str]:
+        """What a page loads when it connects: what it should show now and the first part's still
+        and clip. Not the theme: loading it at the same time slowed the first still (p50 36 → 20 ms
+        without it, `make bench`); it follows the first command's preloads."""
         still, clip = self.media.parts[0]
         current = self.state[screen].args.get("media")
         first = [str(current)] if current else []
-        return [*first, still, clip, self.media.theme_clip]
+        return [*first, still, clip]
 
     def _restore_command(self, screen: str) -> tuple[str, dict[str, Any]] | None:
         state = self.state[screen]
