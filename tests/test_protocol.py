@@ -430,3 +430,46 @@ def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path
     assert events[first_image].data["args"] == {"media": first.still}
     shown = [e.data for e in events if e.topic == "/screen/event" and e.data["kind"] == "image_shown"]
     assert {d["screen"] for d in shown if d["media"] == first.still} == {"left", "right"}
+
+
+def test_on_a_real_page_the_still_replaces_the_clip_of_a_higher_level(tmp_path: Path) -> None:
+    """4→1 on real Chromium: after level 4's clip, level 1's still is what the page shows, and
+    the clip is paused and muted (the page's own state and reports)."""
+    from test_browser_screens import NO_BROWSER, rig, run
+    from test_browser_screens import story_path as make_story
+
+    if NO_BROWSER:
+        pytest.skip(NO_BROWSER)
+    from behaviours.action_scales import ActionContext, load_action_scales
+    from runtime.core.bus import EventBus
+    from runtime.robots.fake import InProcessFakeRobot
+    from runtime.robots.port import Robot
+    from runtime.screens.port import Screens
+
+    story = make_story.__wrapped__(tmp_path)  # type: ignore[attr-defined]
+
+    async def body() -> None:
+        async with rig(story, jatt_sound="screen_speakers") as r:
+            left, right = await r.open("left"), await r.open("right")
+            bus = EventBus(r.backend.clock)
+            screens = Screens(r.backend, bus, {})
+            robot = Robot(InProcessFakeRobot(), bus)
+            jatt = load_action_scales()["JATT"]
+            ctx = ActionContext(robot=robot, screens=screens, target_screen="left", child_name="friend",
+                                clip="media/a.webm", still="media/a.png")
+            mark = r.events.mark()
+            await screens.both("image", media="media/a.png")
+            await r.events.wait_for(20, since=mark, screen="right", kind="image_shown")
+            await jatt.perform(4, ctx)
+            started = await r.events.wait_for(20, since=mark, screen="left", kind="clip_started")
+            assert started["muted"] is False and started["media"] == "media/a.webm"
+            mark = r.events.mark()
+            await jatt.perform(1, ctx)
+            shown = await r.events.wait_for(20, since=mark, screen="left", kind="image_shown")
+            assert shown["media"] == "media/a.png"
+            state = await left.evaluate("window.screenState()")
+            assert state["shown"] == ["media/a.png"] and state["clip"] is None
+            assert all(v["paused"] and v["muted"] for v in state["videos"])
+            assert (await right.evaluate("window.screenState()"))["shown"] == ["media/a.png"]  # kept its still
+
+    run(body)
