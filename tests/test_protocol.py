@@ -350,7 +350,8 @@ def test_praise_follows_every_imitation_prompt_whatever_its_code(tmp_path: Path)
 
 def test_an_assessed_5_is_profile_4_for_fit_and_for_the_planner(explore_log: LogContents) -> None:
     from runtime.analysis.fit_logs import fit_rows
-    from runtime.planning.oassistme import load_params, model_profile
+    from runtime.core.events import model_profile
+    from runtime.planning.oassistme import load_params
     from runtime.provider.modes import plan_for
 
     import numpy as np

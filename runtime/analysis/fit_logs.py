@@ -23,8 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
-from runtime.core.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TRIAL
-from runtime.planning.oassistme import model_profile
+from runtime.core.events import FEATURE_OF_TASK, PROFILE, TASK_INSTANCE, TASK_TRIAL, model_profile
 
 if TYPE_CHECKING:
     from runtime.analysis.fitting import FitResult

@@ -50,6 +50,19 @@ MAX_HORIZON = 50
 # The level logged for an assessment instance without any success (a profile sample, thesis §2.1.4).
 NO_SUCCESS = 5
 
+
+def model_profile(feature: int) -> int:
+    """The child-profile predictor of eq. 3.14 for an assessed feature: the feature clipped to 1..4.
+
+    The one rule for an assessed 5 (`NO_SUCCESS` in every assessment instance, §2.1.4), used alike
+    by the planner (mode Optimal) and by `fit`: §3.5.2 categorises the child's response into "one
+    of four discrete levels 1–4", so 5 is the least responsive of them, 4 (Therapy mode does the
+    same: f ≥ 4 gives ⟨4, 4, 4, 4⟩). Here, not in `runtime.planning`, so that readers of logs
+    need not import numpy.
+    """
+    return min(max(feature, 1), NO_SUCCESS - 1)
+
+
 TASK_KEYS = {
     "task": {"enum": list(TASKS)},
     "phase": {"enum": ["assessment", "main"]},

@@ -66,17 +66,6 @@ STUDY_MODELS: tuple[str, ...] = ("basic", "trial", "cost", "repetition")
 PROFILES: tuple[int, ...] = (1, 2, 3, 4)
 
 
-def model_profile(feature: int) -> int:
-    """The child-profile predictor of eq. 3.14 for an assessed feature: the feature clipped to 1..4.
-
-    The one rule for an assessed 5 (no success at any level in an assessment instance, §2.1.4),
-    used alike by the planner (mode Optimal) and by `fit`: §3.5.2 categorises the child's response
-    into "one of four discrete levels 1–4", so 5 is the least responsive of them, 4 (Therapy mode
-    does the same: f ≥ 4 gives ⟨4, 4, 4, 4⟩).
-    """
-    return min(max(feature, PROFILES[0]), PROFILES[-1])
-
-
 _TIE_RTOL = 1e-9
 #: The largest number of histories the extensions may enumerate (CS/RS/G); beyond it we refuse.
 MAX_HISTORIES = 3_000_000

@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from runtime.planning.oassistme import model_profile
+from runtime.core.events import model_profile
 
 LEVELS = 4
 
