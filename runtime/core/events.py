@@ -20,7 +20,7 @@ STORY = "/story"  # narration segments, questions, imitation prompts
 TASK_TRIAL = "/task/trial"  # one per executed (or aborted) trial
 TASK_INSTANCE = "/task/instance"  # one per finished task instance
 TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (drives console and simulated child)
-PROFILE = "/profile"  # the assessed profile after assessment
+PROFILE = "/profile"  # the assessed profile after assessment; again with IMIT once the imitation prompts are coded
 WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
@@ -49,6 +49,19 @@ FEATURE_OF_TASK: dict[str, str] = {"JATT": "RJA", "NAME": "RNA"}
 MAX_HORIZON = 50
 # The level logged for an assessment instance without any success (a profile sample, thesis §2.1.4).
 NO_SUCCESS = 5
+
+
+def model_profile(feature: int) -> int:
+    """The child-profile predictor of eq. 3.14 for an assessed feature: the feature clipped to 1..4.
+
+    The one rule for an assessed 5 (`NO_SUCCESS` in every assessment instance, §2.1.4), used alike
+    by the planner (mode Optimal) and by `fit`: §3.5.2 categorises the child's response into "one
+    of four discrete levels 1–4", so 5 is the least responsive of them, 4 (Therapy mode does the
+    same: f ≥ 4 gives ⟨4, 4, 4, 4⟩). Here, not in `runtime.planning`, so that readers of logs
+    need not import numpy.
+    """
+    return min(max(feature, 1), NO_SUCCESS - 1)
+
 
 TASK_KEYS = {
     "task": {"enum": list(TASKS)},
@@ -115,7 +128,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         deadline=_NUM,
     ),
     WIZARD_PROMPT: _obj({"kind": _STR}),
-    PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}}),
+    PROFILE: _obj(
+        {"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}},
+        IMIT=_NULLABLE_INT,  # eq. 2.1 over the coded imitation prompts (§2.4.2); null: none coded
+        imitation=_obj({"prompts": {"type": "integer"}, "given": {"type": "integer"}, "coded": {"type": "integer"}}),
+    ),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
     # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:

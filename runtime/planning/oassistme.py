@@ -65,6 +65,7 @@ STUDY_MODELS: tuple[str, ...] = ("basic", "trial", "cost", "repetition")
 #: Profiles the logistic model was fitted on.
 PROFILES: tuple[int, ...] = (1, 2, 3, 4)
 
+
 _TIE_RTOL = 1e-9
 #: The largest number of histories the extensions may enumerate (CS/RS/G); beyond it we refuse.
 MAX_HISTORIES = 3_000_000

@@ -18,6 +18,7 @@ Protocol (JSON text frames):
   page → runtime  {"type": "ping", "page_ms"}
                   {"type": "report", "kind", "command_id", "presented_at", "latency_ms", ...}
                   {"type": "log", "level", "text", "media"?}
+                  {"type": "loaded", "media"}                         a preloaded medium is fetched and decoded
                   {"type": "echo", "n"}
 
 Who may connect: every route is behind `PageGuard` (runtime/screens/guard.py): the Host must name
@@ -71,6 +72,7 @@ from runtime.screens.guard import TOKEN_ENV, PageGuard
 from runtime.screens.messages import (
     Echo,
     InvalidPageMessage,
+    Loaded,
     Log,
     Ping,
     RateLimit,
@@ -193,6 +195,7 @@ class _Page:
         self.echo_waiters: dict[int, asyncio.Future[float]] = {}
         self.budget = RateLimit()
         self.refused = 0  # messages that failed validation (the first one is logged)
+        self.loaded: set[str] = set()  # media this page reported fetched and decoded (ready to show at once)
 
     def older_than(self, other: _Page) -> bool:
         """Is this an earlier connection of the same page as `other` (so this one is stale)?"""
@@ -246,6 +249,7 @@ class BrowserScreens:
         self._echo_n = 0
         self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
         self._replies: set[asyncio.Task[None]] = set()  # pongs being sent (held so they are not collected)
+        self._media_loaded = asyncio.Event()  # set (and replaced) whenever a page reports a medium loaded
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -297,6 +301,18 @@ class BrowserScreens:
     async def events(self) -> Any:
         while True:
             yield await self._events.get()
+
+    def missing_media(self, screen: str, media: list[str]) -> list[str]:
+        page = self._pages.get(screen)
+        loaded = page.loaded if page is not None else set()
+        return [m for m in media if m not in loaded]
+
+    async def wait_media(self, screen: str, media: list[str]) -> None:
+        while True:
+            changed = self._media_loaded
+            if not self.missing_media(screen, media):
+                return
+            await changed.wait()
 
     async def send(self, screen: str, op: str, args: dict[str, Any], command_id: int) -> None:
         if screen not in SCREEN_NAMES or op not in SCREEN_PAGE_OPS:
@@ -395,11 +411,12 @@ class BrowserScreens:
         return None
 
     def _following(self, media: str) -> list[str]:
-        """What to preload once `media` is shown: its part's clip, then the next part's still and clip."""
+        """What to preload once `media` is shown: its part's clip, then the next part's still and clip,
+        and the theme clip (kept; a page that has it only reports it again)."""
         parts = self.media.parts
         for i, (still, clip) in enumerate(parts):
             if media in (still, clip):
-                upcoming = [clip, *(parts[i + 1] if i + 1 < len(parts) else ())]
+                upcoming = [clip, *(parts[i + 1] if i + 1 < len(parts) else ()), self.media.theme_clip]
                 return [m for m in upcoming if m != media]
         return []
 
@@ -407,10 +424,13 @@ class BrowserScreens:
         return [self.media.theme_clip]
 
     def _first_media(self, screen: str) -> list[str]:
+        """What a page loads when it connects: what it should show now and the first part's still
+        and clip. Not the theme: loading it at the same time slowed the first still (p50 36 → 20 ms
+        without it, `make bench`); it follows the first command's preloads."""
         still, clip = self.media.parts[0]
         current = self.state[screen].args.get("media")
         first = [str(current)] if current else []
-        return [*first, still, clip, self.media.theme_clip]
+        return [*first, still, clip]
 
     def _restore_command(self, screen: str) -> tuple[str, dict[str, Any]] | None:
         state = self.state[screen]
@@ -558,7 +578,7 @@ class BrowserScreens:
             return
         self._dispatch(screen, page, message)
 
-    def _dispatch(self, screen: str, page: _Page, message: Ping | Echo | Report | Log) -> None:
+    def _dispatch(self, screen: str, page: _Page, message: Ping | Echo | Report | Log | Loaded) -> None:
         if isinstance(message, Ping):
             reply = {"type": "pong", "page_ms": message.page_ms, "server_ms": self.clock.now() * 1000.0}
             task = asyncio.ensure_future(_send_quietly(page, reply))
@@ -570,6 +590,12 @@ class BrowserScreens:
                 future.set_result(self.clock.now())
         elif isinstance(message, Report):
             self._on_report(screen, page, message)
+        elif isinstance(message, Loaded):
+            if message.media in self._media:
+                page.loaded.add(message.media)
+                changed, self._media_loaded = self._media_loaded, asyncio.Event()
+                changed.set()
+                self._events.put_nowait({"screen": screen, "kind": "media_loaded", "media": message.media})
         elif message.media is None or message.media in self._media:
             event = {"screen": screen, "kind": f"page_{message.level}", "reason": printable(message.text)}
             self._events.put_nowait({**event, **({"media": message.media} if message.media else {})})

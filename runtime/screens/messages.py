@@ -72,11 +72,18 @@ class Log(_Message):
     media: Media | None = None
 
 
-PageMessage = Annotated[Ping | Echo | Report | Log, Field(discriminator="type")]
-_PAGE_MESSAGE: TypeAdapter[Ping | Echo | Report | Log] = TypeAdapter(PageMessage)
+class Loaded(_Message):
+    """A preloaded medium is fetched and decoded: the page can show it at once."""
+
+    type: Literal["loaded"]
+    media: Media
 
 
-def parse_page_message(text: str) -> Ping | Echo | Report | Log:
+PageMessage = Annotated[Ping | Echo | Report | Log | Loaded, Field(discriminator="type")]
+_PAGE_MESSAGE: TypeAdapter[Ping | Echo | Report | Log | Loaded] = TypeAdapter(PageMessage)
+
+
+def parse_page_message(text: str) -> Ping | Echo | Report | Log | Loaded:
     """The page's frame as one of the known messages; `InvalidPageMessage` says what is wrong."""
     try:
         return _PAGE_MESSAGE.validate_json(text)
