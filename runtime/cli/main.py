@@ -27,6 +27,7 @@ from runtime.cli import (
     robot_commands,
     screens_commands,
     session_commands,
+    sim_commands,
 )
 from runtime.core.errors import EXIT_USER_ERROR, UserError
 
@@ -41,7 +42,8 @@ COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
     robot_commands.add_commands,  # fake-robot, naoqi-emulator
     log_commands.add_inspect,  # inspect
     plan_commands.add_commands,  # plan
-    report_commands.add_commands,  # fit, report, simulate
+    report_commands.add_commands,  # fit, report
+    sim_commands.add_commands,  # simulate, sweep
     profiles_commands.add_commands,  # profiles
     adossim_commands.add_commands,  # ados-sim
     screens_commands.add_commands,  # screens-check

@@ -1,15 +1,14 @@
-"""`nao-session fit`, `report` and `simulate`: from logged (or simulated) sessions to numbers.
+"""`nao-session fit` and `report`: from logged (or simulated) sessions to numbers.
 
 * `fit LOG...` — the child-response model of eq. 3.14 per task by maximum likelihood on the
   logged trials (thesis §3.5.2, table 3.3); writes a parameter file `plan --params` and
   scenarios (`[main] params`) accept.
 * `report LOG...` — the four metrics of §2.4.3 per mode and task (table 2.2), and the trainee
   confusion matrices of receiver-training logs.
-* `simulate SCENARIO --children N` — N whole sessions in virtual time with simulated children,
-  then the same report over all of them (runtime.sim.batch).
+(`simulate` and `sweep`, which produce such numbers from simulated sessions, are in sim_commands.)
 
 The work is done in `runtime.analysis` (metrics, fit_logs, fitting), `runtime.log.inspection`
-(reading the logs), `runtime.receiver.training` (trainee codings) and `runtime.sim.batch`; this
+(reading the logs) and `runtime.receiver.training` (trainee codings); this
 module parses the options and prints. numpy, scipy and the session code are imported only when a
 command runs.
 """
@@ -23,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
-from runtime.analysis.metrics import Metrics, MetricsTable, format_table, write_csv
+from runtime.analysis.metrics import MetricsTable, format_table, write_csv
 from runtime.core.errors import UserError
 from runtime.core.events import TASK_INSTANCE, TRAINING
 
@@ -34,10 +33,9 @@ if TYPE_CHECKING:
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _add_fit(sub)
     _add_report(sub)
-    _add_simulate(sub)
 
 
-def _add_output_options(p: argparse.ArgumentParser) -> None:
+def add_output_options(p: argparse.ArgumentParser) -> None:
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="print one JSON object")
     out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per mode and task")
@@ -84,39 +82,14 @@ def _add_report(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "confusion matrices when the logs hold receiver-training codings.",
     )
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG")
-    _add_output_options(p)
+    add_output_options(p)
     p.set_defaults(handler=_report_command)
-
-
-def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "simulate",
-        help="many whole sessions in virtual time with simulated children, then the report",
-        description="Run N whole sessions of a storytelling scenario in virtual time (the same session "
-        "code as `run`, fake robot, simulated children drawn from --profiles) and report the metrics "
-        "over all of them.",
-    )
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--children", required=True, metavar="N", help="number of sessions (one simulated child each)")
-    p.add_argument(
-        "--profiles",
-        default="uniform",
-        metavar="DIST",
-        help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
-    )
-    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal)")
-    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for mode optimal (e.g. from fit)")
-    p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
-    p.add_argument("--jobs", default="1", metavar="J", help="worker processes (default 1)")
-    p.add_argument("--record", type=Path, metavar="DIR", help="write every session's MCAP log into DIR (default: none)")
-    _add_output_options(p)
-    p.set_defaults(handler=_simulate_command)
 
 
 # --- options ----------------------------------------------------------------------------------
 
 
-def _int_option(text: str, option: str, low: int) -> int:
+def int_option(text: str, option: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
@@ -269,85 +242,3 @@ def _report_command(args: argparse.Namespace) -> int:
     if training_lines:
         print("\n".join(printable(line) for line in training_lines))
     return 0
-
-
-# --- simulate ---------------------------------------------------------------------------------
-
-
-def _simulate_command(args: argparse.Namespace) -> int:
-    from runtime.sim.batch import SimulationSpec, parse_modes, parse_profiles, run_simulation
-
-    n = _int_option(args.children, "--children", 1)
-    jobs = _int_option(args.jobs, "--jobs", 1)
-    seed = _int_option(args.seed, "--seed", 0) if args.seed is not None else None
-    profiles = parse_profiles(args.profiles)
-    if args.record is not None:
-        _prepare_dir(args.record)
-    spec = SimulationSpec(
-        scenario=args.scenario.resolve(),
-        modes=parse_modes(args.modes),
-        params=args.params.resolve() if args.params is not None else None,
-        record=args.record.resolve() if args.record is not None else None,
-    )
-    result = run_simulation(spec, n, profiles=profiles, seed=seed, jobs=jobs)
-    rows = result.metrics.rows()
-    if args.json:
-        print(json.dumps(_simulation_json(result, spec, rows), indent=2))
-    elif args.csv is not None:
-        write_csv(args.csv, rows)
-        print(f"simulated {n} sessions (seed {result.seed}); wrote {len(rows)} rows (mode × task) to {args.csv}")
-    else:
-        print("\n".join(_simulation_lines(result, spec, rows)))
-    return 0 if all(c.outcome == "finished" for c in result.children) else 1
-
-
-def _prepare_dir(path: Path) -> None:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create the directory: {exc.strerror or exc}", file=path, where="--record") from None
-    if not path.is_dir():
-        raise UserError("is not a directory", file=path, where="--record")
-
-
-def _simulation_summary(result: Any, spec: Any) -> dict[str, Any]:
-    return {
-        "sessions": len(result.children),
-        "scenario": str(spec.scenario),
-        "seed": result.seed,
-        "jobs": result.jobs,
-        "profiles": result.profiles.text,
-        "wall_s": round(result.wall_s, 3),
-        "sessions_per_s": round(result.sessions_per_s, 1),
-        "outcomes": result.outcomes(),
-        "true_profiles": result.profile_counts(),
-        "assessed_equals_true": result.assessment_agreement(),
-    }
-
-
-def _simulation_json(result: Any, spec: Any, rows: list[Metrics]) -> dict[str, Any]:
-    return {
-        **_simulation_summary(result, spec),
-        "metrics": [r.as_dict() for r in rows],
-        "logs": [c.log_path for c in result.children if c.log_path],
-    }
-
-
-def _simulation_lines(result: Any, spec: Any, rows: list[Metrics]) -> list[str]:
-    s = _simulation_summary(result, spec)
-    counts = "; ".join(
-        f"{task} " + " ".join(f"{lvl}:{k}" for lvl, k in by.items()) for task, by in s["true_profiles"].items()
-    )
-    agree = ", ".join(f"{f} {'—' if v is None else f'{100 * v:.0f}%'}" for f, v in s["assessed_equals_true"].items())
-    lines = [
-        f"simulated {s['sessions']} sessions of {spec.scenario.name} in {s['wall_s']:.2f} s wall time "
-        f"({s['sessions_per_s']:.1f} sessions/s, {s['jobs']} job(s)), seed {s['seed']}",
-        "outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
-        f"true profiles ({s['profiles']}): {counts}",
-        f"assessed feature = true profile: {agree}",
-        "",
-    ]
-    lines += format_table(rows)
-    if spec.record is not None:
-        lines += ["", f"logs: {spec.record}"]
-    return lines

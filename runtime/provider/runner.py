@@ -296,8 +296,9 @@ class StorytellingRunner:
 
     def attach_simulated_wizard(self, parts: SessionParts) -> None:
         """`--wizard simulated`: the simulated child presses the wizard's keys."""
-        from runtime.provider.simulated_child import SimulatedChild
+        from runtime.provider.simulated_child import SimulatedChild, load_child_model
 
+        model_file = parts.options.child_model
         self.bus.subscribe(
             SimulatedChild(
                 self.bus,
@@ -305,6 +306,7 @@ class StorytellingRunner:
                 profile=parts.options.sim_child,
                 rng=parts.child_rng,
                 timeout_s=self.cfg.timing.trial_timeout_s,
+                model=load_child_model(model_file) if model_file is not None else None,
             )
         )
         if parts.options.auto_resume:

@@ -13,13 +13,18 @@ import asyncio
 import functools
 import json
 import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from runtime.core.bus import EventBus
-from runtime.core.events import TASK_PROGRESS, WIZARD_PROMPT, Event
+from runtime.core.events import TASK_PROGRESS, TASKS, WIZARD_PROMPT, Event
+from runtime.planning.oassistme import history_features, load_params
 from runtime.session.wizard_control import Press
 
 DURING_ACTION_SHARE = 0.25  # share of successes that come while the robot still acts
@@ -38,9 +43,38 @@ def _study_weights(model: str) -> tuple[tuple[str, tuple[float, ...]], ...]:
     return tuple((task, tuple(spec["models"][model]["weights"])) for task, spec in data["tasks"].items())
 
 
-def logistic(weights: list[float], profile: int, level: int) -> float:
+def logistic(weights: Sequence[float], profile: int, level: int, history: Sequence[float] = ()) -> float:
     z = weights[0] + weights[1] * profile + weights[2] * level
+    for weight, feature in zip(weights[3:], history, strict=True):
+        z += weight * feature
     return 1.0 / (1.0 + math.exp(-z))
+
+
+@dataclass(frozen=True)
+class TaskResponse:
+    """How a simulated child answers one task: eq. 3.14's weights and the history predictors after
+    [const, profile, action] (trial, cost, repetitions; none for the basic model), with the costs
+    the cost predictor sums."""
+
+    weights: tuple[float, ...]
+    history: tuple[str, ...] = ()
+    costs: tuple[float, ...] = ()
+
+
+ChildModel = Mapping[str, TaskResponse]  # task -> response
+
+
+@functools.lru_cache(maxsize=8)
+def load_child_model(path: Path) -> ChildModel:
+    """`--child-model FILE`: a parameter file written by `fit` (the format of study.json); per
+    task its first model (basic, trial, cost or repetition — `fit --model trial` writes one)."""
+    params = load_params(path)
+    model: dict[str, TaskResponse] = {}
+    for task in TASKS:
+        spec = params.task(task)
+        first = next(iter(spec.models.values()))
+        model[task] = TaskResponse(first.weights, first.history_predictors, spec.costs)
+    return MappingProxyType(model)
 
 
 class SimulatedChild:
@@ -55,6 +89,7 @@ class SimulatedChild:
         rng: np.random.Generator,
         timeout_s: float,
         weights: dict[str, list[float]] | None = None,
+        model: ChildModel | None = None,
     ) -> None:
         self.bus = bus
         self._press = press
@@ -62,6 +97,8 @@ class SimulatedChild:
         self._rng = rng
         self._timeout = timeout_s
         self._weights = weights or study_weights()
+        self._model = model  # None: the basic model with `weights`
+        self._history: dict[tuple[Any, ...], list[int]] = {}  # instance -> levels of its answered trials
         self._pending: asyncio.TimerHandle | None = None
         self._trial: tuple[Any, ...] | None = None
         self._will_succeed = False
@@ -78,7 +115,7 @@ class SimulatedChild:
         if kind == "trial_started":
             self._cancel()
             self._trial = key
-            p = logistic(self._weights[data["task"]], self.profile[data["task"]], int(data["level"]))
+            p = self._p_success(data["task"], int(data["level"]), key[:3])
             self._will_succeed = bool(self._rng.random() < p)
             if self._will_succeed and self._rng.random() < DURING_ACTION_SHARE:
                 # Respond while the robot still speaks (a success counts from the action's start).
@@ -89,6 +126,16 @@ class SimulatedChild:
             self._schedule(MIN_RESPONSE_S + self._rng.random() * max(0.0, self._timeout - 2 * MIN_RESPONSE_S))
         elif kind in ("trial_ended", "paused"):
             self._cancel()
+            if kind == "trial_ended" and data.get("outcome") in ("success", "timeout") and self._model is not None:
+                self._history.setdefault(key[:3], []).append(int(data["level"]))
+
+    def _p_success(self, task: str, level: int, instance: tuple[Any, ...]) -> float:
+        if self._model is None:
+            return logistic(self._weights[task], self.profile[task], level)
+        response = self._model[task]
+        earlier = self._history.get(instance, [])
+        features = history_features(response.history, earlier, level, response.costs) if response.history else ()
+        return logistic(response.weights, self.profile[task], level, features)
 
     def _on_prompt(self, data: dict[str, Any]) -> None:
         kind = data.get("kind")

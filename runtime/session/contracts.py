@@ -157,6 +157,7 @@ class SessionOptions:
     robot: RobotSpec = FAKE_ROBOT
     wizard: WizardKind = "keyboard"
     sim_child: dict[str, int] = field(default_factory=lambda: {"JATT": 2, "NAME": 2})
+    child_model: Path | None = None  # the simulated child's response model (a `fit` file); None: table 3.3's basic
     child_name: str | None = None  # None: the robot says "friend" and nothing is redacted
     participant: int = 1
     seed: int | None = None

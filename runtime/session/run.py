@@ -119,6 +119,7 @@ class _Session:
             "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
             if self.options.wizard == "simulated"
             else "",
+            **({"sim_child_model": str(self.options.child_model)} if self.options.child_model is not None else {}),
             "title": scenario.title,
             "started_utc": self.started_utc,
         }

@@ -26,15 +26,14 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import re
 import secrets
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from runtime.analysis.metrics import MetricsTable
 from runtime.core.errors import UserError
@@ -49,7 +48,7 @@ if TYPE_CHECKING:
 LEVELS = (1, 2, 3, 4)
 MAIN_MODES = ("therapy", "explore", "optimal")
 _INSTANCE_KEYS = ("task", "phase", "mode", "plan", "executed", "success_trial", "success_level", "skipped")
-_CHUNK_MAX = 50  # sessions a worker runs per task: small enough that Ctrl-C waits ~2 s at most
+_CHUNK_MAX = 25  # sessions per chunk: Ctrl-C reports more, a killed worker loses less, the overhead is small
 _TASK_SPLIT = re.compile(r"[,;]\s*(?=[A-Za-z_]+\s*=)")
 
 
@@ -140,6 +139,7 @@ class SimulationSpec:
     modes: tuple[str, ...] | None = None
     params: Path | None = None
     record: Path | None = None
+    child_model: Path | None = None  # the simulated child's response model (a `fit` parameter file)
 
 
 def parse_modes(text: str | None) -> tuple[str, ...] | None:
@@ -197,6 +197,18 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     return loaded.scenario.model_copy(update={"main": new_main})
 
 
+def check_child_model(path: Path) -> None:
+    """`--child-model FILE`: a parameter file with a model for every task (checked before any session)."""
+    from runtime.provider.simulated_child import load_child_model
+
+    if not path.is_file():
+        raise UserError("file not found", file=path, where="--child-model")
+    try:
+        load_child_model(path)
+    except UserError as exc:
+        raise UserError(exc.problem, file=exc.file or path, where=exc.where or "--child-model") from None
+
+
 # --- one child, a chunk of children -------------------------------------------------------
 
 
@@ -232,6 +244,7 @@ def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: in
         participant=index + 1,
         seed=session_seed,
         clock="virtual",
+        child_model=spec.child_model,
         console=False,
         record=spec.record is not None,
         log_dir=spec.record if spec.record is not None else Path("logs"),
@@ -253,23 +266,98 @@ def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: in
     )
 
 
-def simulate_chunk(
-    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, indices: Sequence[int]
-) -> list[ChildResult]:
-    return [simulate_child(spec, profiles, seed, i) for i in indices]
+# --- chunks of children, reduced as they come in --------------------------------------------
 
 
-def _worker_init() -> None:
-    import signal
+@dataclass(frozen=True)
+class Chunk:
+    """Children `indices` of one simulation: what a worker (a process, a Dask worker) is sent."""
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the pool ends a worker with SIGTERM: no KeyboardInterrupt
+    spec: SimulationSpec
+    profiles: ProfileDistribution
+    seed: int
+    indices: range
+    keep: bool = False  # send every ChildResult back too (the library's callers, tests); else only counts
 
 
-def _chunks(n: int, jobs: int) -> Iterator[range]:
-    size = max(1, min(_CHUNK_MAX, math.ceil(n / (jobs * 4))))
+@dataclass
+class Tally:
+    """What a simulation reports, reduced from its sessions: integer counts only, so merging
+    chunks in any order gives exactly the same numbers (and the client's memory does not grow
+    with the number of children unless `keep` asks for every child)."""
+
+    sessions: int = 0
+    metrics: MetricsTable = field(default_factory=MetricsTable)
+    outcomes: Counter[str] = field(default_factory=Counter)
+    profiles: dict[str, Counter[int]] = field(default_factory=lambda: {task: Counter() for task in TASKS})
+    agreement: dict[str, list[int]] = field(default_factory=lambda: {f: [0, 0] for f in FEATURE_OF_TASK.values()})
+    logs: list[str] = field(default_factory=list)
+    children: list[ChildResult] = field(default_factory=list)
+
+    def add(self, child: ChildResult, *, keep: bool) -> None:
+        self.sessions += 1
+        self.metrics.add_all(child.instances)
+        self.outcomes[child.outcome] += 1
+        for task, feature in FEATURE_OF_TASK.items():
+            self.profiles[task][child.profile[task]] += 1
+            if child.assessed and feature in child.assessed:
+                self.agreement[feature][0] += child.assessed[feature] == child.profile[task]
+                self.agreement[feature][1] += 1
+        if child.log_path:
+            self.logs.append(child.log_path)
+        if keep:
+            self.children.append(child)
+
+    def merge(self, other: Tally) -> None:
+        self.sessions += other.sessions
+        self.metrics.merge(other.metrics)
+        self.outcomes.update(other.outcomes)
+        for task, counts in other.profiles.items():
+            self.profiles[task].update(counts)
+        for feature, (same, total) in other.agreement.items():
+            self.agreement[feature][0] += same
+            self.agreement[feature][1] += total
+        self.logs.extend(other.logs)
+        self.children.extend(other.children)
+
+
+def run_chunk(chunk: Chunk) -> Tally:
+    """A worker's job: the chunk's sessions, reduced to a Tally."""
+    tally = Tally()
+    for i in chunk.indices:
+        tally.add(simulate_child(chunk.spec, chunk.profiles, chunk.seed, i), keep=chunk.keep)
+    return tally
+
+
+def chunks(
+    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int, workers: int, *, keep: bool
+) -> Iterator[Chunk]:
+    """Children 0..n-1 in chunks: about four per worker (so a slow one does not hold the end up),
+    at most `_CHUNK_MAX` children each (so Ctrl-C and a killed worker lose little)."""
+    size = max(1, min(_CHUNK_MAX, math.ceil(n / (workers * 4))))
     for start in range(0, n, size):
-        yield range(start, min(n, start + size))
+        yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep)
+
+
+class ChunkRunner(Protocol):
+    """Where chunks run: this process, local worker processes (`runtime.sim.workers`), a Dask
+    cluster (`runtime.sim.cluster`)."""
+
+    @property
+    def workers(self) -> int: ...
+
+    def map_unordered(self, work: Callable[[Chunk], Tally], items: Iterable[Chunk]) -> Iterator[Tally]:
+        """`work(item)` for each item, each result as it completes (in any order)."""
+        ...
+
+
+class InProcess:
+    """`--jobs 1`: every session in this process, one after the other."""
+
+    workers = 1
+
+    def map_unordered(self, work: Callable[[Chunk], Tally], items: Iterable[Chunk]) -> Iterator[Tally]:
+        return map(work, items)
 
 
 # --- the whole simulation ---------------------------------------------------------------------
@@ -277,75 +365,89 @@ def _chunks(n: int, jobs: int) -> Iterator[range]:
 
 @dataclass
 class SimulationResult:
-    children: list[ChildResult]
+    tally: Tally
+    requested: int
     seed: int
     jobs: int
     wall_s: float
     profiles: ProfileDistribution
-    metrics: MetricsTable = field(default_factory=MetricsTable)
+    interrupted: bool = False
+
+    @property
+    def metrics(self) -> MetricsTable:
+        return self.tally.metrics
+
+    @property
+    def children(self) -> list[ChildResult]:
+        """Every child (when run with `keep`), in child order."""
+        return sorted(self.tally.children, key=lambda c: c.index)
+
+    @property
+    def sessions(self) -> int:
+        return self.tally.sessions
+
+    @property
+    def logs(self) -> list[str]:
+        return sorted(self.tally.logs)
 
     @property
     def sessions_per_s(self) -> float:
-        return len(self.children) / self.wall_s if self.wall_s > 0 else math.inf
+        return self.tally.sessions / self.wall_s if self.wall_s > 0 else math.inf
 
     def outcomes(self) -> dict[str, int]:
-        return dict(Counter(c.outcome for c in self.children))
+        return dict(self.tally.outcomes)
 
     def profile_counts(self) -> dict[str, dict[int, int]]:
-        return {task: dict(sorted(Counter(c.profile[task] for c in self.children).items())) for task in TASKS}
+        return {task: dict(sorted(counts.items())) for task, counts in self.tally.profiles.items()}
 
     def assessment_agreement(self) -> dict[str, float | None]:
         """Share of sessions whose assessed feature equals the child's true profile, per feature."""
-        out: dict[str, float | None] = {}
-        for task, feature in FEATURE_OF_TASK.items():
-            assessed = [
-                (c.assessed[feature], c.profile[task]) for c in self.children if c.assessed and feature in c.assessed
-            ]
-            same = sum(found == true for found, true in assessed)
-            out[feature] = same / len(assessed) if assessed else None
-        return out
+        return {f: same / total if total else None for f, (same, total) in self.tally.agreement.items()}
 
 
-def run_simulation(
-    spec: SimulationSpec, n: int, *, profiles: ProfileDistribution, seed: int | None = None, jobs: int = 1
-) -> SimulationResult:
-    """N whole sessions; `jobs` > 1 runs them in that many worker processes."""
+Progress = Callable[[int], None]  # called with the number of sessions a chunk just completed
+
+
+def prepare(spec: SimulationSpec, n: int, seed: int | None) -> int:
+    """Check the options and the scenario before any worker starts; the seed to use."""
     if n < 1:
         raise UserError("must be at least 1", where="--children")
-    if jobs < 1:
-        raise UserError("must be at least 1", where="--jobs")
-    seed = secrets.randbits(32) if seed is None else seed
     load_spec(spec)  # check the scenario and its params (and warm this process) before any worker starts
     import runtime.session.run  # noqa: F401 - imported before forking, so workers start warm
 
+    return secrets.randbits(32) if seed is None else seed
+
+
+def run_simulation(
+    spec: SimulationSpec,
+    n: int,
+    *,
+    profiles: ProfileDistribution,
+    seed: int | None = None,
+    jobs: int = 1,
+    runner: ChunkRunner | None = None,
+    keep: bool = True,
+    progress: Progress | None = None,
+) -> SimulationResult:
+    """N whole sessions; `jobs` > 1 runs them in that many local worker processes, `runner` on
+    any ChunkRunner (a Dask cluster). Ctrl-C/SIGTERM stop the workers; the result then holds the
+    chunks completed so far (`interrupted`)."""
+    if jobs < 1:
+        raise UserError("must be at least 1", where="--jobs")
+    seed = prepare(spec, n, seed)
+    if runner is None:
+        from runtime.sim.workers import LocalProcesses
+
+        runner = InProcess() if jobs == 1 or n == 1 else LocalProcesses(jobs)
+    tally = Tally()
     started = time.perf_counter()
-    if jobs == 1 or n == 1:
-        children = simulate_chunk(spec, profiles, seed, range(n))
-    else:
-        children = _in_processes(spec, profiles, seed, n, jobs)
+    interrupted = False
+    try:
+        for part in runner.map_unordered(run_chunk, chunks(spec, profiles, seed, n, runner.workers, keep=keep)):
+            tally.merge(part)
+            if progress is not None:
+                progress(part.sessions)
+    except KeyboardInterrupt:
+        interrupted = True
     wall = time.perf_counter() - started
-    children.sort(key=lambda c: c.index)
-    result = SimulationResult(children, seed, jobs, wall, profiles)
-    for child in children:
-        result.metrics.add_all(child.instances)
-    return result
-
-
-def _in_processes(
-    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int, jobs: int
-) -> list[ChildResult]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() and os.name == "posix" else "spawn"
-    children: list[ChildResult] = []
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method), initializer=_worker_init) as pool:
-        futures = [pool.submit(simulate_chunk, spec, profiles, seed, chunk) for chunk in _chunks(n, jobs)]
-        try:
-            for future in futures:
-                children.extend(future.result())
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
-    return children
+    return SimulationResult(tally, n, seed, runner.workers, wall, profiles, interrupted)

@@ -1,0 +1,292 @@
+"""`nao-session simulate` and `sweep`: many whole sessions in virtual time, on this machine's
+cores (`--jobs`) or on a Dask cluster (`--cluster`), and their metrics.
+
+* `simulate SCENARIO --children N` — N sessions with simulated children, then the report of
+  `report` over all of them (runtime.sim.batch).
+* `sweep SWEEP.toml` — one such simulation per cell of a grid of modes, profiles and planning
+  parameters (runtime.sim.sweep).
+
+While they run, a progress bar on stderr when it is a terminal (silent otherwise). Ctrl-C or
+SIGTERM stops every worker within seconds and prints what was completed (exit 130).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from runtime.analysis.metrics import COLUMNS, Metrics, format_table, write_csv
+from runtime.cli.report_commands import add_output_options, int_option
+from runtime.core.errors import UserError
+
+if TYPE_CHECKING:
+    from runtime.sim.batch import ChunkRunner, Progress, SimulationResult, SimulationSpec
+
+INTERRUPTED = 130
+_CLUSTER_HELP = (
+    "run on Dask: local[:N] (a LocalCluster of N worker processes, default one per CPU) or "
+    "tcp://HOST:PORT (an existing `dask scheduler`; workers need nao-session installed and the "
+    "scenario, --params, --child-model and --record paths shared)"
+)
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    _add_simulate(sub)
+    _add_sweep(sub)
+
+
+def _add_where(p: argparse.ArgumentParser) -> None:
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--jobs",
+        default="1",
+        metavar="J",
+        help="worker processes on this machine (default 1; capped at the children and 2 × the CPUs)",
+    )
+    where.add_argument("--cluster", metavar="local[:N]|tcp://HOST:PORT", help=_CLUSTER_HELP)
+    p.add_argument(
+        "--child-model",
+        type=Path,
+        metavar="FILE",
+        help="the simulated children's response model: a parameter file written by `fit` (its first "
+        "model per task: basic, trial, cost or repetition); default the study's basic weights",
+    )
+
+
+def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="many whole sessions in virtual time with simulated children, then the report",
+        description="Run N whole sessions of a storytelling scenario in virtual time (the same session "
+        "code as `run`, fake robot, simulated children drawn from --profiles) and report the metrics "
+        "over all of them.",
+    )
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--children", required=True, metavar="N", help="number of sessions (one simulated child each)")
+    p.add_argument(
+        "--profiles",
+        default="uniform",
+        metavar="DIST",
+        help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
+    )
+    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal)")
+    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for mode optimal (e.g. from fit)")
+    p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
+    _add_where(p)
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DIR",
+        help="write every session's MCAP log into DIR (default: none); with --cluster, DIR must be a "
+        "folder every worker shares (checked before the start)",
+    )
+    add_output_options(p)
+    p.set_defaults(handler=_simulate_command)
+
+
+def _add_sweep(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="a grid of simulations: modes × profiles × params (see docs/metrics.md)",
+        description="Run `simulate` once per cell of the grid in SWEEP.toml ([sweep] scenario, children, "
+        "seed, child_model; [grid] modes, profiles, params), every cell with the same children.",
+    )
+    p.add_argument("sweep", type=Path, metavar="SWEEP.toml")
+    _add_where(p)
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help='print {"cells": [{axes…, "metrics": […]}]}')
+    out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per cell, mode and task")
+    p.set_defaults(handler=_sweep_command)
+
+
+# --- where the sessions run ---------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _runner(
+    args: argparse.Namespace, children: int, specs: list[SimulationSpec]
+) -> Iterator[tuple[ChunkRunner | None, int]]:
+    """The Dask cluster (`--cluster`), or None and the capped `--jobs` for local processes."""
+    if args.cluster is None:
+        from runtime.sim.workers import cap_jobs
+
+        jobs, why = cap_jobs(int_option(args.jobs, "--jobs", 1), children)
+        if why:
+            print(f"nao-session: {why}", file=sys.stderr)
+        yield None, jobs
+        return
+    from runtime.sim.cluster import DaskCluster, parse_cluster
+
+    with DaskCluster(parse_cluster(args.cluster)) as cluster:
+        files = {s.scenario for s in specs} | {p for s in specs for p in (s.params, s.child_model) if p is not None}
+        cluster.check_paths(sorted(files), sorted({s.record for s in specs if s.record is not None}))
+        yield cluster, 1
+
+
+@contextlib.contextmanager
+def _progress_bar(total: int) -> Iterator[Progress | None]:
+    """A bar on stderr (sessions done, rate, time left) when stderr is a terminal; else nothing."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="session", file=sys.stderr, dynamic_ncols=True, leave=False) as bar:
+
+        def advance(sessions: int) -> None:
+            bar.update(sessions)
+
+        yield advance
+
+
+# --- simulate -------------------------------------------------------------------------------------
+
+
+def _simulate_command(args: argparse.Namespace) -> int:
+    from runtime.sim.batch import SimulationSpec, parse_modes, parse_profiles, prepare, run_simulation
+
+    n = int_option(args.children, "--children", 1)
+    seed = int_option(args.seed, "--seed", 0) if args.seed is not None else None
+    profiles = parse_profiles(args.profiles)
+    if args.record is not None:
+        _prepare_dir(args.record)
+    spec = SimulationSpec(
+        scenario=args.scenario.resolve(),
+        modes=parse_modes(args.modes),
+        params=args.params.resolve() if args.params is not None else None,
+        record=args.record.resolve() if args.record is not None else None,
+        child_model=_child_model(args.child_model),
+    )
+    seed = prepare(spec, n, seed)
+    with _runner(args, n, [spec]) as (runner, jobs), _progress_bar(n) as progress:
+        result = run_simulation(
+            spec, n, profiles=profiles, seed=seed, jobs=jobs, runner=runner, keep=False, progress=progress
+        )
+    rows = result.metrics.rows()
+    if args.json:
+        print(json.dumps(_simulation_json(result, spec, rows), indent=2))
+    elif args.csv is not None:
+        write_csv(args.csv, rows)
+        print(
+            f"simulated {result.sessions} sessions (seed {result.seed}); wrote {len(rows)} rows (mode × task) to {args.csv}"
+        )
+    else:
+        print("\n".join(_simulation_lines(result, spec, rows)))
+    if result.interrupted:
+        print(
+            f"nao-session: interrupted after {result.sessions} of {n} sessions (the report above is theirs)",
+            file=sys.stderr,
+        )
+        return INTERRUPTED
+    return 0 if set(result.outcomes()) <= {"finished"} else 1
+
+
+def _child_model(path: Path | None) -> Path | None:
+    if path is None:
+        return None
+    from runtime.sim.batch import check_child_model
+
+    check_child_model(path.resolve())
+    return path.resolve()
+
+
+def _prepare_dir(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the directory: {exc.strerror or exc}", file=path, where="--record") from None
+    if not path.is_dir():
+        raise UserError("is not a directory", file=path, where="--record")
+
+
+def _simulation_summary(result: SimulationResult, spec: SimulationSpec) -> dict[str, Any]:
+    return {
+        "sessions": result.sessions,
+        "scenario": str(spec.scenario),
+        "seed": result.seed,
+        "jobs": result.jobs,
+        "profiles": result.profiles.text,
+        "wall_s": round(result.wall_s, 3),
+        "sessions_per_s": round(result.sessions_per_s, 1),
+        "outcomes": result.outcomes(),
+        "true_profiles": result.profile_counts(),
+        "assessed_equals_true": result.assessment_agreement(),
+        **({"interrupted_after": result.sessions, "requested": result.requested} if result.interrupted else {}),
+    }
+
+
+def _simulation_json(result: SimulationResult, spec: SimulationSpec, rows: list[Metrics]) -> dict[str, Any]:
+    return {**_simulation_summary(result, spec), "metrics": [r.as_dict() for r in rows], "logs": result.logs}
+
+
+def _simulation_lines(result: SimulationResult, spec: SimulationSpec, rows: list[Metrics]) -> list[str]:
+    s = _simulation_summary(result, spec)
+    counts = "; ".join(
+        f"{task} " + " ".join(f"{lvl}:{k}" for lvl, k in by.items()) for task, by in s["true_profiles"].items()
+    )
+    agree = ", ".join(f"{f} {'—' if v is None else f'{100 * v:.0f}%'}" for f, v in s["assessed_equals_true"].items())
+    lines = [
+        f"simulated {s['sessions']} sessions of {spec.scenario.name} in {s['wall_s']:.2f} s wall time "
+        f"({s['sessions_per_s']:.1f} sessions/s, {s['jobs']} job(s)), seed {s['seed']}",
+        "outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
+        f"true profiles ({s['profiles']}): {counts}",
+        f"assessed feature = true profile: {agree}",
+        "",
+    ]
+    lines += format_table(rows)
+    if spec.record is not None:
+        lines += ["", f"logs: {spec.record}"]
+    return lines
+
+
+# --- sweep -----------------------------------------------------------------------------------------
+
+
+def _sweep_command(args: argparse.Namespace) -> int:
+    from runtime.sim.sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.sweep, _child_model(args.child_model))
+    total = sweep.children * len(sweep.cells)
+    done: list[tuple[dict[str, str], list[Metrics], SimulationResult]] = []
+    with (
+        _runner(args, sweep.children, [c.spec for c in sweep.cells]) as (runner, jobs),
+        _progress_bar(total) as progress,
+    ):
+        for cell, result in run_sweep(sweep, jobs=jobs, runner=runner, progress=progress):
+            done.append((cell.values, result.metrics.rows(), result))
+    interrupted = bool(done) and done[-1][2].interrupted
+    if args.json:
+        cells = [{**values, "metrics": [r.as_dict() for r in rows]} for values, rows, _ in done]
+        print(json.dumps({"seed": sweep.seed, "children": sweep.children, "cells": cells}, indent=2))
+    elif args.csv is not None:
+        _write_sweep_csv(args.csv, sweep.axes, done)
+        print(f"swept {len(done)} cell(s) of {sweep.children} children (seed {sweep.seed}); wrote {args.csv}")
+    else:
+        for values, rows, result in done:
+            label = ", ".join(f"{axis} {value}" for axis, value in values.items())
+            print(f"cell {label}: {result.sessions} sessions, {result.sessions_per_s:.1f} sessions/s")
+            print("\n".join(format_table(rows)), end="\n\n")
+    if interrupted:
+        print(
+            f"nao-session: interrupted in cell {len(done)} of {len(sweep.cells)} (the last cell is partial)",
+            file=sys.stderr,
+        )
+        return INTERRUPTED
+    return 0
+
+
+def _write_sweep_csv(path: Path, axes: tuple[str, ...], done: list[tuple[dict[str, str], list[Metrics], Any]]) -> None:
+    try:
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS])
+            writer.writeheader()
+            for values, rows, _ in done:
+                writer.writerows({**values, **row.as_dict()} for row in rows)
+    except OSError as exc:
+        raise UserError(f"cannot write: {exc.strerror or exc}", file=path, where="--csv") from None

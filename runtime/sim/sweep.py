@@ -1,0 +1,164 @@
+"""`nao-session sweep SWEEP.toml`: one simulation per cell of a grid of options.
+
+```toml
+[sweep]
+scenario = "scenarios/storytelling.toml"   # relative to this file
+children = 200                             # per cell
+seed = 3                                   # every cell sees the same children (common random numbers)
+child_model = "fitted.json"                # optional: simulate --child-model, for every cell
+
+[grid]                                     # any subset of these; the grid is their product
+modes = ["therapy,explore", "optimal,explore"]
+profiles = ["uniform", "JATT=4,NAME=4"]
+params = ["../runtime/planning/study.json", "fitted.json"]
+```
+
+A cell is exactly `simulate SCENARIO --children N --seed S` with the cell's `--modes`,
+`--profiles` and `--params` (the same `run_simulation`, the same chunks, the same children).
+Every cell is checked — the file's keys, each axis value, each combination (`--params` needs
+mode optimal) — before any session runs. Paths are relative to the sweep file, as a scenario's
+story is relative to the scenario.
+"""
+
+from __future__ import annotations
+
+import itertools
+import secrets
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import Field
+
+from runtime.core.errors import UserError
+from runtime.core.validation import Strict, read_toml, validate
+from runtime.sim.batch import (
+    ChunkRunner,
+    ProfileDistribution,
+    Progress,
+    SimulationResult,
+    SimulationSpec,
+    load_spec,
+    parse_modes,
+    parse_profiles,
+    run_simulation,
+)
+
+AXES = ("modes", "profiles", "params")  # in this order in the output
+
+
+class SweepSection(Strict):
+    scenario: str
+    children: int = Field(ge=1)
+    seed: int | None = Field(default=None, ge=0)
+    child_model: str | None = None
+
+
+class GridSection(Strict):
+    modes: list[str] | None = None
+    profiles: list[str] | None = None
+    params: list[str] | None = None
+
+
+class SweepFile(Strict):
+    sweep: SweepSection
+    grid: GridSection
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One point of the grid: the axis values as written, and what simulate makes of them."""
+
+    values: dict[str, str]  # axis -> value as written in the file (only the grid's axes)
+    spec: SimulationSpec
+    profiles: ProfileDistribution
+
+
+@dataclass(frozen=True)
+class Sweep:
+    path: Path
+    children: int
+    seed: int
+    cells: tuple[Cell, ...]
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        return tuple(axis for axis in AXES if axis in self.cells[0].values)
+
+
+def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
+    """The sweep file with every cell checked as `simulate` would check its options
+    (`child_model`: `--child-model`, which replaces the file's)."""
+    parsed = validate(SweepFile, read_toml(path), path)
+    base = path.resolve().parent
+    scenario = _file(base, parsed.sweep.scenario, path, "sweep.scenario")
+    if child_model is None and parsed.sweep.child_model is not None:
+        child_model = _file(base, parsed.sweep.child_model, path, "sweep.child_model")
+    axes = {axis: values for axis in AXES if (values := getattr(parsed.grid, axis)) is not None}
+    if not axes:
+        raise UserError(f"the grid is empty: give at least one of {', '.join(AXES)}", file=path, where="grid")
+    for axis, values in axes.items():
+        if not values:
+            raise UserError(
+                "is an empty list: give at least one value, or leave the axis out", file=path, where=f"grid.{axis}"
+            )
+    cells = tuple(
+        _cell(path, base, scenario, child_model, dict(zip(axes, combo, strict=True)))
+        for combo in itertools.product(*(list(enumerate(values)) for values in axes.values()))
+    )
+    seed = secrets.randbits(32) if parsed.sweep.seed is None else parsed.sweep.seed  # one seed for every cell
+    return Sweep(path, parsed.sweep.children, seed, cells)
+
+
+def _file(base: Path, relative: str, path: Path, where: str) -> Path:
+    found = (base / relative).resolve()
+    if not found.is_file():
+        raise UserError(f"file not found: {found}", file=path, where=where)
+    return found
+
+
+def _cell(path: Path, base: Path, scenario: Path, child_model: Path | None, picked: dict[str, tuple[int, str]]) -> Cell:
+    values = {axis: value for axis, (_, value) in picked.items()}
+
+    def place(axis: str) -> str:
+        return f"grid.{axis}[{picked[axis][0]}]"
+
+    def refused(axis: str, exc: UserError) -> UserError:
+        return UserError(f"{values[axis]!r}: {exc.problem}", file=path, where=place(axis))
+
+    try:
+        modes = parse_modes(values["modes"]) if "modes" in values else None
+    except UserError as exc:
+        raise refused("modes", exc) from None
+    try:
+        profiles = parse_profiles(values.get("profiles"))
+    except UserError as exc:
+        raise refused("profiles", exc) from None
+    params = _file(base, values["params"], path, place("params")) if "params" in values else None
+    spec = SimulationSpec(scenario=scenario, modes=modes, params=params, child_model=child_model)
+    try:
+        load_spec(spec)  # what simulate checks before a session runs: the scenario, --modes with --params
+    except UserError as exc:
+        cell = ", ".join(f"{axis} {value!r}" for axis, value in values.items())
+        raise UserError(f"the cell {cell}: {exc.format()}", file=path, where="grid") from None
+    return Cell(values, spec, profiles)
+
+
+def run_sweep(
+    sweep: Sweep, *, jobs: int = 1, runner: ChunkRunner | None = None, progress: Progress | None = None
+) -> Iterator[tuple[Cell, SimulationResult]]:
+    """Each cell's simulation, in the grid's order (an interrupted one is the last)."""
+    for cell in sweep.cells:
+        result = run_simulation(
+            cell.spec,
+            sweep.children,
+            profiles=cell.profiles,
+            seed=sweep.seed,
+            jobs=jobs,
+            runner=runner,
+            keep=False,
+            progress=progress,
+        )
+        yield cell, result
+        if result.interrupted:
+            return
