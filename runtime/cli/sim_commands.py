@@ -253,7 +253,7 @@ def _sweep_command(args: argparse.Namespace) -> int:
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
     total = sweep.children * len(sweep.cells)
-    done: list[tuple[dict[str, str], list[Metrics], SimulationResult]] = []
+    done: list[tuple[dict[str, str | None], list[Metrics], SimulationResult]] = []
     with (
         _runner(args, sweep.children, [c.spec for c in sweep.cells]) as (runner, jobs),
         _progress_bar(total) as progress,
@@ -281,7 +281,9 @@ def _sweep_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_sweep_csv(path: Path, axes: tuple[str, ...], done: list[tuple[dict[str, str], list[Metrics], Any]]) -> None:
+def _write_sweep_csv(
+    path: Path, axes: tuple[str, ...], done: list[tuple[dict[str, str | None], list[Metrics], Any]]
+) -> None:
     try:
         with path.open("w", newline="", encoding="utf-8") as handle:
             writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS])

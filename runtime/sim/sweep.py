@@ -69,7 +69,7 @@ class SweepFile(Strict):
 class Cell:
     """One point of the grid: the axis values as written, and what simulate makes of them."""
 
-    values: dict[str, str]  # axis -> value as written in the file (only the grid's axes)
+    values: dict[str, str | None]  # axis -> value as written (only the grid's axes); params None: no optimal
     spec: SimulationSpec
     profiles: ProfileDistribution
 
@@ -102,10 +102,17 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
             raise UserError(
                 "is an empty list: give at least one value, or leave the axis out", file=path, where=f"grid.{axis}"
             )
-    cells = tuple(
+    every = (
         _cell(path, base, scenario, child_model, dict(zip(axes, combo, strict=True)))
         for combo in itertools.product(*(list(enumerate(values)) for values in axes.values()))
     )
+    cells = tuple({tuple(cell.values.items()): cell for cell in every}.values())  # the cells params do not change, once
+    if "params" in axes and all(cell.values["params"] is None for cell in cells):
+        raise UserError(
+            "no cell plans with them (no cell has mode optimal): add optimal to grid.modes, or leave params out",
+            file=path,
+            where="grid.params",
+        )
     seed = secrets.randbits(32) if parsed.sweep.seed is None else parsed.sweep.seed  # one seed for every cell
     return Sweep(path, parsed.sweep.children, seed, cells)
 
@@ -118,7 +125,7 @@ def _file(base: Path, relative: str, path: Path, where: str) -> Path:
 
 
 def _cell(path: Path, base: Path, scenario: Path, child_model: Path | None, picked: dict[str, tuple[int, str]]) -> Cell:
-    values = {axis: value for axis, (_, value) in picked.items()}
+    values: dict[str, str | None] = {axis: value for axis, (_, value) in picked.items()}
 
     def place(axis: str) -> str:
         return f"grid.{axis}[{picked[axis][0]}]"
@@ -127,21 +134,29 @@ def _cell(path: Path, base: Path, scenario: Path, child_model: Path | None, pick
         return UserError(f"{values[axis]!r}: {exc.problem}", file=path, where=place(axis))
 
     try:
-        modes = parse_modes(values["modes"]) if "modes" in values else None
+        modes = parse_modes(picked["modes"][1]) if "modes" in picked else None
     except UserError as exc:
         raise refused("modes", exc) from None
     try:
-        profiles = parse_profiles(values.get("profiles"))
+        profiles = parse_profiles(picked["profiles"][1] if "profiles" in picked else None)
     except UserError as exc:
         raise refused("profiles", exc) from None
-    params = _file(base, values["params"], path, place("params")) if "params" in values else None
+    params = _file(base, picked["params"][1], path, place("params")) if "params" in picked else None
     spec = SimulationSpec(scenario=scenario, modes=modes, params=params, child_model=child_model)
+    if params is not None and "optimal" not in _modes_of(SimulationSpec(scenario=scenario, modes=modes)):
+        # --params plans mode optimal only: this cell has no use for them (it runs once, "params" null)
+        spec = SimulationSpec(scenario=scenario, modes=modes, child_model=child_model)
+        values["params"] = None
     try:
         load_spec(spec)  # what simulate checks before a session runs: the scenario, --modes with --params
     except UserError as exc:
         cell = ", ".join(f"{axis} {value!r}" for axis, value in values.items())
         raise UserError(f"the cell {cell}: {exc.format()}", file=path, where="grid") from None
     return Cell(values, spec, profiles)
+
+
+def _modes_of(spec: SimulationSpec) -> list[str]:
+    return list(load_spec(spec).scenario.main.modes)
 
 
 def run_sweep(

@@ -1,0 +1,321 @@
+"""Simulation at scale (issue 19): workers that behave (capped, stopped by Ctrl-C/SIGTERM, dying
+with their parent), the same sessions on Dask (a LocalCluster, a real `dask scheduler` with `dask
+worker`s, a killed worker), sweeps, the progress bar, and `--child-model`."""
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import pty
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from conftest import CLI, SCENARIOS, free_port, nao_session, wait_until
+from runtime.core.errors import UserError
+from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
+from runtime.sim.workers import JOBS_PER_CPU, cap_jobs, usable_cpus
+
+SMOKE = (SCENARIOS / "smoke.toml").resolve()
+STORYTELLING = (SCENARIOS / "storytelling.toml").resolve()
+UNIFORM = parse_profiles("uniform")
+
+
+def _json(done: subprocess.CompletedProcess[str]) -> dict[str, Any]:
+    assert done.returncode == 0, done.stderr
+    return dict(json.loads(done.stdout))
+
+
+def _gone(pids: list[int]) -> bool:
+    """Every process is gone (a zombie waiting for init to reap it has exited too)."""
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                return False
+        except psutil.NoSuchProcess:
+            pass
+    return True
+
+
+# --- 4. workers that behave ------------------------------------------------------------------------
+
+def test_jobs_are_capped_at_the_children_and_a_multiple_of_the_cpus() -> None:
+    done = nao_session("simulate", str(SMOKE), "--children", "4", "--jobs", "10000", "--seed", "1", "--json")
+    assert "--jobs 10000 capped at 4" in done.stderr
+    assert _json(done)["jobs"] == 4 and _json(done)["sessions"] == 4
+    limit = JOBS_PER_CPU * usable_cpus()
+    jobs, why = cap_jobs(10_000, 100_000)
+    assert jobs == limit and why is not None and "CPUs" in why
+    assert cap_jobs(2, 100) == (2, None)
+
+
+def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], list[int]]:
+    """A long simulate in its own process group (as a terminal runs it), once its workers are up
+    and some sessions are done."""
+    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    parent = psutil.Process(proc.pid)
+    assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
+    workers = [c.pid for c in parent.children()]
+    time.sleep(3)  # some chunks complete
+    return proc, workers
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_path: Path, how: str) -> None:
+    proc, workers = _start_batch(tmp_path)
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal does: the whole foreground group
+    else:
+        proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert "interrupted after" in err and "of 100000 sessions" in err
+    completed = int(err.split("interrupted after ")[1].split()[0])
+    assert completed > 0 and f"simulated {completed} sessions" in out
+    assert "mean" in out or "average" in out  # the metrics table of what was completed
+    assert wait_until(lambda: _gone(workers), timeout=5), "a worker outlived the stop"
+
+
+def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:
+    proc, workers = _start_batch(tmp_path)
+    proc.kill()  # SIGKILL: no handler, no cleanup in the parent
+    proc.communicate(timeout=10)
+    assert wait_until(lambda: _gone(workers), timeout=5), "workers were orphaned"
+
+
+# --- 2. the same sessions on Dask ---------------------------------------------------------------------
+
+def test_a_local_cluster_gives_the_metrics_of_jobs_1() -> None:
+    args = ["simulate", str(STORYTELLING), "--children", "24", "--seed", "19", "--json"]
+    alone = _json(nao_session(*args, "--jobs", "1"))
+    cluster = _json(nao_session(*args, "--cluster", "local:2", timeout=180))
+    assert cluster["metrics"] == alone["metrics"] and cluster["metrics"]
+    for key in ("outcomes", "true_profiles", "assessed_equals_true", "sessions"):
+        assert cluster[key] == alone[key]
+    assert cluster["jobs"] == 2
+
+
+@pytest.fixture
+def dask_scheduler(tmp_path: Path) -> Iterator[str]:
+    """A real `dask scheduler` with two single-threaded `dask worker`s (the project on their path)."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parent.parent),
+                                                       os.environ.get("PYTHONPATH", "")])}
+    started = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--port", str(port), "--no-dashboard"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=tmp_path)]
+    try:
+        started.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2",
+                                         "--nthreads", "1", "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL, env=env, cwd=tmp_path))
+        yield address
+    finally:
+        for proc in reversed(started):
+            proc.terminate()
+        for proc in reversed(started):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def test_an_existing_scheduler_runs_the_same_sessions_and_records_where_told(dask_scheduler: str,
+                                                                              tmp_path: Path) -> None:
+    from runtime.sim.cluster import DaskCluster, parse_cluster
+
+    with DaskCluster(parse_cluster(dask_scheduler)) as cluster:  # waits for a worker
+        assert wait_until(lambda: cluster.workers == 2, timeout=60)
+        with pytest.raises(UserError, match="not a writable folder on this worker"):
+            cluster.check_paths([SMOKE], [tmp_path / "nowhere"])
+        with pytest.raises(UserError, match="not a file on this worker"):
+            cluster.check_paths([tmp_path / "none.toml"], [])
+    args = ["simulate", str(SMOKE), "--children", "12", "--seed", "5", "--json"]
+    alone = _json(nao_session(*args))
+    logs = tmp_path / "logs"
+    remote = _json(nao_session(*args, "--cluster", dask_scheduler, "--record", str(logs), timeout=180))
+    assert remote["metrics"] == alone["metrics"] and remote["outcomes"] == {"finished": 12}
+    assert sorted(Path(p).parent for p in remote["logs"]) == [logs.resolve()] * 12
+    assert len(list(logs.glob("*.mcap"))) == 12
+
+
+def test_a_killed_worker_changes_nothing() -> None:
+    """A real LocalCluster; one worker process is SIGKILLed after the first results: Dask reruns its
+    chunks on the other (and on the restarted one), and the metrics equal those of one process."""
+    from distributed import Client, LocalCluster
+
+    from runtime.sim.cluster import ClusterAddress, DaskCluster
+
+    spec = SimulationSpec(scenario=SMOKE)
+    alone = run_simulation(spec, 120, profiles=UNIFORM, seed=8, keep=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as local, \
+            Client(local) as spy, DaskCluster(ClusterAddress(None, local.scheduler_address)) as cluster:
+        pids = spy.run(os.getpid)
+        killed: list[int] = []
+
+        def kill_once(sessions: int) -> None:
+            if not killed:
+                killed.append(next(iter(pids.values())))
+                os.kill(killed[0], signal.SIGKILL)
+
+        result = run_simulation(spec, 120, profiles=UNIFORM, seed=8, runner=cluster, keep=False, progress=kill_once)
+    assert killed and not psutil.pid_exists(killed[0]) or _gone(killed)
+    assert result.sessions == 120 and not result.interrupted
+    assert result.metrics.rows() == alone.metrics.rows()
+    assert result.outcomes() == alone.outcomes() and result.profile_counts() == alone.profile_counts()
+
+
+def test_an_unreachable_scheduler_is_a_clear_error_soon() -> None:
+    from runtime.sim.cluster import CONNECT_TIMEOUT_S
+
+    assert CONNECT_TIMEOUT_S < 10
+    port = free_port()  # nothing listens there
+    done = nao_session("simulate", str(SMOKE), "--children", "2", "--cluster", f"tcp://127.0.0.1:{port}", timeout=30)
+    assert done.returncode == 2, done.stderr
+    assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--cluster", "lokal:2"], "expected local, local:N or tcp://HOST:PORT"),
+    (["--cluster", "local:0"], "at least 1 worker"),
+    (["--cluster", "local", "--jobs", "2"], "not allowed with argument"),
+])
+def test_bad_cluster_options(extra: list[str], message: str) -> None:
+    done = nao_session("simulate", str(SMOKE), "--children", "2", *extra)
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+
+
+# --- 3. sweeps ---------------------------------------------------------------------------------------
+
+def _sweep_file(tmp_path: Path, grid: str, sweep: str = "") -> Path:
+    path = tmp_path / "sweep.toml"
+    path.write_text(f'[sweep]\nscenario = "{STORYTELLING}"\nchildren = 6\nseed = 3\n{sweep}\n[grid]\n{grid}\n',
+                    encoding="utf-8")
+    return path
+
+
+def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path) -> None:
+    params = (Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
+    path = _sweep_file(tmp_path, f'modes = ["therapy,explore", "optimal,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]\n'
+                                 f'params = ["{params}"]')
+    out = _json(nao_session("sweep", str(path), "--json", "--jobs", "2"))
+    cells = out["cells"]
+    # --params plans mode optimal only: the cells without it run once, with "params" null
+    assert [(c["modes"], c["profiles"], c["params"]) for c in cells] == [
+        ("therapy,explore", "uniform", None), ("therapy,explore", "JATT=4,NAME=4", None),
+        ("optimal,explore", "uniform", str(params)), ("optimal,explore", "JATT=4,NAME=4", str(params))]
+    for cell in cells:
+        args = ["simulate", str(STORYTELLING), "--children", "6", "--seed", "3", "--json", "--modes", cell["modes"],
+                "--profiles", cell["profiles"]]
+        if "optimal" in cell["modes"]:
+            args += ["--params", str(params)]
+        assert cell["metrics"] == _json(nao_session(*args))["metrics"], cell
+    csv_path = tmp_path / "cells.csv"
+    done = nao_session("sweep", str(path), "--csv", str(csv_path))
+    assert done.returncode == 0, done.stderr
+    lines = csv_path.read_text(encoding="utf-8").splitlines()
+    assert lines[0].startswith("modes,profiles,params,mode,task,")
+    assert len(lines) - 1 == sum(len(c["metrics"]) for c in cells)
+
+
+@pytest.mark.parametrize("grid, sweep, message", [
+    ('modes = ["therapy"]\ncolours = ["red"]', "", "grid.colours"),
+    ('modes = ["therapy"]', "childs = 3", "sweep.childs"),
+    ("", "", "the grid is empty"),
+    ("modes = []", "", "grid.modes: is an empty list"),
+    ('modes = ["therapy", "fastest"]', "", "grid.modes[1]: 'fastest'"),
+    ('profiles = ["uniform", "JATT=7"]', "", "grid.profiles[1]: 'JATT=7'"),
+    ('params = ["nothing.json"]', "", "grid.params[0]"),
+    ('params = ["../../runtime/planning/study.json"]', "", "grid.params: no cell plans with them"),
+])
+def test_bad_sweeps_are_refused_before_any_session(tmp_path: Path, grid: str, sweep: str, message: str) -> None:
+    path = _sweep_file(tmp_path, grid, sweep)
+    if "study.json" in grid:  # a real file, in a grid whose (default) modes have no optimal
+        path.write_text(path.read_text().replace("../../runtime/planning/study.json", str(
+            Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")), encoding="utf-8")
+    text = path.read_text(encoding="utf-8").replace("children = 6", "children = 100000")  # any session: a timeout
+    path.write_text(text, encoding="utf-8")
+    done = nao_session("sweep", str(path), "--json", timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr and "sweep.toml" in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert done.stdout == ""
+
+
+# --- 5. the progress bar --------------------------------------------------------------------------------
+
+def test_progress_bar_on_a_terminal_only() -> None:
+    args = [*CLI, "simulate", str(SMOKE), "--children", "30", "--seed", "1", "--jobs", "2", "--json"]
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal has a size
+    seen: list[bytes] = []
+
+    def read_terminal() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # the terminal closed with the process
+                return
+            if not chunk:
+                return
+            seen.append(chunk)
+
+    reader = threading.Thread(target=read_terminal, daemon=True)
+    reader.start()
+    try:
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=slave, text=True)
+        os.close(slave)
+        out, _ = proc.communicate(timeout=120)
+        reader.join(timeout=10)
+    finally:
+        os.close(master)
+    assert proc.returncode == 0 and json.loads(out)["sessions"] == 30
+    bar = b"".join(seen).decode("utf-8", "replace")
+    assert "/30" in bar and "session" in bar and "%" in bar, bar
+    piped = nao_session("simulate", str(SMOKE), "--children", "30", "--seed", "1", "--jobs", "2", "--json")
+    assert piped.returncode == 0 and piped.stderr == ""
+
+
+# --- 6. simulated children like the lab's own ----------------------------------------------------------
+
+def test_child_model_from_fit(tmp_path: Path) -> None:
+    default = ["simulate", str(SMOKE), "--children", "20", "--seed", "4", "--json"]
+    basic = _json(nao_session(*default))
+    study = Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json"
+    assert _json(nao_session(*default, "--child-model", str(study)))["metrics"] == basic["metrics"]  # its first: basic
+    logs = tmp_path / "logs"
+    _json(nao_session("simulate", str(STORYTELLING), "--children", "40", "--seed", "2", "--record", str(logs),
+                      "--json", "--jobs", "2"))
+    fitted = tmp_path / "trial.json"
+    done = nao_session("fit", *map(str, sorted(logs.glob("*.mcap"))), "--modes", "assess,therapy,explore", "--model",
+                       "trial", "--profile", "simulated", "--out", str(fitted))
+    assert done.returncode == 0, done.stderr
+    model = json.loads(fitted.read_text(encoding="utf-8"))
+    assert list(model["tasks"]["JATT"]["models"]) == ["trial"]
+    recorded = tmp_path / "again"
+    run = _json(nao_session(*default, "--child-model", str(fitted), "--record", str(recorded)))
+    assert run["outcomes"] == {"finished": 20}
+    assert run["metrics"] != basic["metrics"]  # another response model, other answers
+    from runtime.log.reader import read_log
+
+    first = read_log(sorted(recorded.glob("*.mcap"))[0])
+    assert first.session["sim_child_model"] == str(fitted.resolve())
+
+
+@pytest.mark.parametrize("content, message", [(None, "file not found"), ("{}", "tasks")])
+def test_bad_child_models(tmp_path: Path, content: str | None, message: str) -> None:
+    path = tmp_path / "model.json"
+    if content is not None:
+        path.write_text(content, encoding="utf-8")
+    done = nao_session("simulate", str(SMOKE), "--children", "2", "--child-model", str(path))
+    assert done.returncode == 2 and message in done.stderr and "model.json" in done.stderr, done.stderr
