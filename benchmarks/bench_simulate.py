@@ -1,8 +1,13 @@
-"""`simulate` throughput (issue 3): whole storytelling sessions per second in virtual time,
-recording off, with 1 and 2 worker processes (goal: ≥ 200 per second with --jobs 2 on the
-2-core machine); the CPU time of one session; what the virtual loop's building blocks cost (an
-awaited sleep, a task, a gather, a publish: `simulate.asyncio_cost.*`); and what planning costs
-a session in mode "optimal" with and without the per-scenario plan cache.
+"""`simulate` throughput (issues 3 and 19): whole storytelling sessions per second in virtual
+time, recording off, with 1 and 2 worker processes — measured as the whole `nao-session simulate
+--children 400 --jobs J` process, start-up included (goal: ≥ 200 per second with --jobs 2 on the
+2-core machine) — next to a raw baseline in the same run: a fixed pure-Python workload in one
+and in two processes (`simulate.baseline.*`: what the machine gives right now, and how much a
+second process adds); the CPU time of one session; what the virtual loop's building blocks cost
+(an awaited sleep, a task, a gather, a publish: `simulate.asyncio_cost.*`); what planning costs
+a session in mode "optimal" with and without the per-scenario plan cache; on a Dask LocalCluster
+(issue 19): that its metrics equal `--jobs 1`'s, its sessions/s, and the client's memory growth
+for 10⁴ and 10⁵ children (a one-part scenario, to keep the run short).
 
 Prints JSON lines ``{"name", "unit", "value"}`` / ``{"name", "unit", "p50", "p99", "n"}``.
 The machine is shared: sessions per second depend on what else runs (the CPU-time line does
@@ -10,17 +15,28 @@ less so).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "storytelling.toml"
+REPO = Path(__file__).resolve().parent.parent
+SCENARIO = REPO / "scenarios" / "storytelling.toml"
 GOAL_PER_S = 200.0
+WHOLE_PROCESS_CHILDREN = 400
+MEMORY_CHILDREN = (10_000, 100_000)
+_BASELINE_LOOPS = 3_000_000
 
 
 def _value(name: str, unit: str, value: float, **extra: object) -> None:
@@ -31,6 +47,36 @@ def _spread(name: str, unit: str, samples: list[float]) -> None:
     p50, p99 = np.percentile(samples, [50, 99])
     print(json.dumps({"name": name, "unit": unit, "p50": round(float(p50), 3), "p99": round(float(p99), 3),
                       "n": len(samples)}), flush=True)
+
+
+def _whole_process_per_s(jobs: int, n: int = WHOLE_PROCESS_CHILDREN) -> float:
+    """`nao-session simulate --children n --jobs J` as a user runs it: start-up, workers, report."""
+    cmd = [sys.executable, "-m", "runtime.cli", "simulate", str(SCENARIO), "--children", str(n), "--jobs", str(jobs),
+           "--seed", "2020", "--json"]
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO)
+    wall = time.perf_counter() - t0
+    assert json.loads(done.stdout)["sessions"] == n
+    return n / wall
+
+
+def _spin(loops: int = _BASELINE_LOOPS) -> int:
+    total = 0
+    for i in range(loops):
+        total += i & 7
+    return total
+
+
+def _baseline_mloops_per_s(processes: int) -> float:
+    """The raw baseline: a fixed pure-Python loop in 1 or 2 processes at once (million loops/s)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(processes) as pool:
+        list(pool.map(_spin, [1000] * processes))  # started
+        t0 = time.perf_counter()
+        list(pool.map(_spin, [_BASELINE_LOOPS] * processes))
+        wall = time.perf_counter() - t0
+    return processes * _BASELINE_LOOPS / wall / 1e6
 
 
 def _throughput(spec: SimulationSpec, n: int, jobs: int) -> float:
@@ -121,15 +167,106 @@ def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
     return costs
 
 
+_TINY = """
+[session]
+title = "Benchmark: one assessment part, one main part"
+story = "{story}"
+speech_speed = 200
+[timing]
+trial_timeout_s = 1.0
+name_task_after_s = 0.5
+black_between_parts_s = 0.2
+pause_between_lines_s = 0.0
+narration_lines = 1
+[assessment]
+parts = 1
+[main]
+parts = 1
+modes = ["explore"]
+first_mode = "explore"
+[theme]
+before_main = false
+at_farewell = false
+"""
+
+
+def _cluster(tmp: Path) -> None:
+    """A Dask LocalCluster: its metrics equal --jobs 1's, and its rate. Then, on a real `dask
+    scheduler` with two `dask worker` processes (so that this process is the client alone, as a
+    lab's laptop would be), the client's memory growth — peak RSS over the run minus RSS before
+    it — for 10⁴ and 10⁵ children of a one-part scenario."""
+    from runtime.sim.cluster import DaskCluster, parse_cluster
+
+    spec = SimulationSpec(scenario=SCENARIO)
+    alone = run_simulation(spec, 40, profiles=parse_profiles("uniform"), seed=2020, keep=False)
+    with DaskCluster(parse_cluster("local:2")) as cluster:
+        on = run_simulation(spec, 40, profiles=parse_profiles("uniform"), seed=2020, runner=cluster, keep=False)
+    _value("simulate.cluster_local2.metrics_equal_jobs1", "bool", float(on.metrics.rows() == alone.metrics.rows()))
+    _value("simulate.cluster_local2.sessions_per_s", "sessions/s", on.sessions_per_s, children=40)
+    tiny = tmp / "tiny.toml"
+    tiny.write_text(_TINY.format(story=REPO / "stories" / "pip-learns-to-fly" / "story.toml"), encoding="utf-8")
+    with _dask_processes(tmp) as address, DaskCluster(parse_cluster(address)) as cluster:
+        while cluster.workers < 2:
+            time.sleep(0.2)
+        for n in MEMORY_CHILDREN:
+            _client_memory(cluster, SimulationSpec(scenario=tiny), n)
+
+
+@contextlib.contextmanager
+def _dask_processes(tmp: Path) -> Iterator[str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "cwd": tmp}
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--port", str(port), "--no-dashboard"],
+                              **quiet)]  # type: ignore[call-overload]
+    procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2", "--nthreads",
+                                   "1", "--no-dashboard"], **quiet))  # type: ignore[call-overload]
+    try:
+        yield address
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+def _client_memory(cluster: object, spec: SimulationSpec, n: int) -> None:
+    import psutil
+
+    me = psutil.Process()
+    start = me.memory_info().rss
+    peak = [start]
+    running = threading.Event()
+    running.set()
+
+    def sample() -> None:
+        while running.is_set():
+            peak[0] = max(peak[0], me.memory_info().rss)
+            time.sleep(0.2)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    result = run_simulation(spec, n, profiles=parse_profiles("uniform"), seed=1, runner=cluster,  # type: ignore[arg-type]
+                            keep=False)
+    running.clear()
+    sampler.join()
+    _value(f"simulate.cluster_tcp.client_rss_growth_mb.children_{n}", "MB", (peak[0] - start) / 2**20,
+           sessions=result.sessions, sessions_per_s=round(result.sessions_per_s, 1),
+           client_rss_start_mb=round(start / 2**20, 1), workers=2)
+
+
 def run() -> None:
     for name, cost in _asyncio_costs_us().items():
         _value(f"simulate.asyncio_cost.{name}", "us", cost)
     spec = SimulationSpec(scenario=SCENARIO)
     _throughput(spec, 4, 1)  # warm up: imports, scenario, caches
     _spread("simulate.session_cpu_ms", "ms", _session_cpu_ms(spec, 30))
-    _value("simulate.jobs1.sessions_per_s", "sessions/s", _throughput(spec, 60, 1), goal=GOAL_PER_S / 2)
-    _value("simulate.jobs2.sessions_per_s", "sessions/s", _throughput(spec, 200, 2), goal=GOAL_PER_S,
-           cpus=os.cpu_count())
+    for jobs in (1, 2):  # each next to the raw baseline measured just before it
+        _value(f"simulate.baseline.python_{jobs}proc_mloops_per_s", "Mloops/s", _baseline_mloops_per_s(jobs))
+        _value(f"simulate.jobs{jobs}.sessions_per_s", "sessions/s", _whole_process_per_s(jobs),
+               goal=GOAL_PER_S * jobs / 2, children=WHOLE_PROCESS_CHILDREN, whole_process=True, cpus=os.cpu_count())
     optimal = SimulationSpec(scenario=SCENARIO, modes=("therapy", "explore", "optimal"))
     _throughput(optimal, 2, 1)
     result = run_simulation(optimal, 40, profiles=parse_profiles("uniform"), seed=2020)
@@ -140,6 +277,8 @@ def run() -> None:
     _value("simulate.planning_ms_per_session_uncached", "ms", plans_per_session * float(np.median(per_call)),
            plans_per_session=plans_per_session)
     _value("simulate.planning_ms_per_session_cached", "ms", plans_per_session * _cached_call_ms(optimal))
+    with tempfile.TemporaryDirectory() as tmp:
+        _cluster(Path(tmp))
 
 if __name__ == "__main__":
     run()
