@@ -5,7 +5,8 @@ The "lab" is a simulation whose children answer with a model the study's basic w
 have: less successful at first, better with each trial of an instance (a trial model, weights
 `LAB_WEIGHTS`). Its logs (`simulate --record`, modes assess, therapy and explore) are what a lab
 would have. On them: `fit --modes assess,therapy,explore --model M` for each of the four models,
-then `simulate --child-model FIT` with other children (another seed), and the distance of its
+(profile predictor: the assessed profile, as a lab has it, and the true one, which only a
+simulation knows), then `simulate --child-model FIT` with other children (another seed), and the distance of its
 metrics to the lab's, per mode and task: mean |Δ mean trials| and mean |Δ within-T success %|.
 The default child (the study's basic weights, no `--child-model`) is the baseline in the same run.
 
@@ -14,6 +15,7 @@ Prints JSON lines ``{"name", "unit", "value", ...}``.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,6 +27,8 @@ SCENARIO = REPO / "scenarios" / "storytelling.toml"
 CHILDREN = 200
 LAB_SEED, SIM_SEED = 11, 12
 MODELS = ("basic", "trial", "cost", "repetition")
+# what a lab has (the session's assessed profile), and what only a simulation knows (the true one)
+PROFILE_SOURCES = tuple(os.environ.get("BENCH_CHILD_MODEL_PROFILES", "assessed,simulated").split(","))
 # const, profile, action, trial: half as likely to answer a first trial, more likely with each trial
 LAB_WEIGHTS = {"JATT": [0.6, -0.98, 0.79, 0.6], "NAME": [0.3, -1.74, 0.65, 0.5]}
 
@@ -73,10 +77,12 @@ def run() -> None:
                           "per_mode_trials": {f"{m}/{t}": v["mean_trials"] for (m, t), v in lab.items()}}), flush=True)
         _line("default_basic_weights", _simulate(seed=SIM_SEED), lab)
         files = [str(p) for p in sorted(logs.glob("*.mcap"))]
-        for model in MODELS:
-            fitted = tmp / f"{model}.json"
-            _cli("fit", *files, "--modes", "assess,therapy,explore", "--model", model, "--out", str(fitted))
-            _line(f"fitted_{model}", _simulate("--child-model", str(fitted), seed=SIM_SEED), lab)
+        for source in PROFILE_SOURCES:
+            for model in MODELS:
+                fitted = tmp / f"{model}-{source}.json"
+                _cli("fit", *files, "--modes", "assess,therapy,explore", "--model", model, "--profile", source,
+                     "--out", str(fitted))
+                _line(f"fitted_{model}.{source}_profile", _simulate("--child-model", str(fitted), seed=SIM_SEED), lab)
 
 
 if __name__ == "__main__":

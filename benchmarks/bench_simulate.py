@@ -225,6 +225,11 @@ def _dask_processes(tmp: Path) -> Iterator[str]:
     procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2", "--nthreads",
                                    "1", "--no-dashboard"], **quiet))  # type: ignore[call-overload]
     try:
+        deadline = time.monotonic() + 120  # a loaded machine starts a scheduler slowly
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            time.sleep(0.2)
         yield address
     finally:
         for proc in reversed(procs):

@@ -8,6 +8,7 @@ import json
 import os
 import pty
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -23,7 +24,7 @@ import pytest
 
 from conftest import CLI, SCENARIOS, free_port, nao_session, wait_until
 from runtime.core.errors import UserError
-from runtime.sim.batch import SimulationSpec, parse_profiles, run_simulation
+from runtime.sim.batch import CHUNK_MAX, SimulationSpec, parse_profiles, run_simulation
 from runtime.sim.workers import JOBS_PER_CPU, cap_jobs, usable_cpus
 
 SMOKE = (SCENARIOS / "smoke.toml").resolve()
@@ -61,19 +62,26 @@ def test_jobs_are_capped_at_the_children_and_a_multiple_of_the_cpus() -> None:
 
 def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], list[int]]:
     """A long simulate in its own process group (as a terminal runs it), once its workers are up
-    and some sessions are done."""
-    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3"],
+    and at least one chunk is complete (each worker has at most one chunk under way, so a chunk is
+    complete once more logs than that are written)."""
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3",
+                             "--record", str(logs)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     parent = psutil.Process(proc.pid)
-    assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
-    workers = [c.pid for c in parent.children()]
-    time.sleep(3)  # some chunks complete
+    workers: list[int] = []
+    if jobs > 1:  # --jobs 1 runs the sessions in the process itself
+        assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
+        workers = [c.pid for c in parent.children()]
+    one_chunk_done = jobs * (CHUNK_MAX - 1) + 1
+    assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > one_chunk_done, timeout=120, interval=0.2)
     return proc, workers
 
 
-@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
-def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_path: Path, how: str) -> None:
-    proc, workers = _start_batch(tmp_path)
+@pytest.mark.parametrize("how, jobs", [("ctrl-c", 2), ("sigterm", 2), ("ctrl-c", 1), ("sigterm", 1)])
+def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_path: Path, how: str,
+                                                                           jobs: int) -> None:
+    proc, workers = _start_batch(tmp_path, jobs)
     if how == "ctrl-c":
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal does: the whole foreground group
     else:
@@ -107,6 +115,14 @@ def test_a_local_cluster_gives_the_metrics_of_jobs_1() -> None:
     assert cluster["jobs"] == 2
 
 
+def _listening(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+    except OSError:
+        return False
+    return True
+
+
 @pytest.fixture
 def dask_scheduler(tmp_path: Path) -> Iterator[str]:
     """A real `dask scheduler` with two single-threaded `dask worker`s (the project on their path)."""
@@ -120,6 +136,7 @@ def dask_scheduler(tmp_path: Path) -> Iterator[str]:
         started.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2",
                                          "--nthreads", "1", "--no-dashboard"], stdout=subprocess.DEVNULL,
                                         stderr=subprocess.DEVNULL, env=env, cwd=tmp_path))
+        assert wait_until(lambda: _listening(port), timeout=120), "the scheduler did not start"
         yield address
     finally:
         for proc in reversed(started):

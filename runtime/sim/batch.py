@@ -48,7 +48,7 @@ if TYPE_CHECKING:
 LEVELS = (1, 2, 3, 4)
 MAIN_MODES = ("therapy", "explore", "optimal")
 _INSTANCE_KEYS = ("task", "phase", "mode", "plan", "executed", "success_trial", "success_level", "skipped")
-_CHUNK_MAX = 25  # sessions per chunk: Ctrl-C reports more, a killed worker loses less, the overhead is small
+CHUNK_MAX = 25  # sessions per chunk: Ctrl-C reports more, a killed worker loses less, the overhead is small
 _TASK_SPLIT = re.compile(r"[,;]\s*(?=[A-Za-z_]+\s*=)")
 
 
@@ -250,6 +250,8 @@ def simulate_child(spec: SimulationSpec, profiles: ProfileDistribution, seed: in
         log_dir=spec.record if spec.record is not None else Path("logs"),
     )
     result = execute(options)
+    if result.outcome == "interrupted":  # Ctrl-C/SIGTERM reached the session (--jobs 1): the batch stops too
+        raise KeyboardInterrupt
     facts = result.facts
     assessed: dict[str, int] | None = None
     if facts.profile and facts.profile.get("assessed", True):
@@ -333,8 +335,8 @@ def chunks(
     spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int, workers: int, *, keep: bool
 ) -> Iterator[Chunk]:
     """Children 0..n-1 in chunks: about four per worker (so a slow one does not hold the end up),
-    at most `_CHUNK_MAX` children each (so Ctrl-C and a killed worker lose little)."""
-    size = max(1, min(_CHUNK_MAX, math.ceil(n / (workers * 4))))
+    at most `CHUNK_MAX` children each (so Ctrl-C and a killed worker lose little)."""
+    size = max(1, min(CHUNK_MAX, math.ceil(n / (workers * 4))))
     for start in range(0, n, size):
         yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep)
 
