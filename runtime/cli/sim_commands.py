@@ -268,6 +268,7 @@ def _sweep_command(args: argparse.Namespace) -> int:
         _write_sweep_csv(args.csv, sweep.axes, done)
         print(f"swept {len(done)} cell(s) of {sweep.children} children (seed {sweep.seed}); wrote {args.csv}")
     else:
+        print(f"sweep of {len(sweep.cells)} cell(s) × {sweep.children} children of {sweep.path}, seed {sweep.seed}")
         for values, rows, result in done:
             label = ", ".join(f"{axis} {value}" for axis, value in values.items())
             print(f"cell {label}: {result.sessions} sessions, {result.sessions_per_s:.1f} sessions/s")
