@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 FIT_OUTCOMES = ("success", "timeout")  # aborted trials were interrupted, not answered
 DEFAULT_FIT_MODES = ("explore",)  # the thesis fitted on Explore-mode trials (§3.5.2)
-ALL_MODES = ("assess", "therapy", "explore", "optimal")
+ALL_MODES = ("assess", "therapy", "explore", "optimal", "adaptive")
 
 #: A log's profile per task (JATT → its RJA, NAME → its RNA), or None when the log has none to use.
 ProfileReader = Callable[["LogContents"], "Mapping[str, int] | None"]

@@ -26,7 +26,7 @@ from typing import Any
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
 
-MODE_ORDER = ("assess", "therapy", "explore", "optimal")
+MODE_ORDER = ("assess", "therapy", "explore", "optimal", "adaptive")
 TASK_ORDER = TASKS
 WITHIN_EARLY = 2  # "within-2"
 
@@ -140,7 +140,7 @@ class MetricsTable:
         return sum(cell.n for cell in self._cells.values())
 
     def rows(self) -> list[Metrics]:
-        """One row per mode and task, in the study's order (assess, therapy, explore, optimal)."""
+        """One row per mode and task, in the study's order (assess, therapy, explore, optimal, then adaptive)."""
         return [
             _metrics(mode, task, cell)
             for (mode, task), cell in sorted(self._cells.items(), key=lambda kv: _order(kv[0]))

@@ -104,8 +104,8 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar="DIST",
         help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
     )
-    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal)")
-    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for mode optimal (e.g. from fit)")
+    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal, adaptive)")
+    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for modes optimal and adaptive (e.g. from fit)")
     p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
     p.add_argument("--jobs", default="1", metavar="J", help="worker processes (default 1)")
     p.add_argument("--record", type=Path, metavar="DIR", help="write every session's MCAP log into DIR (default: none)")

@@ -20,6 +20,7 @@ STORY = "/story"  # narration segments, questions, imitation prompts
 TASK_TRIAL = "/task/trial"  # one per executed (or aborted) trial
 TASK_INSTANCE = "/task/instance"  # one per finished task instance
 TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (drives console and simulated child)
+TASK_BELIEF = "/task/belief"  # mode adaptive: the belief about the child after each trial outcome, and the re-plan
 PROFILE = "/profile"  # the assessed profile after assessment
 WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
@@ -99,7 +100,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     TASK_INSTANCE: _obj(
         {
             **TASK_KEYS,
-            "mode": {"enum": ["assess", "therapy", "explore", "optimal"]},
+            "mode": {"enum": ["assess", "therapy", "explore", "optimal", "adaptive"]},
             "screen": {"enum": ["left", "right"]},
             "plan": _LEVELS,
             "executed": _LEVELS,
@@ -113,6 +114,26 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         trial={"type": "integer"},
         level={"type": "integer"},
         deadline=_NUM,
+    ),
+    # After every trial outcome of a task, in a session with mode adaptive (whatever the instance's
+    # mode: every outcome is evidence): the posterior's mean and standard deviation of the child's
+    # profile θ and action weight b, the predictive success probability p of each level, and for
+    # an adaptive instance with trials left the re-planned rest of its sequence (`plan`).
+    TASK_BELIEF: _obj(
+        {
+            **TASK_KEYS,
+            "trial": {"type": "integer", "minimum": 1},
+            "level": {"type": "integer", "minimum": 1},
+            "outcome": {"enum": ["success", "timeout"]},
+            "observations": {"type": "integer", "minimum": 1},
+            "profile_mean": _NUM,
+            "profile_sd": _NUM,
+            "action_weight_mean": _NUM,
+            "action_weight_sd": _NUM,
+            "p": {"type": "array", "items": _NUM},
+        },
+        mode=_STR,
+        plan=_LEVELS,
     ),
     WIZARD_PROMPT: _obj({"kind": _STR}),
     PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}}),

@@ -5,17 +5,32 @@
            ⟨4, …, 4⟩ when f ≥ 4 (f = 5 means no success at any level)
 * explore  levels drawn uniformly and independently
 * optimal  OAssistMe on the child's assessed profile (runtime.planning.oassistme)
+* adaptive OAssistMe on what the session has learned about the child so far (a `Learner`:
+           runtime.planning.belief), re-planned by the runner after every failed trial
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
 LEVELS = 4
 
 OptimalPlanner = Callable[[str, int, int], list[int]]  # (task, profile 1..4, horizon) -> sequence
+
+
+class Learner(Protocol):
+    """One session's belief about the child, per task (mode 'adaptive')."""
+
+    def observe(self, task: str, level: int, success: bool) -> dict[str, Any]:
+        """Learn from one trial outcome; returns the belief's summary (logged on `/task/belief`)."""
+        ...
+
+    def plan(self, task: str, horizon: int) -> list[int]:
+        """The best sequence of `horizon` trials on what is believed now."""
+        ...
 
 
 def assess_plan(horizon: int) -> list[int]:
@@ -41,6 +56,7 @@ def plan_for(
     horizon: int,
     rng: np.random.Generator,
     optimal: OptimalPlanner | None = None,
+    learner: Learner | None = None,
 ) -> list[int]:
     """The planned sequence for one task instance. `feature` is RJA (JATT) or RNA (NAME)."""
     if mode == "assess":
@@ -54,4 +70,8 @@ def plan_for(
         if optimal is None:
             raise ValueError("mode 'optimal' needs a planner")
         return optimal(task, min(max(f, 1), LEVELS), horizon)
+    if mode == "adaptive":
+        if learner is None:
+            raise ValueError("mode 'adaptive' needs a learner")
+        return learner.plan(task, horizon)
     raise ValueError(f"unknown mode {mode!r}")

@@ -21,6 +21,7 @@ from runtime.screens.spec import ScreenSetup
 if TYPE_CHECKING:
     from behaviours.action_scales import ActionScale
     from runtime.core.security import CurveKeys
+    from runtime.planning.belief import AdaptivePlanner
     from runtime.provider.modes import OptimalPlanner
     from runtime.provider.runner import StorytellingRunner
     from runtime.robots.spec import RobotSpec
@@ -53,6 +54,7 @@ class StorytellingProgram(LoadedScenario):
             participant=options.participant,
             child_name=options.child_name or DEFAULT_CHILD_NAME,
             optimal=self.optimal_planner,
+            learner=self.adaptive_planner.session() if self.adaptive_planner is not None else None,
         )
 
     def vocabulary(self) -> list[str]:
@@ -115,6 +117,20 @@ class StorytellingProgram(LoadedScenario):
 
         return plan
 
+    @cached_property
+    def adaptive_planner(self) -> AdaptivePlanner | None:
+        """The prior grids mode 'adaptive' learns on (None when the scenario does not use it); each
+        session gets its own posteriors from it."""
+        main = self.scenario.main
+        if "adaptive" not in main.modes:
+            return None
+        from runtime.planning import oassistme as planning
+        from runtime.planning.belief import AdaptivePlanner
+
+        params = planning.load_params(self.resolve(main.params) if main.params else None)
+        reward = main.reward if main.reward is not None else params.reward
+        return AdaptivePlanner(params, PLANNED_TASKS, reward)
+
 
 def load_storytelling(path: Path, raw: dict[str, Any]) -> StorytellingProgram:
     scenario, story = read_storytelling(path, raw)
@@ -135,6 +151,7 @@ def check_params(program: StorytellingProgram) -> None:
     from runtime.planning import oassistme as planning
 
     try:
+        program.adaptive_planner  # noqa: B018 - builds the grids: refuses a file mode 'adaptive' cannot learn on
         planner = program.optimal_planner
         if planner is None:  # mode 'optimal' is not used, but the file it names must still be right
             planning.load_params(params_path)
@@ -145,6 +162,6 @@ def check_params(program: StorytellingProgram) -> None:
         if exc.file is not None:
             raise
         raise UserError(
-            f"{exc.problem} (mode 'optimal' plans {' and '.join(PLANNED_TASKS)} with the 'basic' model)",
+            f"{exc.problem} (modes 'optimal' and 'adaptive' plan {' and '.join(PLANNED_TASKS)} with the 'basic' model)",
             file=params_path,
         ) from None

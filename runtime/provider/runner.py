@@ -39,6 +39,7 @@ from runtime.core.events import (
     PROFILE,
     SESSION,
     STORY,
+    TASK_BELIEF,
     TASK_INSTANCE,
     TASK_PROGRESS,
     TASK_TRIAL,
@@ -47,7 +48,7 @@ from runtime.core.events import (
 )
 from runtime.provider.assessment import estimate_feature
 from runtime.provider.counterbalance import assessment_screens, first_screen, main_screens, mode_order
-from runtime.provider.modes import OptimalPlanner, plan_for
+from runtime.provider.modes import Learner, OptimalPlanner, plan_for
 from runtime.provider.scenario import LoadedScenario
 from runtime.provider.story import StoryPart
 from runtime.robots.port import Robot, RobotLinkError
@@ -103,7 +104,8 @@ class TaskInstance:
     mode: str
     screen: str
     part: StoryPart
-    plan: list[int] = field(default_factory=list)
+    plan: list[int] = field(default_factory=list)  # what runs: mode adaptive re-plans its rest after each failure
+    first_plan: list[int] = field(default_factory=list)  # the plan at the instance's start (logged as `plan`)
     executed: list[int] = field(default_factory=list)
     next_trial: int = 0
     success_trial: int | None = None
@@ -159,6 +161,7 @@ class StorytellingRunner:
         participant: int,
         child_name: str,
         optimal: OptimalPlanner | None = None,
+        learner: Learner | None = None,
     ) -> None:
         self.loaded = scenario
         self.cfg = scenario.scenario
@@ -172,6 +175,7 @@ class StorytellingRunner:
         self.participant = participant
         self.child_name = child_name
         self.optimal = optimal
+        self.learner = learner  # mode adaptive: the belief about the child, fed every trial outcome
         self.samples: dict[str, list[int]] = {"JATT": [], "NAME": []}
         self.profile: dict[str, int] = {}
         self.instances: list[TaskInstance] = []
@@ -584,18 +588,41 @@ class StorytellingRunner:
                 horizon=self.cfg.timing.horizon,
                 rng=self.rng,
                 optimal=self.optimal,
+                learner=self.learner,
             )
+            inst.first_plan = list(inst.plan)
             self.bus.publish(
                 TASK_PROGRESS,
                 {**inst.keys, "kind": "instance_started", "mode": inst.mode, "screen": inst.screen, "plan": inst.plan},
             )
         while inst.next_trial < len(inst.plan) and inst.success_trial is None:
-            succeeded = await self._run_trial(inst, inst.next_trial + 1, inst.plan[inst.next_trial])
-            inst.executed.append(inst.plan[inst.next_trial])
+            level = inst.plan[inst.next_trial]
+            succeeded = await self._run_trial(inst, inst.next_trial + 1, level)
+            inst.executed.append(level)
             if succeeded:
                 inst.success_trial = inst.next_trial + 1
             inst.next_trial += 1
+            self._learn(inst, level, succeeded)
         self._finish_instance(inst)
+
+    def _learn(self, inst: TaskInstance, level: int, succeeded: bool) -> None:
+        """Every trial outcome of a task updates the belief (an aborted trial is no outcome); an
+        adaptive instance that failed re-plans its remaining trials on it, before the next one."""
+        if self.learner is None:
+            return
+        record: dict[str, Any] = {
+            **inst.keys,
+            "trial": inst.next_trial,
+            "level": level,
+            "outcome": "success" if succeeded else "timeout",
+            "mode": inst.mode,
+            **self.learner.observe(inst.task, level, succeeded),
+        }
+        remaining = len(inst.plan) - inst.next_trial
+        if inst.mode == "adaptive" and not succeeded and remaining > 0:
+            record["plan"] = rest = self.learner.plan(inst.task, remaining)
+            inst.plan = inst.plan[: inst.next_trial] + rest
+        self.bus.publish(TASK_BELIEF, record)
 
     async def _run_trial(self, inst: TaskInstance, trial: int, level: int) -> bool:
         loop = asyncio.get_running_loop()
@@ -650,7 +677,7 @@ class StorytellingRunner:
             **inst.keys,
             "mode": inst.mode,
             "screen": inst.screen,
-            "plan": inst.plan,
+            "plan": inst.first_plan or inst.plan,
             "executed": inst.executed,
             "success_trial": inst.success_trial,
             "success_level": level,

@@ -21,7 +21,7 @@ from runtime.provider.story import LoadedStory, load_story
 from runtime.robots.places import Calibration
 from runtime.session.contracts import ScenarioFile
 
-MainMode = Literal["therapy", "explore", "optimal"]
+MainMode = Literal["therapy", "explore", "optimal", "adaptive"]
 
 
 class StorytellingSessionSection(Strict):
@@ -68,7 +68,7 @@ class Main(Strict):
     modes: list[MainMode] = Field(default_factory=_default_modes, min_length=1)
     first_mode: Literal["counterbalanced"] | MainMode = "counterbalanced"
     max_same_screen_in_a_row: int = Field(default=2, ge=1)
-    params: str | None = Field(default=None, description="planning parameter file for mode 'optimal'")
+    params: str | None = Field(default=None, description="planning parameter file for modes 'optimal' and 'adaptive'")
     reward: float | None = Field(default=None, gt=0)
 
     @model_validator(mode="after")

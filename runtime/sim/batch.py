@@ -47,7 +47,7 @@ if TYPE_CHECKING:
     from runtime.provider.scenario import Scenario
 
 LEVELS = (1, 2, 3, 4)
-MAIN_MODES = ("therapy", "explore", "optimal")
+MAIN_MODES = ("therapy", "explore", "optimal", "adaptive")
 _INSTANCE_KEYS = ("task", "phase", "mode", "plan", "executed", "success_trial", "success_level", "skipped")
 _CHUNK_MAX = 50  # sessions a worker runs per task: small enough that Ctrl-C waits ~2 s at most
 _TASK_SPLIT = re.compile(r"[,;]\s*(?=[A-Za-z_]+\s*=)")
@@ -181,10 +181,10 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     if spec.params is not None:
         if not spec.params.is_file():
             raise UserError("parameter file not found", file=spec.params, where="--params")
-        if "optimal" not in main["modes"]:  # an option without effect is refused, not ignored
+        if not {"optimal", "adaptive"} & set(main["modes"]):  # an option without effect is refused, not ignored
             raise UserError(
                 f"no mode of this simulation plans with it (modes {', '.join(main['modes'])}): "
-                "add optimal to --modes, or leave --params out",
+                "add optimal or adaptive to --modes, or leave --params out",
                 where="--params",
             )
         main["params"] = str(spec.params.resolve())
