@@ -133,8 +133,10 @@ def _child_sums(data: dict[str, np.ndarray], task: str, keep: np.ndarray) -> dic
         "within_2": ((success & (st <= 2)).sum(axis=1).astype(float) * 100, n),
         "within_4": (success.sum(axis=1).astype(float) * 100, n),
         "trials": (np.where(ran, trials, 0).sum(axis=1).astype(float), n),
-        "level": (np.where(success, data[f"{task}_success_level"][keep], 0).sum(axis=1).astype(float),
-                  success.sum(axis=1).astype(float)),
+        "level": (
+            np.where(success, data[f"{task}_success_level"][keep], 0).sum(axis=1).astype(float),
+            success.sum(axis=1).astype(float),
+        ),
     }
 
 
@@ -168,7 +170,9 @@ def _table(args: argparse.Namespace) -> int:
         first = data[modes[0]]
         agree = float(np.mean(first[f"{task}_assessed"] == first[f"{task}_true"]))
         print(f"**{task}** (assessed {FEATURE[task]} = true profile for {100 * agree:.1f} % of the children)\n")
-        print(f"| mode | expected cost | Δ cost vs {reference} | within-2 % | within-4 % | mean trials | mean successful level |")
+        print(
+            f"| mode | expected cost | Δ cost vs {reference} | within-2 % | within-4 % | mean trials | mean successful level |"
+        )
         print("|---|---|---|---|---|---|---|")
         everyone = np.ones(len(first[f"{task}_true"]), dtype=bool)
         ref = _child_sums(data[reference], task, everyone)
@@ -201,7 +205,10 @@ def _by_profile(data: dict[str, dict[str, np.ndarray]], modes: list[str], task: 
     print("| true profile | assessed | n | " + " | ".join(modes) + f" | adaptive − {reference} |")
     print("|---|---|---|" + "---|" * len(modes) + "---|")
     for level in (1, 2, 3, 4):
-        for label, keep in (("right", (true == level) & (assessed == level)), ("wrong", (true == level) & (assessed != level))):
+        for label, keep in (
+            ("right", (true == level) & (assessed == level)),
+            ("wrong", (true == level) & (assessed != level)),
+        ):
             if keep.sum() < 2:
                 continue
             cells = []
@@ -210,8 +217,13 @@ def _by_profile(data: dict[str, dict[str, np.ndarray]], modes: list[str], task: 
                 cells.append(_cell(r, se, 1))
             diff = "—"
             if "adaptive" in data and reference in data:
-                diff = _cell(*_paired(_child_sums(data["adaptive"], task, keep)["cost"],
-                                      _child_sums(data[reference], task, keep)["cost"]), 1)
+                diff = _cell(
+                    *_paired(
+                        _child_sums(data["adaptive"], task, keep)["cost"],
+                        _child_sums(data[reference], task, keep)["cost"],
+                    ),
+                    1,
+                )
             print(f"| {level} | {label} | {int(keep.sum())} | " + " | ".join(cells) + f" | {diff} |")
     print()
 

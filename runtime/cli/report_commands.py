@@ -26,6 +26,7 @@ from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
 from runtime.analysis.metrics import Metrics, MetricsTable, format_table, write_csv
 from runtime.core.errors import UserError
 from runtime.core.events import TASK_INSTANCE, TRAINING
+from runtime.core.facts import SessionFacts
 
 if TYPE_CHECKING:
     from runtime.log.reader import LogContents
@@ -104,8 +105,12 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar="DIST",
         help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
     )
-    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal, adaptive)")
-    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for modes optimal and adaptive (e.g. from fit)")
+    p.add_argument(
+        "--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal, adaptive)"
+    )
+    p.add_argument(
+        "--params", type=Path, metavar="FILE", help="planning parameters for modes optimal and adaptive (e.g. from fit)"
+    )
     p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
     p.add_argument("--jobs", default="1", metavar="J", help="worker processes (default 1)")
     p.add_argument("--record", type=Path, metavar="DIR", help="write every session's MCAP log into DIR (default: none)")
@@ -256,6 +261,9 @@ def _report_command(args: argparse.Namespace) -> int:
         training = _training_reports(logs)
         if training:
             document["training"] = training
+        beliefs = {str(c.path): b for c, b in _beliefs(logs)}
+        if beliefs:
+            document["beliefs"] = beliefs
         print(json.dumps(document, indent=2))
         return 0
     if args.csv is not None:
@@ -268,7 +276,35 @@ def _report_command(args: argparse.Namespace) -> int:
     training_lines = _training_lines(logs)
     if training_lines:
         print("\n".join(printable(line) for line in training_lines))
+    belief_lines = _belief_lines(logs)
+    if belief_lines:
+        print("\n".join(printable(line) for line in belief_lines))
     return 0
+
+
+def _beliefs(logs: Sequence[LogContents]) -> list[tuple[LogContents, dict[str, dict[str, Any]]]]:
+    """Per log with mode adaptive: task → the belief about the child at the end of the session."""
+    out = []
+    for contents in logs:
+        facts = SessionFacts.from_events(contents.events)
+        if facts.beliefs:
+            out.append((contents, facts.final_beliefs()))
+    return out
+
+
+def _belief_lines(logs: Sequence[LogContents]) -> list[str]:
+    found = _beliefs(logs)
+    if not found:
+        return []
+    lines = ["", "what mode adaptive learned about each child (profile at the end: posterior mean ± sd):"]
+    for contents, beliefs in found:
+        true = contents.session.get("sim_child")
+        cells = ", ".join(
+            f"{task} {b.get('profile_mean', 0):.2f} ± {b.get('profile_sd', 0):.2f}" for task, b in beliefs.items()
+        )
+        suffix = f" (simulated child's true profile {true})" if true else ""
+        lines.append(f"  {contents.path.name}: participant {contents.session.get('participant', '?')}: {cells}{suffix}")
+    return lines
 
 
 # --- simulate ---------------------------------------------------------------------------------

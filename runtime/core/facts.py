@@ -10,7 +10,7 @@ from collections import defaultdict
 from collections.abc import Iterable
 from typing import Any
 
-from runtime.core.events import NO_SUCCESS, PHASE, PROFILE, SESSION, TASK_INSTANCE, TASK_TRIAL, Event
+from runtime.core.events import NO_SUCCESS, PHASE, PROFILE, SESSION, TASK_BELIEF, TASK_INSTANCE, TASK_TRIAL, Event
 
 TRIAL_COLUMNS = (
     "session_id",
@@ -37,6 +37,7 @@ class SessionFacts:
         self.phases: list[tuple[str, float]] = []
         self.instances: list[dict[str, Any]] = []
         self.trials: list[dict[str, Any]] = []
+        self.beliefs: list[dict[str, Any]] = []  # mode adaptive: the belief after each trial outcome
         self.profile: dict[str, Any] | None = None
         self.session_events: list[dict[str, Any]] = []
         self.end_t = 0.0
@@ -49,6 +50,8 @@ class SessionFacts:
             self.instances.append(event.data)
         elif topic == TASK_TRIAL:
             self.trials.append(event.data)
+        elif topic == TASK_BELIEF:
+            self.beliefs.append(event.data)
         elif topic == PROFILE:
             self.profile = event.data
         elif topic == SESSION:
@@ -94,6 +97,22 @@ class SessionFacts:
             for trial in self.trials
         ]
 
+    def final_beliefs(self) -> dict[str, dict[str, Any]]:
+        """Task → the last belief about the child (mode adaptive; empty without it)."""
+        return {b["task"]: b for b in self.beliefs if "task" in b}
+
+    def belief_lines(self) -> list[str]:
+        """Where the belief about the child started the main phase and where it ended."""
+        lines = []
+        for task, last in self.final_beliefs().items():
+            before_main = [b for b in self.beliefs if b.get("task") == task and b.get("phase") == "assessment"]
+            start = f"from {_profile_text(before_main[-1])} after the assessment " if before_main else ""
+            lines.append(
+                f"belief about the child in {task}: profile {start}to {_profile_text(last)} "
+                f"after {last.get('observations', '?')} outcomes (p = {' '.join(_two(p) for p in last.get('p', []))})"
+            )
+        return lines
+
     def summary_lines(self) -> list[str]:
         lines = [f"phases: {' → '.join(p for p, _ in self.phases)}  ({self.end_t:.1f} s on the session clock)"]
         if not self.instances and self.profile is None:  # not a provider session (e.g. receiver training)
@@ -115,5 +134,30 @@ class SessionFacts:
                 lines.append(f"  (a sample of {NO_SUCCESS}: no success at any level of that assessment instance)")
         else:
             lines.append("assessed profile: none (assessment not completed)")
+        lines += self.belief_lines()
         lines.append(f"outcome: {self.outcome}")
         return lines
+
+
+def _two(value: Any) -> str:
+    return f"{value:.2f}" if isinstance(value, (int, float)) else "?"
+
+
+def _profile_text(belief: dict[str, Any]) -> str:
+    return f"{_two(belief.get('profile_mean'))} ± {_two(belief.get('profile_sd'))}"
+
+
+def belief_text(d: dict[str, Any]) -> str:
+    """One line of a `/task/belief` record (the rerun log, `inspect`)."""
+    raw = d.get("p")
+    probs: list[Any] = raw if isinstance(raw, list) else []
+    text = (
+        f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')} (level {d.get('level', '?')}, "
+        f"{d.get('outcome', '?')}): profile {_profile_text(d)}, action weight "
+        f"{_two(d.get('action_weight_mean'))} ± {_two(d.get('action_weight_sd'))}, "
+        f"p = {' '.join(_two(p) for p in probs)} after {d.get('observations', '?')} outcomes"
+    )
+    plan = d.get("plan")
+    if isinstance(plan, list) and plan:
+        text += " ; re-planned ⟨" + ",".join(str(level) for level in plan) + "⟩"
+    return text

@@ -14,7 +14,7 @@ from typing import Any
 
 from runtime.core.errors import UserError
 from runtime.core.events import RECEIVER, TRAINING
-from runtime.core.facts import TRIAL_COLUMNS, SessionFacts
+from runtime.core.facts import TRIAL_COLUMNS, SessionFacts, belief_text
 from runtime.log.reader import LogContents, read_log
 
 
@@ -97,6 +97,7 @@ def as_json(contents: LogContents, facts: SessionFacts) -> dict[str, Any]:
         "profile": facts.profile,
         "instances": facts.instances,
         "trials": facts.trials,
+        "beliefs": facts.beliefs,
         "problems": [p.as_json() for p in contents.problems],
     }
 
@@ -133,6 +134,9 @@ def table(contents: LogContents, facts: SessionFacts) -> list[str]:
             f"{inst['phase']:<11}{inst['task']:<6}{inst['index']:>3}  {inst['mode']:<8}{inst['screen']:<7}"
             f"{_levels(inst['plan']):<14}{_levels(inst['executed']):<14}{success}"
         )
+    if facts.beliefs:
+        lines += ["", "belief about the child after each trial outcome (mode adaptive in this session):"]
+        lines += [f"  {b.get('task', '?'):<5} {belief_text(b)}" for b in facts.beliefs]
     return lines
 
 

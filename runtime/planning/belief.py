@@ -41,7 +41,6 @@ PROFILE_RANGE = (0.5, 4.5)  # the support of θ: profiles 1–4, each with its r
 PROFILE_POINTS = 81  # grid step 0.05 on the profile scale
 SLOPE_POINTS = 25
 SLOPE_SPREAD = 3.0  # the grid of b covers β_2 ± 3 SE (cut at 0)
-_DIGITS = 4  # decimals of the logged summary
 
 
 def slope_standard_error(model: ModelParams) -> float:
@@ -97,9 +96,7 @@ class BeliefGrid:
         z = w0 + w1 * profiles[None, :] + slopes[None, :] * levels
         # log σ(z) and log(1 − σ(z)) = log σ(−z), without overflow for large |z|
         log_p, log_q = -np.logaddexp(0.0, -z), -np.logaddexp(0.0, z)
-        return cls(
-            task.name, task.costs, (w0, w1, w2), se, profiles, slopes, log_prior, np.exp(log_p), log_p, log_q
-        )
+        return cls(task.name, task.costs, (w0, w1, w2), se, profiles, slopes, log_prior, np.exp(log_p), log_p, log_q)
 
     @property
     def n_actions(self) -> int:
@@ -118,7 +115,7 @@ class ChildPosterior:
         self.grid = grid
         self.log_post = grid.log_prior.copy()
         self.observations = 0
-        self._weights = np.exp(self.log_post)
+        self._weights: np.ndarray = np.exp(self.log_post)
 
     def update(self, level: int, success: bool) -> None:
         """Bayes' rule for one trial: level l (1-based) succeeded or timed out."""
@@ -126,7 +123,7 @@ class ChildPosterior:
             raise ValueError(f"level must be 1..{self.grid.n_actions}, got {level}")
         self.log_post = self.log_post + (self.grid.log_p if success else self.grid.log_q)[level - 1]
         self.log_post -= _logsumexp(self.log_post)
-        self._weights = np.exp(self.log_post)
+        self._weights = np.asarray(np.exp(self.log_post))
         self.observations += 1
 
     @property
@@ -150,13 +147,13 @@ class ChildPosterior:
         slope_mean = float(w @ grid.slopes)
         profile_sd = math.sqrt(max(0.0, float(w @ (grid.profiles - profile_mean) ** 2)))
         slope_sd = math.sqrt(max(0.0, float(w @ (grid.slopes - slope_mean) ** 2)))
-        return {
+        return {  # unrounded: a reader can re-plan from the logged p exactly
             "observations": self.observations,
-            "profile_mean": round(profile_mean, _DIGITS),
-            "profile_sd": round(profile_sd, _DIGITS),
-            "action_weight_mean": round(slope_mean, _DIGITS),
-            "action_weight_sd": round(slope_sd, _DIGITS),
-            "p": [round(float(p), _DIGITS) for p in self.predictive()],
+            "profile_mean": profile_mean,
+            "profile_sd": profile_sd,
+            "action_weight_mean": slope_mean,
+            "action_weight_sd": slope_sd,
+            "p": [float(p) for p in self.predictive()],
         }
 
 

@@ -28,6 +28,9 @@ Entities (timelines `session_time`, a duration since the session started, and `w
   screens/left|right       EncodedImage (what the screen shows, downscaled; a clip shows its part's
                            still, i.e. its first frame) + StateChange band (still / clip / black)
   profile                  TextDocument (the assessed profile) and profile/RJA, profile/RNA scalars
+  belief/<TASK>/profile    Scalars (mode adaptive, after each trial outcome): the posterior mean of the
+                           child's profile; belief/<TASK>/profile/low|high its mean ∓ one standard
+                           deviation; the summary and any re-plan also go to tasks/<TASK>/log
   events/<topic>           TextLog of any other topic (receiver tasks, training), as JSON
 """
 
@@ -57,6 +60,7 @@ from runtime.core.events import (
     SCREEN_EVENT,
     SESSION,
     STORY,
+    TASK_BELIEF,
     TASK_INSTANCE,
     TASK_PROGRESS,
     TASK_TRIAL,
@@ -64,6 +68,7 @@ from runtime.core.events import (
     WIZARD_PROMPT,
     Event,
 )
+from runtime.core.facts import belief_text
 from runtime.core.paths import is_file, is_folder
 
 APPLICATION_ID = "nao_session"
@@ -92,6 +97,8 @@ SERIES_STYLE = {
     "success": (0x2E7D32FF, "diamond", 9.0),
     "timeout": (0xC62828FF, "cross", 9.0),
     "aborted": (0x757575FF, "asterisk", 9.0),
+    "belief": (0x6A1B9AFF, "circle", 6.0),
+    "belief_band": (0xB39DDBFF, "plus", 4.0),
 }
 
 # --- rows: what the converter produces ------------------------------------------------------------
@@ -235,6 +242,7 @@ class EventConverter:
             TASK_TRIAL: self._trial,
             TASK_INSTANCE: self._instance,
             TASK_PROGRESS: self._progress,
+            TASK_BELIEF: self._belief,
             PROFILE: self._profile,
             WIZARD: self._wizard,
             WIZARD_PROMPT: self._prompt,
@@ -360,6 +368,28 @@ class EventConverter:
             text = f"{d.get('phase', '?')} #{d.get('index', '?')} trial {d.get('trial', '?')} (level {d.get('level', '?')}) starts"
             return [self._text(event, f"tasks/{task}/log", text, "DEBUG")]
         return []
+
+    def _belief(self, event: Event) -> list[Row]:
+        d = event.data
+        task = str(d.get("task", "?"))
+        base = f"belief/{task}/profile"
+        rows: list[Row] = []
+        if f"belief/{task}" not in self._styled:
+            self._styled.add(f"belief/{task}")
+            rows += [
+                Row(base, SERIES, (f"{task} profile (posterior mean)", *SERIES_STYLE["belief"])),
+                Row(f"{base}/low", SERIES, (f"{task} mean − sd", *SERIES_STYLE["belief_band"])),
+                Row(f"{base}/high", SERIES, (f"{task} mean + sd", *SERIES_STYLE["belief_band"])),
+            ]
+        mean, sd = d.get("profile_mean"), d.get("profile_sd")
+        if isinstance(mean, (int, float)) and isinstance(sd, (int, float)):
+            rows += [
+                self._at(event, base, SCALAR, float(mean)),
+                self._at(event, f"{base}/low", SCALAR, float(mean) - float(sd)),
+                self._at(event, f"{base}/high", SCALAR, float(mean) + float(sd)),
+            ]
+        rows.append(self._text(event, f"tasks/{task}/log", belief_text(d), "DEBUG"))
+        return rows
 
     def _profile(self, event: Event) -> list[Row]:
         d = event.data
@@ -503,9 +533,15 @@ def default_blueprint() -> Any:
                     axis_y=levels,
                     axis_x=rrb.TimeAxis(view_range=whole),
                 ),
+                rrb.TimeSeriesView(
+                    origin="belief",
+                    name="belief about the child's profile (adaptive: mean ± sd)",
+                    axis_y=rrb.ScalarAxis(range=(0.5, 4.5)),
+                    axis_x=rrb.TimeAxis(view_range=whole),
+                ),
                 rrb.Spatial2DView(origin="screens/left", name="left screen"),
                 rrb.Spatial2DView(origin="screens/right", name="right screen"),
-                column_shares=[3, 3, 2, 2],
+                column_shares=[3, 3, 2, 2, 2],
             ),
             rrb.Horizontal(
                 rrb.TextLogView(origin="robot", name="robot: speech, actions, link"),
