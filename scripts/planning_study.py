@@ -12,6 +12,15 @@ delta method); and the paired difference of each mode's cost from mode optimal's
 
     python scripts/planning_study.py run --children 10000 --jobs 2 --out study/ [--params FILE]
     python scripts/planning_study.py table study/            # markdown tables
+    python scripts/planning_study.py fast --children 10000 --out fast/ [--params F] [--child-params F]
+
+`fast` is the same study without the sessions: the task instances alone (assessment of four
+⟨1, 2, 3, 4⟩ instances, eq. 2.1, then eight main instances per task) with the very planners the
+runner calls (`runtime.provider.modes.plan_for`, `runtime.planning.belief`) and the simulated
+child's response model, drawn with common random numbers per trial slot. It needs no robot,
+screens or clock, so it runs ~100× faster; docs/planning.md checks it against the sessions.
+`--child-params` makes the children answer with another parameter file's basic weights (a
+model fitted on logs) while the robot plans with `--params` (default table 3.3).
 
 `run` writes one `<mode>.npz` per mode (per child and task: the main instances' trials, success
 trial and level, cost) and `study.json` (the options), so `table` can be re-run without the
@@ -75,6 +84,105 @@ def _run(args: argparse.Namespace) -> int:
         }
         (out / "study.json").write_text(json.dumps(meta, indent=2))
         print(f"{mode}: {args.children} sessions in {wall:.0f} s", flush=True)
+    return 0
+
+
+def _fast(args: argparse.Namespace) -> int:
+    from runtime.planning import oassistme as planning
+    from runtime.planning.belief import AdaptivePlanner
+    from runtime.provider.assessment import estimate_feature
+    from runtime.provider.modes import plan_for
+    from runtime.sim.batch import parse_profiles
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    params = planning.load_params(args.params)
+    child_params = planning.load_params(args.child_params) if args.child_params else params
+    child_weights = {t: child_params.task(t).model("basic").weights[:3] for t in TASKS}
+    profiles = parse_profiles(args.profiles)
+    adaptive = AdaptivePlanner(params, TASKS, params.reward)
+    cache: dict[tuple[str, int, int], list[int]] = {}
+
+    def optimal(task: str, profile: int, horizon: int) -> list[int]:
+        key = (task, profile, horizon)
+        if key not in cache:
+            cache[key] = list(planning.plan(params.task(task), profile, horizon, params.reward).sequence)
+        return list(cache[key])
+
+    def p_true(task: str, true: int, level: int) -> float:
+        w0, w1, w2 = child_weights[task]
+        return 1.0 / (1.0 + math.exp(-(w0 + w1 * true + w2 * level)))
+
+    meta = {
+        "children": args.children,
+        "seed": args.seed,
+        "profiles": args.profiles,
+        "modes": list(args.modes),
+        "params": str(args.params) if args.params else "runtime/planning/study.json",
+        "child_params": str(args.child_params) if args.child_params else "the planner's",
+        "reward": params.reward,
+        "engine": "fast (task instances only)",
+        "runs": {},
+    }
+    costs = {t: np.array(params.task(t).costs) for t in TASKS}
+    for mode in args.modes:
+        started = time.perf_counter()
+        m = args.children
+        arrays: dict[str, np.ndarray] = {}
+        for task in TASKS:
+            arrays[f"{task}_trials"] = np.zeros((m, MAIN_INSTANCES), dtype=np.int8)
+            arrays[f"{task}_success_trial"] = np.zeros((m, MAIN_INSTANCES), dtype=np.int8)
+            arrays[f"{task}_success_level"] = np.zeros((m, MAIN_INSTANCES), dtype=np.int8)
+            arrays[f"{task}_cost"] = np.zeros((m, MAIN_INSTANCES))
+            arrays[f"{task}_true"] = np.zeros(m, dtype=np.int8)
+            arrays[f"{task}_assessed"] = np.zeros(m, dtype=np.int8)
+        for i in range(m):
+            seeds = np.random.SeedSequence(args.seed, spawn_key=(i,)).spawn(3)
+            true_profile = profiles.draw(np.random.default_rng(seeds[0]))
+            slots = np.random.default_rng(seeds[1]).random((len(TASKS), 4 + MAIN_INSTANCES, 4))  # CRN per trial slot
+            explore_rng = np.random.default_rng(seeds[2])
+            belief = adaptive.session()
+            for j, task in enumerate(TASKS):
+                true = true_profile[task]
+                samples = []
+                for k in range(4):
+                    sample = 5
+                    for level in range(1, 5):
+                        ok = bool(slots[j, k, level - 1] < p_true(task, true, level))
+                        belief.observe(task, level, ok)
+                        if ok:
+                            sample = level
+                            break
+                    samples.append(sample)
+                feature = estimate_feature(samples)
+                arrays[f"{task}_true"][i], arrays[f"{task}_assessed"][i] = true, feature or 0
+                for k in range(MAIN_INSTANCES):
+                    plan = plan_for(
+                        mode, task, feature=feature, horizon=4, rng=explore_rng, optimal=optimal, learner=belief
+                    )
+                    executed: list[int] = []
+                    success_trial = 0
+                    for t in range(4):
+                        level = plan[t]
+                        executed.append(level)
+                        ok = bool(slots[j, 4 + k, t] < p_true(task, true, level))
+                        belief.observe(task, level, ok)
+                        if ok:
+                            success_trial = t + 1
+                            break
+                        if mode == "adaptive" and t < 3:
+                            plan = plan[: t + 1] + belief.plan(task, 3 - t)
+                    arrays[f"{task}_trials"][i, k] = len(executed)
+                    arrays[f"{task}_success_trial"][i, k] = success_trial
+                    arrays[f"{task}_success_level"][i, k] = executed[-1] if success_trial else 0
+                    arrays[f"{task}_cost"][i, k] = float(costs[task][np.array(executed) - 1].sum()) - (
+                        params.reward if success_trial else 0.0
+                    )
+        np.savez_compressed(out / f"{mode}.npz", **arrays)
+        wall = time.perf_counter() - started
+        meta["runs"][mode] = {"wall_s": round(wall, 1)}
+        (out / "study.json").write_text(json.dumps(meta, indent=2))
+        print(f"{mode}: {m} children in {wall:.0f} s", flush=True)
     return 0
 
 
@@ -241,6 +349,15 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--modes", type=lambda s: tuple(s.split(",")), default=MODES)
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(handler=_run)
+    fast = sub.add_parser("fast")
+    fast.add_argument("--children", type=int, default=10000)
+    fast.add_argument("--seed", type=int, default=16)
+    fast.add_argument("--profiles", default=STUDY_LIKE)
+    fast.add_argument("--params", type=Path)
+    fast.add_argument("--child-params", type=Path)
+    fast.add_argument("--modes", type=lambda s: tuple(s.split(",")), default=MODES)
+    fast.add_argument("--out", type=Path, required=True)
+    fast.set_defaults(handler=_fast)
     table = sub.add_parser("table")
     table.add_argument("folder", type=Path)
     table.set_defaults(handler=_table)
