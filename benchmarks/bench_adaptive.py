@@ -28,6 +28,7 @@ def run() -> None:
     plain: list[float] = []
     update_replan: list[float] = []
     update_only: list[float] = []
+    cpu_replan: list[float] = []  # the same, in this thread's CPU time: what preemption by other work adds is left out
     belief = adaptive.session()
     for i in range(TRIALS):
         if i % 40 == 0:  # a new child now and then: the posterior's spread varies as in a session
@@ -42,12 +43,17 @@ def run() -> None:
         t2 = time.perf_counter()
         belief.observe("NAME", level, success)
         t3 = time.perf_counter()
+        c0 = time.thread_time()
+        belief.observe("NAME", level, success)
+        belief.plan("NAME", remaining)
+        cpu_replan.append((time.thread_time() - c0) * 1e3)
         plain.append((t1 - t0) * 1e3)
         update_replan.append((t2 - t1) * 1e3)
         update_only.append((t3 - t2) * 1e3)
     _emit("planning.adaptive.baseline_oassistme.N4.T1-4", plain)
     _emit("planning.adaptive.update_and_replan.N4.T1-4", update_replan)
     _emit("planning.adaptive.update_only", update_only)
+    _emit("planning.adaptive.update_and_replan.cpu_time", cpu_replan)
     t0 = time.perf_counter()
     for _ in range(200):
         adaptive.session()

@@ -137,11 +137,12 @@ def _fast(args: argparse.Namespace) -> int:
             arrays[f"{task}_true"] = np.zeros(m, dtype=np.int8)
             arrays[f"{task}_assessed"] = np.zeros(m, dtype=np.int8)
         for i in range(m):
-            seeds = np.random.SeedSequence(args.seed, spawn_key=(i,)).spawn(3)
+            seeds = np.random.SeedSequence(args.seed, spawn_key=(args.start + i,)).spawn(3)
             true_profile = profiles.draw(np.random.default_rng(seeds[0]))
             slots = np.random.default_rng(seeds[1]).random((len(TASKS), 4 + MAIN_INSTANCES, 4))  # CRN per trial slot
             explore_rng = np.random.default_rng(seeds[2])
             belief = adaptive.session()
+            learns = mode == "adaptive"  # the other modes do not read the belief: no need to update it
             for j, task in enumerate(TASKS):
                 true = true_profile[task]
                 samples = []
@@ -149,7 +150,8 @@ def _fast(args: argparse.Namespace) -> int:
                     sample = 5
                     for level in range(1, 5):
                         ok = bool(slots[j, k, level - 1] < p_true(task, true, level))
-                        belief.observe(task, level, ok)
+                        if learns:
+                            belief.observe(task, level, ok)
                         if ok:
                             sample = level
                             break
@@ -166,7 +168,8 @@ def _fast(args: argparse.Namespace) -> int:
                         level = plan[t]
                         executed.append(level)
                         ok = bool(slots[j, 4 + k, t] < p_true(task, true, level))
-                        belief.observe(task, level, ok)
+                        if learns:
+                            belief.observe(task, level, ok)
                         if ok:
                             success_trial = t + 1
                             break
@@ -183,6 +186,28 @@ def _fast(args: argparse.Namespace) -> int:
         meta["runs"][mode] = {"wall_s": round(wall, 1)}
         (out / "study.json").write_text(json.dumps(meta, indent=2))
         print(f"{mode}: {m} children in {wall:.0f} s", flush=True)
+    return 0
+
+
+def _merge(args: argparse.Namespace) -> int:
+    """Join runs into one study folder: the modes of all, the children of runs split by `--start`
+    concatenated in the order given."""
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    parts: dict[str, list[dict[str, np.ndarray]]] = {}
+    meta: dict[str, Any] = {}
+    for folder in args.folders:
+        m, data = _load(folder)
+        meta = meta or m
+        for mode, arrays in data.items():
+            parts.setdefault(mode, []).append(arrays)
+    for mode, pieces in parts.items():
+        joined = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
+        np.savez_compressed(out / f"{mode}.npz", **joined)
+        meta["children"] = len(joined["JATT_true"])
+    meta["modes"] = [m for m in MODES if m in parts]
+    meta["runs"] = {}
+    (out / "study.json").write_text(json.dumps(meta, indent=2))
     return 0
 
 
@@ -352,12 +377,17 @@ def main(argv: list[str] | None = None) -> int:
     fast = sub.add_parser("fast")
     fast.add_argument("--children", type=int, default=10000)
     fast.add_argument("--seed", type=int, default=16)
+    fast.add_argument("--start", type=int, default=0, help="first child index (to split a run between processes)")
     fast.add_argument("--profiles", default=STUDY_LIKE)
     fast.add_argument("--params", type=Path)
     fast.add_argument("--child-params", type=Path)
     fast.add_argument("--modes", type=lambda s: tuple(s.split(",")), default=MODES)
     fast.add_argument("--out", type=Path, required=True)
     fast.set_defaults(handler=_fast)
+    merge = sub.add_parser("merge")
+    merge.add_argument("folders", type=Path, nargs="+")
+    merge.add_argument("--out", type=Path, required=True)
+    merge.set_defaults(handler=_merge)
     table = sub.add_parser("table")
     table.add_argument("folder", type=Path)
     table.set_defaults(handler=_table)
