@@ -226,7 +226,7 @@ def test_default_blueprint_is_in_the_recording(recorded: Recorded) -> None:
             origin = batch.column("ViewBlueprint:space_origin").to_pylist()[0][0]
             views.add((kind, origin.strip("/")))
     assert views == {("StateTimeline", ""), ("TimeSeries", "tasks/JATT"), ("TimeSeries", "tasks/NAME"),
-                     ("2D", "screens/left"), ("2D", "screens/right"), ("TextLog", "robot"), ("TextLog", "wizard"),
+                     ("TimeSeries", "belief"), ("2D", "screens/left"), ("2D", "screens/right"), ("TextLog", "robot"), ("TextLog", "wizard"),
                      ("TextLog", "tasks"), ("TextLog", ""), ("TextDocument", "profile")}
 
 
