@@ -25,7 +25,7 @@ from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
 from runtime.analysis.metrics import MetricsTable, format_table, write_csv
 from runtime.core.errors import UserError
 from runtime.core.events import PROFILE, TASK_INSTANCE, TRAINING
-from runtime.core.facts import imitation_text
+from runtime.core.facts import SessionFacts, imitation_text
 
 if TYPE_CHECKING:
     from runtime.log.reader import LogContents
@@ -255,6 +255,9 @@ def _report_command(args: argparse.Namespace) -> int:
         profiles = _profiles(logs)
         if profiles:
             document["profiles"] = profiles
+        beliefs = {str(c.path): b for c, b in _beliefs(logs)}
+        if beliefs:
+            document["beliefs"] = beliefs
         print(json.dumps(document, indent=2))
         return 0
     if args.csv is not None:
@@ -270,4 +273,32 @@ def _report_command(args: argparse.Namespace) -> int:
     training_lines = _training_lines(logs)
     if training_lines:
         print("\n".join(printable(line) for line in training_lines))
+    belief_lines = _belief_lines(logs)
+    if belief_lines:
+        print("\n".join(printable(line) for line in belief_lines))
     return 0
+
+
+def _beliefs(logs: Sequence[LogContents]) -> list[tuple[LogContents, dict[str, dict[str, Any]]]]:
+    """Per log with mode adaptive: task → the belief about the child at the end of the session."""
+    out = []
+    for contents in logs:
+        facts = SessionFacts.from_events(contents.events)
+        if facts.beliefs:
+            out.append((contents, facts.final_beliefs()))
+    return out
+
+
+def _belief_lines(logs: Sequence[LogContents]) -> list[str]:
+    found = _beliefs(logs)
+    if not found:
+        return []
+    lines = ["", "what mode adaptive learned about each child (profile at the end: posterior mean ± sd):"]
+    for contents, beliefs in found:
+        true = contents.session.get("sim_child")
+        cells = ", ".join(
+            f"{task} {b.get('profile_mean', 0):.2f} ± {b.get('profile_sd', 0):.2f}" for task, b in beliefs.items()
+        )
+        suffix = f" (simulated child's true profile {true})" if true else ""
+        lines.append(f"  {contents.path.name}: participant {contents.session.get('participant', '?')}: {cells}{suffix}")
+    return lines

@@ -75,8 +75,12 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar="DIST",
         help="true profiles: uniform (default), JATT=2,NAME=3, or JATT=1:0.5,2:0.5;NAME=uniform",
     )
-    p.add_argument("--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal)")
-    p.add_argument("--params", type=Path, metavar="FILE", help="planning parameters for mode optimal (e.g. from fit)")
+    p.add_argument(
+        "--modes", metavar="MODE[,MODE]", help="replace the main phase's modes (therapy, explore, optimal, adaptive)"
+    )
+    p.add_argument(
+        "--params", type=Path, metavar="FILE", help="planning parameters for modes optimal and adaptive (e.g. from fit)"
+    )
     p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
     _add_where(p)
     p.add_argument(

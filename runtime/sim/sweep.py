@@ -33,6 +33,7 @@ from pydantic import Field
 from runtime.core.errors import UserError
 from runtime.core.validation import Strict, read_toml, validate
 from runtime.sim.batch import (
+    PLANNED_MODES,
     ChunkRunner,
     ProfileDistribution,
     Progress,
@@ -69,7 +70,7 @@ class SweepFile(Strict):
 class Cell:
     """One point of the grid: the axis values as written, and what simulate makes of them."""
 
-    values: dict[str, str | None]  # axis -> value as written (only the grid's axes); params None: no optimal
+    values: dict[str, str | None]  # axis -> value as written (only the grid's axes); params None: no optimal/adaptive
     spec: SimulationSpec
     profiles: ProfileDistribution
 
@@ -109,7 +110,8 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
     cells = tuple({tuple(cell.values.items()): cell for cell in every}.values())  # the cells params do not change, once
     if "params" in axes and all(cell.values["params"] is None for cell in cells):
         raise UserError(
-            "no cell plans with them (no cell has mode optimal): add optimal to grid.modes, or leave params out",
+            "no cell plans with them (no cell has mode optimal or adaptive): add one to grid.modes, "
+            "or leave params out",
             file=path,
             where="grid.params",
         )
@@ -143,8 +145,8 @@ def _cell(path: Path, base: Path, scenario: Path, child_model: Path | None, pick
         raise refused("profiles", exc) from None
     params = _file(base, picked["params"][1], path, place("params")) if "params" in picked else None
     spec = SimulationSpec(scenario=scenario, modes=modes, params=params, child_model=child_model)
-    if params is not None and "optimal" not in _modes_of(SimulationSpec(scenario=scenario, modes=modes)):
-        # --params plans mode optimal only: this cell has no use for them (it runs once, "params" null)
+    if params is not None and not PLANNED_MODES & set(_modes_of(SimulationSpec(scenario=scenario, modes=modes))):
+        # --params plans modes optimal and adaptive only: this cell has no use for them (it runs once, "params" null)
         spec = SimulationSpec(scenario=scenario, modes=modes, child_model=child_model)
         values["params"] = None
     try:
