@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test check bench venv clean media
+.PHONY: demo test check bench venv clean media mutate
 
 venv: $(STAMP)
 
@@ -32,6 +32,24 @@ check: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
+
+# Mutation testing (docs/testing.md) of the modules that decide what a child experiences and what
+# the data says; [tool.mutmut] in pyproject.toml names the files and the fast tests. The larger
+# modules are scoped to the functions that hold the rules (trial logic, pause, stop paths, flush).
+MUTATE ?= 'runtime.provider.assessment.*' 'runtime.provider.modes.*' 'runtime.provider.counterbalance.*' \
+	'behaviours.action_scales.xǁActionScaleǁperform*' 'behaviours.action_scales.xǁActionContextǁplace*' \
+	'behaviours.action_scales.x__arm_towards*' 'behaviours.action_scales.x_run_together*' \
+	'runtime.log.writer.xǁMcapRecorderǁon_event*' 'runtime.log.writer.xǁMcapRecorderǁflush*' \
+	'runtime.log.writer.xǁMcapRecorderǁtick*' 'runtime.log.writer.xǁMcapRecorderǁclose*' 'runtime.log.writer.x__ns*' \
+	'runtime.provider.runner.xǁStorytellingRunnerǁ_run_trial__*' 'runtime.provider.runner.xǁStorytellingRunnerǁ_run_instance__*' \
+	'runtime.provider.runner.xǁStorytellingRunnerǁ_finish_instance__*' 'runtime.provider.runner.xǁStorytellingRunnerǁ_hold_while_paused__*' \
+	'runtime.provider.runner.xǁStorytellingRunnerǁrequest_pause__*' \
+	'runtime.robots.port.xǁRobotǁstop__*' 'runtime.robots.port.xǁRobotǁ_restop__*' 'runtime.robots.port.xǁRobotǁ_stopped_before__*' \
+	'runtime.robots.port.x_stop_outcome__*' 'runtime.robots.port.x_unconfirmed__*'
+
+mutate: $(STAMP)
+	$(BIN)/mutmut run --max-children $${MUTATE_JOBS:-2} $(MUTATE)
+	$(BIN)/mutmut results
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -117,3 +117,18 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool
 
 
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
+
+
+def documented_flush_bound() -> float:
+    """The crash-safety bound as README and docs/safety.md state it (they must agree): a killed
+    runtime loses at most the last N s. Tests hold the recorder to this figure, not to the
+    implementation's own constant."""
+    import re
+
+    readme = re.findall(r"loses at most the last\s+(\d+(?:\.\d+)?) s", (REPO / "README.md").read_text())
+    safety_text = (REPO / "docs" / "safety.md").read_text()
+    safety = re.findall(r"within \*\*(\d+(?:\.\d+)?) s\*\*", safety_text) + re.findall(
+        r"loses at most the\s+last (\d+(?:\.\d+)?) s", safety_text)
+    figures = {float(x) for x in readme + safety}
+    assert readme and safety and len(figures) == 1, f"README {readme} and docs/safety.md {safety} disagree"
+    return figures.pop()

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zmq
@@ -291,3 +292,53 @@ def test_the_fake_robot_says_when_a_runtime_connects_and_leaves() -> None:
     assert "fake-robot: a runtime connected and controls the robot" in out
     assert "fake-robot: the runtime left (the robot stays still, silent, standing)" in out
     assert out.index("connected") < out.index("left")
+
+
+def test_pause_stops_the_robot_process_until_resume(fake_robot: FakeRobotProcess, tmp_path: Path) -> None:
+    """README's pause key: the robot stops. Paused mid-sentence, the robot process itself is asked
+    (over the protocol) whether it is still and silent and how many stops it received; the log
+    has the confirmed stop between the pause and its resume, and nothing else sent meanwhile."""
+    from runtime.core.clock import run_with_clock
+    from runtime.robots.factory import parse_robot
+    from runtime.scenarios import load_scenario
+    from runtime.session.contracts import SessionOptions
+    from runtime.session.run import SessionResult, run_session
+    from test_robot_stop import Watch
+    from test_trials import assert_confirmed_stop_in_every_pause
+
+    watch, started, seen = Watch(), {}, {}
+
+    def on_start(parts: Any, runner: Any) -> None:
+        parts.bus.subscribe(watch)
+        started["runner"] = runner
+
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), robot=parse_robot(f"fake+{fake_robot.address}"),
+                             wizard="simulated", clock="real", log_dir=tmp_path, console=False, seed=4,
+                             on_start=on_start)
+
+    async def main() -> SessionResult:
+        session = asyncio.ensure_future(run_session(options))
+        said = await watch.wait(lambda e: e.topic == "/robot/command" and e.data["op"] == "say")
+        before = await asyncio.to_thread(fake_robot.state)
+        runner = started["runner"]
+        assert runner.wizard_input("pause")
+        pause = await watch.wait(lambda e: e.topic == "/session" and e.data["kind"] == "pause" and e.seq > said.seq)
+        await watch.wait(lambda e: e.topic == "/robot/event" and e.data.get("op") == "stop" and e.seq > pause.seq)
+        await asyncio.sleep(0.5)  # paused a while: nothing may start again on its own
+        seen["paused"] = await asyncio.to_thread(fake_robot.state)
+        seen["before"] = before
+        assert runner.wizard_input("resume")
+        await watch.wait(lambda e: e.topic == "/session" and e.data["kind"] == "resume")
+        assert runner.wizard_input("abort") and runner.wizard_input("confirm_abort")
+        done, _ = await asyncio.wait({session}, timeout=60)
+        assert done, "the session did not end after the abort"
+        return session.result()
+
+    result = run_with_clock(main, virtual=False)
+    assert result.outcome == "aborted" and result.log_path is not None
+    paused = seen["paused"]
+    assert paused["still_and_silent"] and paused["state"]["speaking"] is None
+    assert paused["state"]["safe_stops"] > seen["before"]["state"]["safe_stops"]  # the pause's stop reached it
+    log = read_log(result.log_path)
+    assert not log.damaged
+    assert_confirmed_stop_in_every_pause(log)

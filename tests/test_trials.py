@@ -136,9 +136,25 @@ def test_pause_aborts_the_trial_and_resume_reruns_it(tmp_path: Path) -> None:
     assert kinds.count("pause") == 1 and kinds.count("resume") == 1
     ignored = [w for w in log.topic("/wizard") if w["action"] == "success"]
     assert ignored[0]["accepted"] is False and ignored[0]["reason"] == "session is paused"
-    pause_t = next(s.t for s in log.events if s.topic == "/session" and s.data["kind"] == "pause")
-    stops = [e for e in log.events if e.topic == "/robot/command" and e.data["op"] == "stop"]
-    assert stops and stops[0].t >= pause_t  # the robot is stopped when paused
+    assert_confirmed_stop_in_every_pause(log)
+
+
+def assert_confirmed_stop_in_every_pause(log: LogContents) -> None:
+    """Between each pause and its resume: a stop command, the robot's `done` for that very stop,
+    and no other robot command (README: the pause key stops the robot, which stays still)."""
+    events = log.events
+    pauses = [i for i, e in enumerate(events) if e.topic == "/session" and e.data["kind"] == "pause"]
+    resumes = [i for i, e in enumerate(events) if e.topic == "/session" and e.data["kind"] == "resume"]
+    assert pauses and len(pauses) == len(resumes)
+    for start, end in zip(pauses, resumes, strict=True):
+        assert start < end
+        held = events[start:end]
+        commands = [e.data for e in held if e.topic == "/robot/command"]
+        assert [c["op"] for c in commands if c["op"] != "stop"] == [], "the robot was commanded while paused"
+        stop_ids = {c["id"] for c in commands if c["op"] == "stop"}
+        confirmed = [e.data for e in held if e.topic == "/robot/event" and e.data.get("op") == "stop"
+                     and e.data["kind"] == "done" and e.data["id"] in stop_ids]
+        assert confirmed, "no confirmed stop between the pause and its resume"
 
 
 def test_skip_ends_the_instance(tmp_path: Path) -> None:

@@ -7,8 +7,9 @@ version, seed, participant, clock and robot backend.
 
 Crash safety: MCAP's writer keeps the open chunk in memory, so the recorder closes it
 (`Writer.flush()`) at least every `flush_interval_s` of wall time (default 0.25 s) and also
-every `flush_every` events. Every event is therefore in the file's bytes (the OS page cache,
-which survives a killed process) within 0.25 s of happening; `close()` also fsyncs. The reader
+every `flush_every` events, and the session calls `tick()` every 0.1 s. Every event is therefore
+in the file's bytes (the OS page cache, which survives a killed process) within 0.35 s of
+happening, plus however late the event loop runs (docs/safety.md); `close()` also fsyncs. The reader
 (`runtime.log.reader`) reads back what a killed writer left.
 """
 
