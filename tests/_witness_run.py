@@ -9,8 +9,10 @@ usage: python tests/_witness_run.py WITNESS_FILE ARGS…   (ARGS as for nao-sess
 """
 from __future__ import annotations
 
+import asyncio
 import os
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -20,12 +22,30 @@ from runtime.cli.main import main  # noqa: E402
 from runtime.core.events import Event  # noqa: E402
 
 
+LAG_PERIOD_S = 0.02
+
+
 class Witness:
+    """Each event as `SEQ WALL TOPIC`; and, from the first event on, the event loop's lateness:
+    a task that sleeps LAG_PERIOD_S writes `lag WALL LATE` each time it wakes (LATE = how much
+    later than asked). docs/safety.md's bound is 0.35 s *plus however late the event loop runs*:
+    the test adds exactly that measured lateness, nothing more."""
+
     def __init__(self, fd: int) -> None:
         self._fd = fd
+        self._monitor: asyncio.Task[None] | None = None
 
     def on_event(self, event: Event) -> None:
         os.write(self._fd, f"{event.seq} {event.wall:.6f} {event.topic}\n".encode())
+        if self._monitor is None:
+            self._monitor = asyncio.get_running_loop().create_task(self._lateness())
+
+    async def _lateness(self) -> None:
+        while True:
+            asked = time.time() + LAG_PERIOD_S
+            await asyncio.sleep(LAG_PERIOD_S)
+            now = time.time()
+            os.write(self._fd, f"lag {now:.6f} {max(0.0, now - asked):.6f}\n".encode())
 
 
 def install(path: str) -> None:

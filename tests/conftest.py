@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -132,3 +133,43 @@ def documented_flush_bound() -> float:
     figures = {float(x) for x in readme + safety}
     assert readme and safety and len(figures) == 1, f"README {readme} and docs/safety.md {safety} disagree"
     return figures.pop()
+
+
+# --- no silent skips in CI ---------------------------------------------------------------------
+# A test that needs qi, a Chromium or tmux skips on a developer's machine without them; in CI
+# (CI=true), where .ci/run installs them, such a skip means the install failed or broke: it fails
+# the run instead of hiding up to a few dozen tests behind a warning.
+MISSING_TOOL = re.compile(r"could not import 'qi'|no chromium binary|no playwright package|needs tmux")
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def _skip_reason(report: pytest.CollectReport | pytest.TestReport) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:
+        return str(longrepr[2])
+    return str(longrepr)
+
+
+def _fail_a_tool_skip(report: pytest.CollectReport | pytest.TestReport) -> None:
+    if not (report.skipped and in_ci()):
+        return
+    reason = _skip_reason(report)
+    if MISSING_TOOL.search(reason) and "xfail" not in report.keywords:
+        report.outcome = "failed"
+        report.longrepr = (f"CI=true and a tool the tests need is missing ({reason}): .ci/run installs qi, "
+                           "chromium and tmux, so this skip would hide tests that never ran")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # type: ignore[no-untyped-def]
+    outcome = yield
+    _fail_a_tool_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector: pytest.Collector):  # type: ignore[no-untyped-def]
+    outcome = yield
+    _fail_a_tool_skip(outcome.get_result())

@@ -4,10 +4,11 @@
 Which events were published is known from a witness (tests/_witness_run.py): the runtime is the
 real `nao-session run`, plus one bus subscriber that appends each event's seq, wall time and topic
 to a file with an unbuffered write. After the kill and `nao-session recover`, every event the
-witness saw more than `BOUND_S` before the kill must be in the recovered log, in order, with no
-gaps or duplicates. The recorder's design bound is FLUSH_INTERVAL_S + the session's 0.1 s flush
-tick (0.35 s); BOUND_S adds slack for a busy 2-core machine, and the test reports the oldest event
-actually lost.
+witness saw longer ago than the bound before the kill must be in the recovered log, in order, with no
+gaps or duplicates. The bound is the documented one (README and docs/safety.md, 0.35 s: the
+recorder's 0.25 s plus the session's 0.1 s tick) plus however late the session's event loop ran
+around the kill, which the witness measures in the same loop; the test reports the oldest event
+actually lost and counts those older than the bound.
 """
 from __future__ import annotations
 
@@ -23,15 +24,13 @@ from pathlib import Path
 
 import pytest
 
-from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port, wait_until
-from runtime.log.writer import FLUSH_INTERVAL_S
+from conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, documented_flush_bound, free_port, wait_until
 from runtime.log.reader import intact_records, read_log
 
 WITNESS = REPO / "tests" / "_witness_run.py"
 KILLS = 20
 LANES = 5                      # sessions killed in parallel, each against its own fake robot process
-DESIGN_BOUND_S = FLUSH_INTERVAL_S + 0.1
-BOUND_S = 1.0                  # what the test holds the recorder to (design bound + scheduling slack)
+LAG_PERIOD_S = 0.02            # tests/_witness_run.py's lateness probe
 WATCHDOG_S = 0.6
 
 
@@ -49,17 +48,36 @@ class KillOutcome:
     recovered: int
     lost: int
     oldest_lost_age_s: float
+    lost_older_than_bound: int     # lost events older than the documented bound + the measured lateness
+    oldest_excess_s: float         # the most any lost event exceeded the bare documented bound by
+    lateness_s: float              # the event loop's lateness near the kill
     watchdog_stops_before: int
     state: dict
 
 
-def read_witness(path: Path) -> list[Witnessed]:
-    rows = []
+def read_witness(path: Path) -> tuple[list[Witnessed], list[tuple[float, float]]]:
+    """The witnessed events, and the lateness probe's (wall, late) wake-ups."""
+    rows, lags = [], []
     for line in path.read_text().splitlines():
         parts = line.split(" ")
-        if len(parts) == 3:  # the very last line may be torn by the kill
-            rows.append(Witnessed(int(parts[0]), float(parts[1]), parts[2]))
-    return rows
+        if len(parts) != 3 or not parts[2]:  # the very last line may be torn by the kill
+            continue
+        try:
+            if parts[0] == "lag":
+                lags.append((float(parts[1]), float(parts[2])))
+            else:
+                rows.append(Witnessed(int(parts[0]), float(parts[1]), parts[2]))
+        except ValueError:  # torn inside a number
+            continue
+    return rows, lags
+
+
+def lateness_between(lags: list[tuple[float, float]], start: float, kill_wall: float) -> float:
+    """How late the event loop ran from `start` to the kill: the worst wake-up of the probe in
+    that span, and a stall still going on at the kill (the probe overdue since its last wake-up)."""
+    woke = [late for wall, late in lags if start <= wall <= kill_wall]
+    last = max((wall for wall, _ in lags if wall <= kill_wall), default=start)
+    return max([0.0, kill_wall - last - LAG_PERIOD_S, *woke])
 
 
 def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, seed: int) -> KillOutcome:
@@ -94,11 +112,17 @@ def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, see
     assert done.returncode == 0, done.stderr
     assert "was damaged" in done.stdout
 
-    published = read_witness(witness)
+    published, lags = read_witness(witness)
     recovered = check_recovered_log(fixed, published)
     lost = published[len(recovered):]
-    oldest = max((kill_wall - w.wall for w in lost), default=0.0)
-    return KillOutcome(delay_s, len(published), len(recovered), len(lost), oldest, before, state)
+    bound = documented_flush_bound()
+    ages = [kill_wall - w.wall for w in lost]
+    # Each lost event's allowance: the documented bound plus the loop's lateness since it was published.
+    late = [lateness_between(lags, w.wall, kill_wall) for w in lost]
+    over = sum(1 for age, lateness in zip(ages, late, strict=True) if age > bound + lateness)
+    return KillOutcome(delay_s, len(published), len(recovered), len(lost), max(ages, default=0.0), over,
+                       max((age - bound for age in ages), default=0.0),
+                       lateness_between(lags, kill_wall - bound, kill_wall), before, state)
 
 
 def check_recovered_log(fixed: Path, published: list[Witnessed]) -> list[int]:
@@ -141,7 +165,7 @@ def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: P
 
     assert len(outcomes) == KILLS
     for o in outcomes:
-        assert o.oldest_lost_age_s <= BOUND_S, o
+        assert o.lost_older_than_bound == 0, o
         assert o.state["still_and_silent"], o.state
         assert o.state["state"]["speaking"] is None and o.state["state"]["moving"] == []
         assert o.state["state"]["posture"] == "Stand" and o.state["state"]["stiff"], "never limp while standing"
@@ -149,9 +173,11 @@ def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: P
                "events_published": sum(o.published for o in outcomes),
                "events_recovered": sum(o.recovered for o in outcomes),
                "events_lost_total": sum(o.lost for o in outcomes),
-               "events_lost_older_than_bound": 0,
+               "events_lost_older_than_bound": sum(o.lost_older_than_bound for o in outcomes),
                "oldest_lost_age_s": round(max(o.oldest_lost_age_s for o in outcomes), 3),
-               "design_bound_s": DESIGN_BOUND_S, "test_bound_s": BOUND_S,
+               "documented_bound_s": documented_flush_bound(),
+               "worst_loop_lateness_at_a_kill_s": round(max(o.lateness_s for o in outcomes), 3),
+               "kills_losing_an_event_older_than_the_bare_bound": sum(o.oldest_excess_s > 0 for o in outcomes),
                "watchdog_safe_stops": len(outcomes)}
     print("crash-safety:", json.dumps(summary))
 

@@ -126,3 +126,32 @@ def test_a_closed_output_pipe_neither_stops_the_session_nor_tears_its_log(tmp_pa
     log = read_log(path)
     assert [e.data for e in log.events if e.topic == "/session" and e.data.get("kind") == "end"] == \
         [{"kind": "end", "outcome": "finished"}]
+
+
+def test_an_internal_error_exits_1_through_the_cli_with_a_crash_report_without_the_name(tmp_path: Path) -> None:
+    """README: exit code 1 for an internal error. The real command line in its own process, with a
+    bug planted in the robot backend (tests/_bug_run.py): exit 1, one line on stderr naming the
+    crash report and no traceback, the report without the child's name, the log closed with the
+    robot stopped and both screens black."""
+    import sys
+
+    done = subprocess.run([sys.executable, str(REPO / "tests" / "_bug_run.py"), "Quintessa", "run",
+                           str(SCENARIOS / "smoke.toml"), "--clock", "virtual", "--wizard", "simulated",
+                           "--robot", "fake", "--seed", "1", "--child-name", "Quintessa", "--log-dir", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr and "Quintessa" not in done.stderr + done.stdout
+    (report,) = tmp_path.glob("*.crash.txt")
+    assert f"nao-session: internal error (ZeroDivisionError); the robot was stopped safely; details in {report}" \
+        in done.stderr
+    text = report.read_text()
+    assert "Traceback" in text and "ZeroDivisionError: a bug while talking to [Name]" in text
+    assert "Quintessa" not in text
+    (log_path,) = tmp_path.glob("*.mcap")
+    log = read_log(log_path)
+    assert not log.damaged and "Quintessa" not in str(log.events)
+    assert [s["kind"] for s in log.topic("/session")][-2:] == ["error", "end"]
+    assert log.topic("/session")[-1] == {"kind": "end", "outcome": "error"}
+    assert [c["op"] for c in log.topic("/robot/command")][-1] == "stop"
+    assert [c["op"] for c in log.topic("/screen/command")][-2:] == ["black", "black"]
+    assert "(error," in done.stdout

@@ -105,6 +105,9 @@ DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
 }
 
 
+STOP_UNWIND_S = 1.0  # a stopped command that has not unwound by then is counted stopped anyway
+
+
 class FakeRobotCore:
     """The simulated robot itself, independent of transport and clock."""
 
@@ -192,19 +195,26 @@ class FakeRobotCore:
             self.state.moving.remove(op)
 
     async def safe_stop(self, *, watchdog: bool = False) -> None:
-        """Stop speech and motion; keep standing and stiff (never remove stiffness standing)."""
-        for task in list(self._running):
-            if task is not asyncio.current_task():
-                self._interrupted.add(task)
-                task.cancel()
+        """Stop speech and motion; keep standing and stiff (never remove stiffness standing).
+
+        The stop is counted once the stopped commands have ended: whoever sees the count (a
+        `state` request) finds the robot still, even on a loaded machine where a cancelled
+        command needs more than one loop turn to unwind."""
+        stopped = [task for task in self._running if task is not asyncio.current_task()]
+        for task in stopped:
+            self._interrupted.add(task)
+            task.cancel()
         self.state.speaking = None
         self.state.moving.clear()
         self.state.breathing = False
         self.state.leds = "off"
+        if stopped:
+            await asyncio.wait(stopped, timeout=STOP_UNWIND_S)
+        else:
+            await asyncio.sleep(0)
         self.state.safe_stops += 1
         if watchdog:
             self.state.watchdog_stops += 1
-        await asyncio.sleep(0)
 
     def inject(self, event: object) -> dict[str, Any]:
         """Add a perception event (word heard, head touched, sound located) to the robot's world.
