@@ -756,12 +756,11 @@ def test_sampled_profile_is_logged_and_shown_unless_blind(tmp_path: Path, clinic
 
 @pytest.mark.skipif(__import__("shutil").which("tmux") is None, reason="needs tmux")
 def test_operator_ends_a_robot_and_the_trainee_codes_with_keys_in_a_terminal(tmp_path: Path) -> None:
-    from conftest import REPO, wait_until
-    from test_wizard_console import Tmux
+    from conftest import wait_until
+    from test_wizard_console import Tmux, cli_in_terminal
 
     exit_file = tmp_path / "exit"
-    python = REPO / ".venv" / "bin" / "python"
-    command = (f"{python if python.exists() else 'python3'} -m runtime.cli.main run {SCENARIO} --wizard keyboard "
+    command = (f"{cli_in_terminal()} run {SCENARIO} --wizard keyboard "
                f"--profile RNA=1,RJA=2,LANG=0,PNT=3 --seed 1 --log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
     tmux = Tmux(command)
     try:

@@ -1,7 +1,10 @@
 """The wizard console in a real terminal: tmux runs it, send-keys presses the wizard's keys."""
 from __future__ import annotations
 
+import os
+import shlex
 import shutil
+import sys
 import subprocess
 import uuid
 from pathlib import Path
@@ -15,32 +18,45 @@ pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux
 
 
 class Tmux:
+    """A tmux server of its own (`-L`): a server already running on the machine (another user's,
+    another test run's) would start the command with *its* environment and folder, not ours."""
+
     def __init__(self, command: str) -> None:
         self.name = f"nao-{uuid.uuid4().hex[:8]}"
-        subprocess.run(["tmux", "new-session", "-d", "-s", self.name, "-x", "160", "-y", "45", command],
-                       check=True, cwd=REPO)
+        subprocess.run([*self.tmux, "new-session", "-d", "-s", self.name, "-x", "160", "-y", "45", "-c", str(REPO),
+                        command], check=True, cwd=REPO)
+
+    @property
+    def tmux(self) -> list[str]:
+        return ["tmux", "-L", self.name]
 
     def screen(self) -> str:
-        done = subprocess.run(["tmux", "capture-pane", "-p", "-t", self.name], capture_output=True, text=True)
+        done = subprocess.run([*self.tmux, "capture-pane", "-p", "-t", self.name], capture_output=True, text=True)
         return done.stdout
 
     def press(self, *keys: str) -> None:
-        subprocess.run(["tmux", "send-keys", "-t", self.name, *keys], check=True)
+        subprocess.run([*self.tmux, "send-keys", "-t", self.name, *keys], check=True)
 
     def wait_for(self, text: str, timeout: float = 30.0) -> str:
         assert wait_until(lambda: text in self.screen(), timeout), f"{text!r} never shown:\n{self.screen()}"
         return self.screen()
 
     def kill(self) -> None:
-        subprocess.run(["tmux", "kill-session", "-t", self.name], capture_output=True)
+        subprocess.run([*self.tmux, "kill-server"], capture_output=True)
 
 
 def start_console(log_dir: Path, exit_file: Path, *extra: str) -> Tmux:
     """The smoke session with the keyboard wizard in a tmux terminal; its exit code goes to `exit_file`."""
-    python = Path(REPO / ".venv" / "bin" / "python")
-    python = python if python.exists() else Path(shutil.which("python3") or "python3")
-    return Tmux(f"{python} -m runtime.cli.main run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
+    return Tmux(f"{cli_in_terminal()} run {SCENARIOS / 'smoke.toml'} --wizard keyboard --seed 1 "
                 f"{' '.join(extra)} --log-dir {log_dir}; echo $? > {exit_file}; sleep 30")
+
+
+def cli_in_terminal() -> str:
+    """`nao-session` for a tmux command line: the interpreter and import path running the tests
+    (a worktree has no .venv of its own and a system python3 lacks the dependencies), passed
+    explicitly because tmux does not hand our environment on."""
+    env = f"env PYTHONPATH={shlex.quote(os.environ.get('PYTHONPATH', str(REPO)))} NO_COLOR=1"
+    return f"{env} {shlex.quote(sys.executable)} -m runtime.cli.main"
 
 
 def test_keyboard_wizard_in_a_terminal(tmp_path: Path) -> None:

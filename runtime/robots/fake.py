@@ -36,6 +36,7 @@ SPEECH_MIN_S = 0.4
 DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
+STOP_ANSWER_S = 2.0  # under the session's 3 s safe-stop bound (runtime.session.run.SAFE_STOP_TIMEOUT_S)
 WATCHDOG_S = 1.0
 
 if TYPE_CHECKING:
@@ -582,14 +583,21 @@ class ZmqFakeRobot:
             return await future
 
     async def safe_stop(self) -> dict[str, Any]:
-        """The stop command, waited for up to 1 s; says whether the robot confirmed it (never raises)."""
+        """The stop command, waited for up to STOP_ANSWER_S; says whether the robot confirmed it
+        (never raises). A dead or frozen robot is known sooner: the heartbeat declares the link
+        lost after LINK_TIMEOUT_S and that fails the wait. The longer bound is for a robot that
+        still answers heartbeats, on a loaded machine where a stop's answer can come after 1 s
+        (it was logged unconfirmed although the robot had stopped)."""
         if not getattr(self, "_sock", None):
             return {"status": "unconfirmed", "reason": f"not connected to the fake robot at {self.address}"}
         try:
-            async with asyncio.timeout(1.0):
+            async with asyncio.timeout(STOP_ANSWER_S):
                 await self.execute("stop", {})
         except TimeoutError:
-            return {"status": "unconfirmed", "reason": f"no answer from the fake robot at {self.address} within 1 s"}
+            return {
+                "status": "unconfirmed",
+                "reason": f"no answer from the fake robot at {self.address} within {STOP_ANSWER_S:g} s",
+            }
         except Exception as exc:  # RobotLinkError: the link is down or dropped while waiting
             return {"status": "unconfirmed", "reason": str(exc)}
         return {"status": "done"}

@@ -777,7 +777,9 @@ class NaoqiRobot:
             ("ALLeds", "reset", "AllLeds"),
         ]
         results = await asyncio.gather(*(self._stop_call(link, call) for call in stops))
-        failures = [r for r in results if r]
+        failures = list(dict.fromkeys(r for r in results if r))  # each reason once, in order
+        if failures and not link.alive:  # the link went down while stopping: that is the reason
+            return {"status": "unconfirmed", "reason": f"link to the NAO at {self.address} is down"}
         if failures:
             return {"status": "unconfirmed", "reason": "; ".join(failures)}
         return {"status": "done"}

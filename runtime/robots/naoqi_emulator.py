@@ -168,6 +168,123 @@ def _max_time(times: Any) -> float:
     return max(values)
 
 
+# --- NAOqi 2.8's signatures --------------------------------------------------------------------------
+# Every emulated NAOqi method with the overloads NAOqi 2.8 accepts, in libqi's signature letters:
+# s str, f float (an int converts, as libqi does), i int, b bool, [s] list of str, m dynamic
+# (NAOqi's AL::ALValue parameters: names as a str or a list, angles as a float, a list or a list of
+# lists). From the NAOqi 2.8 API reference (doc.aldebaran.com/2-8/naoqi/…: ALTextToSpeech,
+# ALAnimatedSpeech, ALMotion, ALRobotPosture, ALLeds, ALAutonomousLife, ALMemory,
+# ALSpeechRecognition, ALSoundLocalization) and the proxies generated from NAOqi's metaobjects
+# (docs/naoqi.md has the table with the arguments' names). A call that matches none fails with
+# libqi's "Arguments types did not match" RuntimeError, as on the robot. `ping` is every module's.
+NAOQI_SIGNATURES: dict[str, dict[str, tuple[str, ...]]] = {
+    "ALTextToSpeech": {
+        "say": ("s", "ss"),
+        "stopAll": ("",),
+        "setLanguage": ("s",),
+        "getLanguage": ("",),
+        "getAvailableLanguages": ("",),
+        "setVolume": ("f",),
+        "setParameter": ("sf",),
+    },
+    "ALAnimatedSpeech": {"say": ("s", "sm"), "setBodyLanguageModeFromStr": ("s",)},
+    "ALMotion": {
+        "wakeUp": ("",),
+        "rest": ("",),
+        "robotIsWakeUp": ("",),
+        "setStiffnesses": ("mm",),
+        "angleInterpolation": ("mmmb",),
+        "angleInterpolationWithSpeed": ("mmf",),
+        "setAngles": ("mmf",),
+        "getAngles": ("mb",),
+        "killTasksUsingResources": ("[s]",),
+        "killAll": ("",),
+        "stopMove": ("",),
+        "setBreathEnabled": ("sb",),
+        "getBreathEnabled": ("s",),
+        "setBreathConfig": ("m",),
+        "getBreathConfig": ("",),
+    },
+    "ALRobotPosture": {"goToPosture": ("sf",), "getPosture": ("",), "getPostureList": ("",), "stopMove": ("",)},
+    "ALLeds": {
+        "fadeRGB": ("sif", "ssf", "sffff"),
+        "fadeListRGB": ("smm",),
+        "fade": ("sff",),
+        "reset": ("s",),
+        "on": ("s",),
+        "off": ("s",),
+        "listGroups": ("",),
+    },
+    "ALAutonomousLife": {
+        "setState": ("s",),
+        "getState": ("",),
+        "setAutonomousAbilityEnabled": ("sb",),
+        "stopAll": ("",),
+    },
+    "ALMemory": {
+        "subscriber": ("s",),
+        "raiseEvent": ("sm",),
+        "insertData": ("sm",),
+        "getData": ("s",),
+        "declareEvent": ("s",),
+    },
+    "ALSpeechRecognition": {
+        "pause": ("b",),
+        "setLanguage": ("s",),
+        "setVocabulary": ("[s]b",),
+        "setAudioExpression": ("b",),
+        "setVisualExpression": ("b",),
+        "setParameter": ("sf",),
+        "subscribe": ("s",),
+        "unsubscribe": ("s",),
+    },
+    "ALSoundLocalization": {"setParameter": ("sf",), "subscribe": ("s",), "unsubscribe": ("s",)},
+}
+_SIGNATURE_PART = re.compile(r"\[s\]|[sfibm]")
+
+
+def _fits(letter: str, value: Any) -> bool:
+    if letter == "m":
+        return True
+    if letter == "[s]":
+        return isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
+    if letter == "s":
+        return isinstance(value, str)
+    if letter == "b":
+        return isinstance(value, bool | int)
+    if letter == "i":
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, int | float) and not isinstance(value, bool)  # "f"
+
+
+def signature_matches(signature: str, args: tuple[Any, ...] | list[Any]) -> bool:
+    letters = _SIGNATURE_PART.findall(signature)
+    return len(letters) == len(args) and all(_fits(letter, arg) for letter, arg in zip(letters, args, strict=True))
+
+
+def check_naoqi_call(service: str, method: str, args: tuple[Any, ...]) -> None:
+    """Raise as NAOqi would when no overload of `service.method` takes `args`."""
+    overloads = NAOQI_SIGNATURES[service][method]
+    if any(signature_matches(signature, args) for signature in overloads):
+        return
+    candidates = "".join(f"\n  {method}::({signature})" for signature in overloads)
+    given = ", ".join(type(arg).__name__ for arg in args)
+    raise RuntimeError(f"Arguments types did not match for {method}({given}):\n  Candidate(s):{candidates}")
+
+
+def _checked(service: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """`fn` with its arguments checked against NAOqi's signatures first (variadic for libqi, like
+    `recorded`, so that a wrong count reaches the check instead of Python's TypeError)."""
+
+    def wrapper(self: _Service, *args: Any) -> Any:
+        check_naoqi_call(service, fn.__name__, args)
+        return fn(self, *args)
+
+    wrapper.__name__ = fn.__name__
+    wrapper.__doc__ = fn.__doc__
+    return wrapper
+
+
 # --- the robot's state and the services ------------------------------------------------------------
 
 
@@ -239,6 +356,11 @@ def recorded(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 class _Service:
     service_name = ""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for method in NAOQI_SIGNATURES.get(cls.service_name, {}):
+            setattr(cls, method, _checked(cls.service_name, cls.__dict__[method]))
 
     def __init__(self, nao: EmulatedNao) -> None:
         self.nao = nao
