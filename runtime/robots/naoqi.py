@@ -778,7 +778,7 @@ class NaoqiRobot:
         ]
         results = await asyncio.gather(*(self._stop_call(link, call) for call in stops))
         failures = list(dict.fromkeys(r for r in results if r))  # each reason once, in order
-        if failures and not link.alive:  # the link went down while stopping: that is the reason
+        if failures and _went_down(link):  # the link went down while stopping: that is the reason
             return {"status": "unconfirmed", "reason": f"link to the NAO at {self.address} is down"}
         if failures:
             return {"status": "unconfirmed", "reason": "; ".join(failures)}
@@ -824,6 +824,12 @@ class NaoqiRobot:
 def _expire(future: asyncio.Future[Any], timeout: float) -> None:
     if not future.done():
         future.set_exception(TimeoutError(f"no answer within {timeout:.1f} s"))
+
+
+def _went_down(link: _Link) -> bool:
+    """Whether the link is down now (a function: mypy would keep an earlier check's narrowing
+    across the awaits in between)."""
+    return not link.alive
 
 
 def _first_line(exc: BaseException) -> str:
