@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from runtime.core import bus as bus_module  # noqa: E402
 from runtime.cli.main import main  # noqa: E402
 from runtime.core.events import Event  # noqa: E402
+from runtime.log import writer as writer_module  # noqa: E402
 
 
 LAG_PERIOD_S = 0.02
@@ -50,6 +51,14 @@ class Witness:
 
 def install(path: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    flush = writer_module.McapRecorder.flush
+
+    def witnessed_flush(self: writer_module.McapRecorder) -> None:
+        """Each flush as `flush WALL -` once its bytes are in the file: when events reached the disk."""
+        flush(self)
+        os.write(fd, f"flush {time.time():.6f} -\n".encode())
+
+    writer_module.McapRecorder.flush = witnessed_flush  # type: ignore[method-assign]
     original = bus_module.EventBus.__init__
 
     def init(self: bus_module.EventBus, *args: object, **kwargs: object) -> None:

@@ -27,3 +27,19 @@ def test_the_rule_sees_a_wait_for_call(tmp_path: Path) -> None:
     sample = tmp_path / "sample.py"
     sample.write_text("import asyncio\nasync def f(x):\n    return await asyncio.wait_for(x, 1)\n")
     assert _calls_to_wait_for(sample) == [3]
+
+
+def test_every_test_named_for_a_promise_exists() -> None:
+    """docs/CONVENTIONS.md's claim → test table names real tests (a renamed test must be renamed there)."""
+    import re
+
+    text = (REPO / "docs" / "CONVENTIONS.md").read_text(encoding="utf-8")
+    table = text.split("## Promises and the tests that hold them", 1)[1]
+    named = re.findall(r"`(test_\w+\.py)::(test_\w+)`", table)
+    assert len(named) > 40
+    missing = []
+    for file, test in named:
+        source = (REPO / "tests" / file).read_text(encoding="utf-8")
+        if not re.search(rf"^(async )?def {test}\(", source, re.M):
+            missing.append(f"{file}::{test}")
+    assert missing == [], "named in docs/CONVENTIONS.md but not found: " + ", ".join(missing)

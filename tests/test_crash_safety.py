@@ -12,6 +12,7 @@ actually lost and counts those older than the bound.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import random
 import signal
@@ -49,35 +50,61 @@ class KillOutcome:
     lost: int
     oldest_lost_age_s: float
     lost_older_than_bound: int     # lost events older than the documented bound + the measured lateness
+    late_to_disk: int              # flushed events that reached the file later than that
+    slowest_to_disk_s: float
     oldest_excess_s: float         # the most any lost event exceeded the bare documented bound by
     lateness_s: float              # the event loop's lateness near the kill
     watchdog_stops_before: int
     state: dict
 
 
-def read_witness(path: Path) -> tuple[list[Witnessed], list[tuple[float, float]]]:
-    """The witnessed events, and the lateness probe's (wall, late) wake-ups."""
-    rows, lags = [], []
+@dataclass
+class WitnessRecord:
+    events: list[Witnessed]
+    lags: list[tuple[float, float]]  # the lateness probe's (wall, late) wake-ups, in time order
+    flushes: list[float]             # when the recorder's flushes had put their bytes in the file
+
+    def lateness_between(self, start: float, end: float) -> float:
+        """How late the event loop ran from `start` to `end`: the worst wake-up of the probe in
+        that span, and a stall still going on at `end` (the probe overdue since its last wake-up)."""
+        walls = [wall for wall, _ in self.lags]
+        lo, hi = bisect.bisect_left(walls, start), bisect.bisect_right(walls, end)
+        woke = [late for _, late in self.lags[lo:hi]]
+        last = walls[hi - 1] if hi else start
+        return max([0.0, end - last - LAG_PERIOD_S, *woke])
+
+
+def read_witness(path: Path) -> WitnessRecord:
+    record = WitnessRecord([], [], [])
     for line in path.read_text().splitlines():
         parts = line.split(" ")
         if len(parts) != 3 or not parts[2]:  # the very last line may be torn by the kill
             continue
         try:
             if parts[0] == "lag":
-                lags.append((float(parts[1]), float(parts[2])))
+                record.lags.append((float(parts[1]), float(parts[2])))
+            elif parts[0] == "flush":
+                record.flushes.append(float(parts[1]))
             else:
-                rows.append(Witnessed(int(parts[0]), float(parts[1]), parts[2]))
+                record.events.append(Witnessed(int(parts[0]), float(parts[1]), parts[2]))
         except ValueError:  # torn inside a number
             continue
-    return rows, lags
+    return record
 
 
-def lateness_between(lags: list[tuple[float, float]], start: float, kill_wall: float) -> float:
-    """How late the event loop ran from `start` to the kill: the worst wake-up of the probe in
-    that span, and a stall still going on at the kill (the probe overdue since its last wake-up)."""
-    woke = [late for wall, late in lags if start <= wall <= kill_wall]
-    last = max((wall for wall, _ in lags if wall <= kill_wall), default=start)
-    return max([0.0, kill_wall - last - LAG_PERIOD_S, *woke])
+def late_to_disk(record: WitnessRecord, bound: float) -> tuple[int, float]:
+    """Events that reached the file (a later flush) more than `bound` plus the loop's lateness
+    after being published, and the longest publish-to-disk delay seen."""
+    late, worst = 0, 0.0
+    for event in record.events:
+        i = bisect.bisect_left(record.flushes, event.wall)
+        if i == len(record.flushes):
+            continue  # never flushed: lost at the kill, judged by the lost-events rule
+        delay = record.flushes[i] - event.wall
+        worst = max(worst, delay)
+        if delay > bound + record.lateness_between(event.wall, record.flushes[i]):
+            late += 1
+    return late, worst
 
 
 def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, seed: int) -> KillOutcome:
@@ -112,17 +139,18 @@ def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, see
     assert done.returncode == 0, done.stderr
     assert "was damaged" in done.stdout
 
-    published, lags = read_witness(witness)
+    record = read_witness(witness)
+    published = record.events
     recovered = check_recovered_log(fixed, published)
     lost = published[len(recovered):]
     bound = documented_flush_bound()
     ages = [kill_wall - w.wall for w in lost]
     # Each lost event's allowance: the documented bound plus the loop's lateness since it was published.
-    late = [lateness_between(lags, w.wall, kill_wall) for w in lost]
-    over = sum(1 for age, lateness in zip(ages, late, strict=True) if age > bound + lateness)
-    return KillOutcome(delay_s, len(published), len(recovered), len(lost), max(ages, default=0.0), over,
+    over = sum(1 for w, age in zip(lost, ages, strict=True) if age > bound + record.lateness_between(w.wall, kill_wall))
+    late, slowest = late_to_disk(record, bound)
+    return KillOutcome(delay_s, len(published), len(recovered), len(lost), max(ages, default=0.0), over, late, slowest,
                        max((age - bound for age in ages), default=0.0),
-                       lateness_between(lags, kill_wall - bound, kill_wall), before, state)
+                       record.lateness_between(kill_wall - bound, kill_wall), before, state)
 
 
 def check_recovered_log(fixed: Path, published: list[Witnessed]) -> list[int]:
@@ -166,6 +194,7 @@ def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: P
     assert len(outcomes) == KILLS
     for o in outcomes:
         assert o.lost_older_than_bound == 0, o
+        assert o.late_to_disk == 0, o  # every event that was flushed, flushed within the bound
         assert o.state["still_and_silent"], o.state
         assert o.state["state"]["speaking"] is None and o.state["state"]["moving"] == []
         assert o.state["state"]["posture"] == "Stand" and o.state["state"]["stiff"], "never limp while standing"
@@ -174,6 +203,8 @@ def test_kill_9_at_random_moments_loses_nothing_older_than_the_bound(tmp_path: P
                "events_recovered": sum(o.recovered for o in outcomes),
                "events_lost_total": sum(o.lost for o in outcomes),
                "events_lost_older_than_bound": sum(o.lost_older_than_bound for o in outcomes),
+               "events_on_disk_later_than_bound": sum(o.late_to_disk for o in outcomes),
+               "slowest_to_disk_s": round(max(o.slowest_to_disk_s for o in outcomes), 3),
                "oldest_lost_age_s": round(max(o.oldest_lost_age_s for o in outcomes), 3),
                "documented_bound_s": documented_flush_bound(),
                "worst_loop_lateness_at_a_kill_s": round(max(o.lateness_s for o in outcomes), 3),

@@ -337,7 +337,12 @@ def test_a_killed_session_leaves_a_readable_rrd_and_no_view_process(tmp_path: Pa
     assert texts and texts[0].startswith("start")
     trials = read_log(next(tmp_path.glob("*.mcap"))).topic(TASK_TRIAL)
     got = set(timed(rows, "/tasks/JATT/trial", "Scalars:scalars"))
-    assert got <= {(_rerun_ns(t["t_start"]), float(t["level"])) for t in trials if t["task"] == "JATT"}
+    logged = {(_rerun_ns(t["t_start"]), float(t["level"])) for t in trials if t["task"] == "JATT"}
+    # Not vacuous: the session was killed only after a trial was in the log and the feeder had a
+    # second to pass it on, so the live recording has at least that trial (an empty set would
+    # pass a bare subset check).
+    assert logged and got, (logged, got)
+    assert got <= logged
 
 
 def _trials_written(folder: Path) -> bool:

@@ -12,9 +12,8 @@ import pytest
 from conftest import SCENARIOS, nao_session
 from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
-from runtime.provider.modes import therapy_plan
 from runtime.core.events import NO_SUCCESS
-from runtime.provider.assessment import estimate_feature
+from test_references import THERAPY_BY_HAND, reference_eq_2_1  # written from the thesis, not from our code
 from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
@@ -91,8 +90,8 @@ def test_profile_is_eq_2_1_of_the_assessment_samples(session: tuple[SessionResul
         if inst["phase"] == "assessment":
             samples[inst["task"]].append(inst["success_level"] or NO_SUCCESS)
     assert profile["samples"] == {"RJA": samples["JATT"], "RNA": samples["NAME"]}
-    assert profile["RJA"] == estimate_feature(samples["JATT"])
-    assert profile["RNA"] == estimate_feature(samples["NAME"])
+    assert profile["RJA"] == reference_eq_2_1(samples["JATT"])
+    assert profile["RNA"] == reference_eq_2_1(samples["NAME"])
 
 
 def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[SessionResult, LogContents]) -> None:
@@ -104,7 +103,7 @@ def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[
     for inst in main:
         feature = profile["RJA"] if inst["task"] == "JATT" else profile["RNA"]
         if inst["mode"] == "therapy":
-            assert inst["plan"] == therapy_plan(feature, 4)
+            assert inst["plan"] == THERAPY_BY_HAND[feature]
         assert all(1 <= level <= 4 for level in inst["plan"])
 
 

@@ -425,16 +425,26 @@ class FakeRobotServer:
                 await self._send(ident, {"type": "event", "event": event})
 
     async def _watchdog(self) -> None:
+        import zmq
+
         while True:
             await asyncio.sleep(self.watchdog_s / 4)
-            if self._armed and time.monotonic() - self._last_heartbeat > self.watchdog_s:
-                self._armed = False
-                await self.core.safe_stop(watchdog=True)
-                print(
-                    "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            silent = time.monotonic() - self._last_heartbeat
+            if not self._armed or silent <= self.watchdog_s:
+                continue
+            # Messages already received and not yet read (this process was starved on a loaded
+            # machine) may hold the heartbeat, and the commands sent before it: read them first,
+            # or a command read after the stop would move the robot again. A flood cannot hold
+            # the watchdog off for more than one more period.
+            if int(self._sock.get(zmq.EVENTS)) & zmq.POLLIN and silent <= 2 * self.watchdog_s:
+                continue
+            self._armed = False
+            await self.core.safe_stop(watchdog=True)
+            print(
+                "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 # --- ZeroMQ client backend ----------------------------------------------------------------------
