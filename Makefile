@@ -48,7 +48,7 @@ MUTATE ?= 'runtime.provider.assessment.*' 'runtime.provider.modes.*' 'runtime.pr
 	'runtime.robots.port.x_stop_outcome__*' 'runtime.robots.port.x_unconfirmed__*'
 
 mutate: $(STAMP)
-	$(BIN)/mutmut run --max-children $${MUTATE_JOBS:-2} $(MUTATE)
+	NAO_SESSION_MUTATING=1 $(BIN)/mutmut run --max-children $${MUTATE_JOBS:-2} $(MUTATE)
 	$(BIN)/mutmut results
 
 clean:

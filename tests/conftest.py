@@ -173,3 +173,11 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  
 def pytest_make_collect_report(collector: pytest.Collector):  # type: ignore[no-untyped-def]
     outcome = yield
     _fail_a_tool_skip(outcome.get_result())
+
+
+def shared_scope(fixture_name: str, config: pytest.Config) -> str:
+    """Scope of a fixture that several tests read (a whole session's log): the module's, except
+    under `make mutate`. mutmut runs, for each mutant, only the tests that called the mutated
+    function in its first (stats) run; with a module fixture only the first test using it makes
+    those calls, so the others would never be run against the mutant."""
+    return "function" if os.environ.get("NAO_SESSION_MUTATING") else "module"

@@ -165,3 +165,18 @@ def test_events_get_their_topics_channels(tmp_path: Path, clock: HandClock) -> N
     log = read_log(rec.path)
     assert log.topic("/phase") == [{"phase": "greeting"}, {"phase": "assessment"}]
     assert log.topic("/session") == [{"kind": "start"}]
+
+
+def test_exactly_the_interval_after_a_flush_counts_as_waited_long_enough(tmp_path: Path, clock: HandClock) -> None:
+    """"0.25 s or more since the last flush" (docs/safety.md): at exactly 0.25 s the event, or the
+    session's tick, writes the chunk (times here are exact in binary floating point)."""
+    rec = McapRecorder(tmp_path / "f.mcap", metadata={"session_id": "x"})  # flushed at 5000.0
+    rec.on_event(event(1, 0.0))
+    assert on_disk(rec.path) == []
+    clock.now = 5000.25
+    rec.tick()
+    assert on_disk(rec.path) == [1]
+    clock.now = 5000.5
+    rec.on_event(event(2, 0.5))  # 0.25 s after that flush: out at once
+    assert on_disk(rec.path) == [1, 2]
+    rec.close()

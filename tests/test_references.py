@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, shared_scope
 from runtime.log.reader import LogContents, read_log
 from runtime.provider.assessment import estimate_feature
 from runtime.provider.counterbalance import assessment_screens, main_screens
@@ -184,7 +184,7 @@ def test_each_participant_sees_both_screens_first_and_both_modes_first(tmp_path:
 
 
 # --- the session's log against the references --------------------------------------------------
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=shared_scope)
 def logs(tmp_path_factory: pytest.TempPathFactory) -> list[LogContents]:
     """Children of several profiles (a never-responding one times out at every level)."""
     profiles = [{"JATT": 2, "NAME": 3}, {"JATT": 5, "NAME": 5}, {"JATT": 1, "NAME": 4}, {"JATT": 3, "NAME": 1}]

@@ -9,7 +9,7 @@ from typing import Any
 import jsonschema
 import pytest
 
-from conftest import SCENARIOS, nao_session
+from conftest import SCENARIOS, shared_scope, nao_session
 from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
 from runtime.core.events import NO_SUCCESS
@@ -32,7 +32,7 @@ def simulate(tmp_path: Path, scenario: str = "storytelling.toml", **kw: Any) -> 
     return result, read_log(result.log_path)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=shared_scope)
 def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[SessionResult, LogContents]:
     return simulate(tmp_path_factory.mktemp("logs"), sim_child={"JATT": 2, "NAME": 3}, participant=3)
 

@@ -134,6 +134,7 @@ def test_pause_aborts_the_trial_and_resume_reruns_it(tmp_path: Path) -> None:
     assert first_instance(log, "JATT")["executed"] == [1, 2, 3, 4]
     kinds = [s["kind"] for s in log.topic("/session")]
     assert kinds.count("pause") == 1 and kinds.count("resume") == 1
+    assert [s for s in log.topic("/session") if s["kind"] == "pause"] == [{"kind": "pause", "reason": "wizard"}]
     ignored = [w for w in log.topic("/wizard") if w["action"] == "success"]
     assert ignored[0]["accepted"] is False and ignored[0]["reason"] == "session is paused"
     assert_confirmed_stop_in_every_pause(log)
@@ -162,6 +163,11 @@ def test_skip_ends_the_instance(tmp_path: Path) -> None:
     _, log, _ = run(tmp_path, wizard)
     inst = first_instance(log, "NAME")
     assert inst.get("skipped") is True and inst["executed"] == [1]
+    # A skipped assessment instance gives no sample for eq. 2.1 (§2.1.4 counts what was observed).
+    (profile,) = log.topic("/profile")
+    finished = [i for i in log.topic("/task/instance") if i["phase"] == "assessment" and not i.get("skipped")]
+    assert len(profile["samples"]["RNA"]) == len([i for i in finished if i["task"] == "NAME"])
+    assert len(profile["samples"]["RJA"]) == len([i for i in finished if i["task"] == "JATT"]) >= 1
 
 
 def test_abort_needs_confirmation_and_stops_safely(tmp_path: Path) -> None:
