@@ -239,7 +239,8 @@ TABLE_2_1 = {
     ("NAME", 4): ({("look_at", "child"), ("say", "[Name], look over here!"), ("leds", "blink"),
                    ("wave", None)}, None),
 }
-NOT_AN_ELEMENT = {"breathing", "stop"}  # the idle motion is switched off for a task; stops are safety
+NOT_AN_ELEMENT = {"breathing", "stop"}
+SPEECH_SPEED = 90.0  # scenarios/storytelling.toml's speech speed, passed with every prompt  # the idle motion is switched off for a task; stops are safety
 
 
 def _element(data: dict[str, Any], screen: str) -> tuple[str, Any]:
@@ -269,6 +270,8 @@ def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogConten
                 assert clip["screen"] == trial["screen"], trial  # on the target screen only
                 assert clip["args"]["muted"] == (video == "muted"), trial
                 assert (clip["args"]["sound"] == "localised") == (video == "localised"), trial
+            says = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "say"]
+            assert [d["args"].get("speed") for d in says] == [SPEECH_SPEED], trial  # the scenario's voice
             if ("point", "X") in elements:  # the arm on the target's side (screens named from the robot)
                 (point,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "point"]
                 assert point["args"]["arm"] == trial["screen"], trial

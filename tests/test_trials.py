@@ -163,6 +163,10 @@ def test_skip_ends_the_instance(tmp_path: Path) -> None:
     _, log, _ = run(tmp_path, wizard)
     inst = first_instance(log, "NAME")
     assert inst.get("skipped") is True and inst["executed"] == [1]
+    # Every instance is logged once: the skip ends this one, not again the part's finished JATT.
+    keys = [(i["task"], i["phase"], i["index"]) for i in log.topic("/task/instance")]
+    assert len(keys) == len(set(keys)) and ("JATT", "assessment", 1) in keys
+    assert first_instance(log, "JATT").get("skipped") is None
     # A skipped assessment instance gives no sample for eq. 2.1 (§2.1.4 counts what was observed).
     (profile,) = log.topic("/profile")
     finished = [i for i in log.topic("/task/instance") if i["phase"] == "assessment" and not i.get("skipped")]
