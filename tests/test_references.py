@@ -250,6 +250,12 @@ def _element(data: dict[str, Any], screen: str) -> tuple[str, Any]:
     return data["op"], "X" if value == f"screen_{screen}" else value
 
 
+def _clip_of(log: LogContents, trial: dict[str, Any]) -> str:
+    (inst,) = [i for i in log.topic("/task/instance")
+               if (i["task"], i["phase"], i["index"]) == (trial["task"], trial["phase"], trial["index"])]
+    return str(load_scenario(SCENARIOS / "storytelling.toml").story.part(inst["part"]).clip)
+
+
 def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogContents]) -> None:
     """Exact sets, not subsets: an extra wave at JATT level 1 or a missing point fails."""
     checked = set()
@@ -270,6 +276,7 @@ def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogConten
                 assert clip["screen"] == trial["screen"], trial  # on the target screen only
                 assert clip["args"]["muted"] == (video == "muted"), trial
                 assert (clip["args"]["sound"] == "localised") == (video == "localised"), trial
+                assert clip["args"]["media"] == _clip_of(log, trial), trial  # the part's own video
             says = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "say"]
             assert [d["args"].get("speed") for d in says] == [SPEECH_SPEED], trial  # the scenario's voice
             if ("point", "X") in elements:  # the arm on the target's side (screens named from the robot)
