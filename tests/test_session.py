@@ -9,12 +9,11 @@ from typing import Any
 import jsonschema
 import pytest
 
-from conftest import SCENARIOS, nao_session
+from conftest import SCENARIOS, shared_scope, nao_session
 from runtime.session.run import execute
 from runtime.core.events import SCHEMAS
-from runtime.provider.modes import therapy_plan
 from runtime.core.events import NO_SUCCESS
-from runtime.provider.assessment import estimate_feature
+from test_references import THERAPY_BY_HAND, reference_eq_2_1  # written from the thesis, not from our code
 from runtime.log.reader import LogContents, read_log
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
@@ -33,7 +32,7 @@ def simulate(tmp_path: Path, scenario: str = "storytelling.toml", **kw: Any) -> 
     return result, read_log(result.log_path)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=shared_scope)
 def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[SessionResult, LogContents]:
     return simulate(tmp_path_factory.mktemp("logs"), sim_child={"JATT": 2, "NAME": 3}, participant=3)
 
@@ -93,8 +92,8 @@ def test_profile_is_eq_2_1_of_the_assessment_samples(session: tuple[SessionResul
             samples[inst["task"]].append(inst["success_level"] or NO_SUCCESS)
     assert profile["samples"] == {"RJA": samples["JATT"], "RNA": samples["NAME"]}
     assert with_imitation["samples"] == {**profile["samples"], "IMIT": with_imitation["samples"]["IMIT"]}
-    assert profile["RJA"] == estimate_feature(samples["JATT"])
-    assert profile["RNA"] == estimate_feature(samples["NAME"])
+    assert profile["RJA"] == reference_eq_2_1(samples["JATT"])
+    assert profile["RNA"] == reference_eq_2_1(samples["NAME"])
 
 
 def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[SessionResult, LogContents]) -> None:
@@ -106,7 +105,7 @@ def test_main_phase_modes_alternate_and_therapy_uses_the_profile(session: tuple[
     for inst in main:
         feature = profile["RJA"] if inst["task"] == "JATT" else profile["RNA"]
         if inst["mode"] == "therapy":
-            assert inst["plan"] == therapy_plan(feature, 4)
+            assert inst["plan"] == THERAPY_BY_HAND[feature]
         assert all(1 <= level <= 4 for level in inst["plan"])
 
 

@@ -36,6 +36,7 @@ SPEECH_MIN_S = 0.4
 DURATIONS_S = {"look_at": 0.4, "point": 1.6, "wave": 2.2, "gesture": 1.5, "posture": 2.0}
 HEARTBEAT_S = 0.25
 LINK_TIMEOUT_S = 1.0
+STOP_ANSWER_S = 2.0  # under the session's 3 s safe-stop bound (runtime.session.run.SAFE_STOP_TIMEOUT_S)
 WATCHDOG_S = 1.0
 MAX_MESSAGE_BYTES = 256 * 1024  # ZeroMQ drops a peer that sends more (the longest say is a few KB)
 NOT_CONTROLLER = "not the controlling client (send hello first)"
@@ -105,6 +106,9 @@ DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
     "snack_left": (20.0, 25.0),
     "snack_right": (-20.0, 25.0),
 }
+
+
+STOP_UNWIND_S = 1.0  # a stopped command that has not unwound by then is counted stopped anyway
 
 
 class FakeRobotCore:
@@ -194,19 +198,26 @@ class FakeRobotCore:
             self.state.moving.remove(op)
 
     async def safe_stop(self, *, watchdog: bool = False) -> None:
-        """Stop speech and motion; keep standing and stiff (never remove stiffness standing)."""
-        for task in list(self._running):
-            if task is not asyncio.current_task():
-                self._interrupted.add(task)
-                task.cancel()
+        """Stop speech and motion; keep standing and stiff (never remove stiffness standing).
+
+        The stop is counted once the stopped commands have ended: whoever sees the count (a
+        `state` request) finds the robot still, even on a loaded machine where a cancelled
+        command needs more than one loop turn to unwind."""
+        stopped = [task for task in self._running if task is not asyncio.current_task()]
+        for task in stopped:
+            self._interrupted.add(task)
+            task.cancel()
         self.state.speaking = None
         self.state.moving.clear()
         self.state.breathing = False
         self.state.leds = "off"
+        if stopped:
+            await asyncio.wait(stopped, timeout=STOP_UNWIND_S)
+        else:
+            await asyncio.sleep(0)
         self.state.safe_stops += 1
         if watchdog:
             self.state.watchdog_stops += 1
-        await asyncio.sleep(0)
 
     def inject(self, event: object) -> dict[str, Any]:
         """Add a perception event (word heard, head touched, sound located) to the robot's world.
@@ -438,16 +449,26 @@ class FakeRobotServer:
                 await self._send(ident, {"type": "event", "event": event})
 
     async def _watchdog(self) -> None:
+        import zmq
+
         while True:
             await asyncio.sleep(self.watchdog_s / 4)
-            if self._armed and time.monotonic() - self._last_heartbeat > self.watchdog_s:
-                self._armed = False
-                await self.core.safe_stop(watchdog=True)
-                print(
-                    "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            silent = time.monotonic() - self._last_heartbeat
+            if not self._armed or silent <= self.watchdog_s:
+                continue
+            # Messages already received and not yet read (this process was starved on a loaded
+            # machine) may hold the heartbeat, and the commands sent before it: read them first,
+            # or a command read after the stop would move the robot again. A flood cannot hold
+            # the watchdog off for more than one more period.
+            if int(self._sock.get(zmq.EVENTS)) & zmq.POLLIN and silent <= 2 * self.watchdog_s:
+                continue
+            self._armed = False
+            await self.core.safe_stop(watchdog=True)
+            print(
+                "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 # --- ZeroMQ client backend ----------------------------------------------------------------------
@@ -627,14 +648,21 @@ class ZmqFakeRobot:
             return await future
 
     async def safe_stop(self) -> dict[str, Any]:
-        """The stop command, waited for up to 1 s; says whether the robot confirmed it (never raises)."""
+        """The stop command, waited for up to STOP_ANSWER_S; says whether the robot confirmed it
+        (never raises). A dead or frozen robot is known sooner: the heartbeat declares the link
+        lost after LINK_TIMEOUT_S and that fails the wait. The longer bound is for a robot that
+        still answers heartbeats, on a loaded machine where a stop's answer can come after 1 s
+        (it was logged unconfirmed although the robot had stopped)."""
         if not getattr(self, "_sock", None):
             return {"status": "unconfirmed", "reason": f"not connected to the fake robot at {self.address}"}
         try:
-            async with asyncio.timeout(1.0):
+            async with asyncio.timeout(STOP_ANSWER_S):
                 await self.execute("stop", {})
         except TimeoutError:
-            return {"status": "unconfirmed", "reason": f"no answer from the fake robot at {self.address} within 1 s"}
+            return {
+                "status": "unconfirmed",
+                "reason": f"no answer from the fake robot at {self.address} within {STOP_ANSWER_S:g} s",
+            }
         except Exception as exc:  # RobotLinkError: the link is down or dropped while waiting
             return {"status": "unconfirmed", "reason": str(exc)}
         return {"status": "done"}
