@@ -374,6 +374,7 @@ def test_an_assessed_5_is_profile_4_for_fit_and_for_the_planner(explore_log: Log
 def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path: Path) -> None:
     """A real session on real pages: the left page cannot fetch the first clip, so the session
     names it and waits; a fresh left page loads it and the greeting begins only then."""
+    import os
     import subprocess
 
     from conftest import CLI, REPO, FakeRobotProcess, free_port
@@ -387,12 +388,14 @@ def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path
     story = load_scenario(SCENARIOS / "smoke.toml").story  # type: ignore[attr-defined]
     first = story.story.parts[0]
     port = free_port()
-    urls = {s: f"http://127.0.0.1:{port}/screen/{s}" for s in ("left", "right")}
+    token = "protocol-test-token"  # the session's screens token, known to the test through NAO_SCREENS_TOKEN
+    urls = {s: f"http://127.0.0.1:{port}/screen/{s}?token={token}" for s in ("left", "right")}
     robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
     proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--robot",
                              f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
                              "--log-dir", str(tmp_path), "--seed", "3"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "NAO_SCREENS_TOKEN": token})
     try:
         assert proc.stdout is not None
         lines = Lines(proc.stdout)
