@@ -28,6 +28,7 @@ from runtime.core.errors import UserError
 from runtime.core.events import TASK_INSTANCE, TRAINING
 
 if TYPE_CHECKING:
+    from runtime.analysis.agreement import Agreement
     from runtime.log.reader import LogContents
 
 
@@ -239,6 +240,25 @@ def _write_training_csv(metrics_csv: Path, logs: Sequence[LogContents]) -> None:
         )
 
 
+def _agreements(logs: Sequence[LogContents]) -> dict[str, dict[str, Agreement]]:
+    """Wizard–coder agreement (§2.4.1) per log that has coder taps, and over all of them ("all")."""
+    from runtime.analysis.agreement import agreement_report, combined, has_coder
+
+    per_log = {str(c.path): agreement_report(c.events) for c in logs if has_coder(c.events)}
+    if len(per_log) > 1:
+        per_log["all"] = {k: combined(r[k] for r in list(per_log.values())) for k in ("success", "imitation")}
+    return per_log
+
+
+def _agreement_lines(agreements: dict[str, dict[str, Agreement]]) -> list[str]:
+    lines: list[str] = []
+    for where, report in agreements.items():
+        lines += ["", f"wizard–coder agreement (§2.4.1), {'all logs' if where == 'all' else where}:"]
+        lines += report["success"].lines("success trial")
+        lines += report["imitation"].lines("imitation codes")
+    return lines
+
+
 def _report_command(args: argparse.Namespace) -> int:
     from runtime.log.inspection import read_logs
     from runtime.log.reader import printable
@@ -256,6 +276,9 @@ def _report_command(args: argparse.Namespace) -> int:
         training = _training_reports(logs)
         if training:
             document["training"] = training
+        agreements = _agreements(logs)
+        if agreements:
+            document["agreement"] = {w: {k: a.as_dict() for k, a in r.items()} for w, r in agreements.items()}
         print(json.dumps(document, indent=2))
         return 0
     if args.csv is not None:
@@ -265,7 +288,7 @@ def _report_command(args: argparse.Namespace) -> int:
         return 0
     print(f"{len(logs)} log(s), {table.instances} task instances")
     print("\n".join(format_table(rows)))
-    training_lines = _training_lines(logs)
+    training_lines = _training_lines(logs) + _agreement_lines(_agreements(logs))
     if training_lines:
         print("\n".join(printable(line) for line in training_lines))
     return 0

@@ -14,7 +14,8 @@ from runtime.core.events import TASKS
 from runtime.core.paths import make_private_folder
 
 if TYPE_CHECKING:
-    from runtime.session.contracts import SessionOptions
+    from runtime.screens.spec import ScreensSpec
+    from runtime.session.contracts import PanelSpec, SessionOptions, WizardKind
     from runtime.session.run import SessionResult
 
 DEMO_SCENARIO = Path("scenarios") / "storytelling.toml"
@@ -22,6 +23,7 @@ SIM_TASKS = TASKS
 DEFAULT_SIM_CHILD = "JATT=2,NAME=2"
 CHILD_NAME_MAX = 40  # characters: the robot says it in every NAME prompt
 DEMO_RERUN = "save=auto"
+PANELS_PORT = 8766  # the web panels' own server (without browser screens, which would serve them)
 
 
 def parse_sim_child(text: str) -> dict[str, int]:
@@ -80,9 +82,52 @@ def check_log_dir(path: Path) -> None:
         raise UserError(f"the log folder {path} is not a writable folder", where="--log-dir")
 
 
+def parse_panels(wizard: str, coder: str | None, screens: ScreensSpec) -> tuple[WizardKind, PanelSpec | None]:
+    """`--wizard` and `--coder` → the wizard kind and the web panels to serve (None: no page)."""
+    from runtime.screens.factory import parse_screens_address
+    from runtime.session.contracts import PanelSpec
+
+    text = wizard.strip()
+    kinds: dict[str, WizardKind] = {"keyboard": "keyboard", "simulated": "simulated"}
+    web = text.removeprefix("keyboard,")
+    if text in kinds:
+        kind, address = kinds[text], None
+    elif web == "web" or web.startswith("web:"):
+        kind, address = ("keyboard,web" if text.startswith("keyboard,") else "web"), web.removeprefix("web")
+    else:
+        raise UserError(
+            f"unknown wizard {wizard!r}: expected keyboard, simulated, web[:[HOST:]PORT] or keyboard,web[:[HOST:]PORT]",
+            where="--wizard",
+        )
+    if coder is not None and coder.strip() != "web":
+        raise UserError(f"unknown coder {coder!r}: expected web", where="--coder")
+    if address is None and coder is None:
+        return kind, None
+    host, port = parse_screens_address(f"web{address or ''}", prefix="web", where="--wizard", port=PANELS_PORT)
+    if address and screens.kind == "browser":
+        raise UserError(
+            f"the browser screens' server ({screens.host}:{screens.port}) serves the wizard's page too: "
+            "give --wizard web without an address",
+            where="--wizard",
+        )
+    return kind, PanelSpec(wizard=address is not None, coder=coder is not None, host=host, port=port)
+
+
 def _add_session_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="fake", help="fake | fake+tcp://HOST:PORT | naoqi://HOST[:PORT]")
-    p.add_argument("--wizard", choices=("keyboard", "simulated"), default="keyboard")
+    p.add_argument(
+        "--wizard",
+        default="keyboard",
+        metavar="KIND",
+        help="keyboard (default) | simulated | web[:[HOST:]PORT] (a touch page, default 127.0.0.1:8766 or the "
+        "browser screens' server) | keyboard,web[:…] (both)",
+    )
+    p.add_argument(
+        "--coder",
+        default=None,
+        metavar="web",
+        help="storytelling: a page for an independent coder, whose taps the report compares to the wizard's (§2.4.1)",
+    )
     p.add_argument(
         "--sim-child",
         default=None,
@@ -153,7 +198,8 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
             "only a fake robot over ZeroMQ (--robot fake+tcp://HOST:PORT) uses CURVE keys", where="--curve-keys"
         )
     screens = parse_screens(args.screens or "fake")
-    if args.clock == "virtual" and (args.wizard != "simulated" or not robot.in_process):
+    wizard, panels = parse_panels(args.wizard, args.coder, screens)
+    if args.clock == "virtual" and (wizard != "simulated" or panels is not None or not robot.in_process):
         raise UserError(
             "virtual time needs --wizard simulated and --robot fake (in-process): "
             "a person or an outside process cannot keep up with a clock that jumps",
@@ -167,8 +213,10 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
             f"{program.kind} scenarios use no screens (the robot alone plays the child): leave --screens out",
             where="--screens",
         )
-    if args.wizard == "keyboard" and not sys.stdin.isatty():
-        raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated)", where="--wizard")
+    if wizard in ("keyboard", "keyboard,web") and not sys.stdin.isatty():
+        raise UserError("the keyboard wizard needs a terminal (or use --wizard simulated or web)", where="--wizard")
+    if panels is not None and panels.coder and program.coder_grace_s() is None:
+        raise UserError(f"{program.kind} scenarios have no coder's page (the trainee codes there)", where="--coder")
     if args.profile is not None and not args.profile.strip():
         raise UserError(
             "is empty: give RNA=v,RJA=v,LANG=v,PNT=v, random, customisations or sampled:MODEL.json, "
@@ -181,7 +229,8 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
     return SessionOptions(
         program=program,
         robot=robot,
-        wizard=args.wizard,
+        wizard=wizard,
+        panels=panels,
         sim_child=parse_sim_child(args.sim_child or DEFAULT_SIM_CHILD),
         child_name=check_child_name(args.child_name),
         participant=args.participant,

@@ -23,6 +23,7 @@ TASK_PROGRESS = "/task/progress"  # trial started, action done, trial ended (dri
 PROFILE = "/profile"  # the assessed profile after assessment
 WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
+CODER = "/coder"  # the independent coder's taps (never drive the robot), attributed to a trial or imitation
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
 ROBOT_EVENT = "/robot/event"  # completion, perception, link state
 SCREEN_COMMAND = "/screen/command"
@@ -117,6 +118,21 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     WIZARD_PROMPT: _obj({"kind": _STR}),
     PROFILE: _obj({"RJA": {"type": "integer"}, "RNA": {"type": "integer"}, "samples": {"type": "object"}}),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
+    # attributed: running (the trial or imitation prompt of that moment), grace (one that ended at
+    # most the scenario's `[timing] coder_grace_s` before: `late_s` after its end), none (nothing to
+    # code then). A success names the task instance and trial; an imitation code names the part.
+    CODER: _obj(
+        {"action": {"enum": ["success", "imitation"]}, "attributed": {"enum": ["running", "grace", "none"]}},
+        value={"type": "integer", "minimum": 1, "maximum": 3},
+        task={"enum": list(TASKS)},
+        phase={"enum": ["assessment", "main"]},
+        index={"type": "integer", "minimum": 1},
+        trial={"type": "integer", "minimum": 1},
+        part=_STR,
+        imitation=_STR,
+        late_s=_NUM,
+        page=_STR,
+    ),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
     # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:
     # link down, no answer, cancelled first; `reason` says which) for a command `id`; touch | word |

@@ -80,6 +80,9 @@ class StorytellingProgram(LoadedScenario):
             f"  timeout {cfg.timing.trial_timeout_s} s, horizon {cfg.timing.horizon}",
         ]
 
+    def coder_grace_s(self) -> float:
+        return self.scenario.timing.coder_grace_s
+
     def check(self, options: KindOptions, robot: RobotSpec) -> None:
         if options.profile or options.perception_script:
             raise UserError(

@@ -40,6 +40,9 @@ class Timing(Strict):
     black_between_parts_s: float = Field(default=1.0, ge=0, le=10)
     ask_name_again_after_s: float = Field(default=6.0, gt=0, le=60)
     imitation_coding_window_s: float = Field(default=8.0, gt=0, le=120)
+    # The independent coder's tap just after a trial ended (the wizard's success ends it at once)
+    # still counts for that trial within this window (`--coder web`, docs/web-panels.md).
+    coder_grace_s: float = Field(default=1.5, ge=0, le=10)
     pause_between_lines_s: float = Field(default=0.4, ge=0, le=10)
     narration_lines: int | None = Field(default=None, ge=1, description="tell at most this many lines per part")
 

@@ -38,6 +38,9 @@ class ReceiverProgram(LoadedReceiverScenario):
     def curve_keys(self) -> CurveKeys | None:
         return None
 
+    def coder_grace_s(self) -> None:
+        return None  # the trainee's codings are the reversed tasks' second observer (training.py)
+
     def check(self, options: KindOptions, robot: RobotSpec) -> None:
         """`--profile` and `--perception-script` checked before the session starts (errors exit 2)."""
         profile, script = options.profile, options.perception_script

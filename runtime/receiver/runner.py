@@ -150,9 +150,9 @@ class _CodingInputs:
 
 def receiver_keymap() -> tuple[Key, ...]:
     return (
-        Key("e", "e", "end", "end this robot: the trainee codes what they saw"),
+        Key("e", "e", "end", "end this robot: the trainee codes what they saw", title="End robot"),
         *(Key(str(v), str(v), "code", f"coding: value {v}", v) for v in range(4)),
-        Key("backspace", "BACKSPACE", "undo", "coding: go back one feature"),
+        Key("backspace", "BACKSPACE", "undo", "coding: go back one feature", title="Back"),
         Key("p", "p", "pause", "pause (the robot stops and ignores actions)"),
         Key("r", "r", "resume", "resume"),
         Key("a", "a", "abort", "abort the session (then y to confirm, n to cancel)"),
@@ -202,7 +202,7 @@ class ReceiverRunner:
         self._last_activity = 0.0
         self._tasks: set[asyncio.Task[Any]] = set()
         self.bus.subscribe(self)
-        if self.options.console and self.options.wizard == "simulated":
+        if self.options.console and self.options.wizard in ("simulated", "web"):
             self.bus.subscribe(ReceiverConsole())
 
     # --- the session ----------------------------------------------------------------------------------

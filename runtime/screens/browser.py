@@ -60,6 +60,7 @@ import math
 import secrets
 import socket
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -246,6 +247,9 @@ class BrowserScreens:
         self._echo_n = 0
         self._instance = secrets.token_hex(8)  # a page that meets a new server drops its media cache
         self._replies: set[asyncio.Task[None]] = set()  # pongs being sent (held so they are not collected)
+        # More routes on this server, behind the same guard (the session's wizard and coder panels);
+        # each is called with the app before the server starts.
+        self.mounts: list[Callable[[web.Application], None]] = []
 
     # --- the port ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -258,6 +262,8 @@ class BrowserScreens:
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws/{screen}", self._websocket)
         app.router.add_get("/media/{path:.+}", self._media_file)
+        for mount in self.mounts:
+            mount(app)
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._runner.setup()
         sock = self._bind()

@@ -24,17 +24,18 @@ def parse_screens(text: str) -> ScreensSpec:
     return ScreensSpec("browser", spec, host=host, port=port)
 
 
-def parse_screens_address(spec: str) -> tuple[str, int]:
-    """`browser`, `browser:PORT` or `browser:HOST:PORT` → (host, port)."""
-    rest = spec.removeprefix("browser")
+def parse_screens_address(
+    spec: str, *, prefix: str = "browser", where: str = "--screens", port: int = DEFAULT_PORT
+) -> tuple[str, int]:
+    """`browser`, `browser:PORT` or `browser:HOST:PORT` → (host, port); also the web panels'
+    `web[:[HOST:]PORT]` (`prefix` "web", `where` "--wizard")."""
+    rest = spec.removeprefix(prefix)
     if rest and not rest.startswith(":"):
-        raise UserError(
-            f"unknown screens {spec!r}: expected browser, browser:PORT or browser:HOST:PORT", where="--screens"
-        )
-    host, _, port_text = rest[1:].rpartition(":") if rest else ("", "", str(DEFAULT_PORT))
+        raise UserError(f"unknown value {spec!r}: expected {prefix}, {prefix}:PORT or {prefix}:HOST:PORT", where=where)
+    host, _, port_text = rest[1:].rpartition(":") if rest else ("", "", str(port))
     host = host.strip("[]") or DEFAULT_HOST
     if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
-        raise UserError(f"bad port {port_text!r} in {spec!r}: expected a number 0-65535", where="--screens")
+        raise UserError(f"bad port {port_text!r} in {spec!r}: expected a number 0-65535", where=where)
     return host, int(port_text)
 
 

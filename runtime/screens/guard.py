@@ -24,7 +24,7 @@ import ipaddress
 import os
 import secrets
 import socket
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
@@ -49,6 +49,8 @@ class PageGuard:
         self.token = token or os.environ.get(TOKEN_ENV) or secrets.token_urlsafe(18)
         from_env = [n for n in os.environ.get(HOSTS_ENV, "").split(",") if n.strip()]
         self._names = {_plain(n) for n in (*allowed_names, *from_env)} | self._own_names()
+        # Told of every refusal (the path, never the query, and the reason): the session logs them.
+        self.on_refused: Callable[[str, str], None] | None = None
 
     def bound(self, port: int) -> None:
         self.port = port
@@ -116,6 +118,8 @@ class PageGuard:
         async def guard(request: web.Request, handler: Handler) -> web.StreamResponse:
             reason = self.refusal(request, public=request.path.startswith(public) if public else False)
             if reason is not None:
+                if self.on_refused is not None:
+                    self.on_refused(request.path, reason)
                 raise web.HTTPForbidden(text=reason)
             return await handler(request)
 

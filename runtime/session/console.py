@@ -104,6 +104,10 @@ class SessionStatus:
             return "—"
         return " ".join(f"[{lvl}]" if i + 1 == self.trial else str(lvl) for i, lvl in enumerate(self.plan))
 
+    def remaining_s(self) -> float | None:
+        """Seconds left before the running trial's timeout, None when no timeout is counting down."""
+        return None if self.deadline is None else max(0.0, self.deadline - self._now())
+
     def countdown(self) -> str:
         if self.deadline is None:
             return "acting…" if self.task and self.trial else "—"

@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # types only: loading a scenario (`validate`) must not start 
 
 ScenarioKind = Literal["storytelling", "receiver"]
 Outcome = Literal["finished", "aborted"]
-WizardKind = Literal["keyboard", "simulated"]
+WizardKind = Literal["keyboard", "simulated", "web", "keyboard,web"]
 ClockKind = Literal["real", "virtual"]
 
 
@@ -108,6 +108,11 @@ class Program(Protocol):
         """What `validate` prints about the scenario."""
         ...
 
+    def coder_grace_s(self) -> float | None:
+        """How long after a trial ended an independent coder's tap still counts for it (`--coder web`);
+        None for a kind without such coding."""
+        ...
+
     def check(self, options: KindOptions, robot: RobotSpec) -> None:
         """Refuse (UserError) the options this kind does not take or cannot honour, before anything starts."""
         ...
@@ -151,6 +156,17 @@ class ScenarioFile:
         return self.scenario.session.language
 
 
+@dataclass(frozen=True)
+class PanelSpec:
+    """The web panels a session serves (`--wizard web[:[HOST:]PORT]`, `--coder web`): on the browser
+    screens' server when those are on, else on a server of their own at `host:port`."""
+
+    wizard: bool
+    coder: bool
+    host: str = "127.0.0.1"
+    port: int = 8766
+
+
 @dataclass
 class SessionOptions:
     program: Program
@@ -165,6 +181,7 @@ class SessionOptions:
     log_child_name: bool = False
     record: bool = True
     screens: ScreensSpec = FAKE_SCREENS
+    panels: PanelSpec | None = None  # --wizard web / --coder web: the pages served for them
     rerun: str = "off"  # off | spawn | connect[=ADDR] | save=PATH
     console: bool = True
     curve_keys: str | None = None

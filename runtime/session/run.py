@@ -41,6 +41,7 @@ from runtime.session.console import LineConsole, SessionStatus
 from runtime.session.contracts import Runner, SessionOptions, SessionParts
 
 if TYPE_CHECKING:
+    from runtime.session.panels import WebPanels
     from runtime.viewer.live import RerunView
 
 T = TypeVar("T")
@@ -93,13 +94,14 @@ class _Session:
         self.facts = SessionFacts()
         self.bus.subscribe(self.facts)
         self.status = SessionStatus(self.clock.now)
-        if options.wizard != "simulated":  # only the keyboard wizard's console reads it
+        if options.wizard != "simulated" or options.panels is not None:  # the console's and the panels' status
             self.bus.subscribe(self.status)
         self.tasks: list[asyncio.Task[None]] = []
         self.recorder: McapRecorder | None = None
         self.done = asyncio.Event()
         self.rerun: RerunView | None = None
         self.pause: Callable[[str], None] | None = None  # the runner's, once it exists
+        self.panels: WebPanels | None = None  # --wizard web / --coder web
 
     def metadata(self, backend: str) -> dict[str, str]:
         scenario = self.options.program
@@ -219,10 +221,16 @@ async def run_session(options: SessionOptions) -> SessionResult:
         raise UserError(str(exc), where="--robot") from None
     try:
         screen_backend = make_screen_backend(options.screens, session.clock, options.program.screen_setup())
+        mount = _prepare_panels(session, screen_backend)
         await screen_backend.start()
         try:
+            await _serve_panels(session, screen_backend, mount)
             return await _run_connected(session, backend, screen_backend)
         finally:
+            if session.panels is not None:
+                with contextlib.suppress(Exception):
+                    async with asyncio.timeout(2.0):
+                        await session.panels.close()
             with contextlib.suppress(Exception):
                 async with asyncio.timeout(2.0):
                     await screen_backend.close()
@@ -230,6 +238,36 @@ async def run_session(options: SessionOptions) -> SessionResult:
         with contextlib.suppress(Exception):
             async with asyncio.timeout(2.0):
                 await backend.close()
+
+
+def _prepare_panels(session: _Session, screen_backend: ScreenBackend) -> bool:
+    """The web panels, if asked for; mounted on the browser screens' server when there is one (True)."""
+    from runtime.screens.browser import BrowserScreens
+
+    spec, program = session.options.panels, session.options.program
+    if spec is None:
+        return False
+    from runtime.session.panels import WebPanels
+
+    session.panels = WebPanels(spec, session.bus, session.status, program.title, program.coder_grace_s() or 0.0)
+    session.bus.subscribe(session.panels)
+    if isinstance(screen_backend, BrowserScreens):
+        screen_backend.mounts.append(session.panels.mount)
+        return True
+    return False
+
+
+async def _serve_panels(session: _Session, screen_backend: ScreenBackend, mounted: bool) -> None:
+    from runtime.screens.browser import BrowserScreens
+
+    panels = session.panels
+    if panels is None:
+        return
+    if mounted and isinstance(screen_backend, BrowserScreens):
+        panels.served_by(screen_backend.guard, screen_backend.host, screen_backend.port)
+    else:
+        await panels.start_own_server()
+    panels.announce()
 
 
 async def _run_connected(session: _Session, backend: RobotBackend, screen_backend: ScreenBackend) -> SessionResult:
@@ -324,8 +362,11 @@ def _start_listeners(
     session.pause = runner.request_pause
     session.spawn(_follow_robot(parts.robot, runner), "robot-link follower")
     session.spawn(_follow_screens(screen_backend, session), "screen-event follower")
+    if session.panels is not None:
+        session.panels.attach(runner)
     if options.wizard == "simulated":
         runner.attach_simulated_wizard(parts)
+    if options.wizard in ("simulated", "web"):  # no console on the terminal: a line per notable event
         if options.console:
             session.bus.subscribe(LineConsole())
     else:

@@ -31,6 +31,13 @@ class Key:
     action: str  # wizard action
     help: str
     value: int | None = None
+    title: str = ""  # the button's accessible name on the web panel; default from the action
+
+    @property
+    def name(self) -> str:
+        """What a screen reader and the web panel call this input ("Confirm abort", "Imitation 2")."""
+        base = self.title or self.action.replace("_", " ").capitalize()
+        return base if self.value is None else f"{base} {self.value}"
 
 
 def input_record(
