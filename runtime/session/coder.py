@@ -44,8 +44,10 @@ class CoderLog:
 
     @property
     def imitation_open(self) -> bool:
-        """Is an imitation prompt waiting for its code (the coder's page shows Imitation 1/2/3)?"""
-        return self.imitation is not None and self.imitation.ended_at is None
+        """Can an imitation code be given now: a prompt is waiting for its code, or ended within the
+        grace window (the coder's page shows Imitation 1/2/3 meanwhile)?"""
+        window = self.imitation
+        return window is not None and (window.ended_at is None or self._now() - window.ended_at <= self.grace_s)
 
     def on_event(self, event: Event) -> None:
         data = event.data
