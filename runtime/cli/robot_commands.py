@@ -34,6 +34,13 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         default=1.0,
         help="multiply every primitive's duration (0.25 = four times faster; for quick tests)",
     )
+    p.add_argument(
+        "--receipts",
+        type=Path,
+        default=None,
+        metavar="FILE.jsonl",
+        help="write a JSON line per command received, stamped with the monotonic clock (benchmarks)",
+    )
     p.set_defaults(handler=_fake_robot_command)
 
     p = sub.add_parser("naoqi-emulator", help="serve NAOqi-named services from a standalone libqi session (tests)")
@@ -69,7 +76,14 @@ def _fake_robot_command(args: argparse.Namespace) -> int:
         raise UserError("must be a positive number of seconds", where="--watchdog")
     if not 0 < args.time_scale <= 100:
         raise UserError(f"must be greater than 0 and at most 100, got {args.time_scale:g}", where="--time-scale")
-    return asyncio.run(serve(args.bind, args.watchdog, curve, args.time_scale))
+    if args.receipts is None:
+        return asyncio.run(serve(args.bind, args.watchdog, curve, args.time_scale))
+    try:
+        receipts = args.receipts.open("w", encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"cannot write the receipts: {exc.strerror or exc}", file=args.receipts) from None
+    with receipts:
+        return asyncio.run(serve(args.bind, args.watchdog, curve, args.time_scale, receipts))
 
 
 def _naoqi_emulator_command(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ import time
 import weakref
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 from runtime.core.errors import UserError
 from runtime.robots.perception import validate_perception
@@ -265,12 +265,21 @@ class FakeRobotServer:
     """Serves a `FakeRobotCore` on a ZeroMQ ROUTER socket (see docs/fake-robot-protocol.md)."""
 
     def __init__(
-        self, bind: str, *, watchdog_s: float = WATCHDOG_S, curve: CurveKeys | None = None, time_scale: float = 1.0
+        self,
+        bind: str,
+        *,
+        watchdog_s: float = WATCHDOG_S,
+        curve: CurveKeys | None = None,
+        time_scale: float = 1.0,
+        receipts: TextIO | None = None,
     ) -> None:
         import zmq
         import zmq.asyncio
 
         self.bind = bind
+        # `--receipts FILE`: a JSON line per command as it arrives, stamped with CLOCK_MONOTONIC (one
+        # clock for every process on Linux), so benchmarks time what the robot sees, not what was sent.
+        self.receipts = receipts
         self.core = FakeRobotCore(time_scale=time_scale)
         self.watchdog_s = watchdog_s
         self._ctx = zmq.asyncio.Context()
@@ -304,6 +313,8 @@ class FakeRobotServer:
                 if len(frames) != 2:
                     self.rejected += 1
                     continue
+                if self.receipts is not None:
+                    self._stamp(frames[1], time.monotonic())
                 await self._handle(frames[0], frames[1])
         finally:
             for task in (watchdog, forward, *self._tasks):
@@ -323,6 +334,20 @@ class FakeRobotServer:
             body = json.dumps({"type": "error", "error": "the answer could not be encoded"}).encode()
         with contextlib.suppress(zmq.ZMQError):
             await self._sock.send_multipart([ident, body])
+
+    def _stamp(self, body: bytes, received: float) -> None:
+        assert self.receipts is not None
+        with contextlib.suppress(ValueError, UnicodeDecodeError, RecursionError):
+            message = json.loads(body)
+            if isinstance(message, dict) and message.get("type") == "command":
+                receipt = {
+                    "id": message.get("id"),
+                    "op": str(message.get("op"))[:40],
+                    "monotonic": received,
+                    "wall": time.time(),  # to compare with a log's event.wall (benchmarks' breakdowns)
+                }
+                self.receipts.write(json.dumps(receipt) + "\n")
+                self.receipts.flush()
 
     async def _handle(self, ident: bytes, body: bytes) -> None:
         try:
@@ -662,9 +687,11 @@ class ZmqFakeRobot:
 # --- the fake robot as its own process (`nao-session fake-robot`) ---------------------------------
 
 
-async def serve(bind: str, watchdog_s: float, curve: CurveKeys | None, time_scale: float) -> int:
+async def serve(
+    bind: str, watchdog_s: float, curve: CurveKeys | None, time_scale: float, receipts: TextIO | None = None
+) -> int:
     """Serve the fake robot on `bind` until SIGINT/SIGTERM (or cancellation); returns the exit code."""
-    server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale)
+    server = FakeRobotServer(bind, watchdog_s=watchdog_s, curve=curve, time_scale=time_scale, receipts=receipts)
     loop = asyncio.get_running_loop()
     main = asyncio.current_task()
     assert main is not None  # a coroutine the loop runs is always in a task

@@ -20,6 +20,7 @@ Protocol (JSON text frames):
                   {"type": "end"}            the session ended
   page → session  {"type": "press", "action", "value"}      a wizard input (the controlling page only)
                   {"type": "tap", "action", "value"}        a coder's tap
+                  {"type": "echo", "n"}                     answered at once: a bare round trip (benchmarks)
 
 One controlling wizard page at a time: a second one is read-only and says so. A wizard page that
 is lost (tab closed, Wi-Fi gone: the WebSocket heartbeat notices within ~1.5 s) for more than
@@ -298,7 +299,9 @@ class WebPanels:
         kind, action, value = message.get("type"), message.get("action"), message.get("value")
         if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
             return
-        if kind == "press" and page.role != "coder":
+        if kind == "echo" and isinstance(message.get("n"), int):
+            self._send_soon(page, {"type": "echo", "n": message["n"]})
+        elif kind == "press" and page.role != "coder":
             self._press(page, action, value)
         elif kind == "tap" and page.role == "coder" and self.coder is not None:
             if action == "success" and value is None:

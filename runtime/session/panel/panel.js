@@ -110,6 +110,7 @@
       else if (m.type === "status") showStatus(m);
       else if (m.type === "role") setRole(m.role);
       else if (m.type === "end") { ended = true; setRole("ended"); }
+      else if (m.type === "echo" && echoes.has(m.n)) { echoes.get(m.n)(performance.now()); echoes.delete(m.n); }
       else if (m.type === "tapped") $("role").textContent = `coder: tap logged (${m.record.attributed})`;
     };
     ws.onclose = () => {
@@ -118,5 +119,14 @@
     };
   }
   window.panelState = () => ({ role, ended, imitationOpen });
+  // A bare WebSocket round trip to the session, in ms (benchmarks: the baseline of a tap's latency).
+  const echoes = new Map();
+  let echoN = 0;
+  window.panelEcho = () => new Promise((resolve) => {
+    const n = ++echoN;
+    const sent = performance.now();
+    echoes.set(n, (received) => resolve(received - sent));
+    ws.send(JSON.stringify({ type: "echo", n }));
+  });
   connect();
 })();
