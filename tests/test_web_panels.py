@@ -392,3 +392,37 @@ def test_the_wizard_page_closed_mid_trial_pauses_the_session(tmp_path: Path) -> 
     assert resumed_by.data["accepted"] and resumed_by.t <= resume.t and resume.t - pause.t > 0.5
     assert [e.data["action"] for e in inputs][-2:] == ["abort", "confirm_abort"]
     assert session_events[-1].data == {"kind": "end", "outcome": "aborted"}
+
+
+@browser_test
+def test_the_receiver_operator_gets_the_same_page_with_their_keys(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    port = free_port()
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "receiver_training.toml"), "--wizard", f"web:{port}",
+                             "--clock", "real", "--log-dir", str(tmp_path), "--seed", "2"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert proc.stderr is not None and "wizard page: http" in proc.stderr.readline()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{port}/wizard?token={TOKEN}")
+            for name in ("End robot", "Code 0", "Code 1", "Code 2", "Code 3", "Back", "Pause", "Resume", "Abort",
+                         "Confirm abort", "Cancel abort", "Mark"):
+                assert button(page, name).count() == 1, name
+            assert button(page, "Success").count() == 0
+            button(page, "Mark").click()
+            button(page, "Abort").click()
+            button(page, "Confirm abort").click()
+            out, err = proc.communicate(timeout=60)
+            browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out + err
+    log = read_log(next(tmp_path.glob("*.mcap")))
+    inputs = [e.data for e in log.events if e.topic == WIZARD]
+    assert [(d["action"], d["accepted"], d["source"]) for d in inputs][-3:] == [
+        ("mark", True, "web"), ("abort", True, "web"), ("confirm_abort", True, "web")]
