@@ -187,6 +187,9 @@ def test_virtual_clock_refused_for_a_person() -> None:
 
 def test_unknown_option_value() -> None:
     done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--wizard", "telepathic")
+    assert done.returncode == 2 and "--wizard: unknown wizard 'telepathic'" in done.stderr  # names the choices
+    assert "keyboard, simulated, web" in done.stderr and "Traceback" not in done.stderr
+    done = nao_session("run", str(SCENARIOS / "smoke.toml"), "--clock", "sundial")
     assert done.returncode == 2 and "invalid choice" in done.stderr and "Traceback" not in done.stderr
 
 
