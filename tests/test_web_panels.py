@@ -10,6 +10,8 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import shutil
+import sys
 import subprocess
 import time
 import urllib.error
@@ -426,3 +428,43 @@ def test_the_receiver_operator_gets_the_same_page_with_their_keys(tmp_path: Path
     inputs = [e.data for e in log.events if e.topic == WIZARD]
     assert [(d["action"], d["accepted"], d["source"]) for d in inputs][-3:] == [
         ("mark", True, "web"), ("abort", True, "web"), ("confirm_abort", True, "web")]
+
+
+@browser_test
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_keyboard_and_web_together(tmp_path: Path) -> None:
+    """`--wizard keyboard,web`: the console in a terminal (tmux) and the page take inputs alike; an
+    abort asked on the page is confirmed at the keyboard."""
+    from playwright.sync_api import sync_playwright
+
+    from tests.conftest import wait_until
+    from tests.test_wizard_console import Tmux
+
+    port = free_port()
+    exit_file = tmp_path / "exit"
+    tmux = Tmux(f"env NAO_SCREENS_TOKEN={TOKEN} PYTHONPATH={os.environ.get('PYTHONPATH', REPO)} {sys.executable} "
+                f"-m runtime.cli.main run {SCENARIOS / 'smoke.toml'} --wizard keyboard,web:{port} --seed 1 "
+                f"--log-dir {tmp_path}; echo $? > {exit_file}; sleep 30")
+    try:
+        tmux.wait_for("did the child answer its name?", 60)
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{port}/wizard?token={TOKEN}")
+            page.wait_for_function("window.panelState().role === 'control'")
+            button(page, "Child answered").click()
+            tmux.wait_for("wizard: child_answered")
+            tmux.press("m")
+            page.wait_for_function("document.getElementById('messages').textContent.includes('wizard: mark')")
+            button(page, "Abort").click()
+            tmux.wait_for("press the abort key again")
+            tmux.press("y")
+            assert wait_until(exit_file.exists, 30), tmux.screen()
+            browser.close()
+        assert exit_file.read_text().strip() == "0"
+    finally:
+        tmux.kill()
+    log = read_log(next(tmp_path.glob("*.mcap")))
+    inputs = [(d["action"], d["accepted"], d["source"]) for d in log.topic(WIZARD)]
+    assert inputs == [("child_answered", True, "web"), ("mark", True, "keyboard"), ("abort", True, "web"),
+                      ("confirm_abort", True, "keyboard")], inputs
