@@ -359,9 +359,12 @@ def test_the_wizard_page_closed_mid_trial_pauses_the_session(tmp_path: Path) -> 
 
     with session(tmp_path, panel_scenario(tmp_path)) as (proc, port):
         url = f"http://127.0.0.1:{port}/wizard?token={TOKEN}"
+        assert proc.stderr is not None  # with the web wizard alone, nothing starts before its page is there
+        assert proc.stderr.readline().strip() == f"nao-session: waiting for the wizard page: {url}"
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             wizard = browser.new_page()
+            opened = time.time()
             wizard.goto(url)
             started = time.monotonic()
             while "answer its name" not in text_of(wizard, "waiting") and time.monotonic() - started < 60:
@@ -394,6 +397,8 @@ def test_the_wizard_page_closed_mid_trial_pauses_the_session(tmp_path: Path) -> 
     assert resumed_by.data["accepted"] and resumed_by.t <= resume.t and resume.t - pause.t > 0.5
     assert [e.data["action"] for e in inputs][-2:] == ["abort", "confirm_abort"]
     assert session_events[-1].data == {"kind": "end", "outcome": "aborted"}
+    first_phase = next(e for e in log.events if e.topic == "/phase")
+    assert first_phase.wall >= opened, "the session started before the wizard's page was there"
 
 
 @browser_test

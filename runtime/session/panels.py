@@ -87,6 +87,7 @@ class WebPanels:
         self._runner: Runner | None = None
         self._keymap: tuple[Key, ...] = ()
         self._ready = asyncio.Event()
+        self._control_taken = asyncio.Event()
         self._pages: list[_PanelPage] = []
         self._controller: _PanelPage | None = None
         self._lost: asyncio.TimerHandle | None = None
@@ -134,6 +135,16 @@ class WebPanels:
         for panel, on in (("wizard", self.spec.wizard), ("coder", self.spec.coder)):
             if on:
                 print(f"nao-session: {panel} page: {self.url(panel)}", file=sys.stderr, flush=True)
+
+    async def wait_for_wizard(self, remind_s: float = 5.0) -> None:
+        """`--wizard web` alone: nobody can act before a wizard page controls, so the session waits
+        for one (reminding the operator of the URL every `remind_s`), as it waits for its screen pages."""
+        while self._controller is None:
+            print(f"nao-session: waiting for the wizard page: {self.url('wizard')}", file=sys.stderr, flush=True)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(remind_s):
+                    await self._control_taken.wait()
+            self._control_taken.clear()
 
     def attach(self, runner: Runner) -> None:
         """The runner exists: its keys become the wizard page's buttons, its inputs their target."""
@@ -257,6 +268,7 @@ class WebPanels:
         if self._controller is None or self._controller.page_id == page.page_id:  # free, or its own reload
             previous = self._controller
             self._controller = page
+            self._control_taken.set()
             if self._lost is not None:
                 self._lost.cancel()
                 self._lost = None

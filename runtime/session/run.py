@@ -299,6 +299,8 @@ async def _run_connected(session: _Session, backend: RobotBackend, screen_backen
         if options.on_start is not None:
             options.on_start(parts, runner)
         _start_listeners(session, parts, runner, backend, screen_backend)
+        if session.panels is not None and options.wizard == "web":
+            await session.panels.wait_for_wizard()
         outcome = await runner.run()
     except asyncio.CancelledError:
         outcome = "interrupted"
