@@ -473,3 +473,44 @@ def test_keyboard_and_web_together(tmp_path: Path) -> None:
     inputs = [(d["action"], d["accepted"], d["source"]) for d in log.topic(WIZARD)]
     assert inputs == [("child_answered", True, "web"), ("mark", True, "keyboard"), ("abort", True, "web"),
                       ("confirm_abort", True, "keyboard")], inputs
+
+
+@browser_test
+def test_the_panels_are_on_the_browser_screens_server_when_both_are_on(tmp_path: Path) -> None:
+    """One server, one token: the coder's page next to the screen pages; the simulated wizard drives."""
+    from playwright.sync_api import sync_playwright
+
+    from tests.test_browser_screens import VIEW
+
+    port = free_port()
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25").start()
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "smoke.toml"), "--wizard", "simulated", "--coder", "web",
+                             "--robot", f"fake+{robot.address}", "--clock", "real", "--screens", f"browser:{port}",
+                             "--log-dir", str(tmp_path), "--quiet", "--seed", "3"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert proc.stderr is not None
+        lines = [proc.stderr.readline() for _ in range(3)]
+        assert f"coder page: http://127.0.0.1:{port}/coder?token={TOKEN}" in lines[2], lines
+        assert refused_without_token(port, "/coder") == 403
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            for screen in ("left", "right"):
+                browser.new_page(viewport=VIEW).goto(f"http://127.0.0.1:{port}/screen/{screen}?token={TOKEN}")
+            coder = browser.new_page()
+            coder.goto(f"http://127.0.0.1:{port}/coder?token={TOKEN}")
+            coder.wait_for_function("document.getElementById('trial').textContent !== '—'", timeout=90_000)
+            button(coder, "Success").click()
+            out, err = proc.communicate(timeout=150)
+            browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        robot.stop()
+    assert proc.returncode == 0, out + err
+    log = read_log(next(tmp_path.glob("*.mcap")))
+    taps = [e.data for e in log.events if e.topic == CODER]
+    assert len(taps) == 1 and taps[0]["attributed"] in ("running", "grace") and taps[0]["trial"] >= 1, taps
+    assert {"image_shown", "black_shown"} <= {e.data["kind"] for e in log.events if e.topic == "/screen/event"}
+    assert all(e.data["source"] == "simulated" for e in log.events if e.topic == WIZARD)  # the tap drove nothing
