@@ -514,3 +514,4 @@ def test_the_panels_are_on_the_browser_screens_server_when_both_are_on(tmp_path:
     assert len(taps) == 1 and taps[0]["attributed"] in ("running", "grace") and taps[0]["trial"] >= 1, taps
     assert {"image_shown", "black_shown"} <= {e.data["kind"] for e in log.events if e.topic == "/screen/event"}
     assert all(e.data["source"] == "simulated" for e in log.events if e.topic == WIZARD)  # the tap drove nothing
+    assert any(m.get("coder") == "web" and m.get("wizard") == "simulated" for m in log.metadata.values())
