@@ -360,7 +360,8 @@ def test_the_wizard_page_closed_mid_trial_pauses_the_session(tmp_path: Path) -> 
     with session(tmp_path, panel_scenario(tmp_path)) as (proc, port):
         url = f"http://127.0.0.1:{port}/wizard?token={TOKEN}"
         assert proc.stderr is not None  # with the web wizard alone, nothing starts before its page is there
-        assert proc.stderr.readline().strip() == f"nao-session: waiting for the wizard page: {url}"
+        assert proc.stderr.readline().strip() == ("nao-session: waiting for the wizard page: "
+                                                  f"http://127.0.0.1:{port}/wizard?token=… (printed at start)")
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
             wizard = browser.new_page()

@@ -139,8 +139,9 @@ class WebPanels:
     async def wait_for_wizard(self, remind_s: float = 5.0) -> None:
         """`--wizard web` alone: nobody can act before a wizard page controls, so the session waits
         for one (reminding the operator of the URL every `remind_s`), as it waits for its screen pages."""
-        while self._controller is None:
-            print(f"nao-session: waiting for the wizard page: {self.url('wizard')}", file=sys.stderr, flush=True)
+        while self._controller is None:  # the token only in the URL announced at the start (as the screens do)
+            where = f"{self._base}/wizard?token=… (printed at start)"
+            print(f"nao-session: waiting for the wizard page: {where}", file=sys.stderr, flush=True)
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(remind_s):
                     await self._control_taken.wait()
