@@ -117,7 +117,6 @@ class _Session:
             "clock": self.options.clock,
             "robot_backend": backend,
             "wizard": self.options.wizard,
-            "coder": "web" if self.options.panels is not None and self.options.panels.coder else "",
             "screens": self.options.screens.text,
             "child_name_logged": str(self.options.log_child_name).lower(),
             "sim_child": ",".join(f"{k}={v}" for k, v in self.options.sim_child.items())
@@ -125,6 +124,7 @@ class _Session:
             else "",
             "title": scenario.title,
             "started_utc": self.started_utc,
+            **({"coder": "web"} if self.options.panels is not None and self.options.panels.coder else {}),
         }
 
     def start_recorder(self, backend: str) -> None:
