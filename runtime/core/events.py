@@ -24,6 +24,7 @@ TASK_BELIEF = "/task/belief"  # mode adaptive: the belief about the child after 
 PROFILE = "/profile"  # the assessed profile after assessment; again with IMIT once the imitation prompts are coded
 WIZARD = "/wizard"  # every wizard input, accepted or not
 WIZARD_PROMPT = "/wizard/prompt"  # what the session waits for from the wizard (name answer, coding, confirmation)
+CODER = "/coder"  # the independent coder's taps (never drive the robot), attributed to a trial or imitation
 ROBOT_COMMAND = "/robot/command"  # every command sent to the robot
 ROBOT_EVENT = "/robot/event"  # completion, perception, link state
 SCREEN_COMMAND = "/screen/command"
@@ -155,6 +156,21 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         imitation=_obj({"prompts": {"type": "integer"}, "given": {"type": "integer"}, "coded": {"type": "integer"}}),
     ),
     WIZARD: _obj({"action": _STR, "accepted": {"type": "boolean"}}, key=_STR, source=_STR, reason=_STR),
+    # attributed: running (the trial or imitation prompt of that moment), grace (one that ended at
+    # most the scenario's `[timing] coder_grace_s` before: `late_s` after its end), none (nothing to
+    # code then). A success names the task instance and trial; an imitation code names the part.
+    CODER: _obj(
+        {"action": {"enum": ["success", "imitation"]}, "attributed": {"enum": ["running", "grace", "none"]}},
+        value={"type": "integer", "minimum": 1, "maximum": 3},
+        task={"enum": list(TASKS)},
+        phase={"enum": ["assessment", "main"]},
+        index={"type": "integer", "minimum": 1},
+        trial={"type": "integer", "minimum": 1},
+        part=_STR,
+        imitation=_STR,
+        late_s=_NUM,
+        page=_STR,
+    ),
     ROBOT_COMMAND: _obj({"op": _STR, "id": {"type": "integer"}}, args={"type": "object"}),
     # kind: done | interrupted | failed | cancelled | unconfirmed (a stop the robot did not confirm:
     # link down, no answer, cancelled first; `reason` says which) for a command `id`; touch | word |
