@@ -131,7 +131,7 @@ def test_many_problems_get_a_line_each_after_a_self_contained_first_line(tmp_pat
     for expected in ("timing.horizon: must be at least 1, got 0", "timing.trial_timeout_s: must be greater than 0",
                      "timing.clip_end: must be one of 'hold', 'loop', got 'fade'",
                      "calibration.child: must be a table with keys yaw, pitch and distance_m, got 4",
-                     "main.first_mode: must be one of 'counterbalanced', 'therapy', 'explore', 'optimal', "
+                     "main.first_mode: must be one of 'counterbalanced', 'therapy', 'explore', 'optimal', 'adaptive', "
                      "got 'optimal2'"):
         assert expected in body, (expected, body)
 
@@ -276,8 +276,8 @@ def test_simulate_runs_with_good_params(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("modes, expected", [
-    (("random",), "--modes: main.modes[0]: must be one of 'therapy', 'explore', 'optimal', got 'random'"),
-    (("therapy", "assess"), "--modes: main.modes[1]: must be one of 'therapy', 'explore', 'optimal', got 'assess'"),
+    (("random",), "--modes: main.modes[0]: must be one of 'therapy', 'explore', 'optimal', 'adaptive', got 'random'"),
+    (("therapy", "assess"), "--modes: main.modes[1]: must be one of 'therapy', 'explore', 'optimal', 'adaptive', got 'assess'"),
     ((), "--modes: main.modes: must have at least 1 item(s)"),
 ])
 def test_simulate_modes_the_scenario_refuses_are_named_in_plain_words(modes: tuple[str, ...], expected: str) -> None:
@@ -293,7 +293,7 @@ def test_simulate_modes_the_scenario_refuses_are_named_in_plain_words(modes: tup
 
 def test_simulate_modes_option_names_the_allowed_values() -> None:
     done = nao_session("simulate", str(SCENARIOS / "smoke.toml"), "--children", "1", "--modes", "therapy,random")
-    assert_one_line(done, "--modes: expected a comma-separated list of therapy, explore, optimal, got 'therapy,random'")
+    assert_one_line(done, "--modes: expected a comma-separated list of therapy, explore, optimal, adaptive, got 'therapy,random'")
 
 
 # --- 5. options that are refused -------------------------------------------------------------------------
