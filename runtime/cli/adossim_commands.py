@@ -12,19 +12,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from runtime.cli.profiles_commands import seed_argument
 from runtime.core.errors import UserError
 
 DEFAULT_PORT = 8770  # runtime.adossim.server.DEFAULT_PORT, repeated so --help imports nothing heavy
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number ≥ 0, not {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number ≥ 0, not {value}")
-    return value
 
 
 def _number(text: str) -> float:
@@ -77,7 +68,9 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         metavar="FILE",
         help="behaviour database (TOML, the format of runtime/adossim/behaviour_database.toml), checked on load",
     )
-    sim.add_argument("--seed", type=_seed, help="random seed: the same seed gives the same run (default: fresh)")
+    sim.add_argument(
+        "--seed", type=seed_argument, help="random seed: the same seed gives the same run (default: fresh)"
+    )
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument(
         "--features", action="store_true", help="also show the feature value behind each behaviour (for trainers)"

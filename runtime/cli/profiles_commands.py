@@ -27,7 +27,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _seed(text: str) -> int:
+def seed_argument(text: str) -> int:
+    """argparse type of a --seed: a whole number ≥ 0 (ados-sim uses it too)."""
     try:
         value = int(text)
     except ValueError:
@@ -74,7 +75,7 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     fit.add_argument(
         "--seed",
-        type=_seed,
+        type=seed_argument,
         default=0,
         help="seed of the random codes that replace blanks and special codes (§4.2.1; default 0)",
     )
@@ -111,7 +112,7 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         default="uniform",
         help="feature marginals: uniform over each range as algorithm 5 (default) or the data's",
     )
-    sample.add_argument("--seed", type=_seed, help="random seed (default: fresh randomness)")
+    sample.add_argument("--seed", type=seed_argument, help="random seed (default: fresh randomness)")
     sample.add_argument(
         "--max-draws",
         type=_positive_int,
@@ -155,7 +156,7 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         "--trials", type=_positive_int, default=100, help="k-means++ restarts, best kept (default 100)"
     )
     classes.add_argument("--max-iter", type=_positive_int, default=1000, help="iterations per trial (default 1000)")
-    classes.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    classes.add_argument("--seed", type=seed_argument, default=0, help="random seed (default 0)")
     classes.add_argument("--json", action="store_true", help="print JSON")
     classes.set_defaults(handler=_classes)
 

@@ -68,8 +68,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.clock import SessionClock
-from runtime.core.errors import UserError
-from runtime.screens.guard import TOKEN_ENV, PageGuard
+from runtime.screens.guard import TOKEN_ENV, PageGuard, listening_socket
 from runtime.screens.messages import (
     Echo,
     InvalidPageMessage,
@@ -270,28 +269,13 @@ class BrowserScreens:
             mount(app)
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._runner.setup()
-        sock = self._bind()
+        sock = listening_socket(self.host, self.port, serving="the screen pages", where="--screens")
         await web.SockSite(self._runner, sock).start()
         self.port = int(sock.getsockname()[1])
         self.guard.bound(self.port)
         if self.announce:
             for screen in SCREEN_NAMES:
                 print(f"nao-session: {screen} screen page: {self.url(screen)}", file=sys.stderr, flush=True)
-
-    def _bind(self) -> socket.socket:
-        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            sock.bind((self.host, self.port))
-        except OSError as exc:
-            sock.close()
-            raise UserError(
-                f"cannot serve the screen pages on {self.host}:{self.port}: {exc.strerror or exc}", where="--screens"
-            ) from None
-        sock.listen(16)
-        sock.setblocking(False)
-        return sock
 
     def url(self, screen: str) -> str:
         host = self.host if self.host not in ("0.0.0.0", "::") else socket.gethostname()

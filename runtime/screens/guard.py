@@ -28,6 +28,7 @@ from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
+from runtime.core.errors import UserError
 from runtime.core.security import host_is_loopback
 
 if TYPE_CHECKING:
@@ -136,3 +137,19 @@ def _is_ip(name: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def listening_socket(host: str, port: int, *, serving: str, where: str) -> socket.socket:
+    """A non-blocking TCP socket listening on host:port for one of our page servers; a port that
+    cannot be had is the user's error (`serving` says what was to be served, `where` the option)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise UserError(f"cannot serve {serving} on {host}:{port}: {exc.strerror or exc}", where=where) from None
+    sock.listen(16)
+    sock.setblocking(False)
+    return sock

@@ -41,9 +41,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.bus import EventBus
-from runtime.core.errors import UserError
 from runtime.core.events import SESSION, WIZARD, Event
-from runtime.screens.guard import PageGuard
+from runtime.screens.guard import PageGuard, listening_socket
 from runtime.screens.messages import RateLimit, printable
 from runtime.session.coder import CoderAction, CoderLog
 from runtime.session.console import SessionStatus
@@ -121,7 +120,7 @@ class WebPanels:
         self.mount(app)
         self._own = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._own.setup()
-        sock = _bind(self.spec.host, self.spec.port)
+        sock = listening_socket(self.spec.host, self.spec.port, serving="the web panels", where="--wizard")
         await web.SockSite(self._own, sock).start()
         port = int(sock.getsockname()[1])
         guard.bound(port)
@@ -341,22 +340,6 @@ class WebPanels:
 
     def _refused(self, path: str, reason: str) -> None:
         self.bus.publish(SESSION, {"kind": "warning", "reason": f"page refused: {printable(path)}: {reason}"})
-
-
-def _bind(host: str, port: int) -> socket.socket:
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise UserError(
-            f"cannot serve the web panels on {host}:{port}: {exc.strerror or exc}", where="--wizard"
-        ) from None
-    sock.listen(16)
-    sock.setblocking(False)
-    return sock
 
 
 def _peer(request: web.Request) -> str:
