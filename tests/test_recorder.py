@@ -180,3 +180,21 @@ def test_exactly_the_interval_after_a_flush_counts_as_waited_long_enough(tmp_pat
     rec.on_event(event(2, 0.5))  # 0.25 s after that flush: out at once
     assert on_disk(rec.path) == [1, 2]
     rec.close()
+
+
+def test_a_log_that_can_be_seen_is_readable_and_a_failed_start_leaves_none(tmp_path: Path) -> None:
+    """The log appears under the session's name only once its header, metadata and attachments are
+    on disk (a SIGTERM right after the file appeared found it empty); a start that fails part-way
+    (here an attachment that cannot be read; in life a signal) leaves no half-begun file behind."""
+    story = tmp_path / "story.toml"
+    story.write_text("title = 'x'\n")
+    path = tmp_path / "logs" / "s.mcap"
+    recorder = McapRecorder(path, metadata={"session_id": "s"}, attachments={"story.toml": story})
+    assert sorted(p.name for p in path.parent.iterdir()) == ["s.mcap"]  # no .part left beside it
+    seen = read_log(path)  # readable while the session is still recording
+    assert seen.session["session_id"] == "s" and seen.events == []
+    recorder.close()
+    broken = tmp_path / "broken" / "t.mcap"
+    with pytest.raises(FileNotFoundError):
+        McapRecorder(broken, metadata={}, attachments={"gone.toml": tmp_path / "gone.toml"})
+    assert list(broken.parent.iterdir()) == []

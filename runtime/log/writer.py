@@ -49,10 +49,6 @@ class McapRecorder:
         flush_every: int = FLUSH_EVERY,
     ) -> None:
         self.path = path
-        make_private_folder(path.parent)
-        self._file: BinaryIO = open_private(path)  # the child's session: 0600; open for the recorder's life
-        self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"nao-session {__version__}")
         self._channels: dict[str, int] = {}
         self._flush_interval = flush_interval_s
         self._flush_every = flush_every
@@ -60,9 +56,26 @@ class McapRecorder:
         self._last_flush = time.monotonic()
         self.count = 0
         self.closed = False
+        make_private_folder(path.parent)
+        # Written under a temporary name until its header, metadata and attachments are on disk, then
+        # renamed: a log that can be seen is always readable (a signal during the start leaves no
+        # half-begun log under the session's name: the `.part` file is removed).
+        starting = path.with_name(f".{path.name}.part")
+        self._file: BinaryIO = open_private(starting)  # the child's session: 0600; open for the recorder's life
+        try:
+            self._begin(metadata, attachments or {})
+            os.replace(starting, path)
+        except BaseException:
+            self._file.close()
+            starting.unlink(missing_ok=True)
+            raise
+
+    def _begin(self, metadata: dict[str, str], attachments: dict[str, Path]) -> None:
+        self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"nao-session {__version__}")
         self._writer.add_metadata("session", {k: str(v) for k, v in metadata.items()})
         now = time.time_ns()
-        for name, file in (attachments or {}).items():
+        for name, file in attachments.items():
             self._writer.add_attachment(
                 create_time=now, log_time=0, name=name, media_type=_media_type(file), data=file.read_bytes()
             )
