@@ -552,19 +552,26 @@ class BrowserScreens:
             await self._command(page, self.state[screen].command_id, op, args, restored=True)
 
     def _on_message(self, screen: str, page: _Page, text: str) -> None:
-        """One frame from a page: within its budget, valid, then acted on; anything else dropped, never fatal."""
-        if not page.budget.allow():
+        """One frame from a page: valid, within its budget, then acted on; anything else dropped, never fatal.
+
+        The answer to an echo the runtime asked for (one per request, the waiter is taken by the
+        first) is not charged to the page's budget: a round-trip measurement may ask hundreds."""
+        try:
+            message = parse_page_message(text)
+        except InvalidPageMessage as exc:
+            message = None
+            problem = str(exc)
+        asked_for = isinstance(message, Echo) and message.n in page.echo_waiters
+        if not asked_for and not page.budget.allow():
             if page.budget.dropped == 1:  # logged once per connection; the count when it goes
                 self._events.put_nowait(
                     {"screen": screen, "kind": "page_flood", "reason": "the page sends more than its budget: dropping"}
                 )
             return
-        try:
-            message = parse_page_message(text)
-        except InvalidPageMessage as exc:
+        if message is None:
             page.refused += 1
             if page.refused == 1:
-                self._events.put_nowait({"screen": screen, "kind": "page_refused", "reason": printable(str(exc))})
+                self._events.put_nowait({"screen": screen, "kind": "page_refused", "reason": printable(problem)})
             return
         self._dispatch(screen, page, message)
 
