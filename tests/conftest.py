@@ -48,6 +48,15 @@ def nao_session_here(*args: str, cwd: Path = REPO) -> subprocess.CompletedProces
     return subprocess.CompletedProcess([*CLI, *args], code, out.getvalue(), err.getvalue())
 
 
+def end_session(proc: subprocess.Popen[str], robot: FakeRobotProcess | None = None) -> None:
+    """A test's session process gone whatever happened (killed if still running), then its robot."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    if robot is not None:
+        robot.stop()
+
+
 class FakeRobotProcess:
     def __init__(self, port: int, *extra: str) -> None:
         self.port = port

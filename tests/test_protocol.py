@@ -377,7 +377,7 @@ def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path
     import os
     import subprocess
 
-    from conftest import CLI, REPO, FakeRobotProcess, free_port
+    from conftest import CLI, REPO, FakeRobotProcess, end_session, free_port
     from test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, NO_BROWSER, VIEW
     from test_screen_status import Lines
 
@@ -412,10 +412,7 @@ def test_the_greeting_waits_until_both_pages_have_the_first_parts_media(tmp_path
             out, err = proc.communicate(timeout=150)
             browser.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        robot.stop()
+        end_session(proc, robot)
     assert proc.returncode == 0, "".join(lines.seen) + out + err
     log = read_log(next(tmp_path.glob("*.mcap")))
     events = log.events

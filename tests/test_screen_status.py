@@ -17,7 +17,7 @@ from typing import IO, Any
 from runtime.core.clock import SessionClock
 from runtime.log.reader import read_log
 from runtime.screens.port import waiting_text
-from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
+from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, end_session, free_port
 from tests.test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, VIEW, browser_test
 
 LINE_TIMEOUT_S = 90.0   # generous: a busy 2-core machine
@@ -101,10 +101,7 @@ def test_missing_screens_are_named_and_only_a_lost_page_is_restored(tmp_path: Pa
             out, err = proc.communicate(timeout=150)
             browser.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        robot.stop()
+        end_session(proc, robot)
     assert proc.returncode == 0, "".join(lines.seen) + out + err
     log = read_log(next(tmp_path.glob("*.mcap")))
     warnings = [r for _, r in session_reasons(log, "warning") if r.startswith("waiting for")]

@@ -31,7 +31,7 @@ from runtime.core.events import CODER, SESSION, STORY, TASK_INSTANCE, TASK_PROGR
 from runtime.log.reader import read_log
 from runtime.log.writer import McapRecorder
 from runtime.session.coder import CoderLog
-from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, free_port
+from tests.conftest import CLI, REPO, SCENARIOS, FakeRobotProcess, end_session, free_port
 from tests.test_browser_screens import CHROMIUM, CHROMIUM_FLAGS, STORY_MEDIA, browser_test
 
 TOKEN = "panel-test-token"
@@ -248,10 +248,7 @@ def session(tmp_path: Path, scenario: Path, *options: str) -> Iterator[tuple[sub
         assert f"wizard page: http://127.0.0.1:{port}/wizard?token={TOKEN}" in proc.stderr.readline()
         yield proc, port
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        robot.stop()
+        end_session(proc, robot)
 
 
 def refused_without_token(port: int, path: str) -> int:
@@ -426,9 +423,7 @@ def test_the_receiver_operator_gets_the_same_page_with_their_keys(tmp_path: Path
             out, err = proc.communicate(timeout=60)
             browser.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        end_session(proc)
     assert proc.returncode == 0, out + err
     log = read_log(next(tmp_path.glob("*.mcap")))
     inputs = [e.data for e in log.events if e.topic == WIZARD]
@@ -505,10 +500,7 @@ def test_the_panels_are_on_the_browser_screens_server_when_both_are_on(tmp_path:
             out, err = proc.communicate(timeout=150)
             browser.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        robot.stop()
+        end_session(proc, robot)
     assert proc.returncode == 0, out + err
     log = read_log(next(tmp_path.glob("*.mcap")))
     taps = [e.data for e in log.events if e.topic == CODER]
