@@ -73,6 +73,12 @@ class WitnessRecord:
         last = walls[hi - 1] if hi else start
         return max([0.0, end - last - LAG_PERIOD_S, *woke])
 
+    def allowance(self, start: float, end: float, bound: float) -> float:
+        """The documented bound plus the loop's lateness from `start` to `end`, as the probe can
+        know it: to within one probe period, since the session's 0.1 s tick may fall due up to one
+        period before the probe inside the same late callback and so be later than the probe saw."""
+        return bound + self.lateness_between(start, end) + LAG_PERIOD_S
+
 
 def read_witness(path: Path) -> WitnessRecord:
     record = WitnessRecord([], [], [])
@@ -102,7 +108,7 @@ def late_to_disk(record: WitnessRecord, bound: float) -> tuple[int, float]:
             continue  # never flushed: lost at the kill, judged by the lost-events rule
         delay = record.flushes[i] - event.wall
         worst = max(worst, delay)
-        if delay > bound + record.lateness_between(event.wall, record.flushes[i]):
+        if delay > record.allowance(event.wall, record.flushes[i], bound):
             late += 1
     return late, worst
 
@@ -146,7 +152,7 @@ def kill_one_session(robot: FakeRobotProcess, workdir: Path, delay_s: float, see
     bound = documented_flush_bound()
     ages = [kill_wall - w.wall for w in lost]
     # Each lost event's allowance: the documented bound plus the loop's lateness since it was published.
-    over = sum(1 for w, age in zip(lost, ages, strict=True) if age > bound + record.lateness_between(w.wall, kill_wall))
+    over = sum(1 for w, age in zip(lost, ages, strict=True) if age > record.allowance(w.wall, kill_wall, bound))
     late, slowest = late_to_disk(record, bound)
     return KillOutcome(delay_s, len(published), len(recovered), len(lost), max(ages, default=0.0), over, late, slowest,
                        max((age - bound for age in ages), default=0.0),
