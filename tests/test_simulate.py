@@ -242,3 +242,36 @@ def test_virtual_loop_orders_callbacks_and_timers_like_asyncio() -> None:
     assert [name for name, _ in fast] == ["soon0", "soon1", "soon2", "timer4", "timer1", "timer3", "timer2", "timer0"]
     assert [t for _, t in fast] == [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 2.0, 3.0]
     assert fast == order(True)
+
+
+def test_a_failing_callback_is_reported_and_the_virtual_loop_goes_on() -> None:
+    """The fast path runs callbacks itself (Handle._run inlined): a callback that raises reaches
+    the loop's exception handler with asyncio's message and the exception, exactly as in debug
+    mode, and the callbacks after it still run."""
+
+    def run(debug: bool) -> tuple[list[str], list[dict[str, object]]]:
+        loop = VirtualTimeLoop()
+        loop.set_debug(debug)
+        seen: list[str] = []
+        reports: list[dict[str, object]] = []
+        loop.set_exception_handler(lambda _loop, context: reports.append(context))
+
+        def broken() -> None:
+            raise ValueError("broken callback")
+
+        try:
+            loop.call_soon(broken)
+            loop.call_soon(lambda: seen.append("after"))
+            loop.call_later(1.0, loop.stop)
+            loop.run_forever()
+        finally:
+            loop.close()
+        return seen, reports
+
+    for debug in (False, True):
+        seen, reports = run(debug)
+        assert seen == ["after"]
+        assert len(reports) == 1
+        assert isinstance(reports[0]["exception"], ValueError)
+        assert str(reports[0]["message"]).startswith("Exception in callback")
+        assert "broken" in str(reports[0]["message"])

@@ -206,9 +206,25 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             ready.append(handle)
         for _ in range(len(ready)):
             handle = ready.popleft()
-            if not handle._cancelled:
-                handle._run()
+            if handle._cancelled:
+                continue
+            # Handle._run inlined (one Python call less per callback); the same error handling.
+            try:
+                handle._context.run(handle._callback, *handle._args)  # type: ignore[attr-defined]
+            except (SystemExit, KeyboardInterrupt):
+                raise
+            except BaseException as exc:
+                self._callback_failed(handle, exc)
         handle = None  # break cycles when an exception occurs (as asyncio does)
+
+    def _callback_failed(self, handle: asyncio.Handle, exc: BaseException) -> None:
+        """What asyncio's Handle._run reports when a callback raises."""
+        context: dict[str, Any] = {
+            "message": f"Exception in callback {handle._callback!r}",  # type: ignore[attr-defined]
+            "exception": exc,
+            "handle": handle,
+        }
+        self.call_exception_handler(context)
 
     def _write_to_self(self) -> None:
         self._self_pipe_written = True  # call_soon_threadsafe and signal wake-ups come through here

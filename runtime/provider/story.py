@@ -95,6 +95,7 @@ class LoadedStory:
         self.story = story
         self.path = path
         self.root = path.parent
+        self._screen_media: StoryMedia | None = None
 
     def media(self, relative: str) -> Path:
         return (self.root / relative).resolve()
@@ -106,14 +107,18 @@ class LoadedStory:
         raise KeyError(part_id)
 
     def screen_media(self) -> StoryMedia:
-        """The media the screens show and serve (nothing else of the story's folder is served)."""
-        story = self.story
-        names = [story.theme_clip] + [m for p in story.parts for m in (p.still, p.clip)]
-        return StoryMedia(
-            files={name: self.media(name) for name in names},
-            parts=tuple((p.still, p.clip) for p in story.parts),
-            theme_clip=story.theme_clip,
-        )
+        """The media the screens show and serve (nothing else of the story's folder is served).
+        Resolved once per loaded story: `simulate` starts thousands of sessions from one, and the
+        resolving (a file-system walk per name) was 1.5 ms of each."""
+        if self._screen_media is None:
+            story = self.story
+            names = [story.theme_clip] + [m for p in story.parts for m in (p.still, p.clip)]
+            self._screen_media = StoryMedia(
+                files={name: self.media(name) for name in names},
+                parts=tuple((p.still, p.clip) for p in story.parts),
+                theme_clip=story.theme_clip,
+            )
+        return self._screen_media
 
     def clip_durations(self) -> dict[str, float]:
         durations = {p.clip: p.clip_duration_s for p in self.story.parts}
