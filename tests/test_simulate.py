@@ -15,6 +15,7 @@ import pytest
 from conftest import SCENARIOS, nao_session
 from runtime.cli.main import main as cli_main
 from runtime.core.clock import VirtualTimeLoop
+from runtime.core.clock import sleep as clock_sleep
 from runtime.core.errors import UserError
 from runtime.log.reader import read_log
 from runtime.scenarios import load_scenario
@@ -275,3 +276,43 @@ def test_a_failing_callback_is_reported_and_the_virtual_loop_goes_on() -> None:
         assert isinstance(reports[0]["exception"], ValueError)
         assert str(reports[0]["message"]).startswith("Exception in callback")
         assert "broken" in str(reports[0]["message"])
+
+
+def test_timers_due_at_the_same_instant_run_in_the_order_they_were_set() -> None:
+    loop = VirtualTimeLoop()
+    out: list[int] = []
+    try:
+        for i in range(40):  # the heap's shape after these would reorder equal timers in asyncio's loop
+            loop.call_later(float(i % 7), lambda: None)
+        for i in range(20):
+            loop.call_later(5.0, out.append, i)
+        loop.call_later(6.5, loop.stop)
+        loop.run_forever()
+    finally:
+        loop.close()
+    assert out == list(range(20))
+
+
+def test_a_sleep_is_skipped_only_when_nothing_could_happen_meanwhile() -> None:
+    loop = VirtualTimeLoop()
+    try:
+
+        async def main() -> list[tuple[bool, float]]:
+            seen = [(loop.skip_ahead(2.0), loop.time())]  # alone: time jumps by 2 s at once
+            timer = loop.call_later(1.0, lambda: None)
+            seen.append((loop.skip_ahead(2.0), loop.time()))  # a timer falls due first: no
+            seen.append((loop.skip_ahead(1.0), loop.time()))  # ... or at the same instant: no
+            timer.cancel()
+            seen.append((loop.skip_ahead(1.0), loop.time()))  # cancelled: it no longer counts
+            loop.call_soon(lambda: None)
+            seen.append((loop.skip_ahead(1.0), loop.time()))  # a callback is ready: no
+            await asyncio.sleep(0)
+            await clock_sleep(0.5)
+            seen.append((True, loop.time()))
+            return seen
+
+        assert loop.run_until_complete(main()) == [
+            (True, 2.0), (False, 2.0), (False, 2.0), (True, 3.0), (False, 3.0), (True, 3.5)
+        ]
+    finally:
+        loop.close()

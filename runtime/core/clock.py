@@ -102,7 +102,12 @@ def _init_handle(
 
 
 class _TimerHandle(asyncio.TimerHandle):
-    __slots__ = ()
+    """A timer of the virtual loop. Timers due at the same instant run in the order they were
+    set (asyncio leaves that order to the heap's shape, which depends on every timer set before):
+    a simulated session is then the same whatever else was scheduled, and a sleep skipped by
+    `skip_ahead` changes nothing."""
+
+    __slots__ = ("_order",)
 
     def __init__(
         self,
@@ -110,11 +115,24 @@ class _TimerHandle(asyncio.TimerHandle):
         callback: Callable[..., object],
         args: tuple[Any, ...],
         loop: asyncio.AbstractEventLoop,
-        context: contextvars.Context | None = None,
+        context: contextvars.Context | None,
+        order: int,
+        *,
+        debug: bool = False,
     ) -> None:
-        _init_handle(self, callback, args, loop, context)
-        self._when = when
-        self._scheduled = False
+        if debug:  # asyncio's own initialiser, with its debug bookkeeping
+            super().__init__(when, callback, args, loop, context)
+        else:
+            _init_handle(self, callback, args, loop, context)
+            self._when = when
+            self._scheduled = False
+        self._order = order
+
+    def __lt__(self, other: object) -> bool:
+        if not isinstance(other, _TimerHandle):
+            return NotImplemented
+        mine, theirs = self._when, other._when  # type: ignore[attr-defined]
+        return bool(mine < theirs or (mine == theirs and self._order < other._order))
 
 
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
@@ -135,6 +153,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._clock_resolution = 1e-9
         self._busy_passes = 0
         self._self_pipe_written = False
+        self._timers_set = 0  # the order of timers due at the same instant (see _TimerHandle)
 
     def time(self) -> float:
         return self._vselector.virtual_now
@@ -160,11 +179,16 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         *args: *_Ts,
         context: contextvars.Context | None = None,
     ) -> asyncio.TimerHandle:
-        if self._debug or when is None:
-            return super().call_at(when, callback, *args, context=context)
-        if self._closed:
+        if when is None:
+            return super().call_at(when, callback, *args, context=context)  # asyncio's own error
+        if self._debug:  # asyncio's call_at checks
+            self._check_closed()  # type: ignore[attr-defined]
+            self._check_thread()  # type: ignore[attr-defined]
+            self._check_callback(callback, "call_at")  # type: ignore[attr-defined]
+        elif self._closed:
             raise RuntimeError("Event loop is closed")
-        timer = _TimerHandle(when, callback, args, self, context)
+        self._timers_set += 1
+        timer = _TimerHandle(when, callback, args, self, context, self._timers_set, debug=self._debug)
         heapq.heappush(self._scheduled, timer)
         timer._scheduled = True
         return timer
@@ -226,6 +250,32 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         }
         self.call_exception_handler(context)
 
+    def skip_ahead(self, delay: float) -> bool:
+        """Advance virtual time by `delay` at once, if a sleep of that length could not be
+        interrupted: nothing else is ready, nobody wrote to the loop from outside, no socket is
+        watched, and no other timer falls due before it or within the clock's resolution of it.
+        Then the two loop passes of a real sleep would do exactly this and nothing else (the
+        timer would be the next to fall due, and waking the sleeper the only callback), so the
+        caller may go on without suspending. False: sleep as usual."""
+        if (
+            delay <= 0
+            or self._debug
+            or self._ready
+            or self._stopping
+            or self._self_pipe_written
+            or len(self._vselector.get_map()) > 1
+        ):
+            return False
+        selector = self._vselector
+        when = selector.virtual_now + delay  # as call_later computes it
+        self._drop_cancelled_timers()
+        scheduled = self._scheduled
+        if scheduled and scheduled[0]._when < when + self._clock_resolution:  # type: ignore[attr-defined]
+            return False
+        # The jump of _run_once, with its arithmetic (identical floats).
+        selector.virtual_now += min(max(0, when - selector.virtual_now), _MAXIMUM_SELECT_TIMEOUT)
+        return True
+
     def _write_to_self(self) -> None:
         self._self_pipe_written = True  # call_soon_threadsafe and signal wake-ups come through here
         super()._write_to_self()  # type: ignore[misc]
@@ -267,6 +317,16 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
                 handle._scheduled = False  # type: ignore[attr-defined]
 
 
+async def sleep(seconds: float) -> None:
+    """`asyncio.sleep`, without suspending on the virtual loop when nothing could happen meanwhile
+    (`VirtualTimeLoop.skip_ahead`): the same time passes and the same events follow, with no
+    future, timer or loop pass. A simulated session's robot is mostly alone in its sleeps."""
+    loop = asyncio.get_running_loop()
+    if isinstance(loop, VirtualTimeLoop) and loop.skip_ahead(seconds):
+        return
+    await asyncio.sleep(seconds)
+
+
 class SessionClock:
     """Seconds since the session started, on the loop's clock (real or virtual)."""
 
@@ -295,7 +355,7 @@ class SessionClock:
             await asyncio.sleep(remaining - _TWO_STAGE_MARGIN_S)
             remaining = t - self.now()
         if remaining > 0:
-            await asyncio.sleep(remaining)
+            await sleep(remaining)
         else:
             await asyncio.sleep(0)
 

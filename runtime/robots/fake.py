@@ -26,6 +26,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, TextIO
 
+from runtime.core.clock import sleep as clock_sleep
 from runtime.core.errors import UserError
 from runtime.robots.perception import validate_perception
 from runtime.robots.port import PRIMITIVES, RobotLinkError
@@ -114,7 +115,7 @@ STOP_UNWIND_S = 1.0  # a stopped command that has not unwound by then is counted
 class FakeRobotCore:
     """The simulated robot itself, independent of transport and clock."""
 
-    def __init__(self, sleep: Sleep = asyncio.sleep, time_scale: float = 1.0) -> None:
+    def __init__(self, sleep: Sleep = clock_sleep, time_scale: float = 1.0) -> None:
         self.state = RobotState()
         self._raw_sleep = sleep
         self.time_scale = time_scale  # < 1 makes every primitive faster (quick real-clock tests)
