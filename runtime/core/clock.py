@@ -131,7 +131,7 @@ class _TimerHandle(asyncio.TimerHandle):
     def __lt__(self, other: object) -> bool:
         if not isinstance(other, _TimerHandle):
             return NotImplemented
-        mine, theirs = self._when, other._when  # type: ignore[attr-defined]
+        mine, theirs = self._when, other._when
         return bool(mine < theirs or (mine == theirs and self._order < other._order))
 
 
@@ -179,8 +179,6 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         *args: *_Ts,
         context: contextvars.Context | None = None,
     ) -> asyncio.TimerHandle:
-        if when is None:
-            return super().call_at(when, callback, *args, context=context)  # asyncio's own error
         if self._debug:  # asyncio's call_at checks
             self._check_closed()  # type: ignore[attr-defined]
             self._check_thread()  # type: ignore[attr-defined]
