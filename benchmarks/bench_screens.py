@@ -15,11 +15,15 @@ Goals: still image p99 ≤ 50 ms, pre-loaded clip's first frame p99 ≤ 100 ms. 
 same run: a bare WebSocket round trip to the page and back (no rendering). Commands are paced
 30–80 ms apart after each report, alternating two stills / two pre-loaded clips.
 
-The first still of a session (issue 13): a fresh page connects, the runtime waits as a session
-does until the page reports the first part's still and clip loaded and decoded (`wait_media`),
-then shows the still, and the session's next preloads follow (`screens.first_still.presented`,
-goal p99 ≤ 50 ms). Raw baseline in the same run: the first still sent as soon as a fresh page has
-connected, without waiting (`screens.first_still_unwaited.presented`, what sessions did before).
+The first still of a session (issue 13): a fresh page (a new browser context) connects to a fresh
+screens server, as at the start of a session (nothing to restore, the screen black); the runtime
+waits as a session does until the page reports the first part's still and clip loaded
+(`wait_media`), then shows the still, and the session's next preloads follow
+(`screens.first_still.presented`, goal p99 ≤ 50 ms, over N_FIRST pages so that the p99 is not
+simply the slowest page). Its `sync_rtt_ms` (the page clock's error bound is half of it) is given
+too. Raw baselines in the same run: the first still sent as soon as a fresh page has connected,
+without waiting (`screens.first_still_unwaited.presented`, what sessions did before issue 13), and
+the WebSocket round trip. Every line gives p50, p95, p99 and the maximum.
 """
 from __future__ import annotations
 
@@ -35,15 +39,16 @@ STORY = Path(__file__).resolve().parent.parent / "stories" / "pip-learns-to-fly"
 N_ECHO = 300
 N_IMAGE = 200
 N_CLIP = 100
-N_FIRST = 30  # fresh pages for the first still (waited), and as many for the unwaited baseline
+N_FIRST = 80  # fresh pages for the first still after the wait
+N_FIRST_UNWAITED = 30  # and for the unwaited baseline (a reference only: 10× slower, no goal)
 VIEWPORT: Any = {"width": 1280, "height": 720}
 GOALS_P99_MS = {"image": 50.0, "clip_first_frame": 100.0}
 
 
-def _emit(name: str, samples: list[float], goal: float | None = None) -> None:
-    p50, p99 = np.percentile(samples, [50, 99])
-    line: dict[str, Any] = {"name": name, "unit": "ms", "p50": round(float(p50), 2), "p99": round(float(p99), 2),
-                            "n": len(samples)}
+def _emit(name: str, samples: list[float], goal: float | None = None, **extra: Any) -> None:
+    p50, p95, p99 = (round(float(p), 2) for p in np.percentile(samples, [50, 95, 99]))
+    line: dict[str, Any] = {"name": name, "unit": "ms", "p50": p50, "p95": p95, "p99": p99,
+                            "max": round(max(samples), 2), "n": len(samples), **extra}
     if goal is not None:
         line["goal_p99"] = goal
         line["met"] = bool(p99 <= goal)
@@ -80,27 +85,32 @@ class _Bench:
         return presented, reported
 
 
-async def _first_stills(browser: Any, backend: Any, events: Any, *, wait: bool, n: int) -> list[float]:
-    """The page-measured latency of the first still on `n` fresh pages (each a new browser context)."""
-    still, clip = backend.media.parts[0]
-    samples = []
-    command_id = 10_000 if wait else 20_000
+async def _first_stills(browser: Any, clock: Any, media: Any, *, wait: bool, n: int) -> list[dict[str, Any]]:
+    """The first still's report on `n` fresh pages (each a new browser context), each served by a
+    fresh server: the backend remembers what a screen shows and would restore it to the next page."""
+    from runtime.screens.browser import BrowserScreens, EventCollector
+
+    still, clip = media.parts[0]
+    reports = []
     for _ in range(n):
+        backend = BrowserScreens(clock=clock, port=0, media=media, brightness=0.4, announce=False)
+        await backend.start()
+        events = EventCollector(backend).start()
         context = await browser.new_context(viewport=VIEWPORT)
-        page = await context.new_page()
-        mark = events.mark()
-        await page.goto(backend.url("left"))
-        await events.wait_for(30, since=mark, screen="left", kind="connected")
-        if wait:
-            await backend.wait_media("left", [still, clip])
-        command_id += 1
-        mark = events.mark()
-        await backend.send("left", "image", {"media": still}, command_id)
-        report = await events.wait_for(30, since=mark, screen="left", command_id=command_id, kind="image_shown")
-        samples.append(float(report["latency_ms"]))
-        await context.close()
+        try:
+            page = await context.new_page()
+            await page.goto(backend.url("left"))
+            await events.wait_for(30, screen="left", kind="connected")
+            if wait:
+                await backend.wait_media("left", [still, clip])
+            await backend.send("left", "image", {"media": still}, 1)
+            reports.append(await events.wait_for(30, screen="left", command_id=1, kind="image_shown"))
+        finally:
+            await context.close()
+            events.stop()
+            await backend.close()
         await asyncio.sleep(0.2)
-    return samples
+    return reports
 
 
 async def _main(chromium: str) -> None:
@@ -111,7 +121,8 @@ async def _main(chromium: str) -> None:
     from runtime.provider.story import load_story
 
     clock = SessionClock(asyncio.get_running_loop(), virtual=False)
-    backend = BrowserScreens(clock=clock, port=0, media=load_story(STORY).screen_media(), brightness=0.4, announce=False)
+    media = load_story(STORY).screen_media()
+    backend = BrowserScreens(clock=clock, port=0, media=media, brightness=0.4, announce=False)
     await backend.start()
     events = EventCollector(backend).start()
     try:
@@ -120,8 +131,8 @@ async def _main(chromium: str) -> None:
             page = await browser.new_page(viewport=VIEWPORT)
             await page.goto(backend.url("left"))
             await events.wait_for(30, screen="left", kind="connected")
-            for media in ("media/p02.png", "media/p02.webm", "media/theme.webm"):
-                await backend.send("left", "preload", {"media": media}, 0)
+            for name in ("media/p02.png", "media/p02.webm", "media/theme.webm"):
+                await backend.send("left", "preload", {"media": name}, 0)
             await page.wait_for_function("window.screenState().cached.length >= 5", timeout=30000)
             bench = _Bench(backend, events)
             echo = [await backend.echo("left") for _ in range(N_ECHO)]
@@ -134,10 +145,13 @@ async def _main(chromium: str) -> None:
             _emit("screens.clip_first_frame.presented", clips[0], GOALS_P99_MS["clip_first_frame"])
             _emit("screens.clip_first_frame.report", clips[1])
             await page.close()
-            unwaited = await _first_stills(browser, backend, events, wait=False, n=N_FIRST)
-            _emit("screens.first_still_unwaited.presented", unwaited)
-            waited = await _first_stills(browser, backend, events, wait=True, n=N_FIRST)
-            _emit("screens.first_still.presented", waited, GOALS_P99_MS["image"])
+            unwaited = await _first_stills(browser, clock, media, wait=False, n=N_FIRST_UNWAITED)
+            _emit("screens.first_still_unwaited.presented", [float(r["latency_ms"]) for r in unwaited])
+            waited = await _first_stills(browser, clock, media, wait=True, n=N_FIRST)
+            sync = np.percentile([float(r["sync_rtt_ms"]) for r in waited], [50, 99])
+            _emit("screens.first_still.presented", [float(r["latency_ms"]) for r in waited], GOALS_P99_MS["image"],
+                  sync_rtt_p50=round(float(sync[0]), 2), sync_rtt_p99=round(float(sync[1]), 2))
+            _emit("screens.first_still.page_ms", [float(r["page_ms"]) for r in waited])
             await browser.close()
     finally:
         events.stop()

@@ -229,6 +229,34 @@ def test_page_connects_and_shows_still_then_black(story_path: Path) -> None:
 
 
 @browser_test
+def test_loaded_stills_are_painted_transparent_layers_that_never_show_through(story_path: Path) -> None:
+    """A loaded still is already in the page, painted as a transparent layer (showing it changes
+    only its opacity: docs/screens.md): the screen stays black until a command shows it, a still
+    loaded later does not show through the one on screen, and black hides them all."""
+    async def body() -> None:
+        async with rig(story_path) as r:
+            mark = r.events.mark()
+            page = await r.open("left")
+            for medium in ("media/a.png", "media/a.webm"):
+                await r.events.wait_for(20, since=mark, screen="left", kind="media_loaded", media=medium)
+            assert_colour(await pixels(page), (0, 0, 0), "loaded, nothing shown yet", tolerance=1)
+            style = "[...document.querySelectorAll('img.layer')].map((e) => getComputedStyle(e).opacity)"
+            assert await page.evaluate(style) == ["0"]
+            mark = r.events.mark()
+            await r.command("left", "image", "image_shown", media="media/a.png")
+            await r.events.wait_for(20, since=mark, screen="left", kind="media_loaded", media="media/b.png")
+            assert_colour(await pixels(page), dimmed(STILL_A), "still a, with b loaded behind it")
+            await r.command("left", "image", "image_shown", media="media/b.png")
+            assert_colour(await pixels(page), dimmed(STILL_B), "still b")
+            await r.command("left", "image", "image_shown", media="media/a.png")
+            assert_colour(await pixels(page), dimmed(STILL_A), "still a again, over b")
+            assert sorted(await page.evaluate(style)) == ["0", "1"]
+            await r.command("left", "black", "black_shown")
+            assert_colour(await pixels(page), (0, 0, 0), "black over both loaded stills", tolerance=1)
+
+    run(body)
+
+@browser_test
 def test_clips_play_muted_or_localised_stop_and_end(story_path: Path) -> None:
     async def body() -> None:
         async with rig(story_path, jatt_sound="panned") as r:

@@ -22,7 +22,7 @@ MAX_TEXT = 500  # characters of a page's log text kept (the rest is cut)
 MAX_ID = 2**31  # command ids and echo numbers are small positive whole numbers
 MAX_MEDIA = 300  # characters of a media name
 RATE_PER_S = 60.0  # a page's sustained message budget (a busy page sends a few a second)
-BURST = 240  # and its burst (the first second's 20 clock pings, a restore's reports)
+BURST = 240  # and its burst (the first half second's 20 clock pings, a restore's reports)
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, ge=-1e9, le=1e9)]
 Media = Annotated[str, Field(min_length=1, max_length=MAX_MEDIA)]

@@ -7,6 +7,7 @@ const TOKEN = new URLSearchParams(location.search).get("token") || "";
 const QUERY = TOKEN ? `?token=${encodeURIComponent(TOKEN)}` : "";
 const IMAGE_EXT = /\.(png|jpe?g|webp|gif)$/i;
 const SYNC_SAMPLES = 30;        // the fastest of the last 30 pings (about half a minute) sets the offset
+const SYNC_BURST = 20;          // pings in the first half second after connecting
 const REPLACED = 4001;          // a newer page took this screen: wait as a standby until it is free
 const WATCHDOG_MS = 1500;       // the runtime beats every 0.5 s: silent this long = gone, go black
 const RECONNECT_MS = 1000;
@@ -22,6 +23,7 @@ const page = {
   ws: null,
   config: { brightness: 1, jatt_sound: "screen_speakers", max_videos: 6, keep: [] },
   sync: { samples: [], offset: null, rtt: null },   // session_ms = page_ms + offset
+  synced: null,       // resolves once the connection's first burst of pings is answered (or after 1 s)
   pending: [],        // reports waiting for the first clock sync
   cache: new Map(),   // media -> { media, kind, el, ready, used, url }
   used: 0,
@@ -53,7 +55,11 @@ function connect() {
   page.heardAt = performance.now();   // an attempt that hangs counts as silence too
   ws.onopen = () => {
     page.sync = { samples: [], offset: null, rtt: null };
-    for (let i = 0; i < 20; i++) setTimeout(ping, i * 50);   // a quick first estimate, then one a second
+    // A quick first estimate, then one ping a second. Media are reported loaded only once the
+    // burst is answered: the session's first still follows at once, and its report is only as
+    // exact as the best ping by then (half its round trip).
+    page.synced = new Promise((resolve) => { page.sync.burstDone = resolve; setTimeout(resolve, 1000); });
+    for (let i = 0; i < SYNC_BURST; i++) setTimeout(ping, i * 25);
   };
   ws.onmessage = (ev) => {
     const now = performance.now();
@@ -126,6 +132,7 @@ function onPong(msg, now) {
   const best = s.samples.reduce((a, b) => (a.rtt <= b.rtt ? a : b));
   s.offset = best.offset;
   s.rtt = best.rtt;
+  if (s.samples.length >= SYNC_BURST && s.burstDone) s.burstDone();
   const waitingReports = page.pending.splice(0);
   waitingReports.forEach((r) => report(...r));
 }
@@ -243,8 +250,10 @@ function loadedVideo(url) {
   });
 }
 
-// Each preloaded medium is reported once it is fetched and decoded (again to every new
-// connection that asks for it): the session waits for the first part's before its greeting.
+// Each preloaded medium is reported once it is fetched, decoded and in the page, a frame has been
+// painted since (a still's transparent layer is then rastered, and the page's own work on the new
+// element is done) and the clock is in step (the first burst of pings answered); again to every
+// new connection that asks for it: the session waits for the first part's before its greeting.
 // Loading starts after the next two frames (or 100 ms, for a page that is not being painted): the
 // runtime sends a command's preloads right after the command, and their fetching and decoding
 // must not delay the paint that presents it.
@@ -252,10 +261,13 @@ function preload(media, keep) {
   if (keep) page.config.keep = keep;
   const start = () => {
     for (const m of media || []) {
-      if (m) load(m).then(() => send({ type: "loaded", media: m }), (e) => log("error", `preload: ${e.message}`, m));
+      if (!m) continue;
+      load(m)
+        .then(() => Promise.all([settled(), page.synced]))
+        .then(() => send({ type: "loaded", media: m }), (e) => log("error", `preload: ${e.message}`, m));
     }
   };
-  Promise.race([afterPaint(), new Promise((resolve) => setTimeout(resolve, 100))]).then(start);
+  settled().then(start);
 }
 
 function forget(item) {
@@ -287,6 +299,11 @@ function evict() {
 // second animation frame after the change is the presentation time of the first one.
 function afterPaint() {
   return new Promise((resolve) => requestAnimationFrame(() => requestAnimationFrame(resolve)));
+}
+
+// After a paint, or after 100 ms on a page that is not being painted (hidden, minimised).
+function settled() {
+  return Promise.race([afterPaint(), new Promise((resolve) => setTimeout(resolve, 100))]);
 }
 
 function raise(el) { el.style.zIndex = String(++page.z); el.classList.add("on"); }
