@@ -8,8 +8,7 @@ with its schema, and analysis, replay and rerun read them back.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 SCHEMA_PREFIX = "nao_session"  # a topic's schema is named SCHEMA_PREFIX + the topic with dots: nao_session.session
 
@@ -185,12 +184,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-@dataclass(frozen=True, slots=True)
-class Event:
-    """One thing that happened. `t` is on the session clock, in seconds."""
+class Event(NamedTuple):
+    """One thing that happened. `t` is on the session clock, in seconds.
+
+    Immutable like a frozen dataclass, and made in a third of its time (a tuple built in C against
+    five `object.__setattr__` calls): a simulated session publishes about 1,200 of them."""
 
     topic: str
     t: float
-    data: dict[str, Any] = field(default_factory=dict)
+    data: dict[str, Any]
     seq: int = 0
     wall: float = 0.0  # seconds since the epoch when it happened (for the wall-clock timeline)
