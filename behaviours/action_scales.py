@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import tomllib
+from collections.abc import Coroutine
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -61,7 +62,7 @@ class ActionScale:
             await _show_still(ctx)
         if spec.gaze:
             await ctx.robot.look_at(ctx.place(spec.gaze))
-        together: list[Any] = []
+        together: list[Coroutine[Any, Any, Any]] = []
         if spec.say:
             together.append(ctx.robot.say(spec.say.format(name=ctx.child_name), **(ctx.speech_options or {})))
         if spec.point:
@@ -94,12 +95,13 @@ async def _show_still(ctx: ActionContext) -> None:
         await ctx.screens.image(ctx.target_screen, ctx.still)
 
 
-async def run_together(awaitables: list[Any]) -> None:
+async def run_together(commands: list[Coroutine[Any, Any, Any]]) -> None:
     """Run robot/screen commands at the same time; if one fails or we are cancelled, cancel the rest."""
-    if len(awaitables) == 1:
-        await awaitables[0]  # nothing to run beside it: no task, no gather (a third of the calls)
+    if len(commands) == 1:
+        await commands[0]  # nothing to run beside it: no task, no gather (a third of the calls)
         return
-    tasks = [asyncio.ensure_future(a) for a in awaitables]
+    loop = asyncio.get_running_loop()
+    tasks = [loop.create_task(c) for c in commands]  # coroutines: ensure_future's checks are not needed
     try:
         await asyncio.gather(*tasks)
     finally:
