@@ -342,3 +342,44 @@ def test_pause_stops_the_robot_process_until_resume(fake_robot: FakeRobotProcess
     log = read_log(result.log_path)
     assert not log.damaged
     assert_confirmed_stop_in_every_pause(log)
+
+
+def test_a_command_read_after_the_heartbeat_was_lost_never_moves_the_robot_after_its_watchdog_stop() -> None:
+    """A starved robot process (SIGSTOP: a loaded machine) wakes up to find both a command its
+    dying controller sent and a heartbeat silent for longer than the watchdog allows. The watchdog's
+    safe stop must be the last word: the command is refused (or interrupted), never carried out
+    afterwards, until the controller beats again."""
+    import os
+
+    robot = FakeRobotProcess(free_port(), "--time-scale", "0.25", "--watchdog", "0.6").start()
+    client = RawClient(robot.address)
+    assert robot.proc is not None
+    try:
+        client.send({"type": "hello", "role": "controller"})
+        client.expect("welcome")
+        client.send({"type": "heartbeat", "t": time.monotonic()})  # the same clock as the robot's here
+        client.expect("heartbeat_ack")
+        os.kill(robot.proc.pid, signal.SIGSTOP)
+        try:
+            client.send({"type": "command", "id": 1, "op": "say", "args": {"text": "a long sentence " * 6}})
+            time.sleep(1.0)
+            client.send({"type": "heartbeat", "t": time.monotonic()})  # the controller's last beat...
+            client.send({"type": "command", "id": 2, "op": "wave", "args": {}})  # ... and command
+            time.sleep(1.5)  # silent for more than twice the watchdog: the stop cannot wait for unread messages
+        finally:
+            os.kill(robot.proc.pid, signal.SIGCONT)
+        replies = {r["id"]: r for r in (client.expect("reply"), client.expect("reply"))}
+        assert replies[1]["status"] in ("error", "interrupted") and replies[2]["status"] == "error", replies
+        assert wait_until(lambda: robot.state()["state"]["watchdog_stops"] == 1, timeout=5)
+        time.sleep(1.5)  # a stale heartbeat that re-armed the watchdog would trip it again by now
+        state = robot.state()
+        assert state["state"]["watchdog_stops"] == 1, state
+        assert state["still_and_silent"] and state["state"]["speaking"] is None, state
+        # The controller beats again: it is obeyed again.
+        client.send({"type": "heartbeat", "t": time.monotonic()})
+        client.expect("heartbeat_ack")
+        client.send({"type": "command", "id": 3, "op": "say", "args": {"text": "Hello."}})
+        assert client.expect("reply")["status"] == "done"
+    finally:
+        client.close()
+        robot.stop()

@@ -109,6 +109,7 @@ DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
 }
 
 
+WATCHDOG_TRIPPED = "refused: the robot was stopped by its watchdog (heartbeat lost); send a heartbeat first"
 STOP_UNWIND_S = 1.0  # a stopped command that has not unwound by then is counted stopped anyway
 
 
@@ -311,6 +312,14 @@ class FakeRobotServer:
         self._last_heartbeat = time.monotonic()
         self._armed = False
         self._left = False  # the controller said bye: its late heartbeats do not re-arm the watchdog
+        # The watchdog stopped the robot and no heartbeat came since: commands sent before the
+        # silence (still unread, or read but not yet started, on a starved machine) must not move
+        # the robot again after its safe stop. Cleared by the controller's next heartbeat or hello.
+        self._tripped = False
+        self._tripped_at = 0.0  # when (this process's monotonic clock)
+        # The controller's clock against ours: the largest `t - received` of its heartbeats (the one
+        # that waited least). Tells a heartbeat sent before a trip, read late, from a fresh one.
+        self._controller_offset: float | None = None
         self.rejected = 0
         self.boot = secrets.token_hex(4)  # changes with every start: clients notice a restarted robot
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -375,11 +384,12 @@ class FakeRobotServer:
         if kind == "hello":
             await self._hello(ident, message)
         elif kind == "heartbeat":
-            if ident == self._controller:
+            if ident == self._controller and self._heartbeat_is_fresh(message.get("t")):
                 self._last_heartbeat = time.monotonic()
                 # A controller that stalled past the watchdog and beats again is watched again: else a
                 # runtime that hung once and later died would leave the robot unwatched.
                 self._armed = self._armed or not self._left
+                self._tripped = False
             await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
         elif kind == "command":
             # `stop` is always obeyed, from anyone who got through (CURVE off loopback): stopping is never a risk.
@@ -394,6 +404,17 @@ class FakeRobotServer:
             task.add_done_callback(self._tasks.discard)
         else:
             await self._other(ident, kind, message)
+
+    def _heartbeat_is_fresh(self, sent: object) -> bool:
+        """False for a heartbeat the controller sent before the watchdog tripped and that this
+        (starved) process reads only now: it must neither re-arm the watchdog nor let the commands
+        sent with it move the robot after its safe stop. A heartbeat without a time counts as fresh."""
+        if not isinstance(sent, (int, float)) or isinstance(sent, bool) or not math.isfinite(sent):
+            return True
+        now = time.monotonic()
+        offset = sent - now if self._controller_offset is None else max(self._controller_offset, sent - now)
+        self._controller_offset = offset
+        return not self._tripped or sent - offset >= self._tripped_at
 
     def _controlled_by_another(self, ident: bytes) -> bool:
         """Is a live controller (armed, its heartbeat fresh) someone other than `ident`?"""
@@ -411,7 +432,8 @@ class FakeRobotServer:
             await self._send(ident, {"type": "refused", "error": "another client controls the robot"})
             return
         if role == "controller":
-            self._controller, self._armed, self._left = ident, True, False
+            self._controller, self._armed, self._left, self._tripped = ident, True, False, False
+            self._controller_offset = None
             self._last_heartbeat = time.monotonic()
             print("fake-robot: a runtime connected and controls the robot", flush=True)
         else:
@@ -462,6 +484,10 @@ class FakeRobotServer:
                 },
             )
             return
+        if self._tripped and op != "stop":  # checked when the command starts, not when it was read
+            self.rejected += 1
+            await self._send(ident, {"type": "reply", "id": command_id, "status": "error", "error": WATCHDOG_TRIPPED})
+            return
         try:
             result = await self.core.execute(op, args)
         except (ValueError, TypeError, OverflowError) as exc:  # OverflowError: float() of a 400-digit number
@@ -489,6 +515,7 @@ class FakeRobotServer:
             if int(self._sock.get(zmq.EVENTS)) & zmq.POLLIN and silent <= 2 * self.watchdog_s:
                 continue
             self._armed = False
+            self._tripped, self._tripped_at = True, time.monotonic()  # before the stop's first await
             await self.core.safe_stop(watchdog=True)
             print(
                 "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
