@@ -27,6 +27,7 @@ from runtime.core.errors import UserError
 
 if TYPE_CHECKING:
     from runtime.sim.batch import ChunkRunner, Progress, SimulationResult, SimulationSpec
+    from runtime.sim.sweep import Cell, SweptCell
 
 INTERRUPTED = 130
 _CLUSTER_HELP = (
@@ -153,7 +154,7 @@ def _progress_bar(total: int) -> Iterator[Progress | None]:
 
 
 def _simulate_command(args: argparse.Namespace) -> int:
-    from runtime.sim.batch import SimulationSpec, parse_modes, parse_profiles, prepare, run_simulation
+    from runtime.sim.batch import SimulationSpec, objective_of, parse_modes, parse_profiles, prepare, run_simulation
 
     n = int_option(args.children, "--children", 1)
     seed = int_option(args.seed, "--seed", 0) if args.seed is not None else None
@@ -172,7 +173,7 @@ def _simulate_command(args: argparse.Namespace) -> int:
         result = run_simulation(
             spec, n, profiles=profiles, seed=seed, jobs=jobs, runner=runner, keep=False, progress=progress
         )
-    rows = result.metrics.rows()
+    rows = result.metrics.rows(objective_of(spec))
     if args.json:
         print(json.dumps(_simulation_json(result, spec, rows), indent=2))
     elif args.csv is not None:
@@ -253,30 +254,28 @@ def _simulation_lines(result: SimulationResult, spec: SimulationSpec, rows: list
 
 
 def _sweep_command(args: argparse.Namespace) -> int:
-    from runtime.sim.sweep import load_sweep, run_sweep
+    from runtime.sim.sweep import REFERENCE_MODE, load_sweep, run_sweep, swept_cells
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
     total = sweep.children * len(sweep.cells)
-    done: list[tuple[dict[str, str | None], list[Metrics], SimulationResult]] = []
+    done: list[tuple[Cell, SimulationResult]] = []
     with (
         _runner(args, sweep.children, [c.spec for c in sweep.cells]) as (runner, jobs),
         _progress_bar(total) as progress,
     ):
-        for cell, result in run_sweep(sweep, jobs=jobs, runner=runner, progress=progress):
-            done.append((cell.values, result.metrics.rows(), result))
-    interrupted = bool(done) and done[-1][2].interrupted
+        done.extend(run_sweep(sweep, jobs=jobs, runner=runner, progress=progress))
+    interrupted = bool(done) and done[-1][1].interrupted
+    swept = swept_cells(done)
     if args.json:
-        cells = [{**values, "metrics": [r.as_dict() for r in rows]} for values, rows, _ in done]
+        cells = [_swept_json(c, REFERENCE_MODE) for c in swept]
         print(json.dumps({"seed": sweep.seed, "children": sweep.children, "cells": cells}, indent=2))
     elif args.csv is not None:
-        _write_sweep_csv(args.csv, sweep.axes, done)
+        _write_sweep_csv(args.csv, sweep.axes, swept, REFERENCE_MODE)
         print(f"swept {len(done)} cell(s) of {sweep.children} children (seed {sweep.seed}); wrote {args.csv}")
     else:
         print(f"sweep of {len(sweep.cells)} cell(s) × {sweep.children} children of {sweep.path}, seed {sweep.seed}")
-        for values, rows, result in done:
-            label = ", ".join(f"{axis} {value}" for axis, value in values.items())
-            print(f"cell {label}: {result.sessions} sessions, {result.sessions_per_s:.1f} sessions/s")
-            print("\n".join(format_table(rows)), end="\n\n")
+        for c in swept:
+            print("\n".join(_swept_lines(c, REFERENCE_MODE)), end="\n\n")
     if interrupted:
         print(
             f"nao-session: interrupted in cell {len(done)} of {len(sweep.cells)} (the last cell is partial)",
@@ -286,14 +285,64 @@ def _sweep_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_sweep_csv(
-    path: Path, axes: tuple[str, ...], done: list[tuple[dict[str, str | None], list[Metrics], Any]]
-) -> None:
+def _delta_columns(reference: str) -> tuple[str, str]:
+    return f"delta_cost_vs_{reference}", f"delta_cost_vs_{reference}_ci"
+
+
+def _swept_row(c: SweptCell, row: Metrics, reference: str) -> dict[str, Any]:
+    """A row of a cell: simulate's columns, then the paired Δ cost vs the reference mode."""
+    paired = c.paired.get((row.mode, row.task))
+    delta, ci = _delta_columns(reference)
+    return {
+        **row.as_dict(),
+        delta: paired.difference if paired else None,
+        ci: paired.ci if paired else None,
+    }
+
+
+def _swept_json(c: SweptCell, reference: str) -> dict[str, Any]:
+    r = c.result
+    return {
+        **c.cell.values,
+        "sessions": r.sessions,
+        "wall_s": round(r.wall_s, 3),
+        "sessions_per_s": round(r.sessions_per_s, 1),
+        "outcomes": r.outcomes(),
+        "assessed_equals_true": r.assessment_agreement(),
+        "assessment_differs": c.assessment_differs,
+        "metrics": [_swept_row(c, row, reference) for row in c.rows],
+    }
+
+
+def _swept_lines(c: SweptCell, reference: str) -> list[str]:
+    r = c.result
+    label = ", ".join(f"{axis} {value}" for axis, value in c.cell.values.items())
+    agree = ", ".join(f"{f} {'—' if v is None else f'{100 * v:.1f}%'}" for f, v in r.assessment_agreement().items())
+    lines = [
+        f"cell {label}: {r.sessions} sessions in {r.wall_s:.0f} s, {r.sessions_per_s:.1f} sessions/s",
+        f"assessed feature = true profile: {agree}",
+    ]
+    if c.assessment_differs is not None:
+        same = "yes" if c.assessment_differs == 0 else f"NO, {c.assessment_differs} children differ"
+        lines.append(f"every child's assessment as in the first cell (common random numbers): {same}")
+    deltas = []
+    for row in c.rows:
+        paired = c.paired.get((row.mode, row.task))
+        if paired is None or paired.difference is None:
+            deltas.append("—")
+        else:
+            ci = "" if paired.ci is None else f" ± {paired.ci:.1f}"
+            deltas.append(f"{paired.difference:+.1f}{ci}")
+    extra = [(f"Δ cost vs {reference} (paired)", deltas)] if c.paired else []
+    return lines + format_table(c.rows, extra)
+
+
+def _write_sweep_csv(path: Path, axes: tuple[str, ...], swept: list[SweptCell], reference: str) -> None:
     try:
         with path.open("w", newline="", encoding="utf-8") as handle:
-            writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS])
+            writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS, *_delta_columns(reference)])
             writer.writeheader()
-            for values, rows, _ in done:
-                writer.writerows({**values, **row.as_dict()} for row in rows)
+            for c in swept:
+                writer.writerows({**c.cell.values, **_swept_row(c, row, reference)} for row in c.rows)
     except OSError as exc:
         raise UserError(f"cannot write: {exc.strerror or exc}", file=path, where="--csv") from None

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from runtime.analysis.metrics import MetricsTable
+from runtime.analysis.metrics import MetricsTable, Objective
 from runtime.core.errors import UserError
 from runtime.core.events import FEATURE_OF_TASK, TASKS
 
@@ -198,6 +198,19 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     return loaded.scenario.model_copy(update={"main": new_main})
 
 
+def objective_of(spec: SimulationSpec) -> Objective:
+    """The costs and R the simulation's robot plans with (`[main] params` or `--params`, default
+    table 3.2 and R = 950; `[main] reward` overrides R): the expected cost is measured with them,
+    in every mode (therapy and explore do not plan, but their actions cost the same)."""
+    from runtime.planning import oassistme as planning
+
+    program = load_spec(spec)
+    main = program.scenario.main
+    params = planning.load_params(program.resolve(main.params) if main.params else None)
+    reward = main.reward if main.reward is not None else params.reward
+    return Objective({task: tuple(params.task(task).costs) for task in TASKS}, reward)
+
+
 def check_child_model(path: Path) -> None:
     """`--child-model FILE`: a parameter file with a model for every task (checked before any session)."""
     from runtime.provider.simulated_child import load_child_model
@@ -281,6 +294,7 @@ class Chunk:
     seed: int
     indices: range
     keep: bool = False  # send every ChildResult back too (the library's callers, tests); else only counts
+    per_child: bool = False  # keep each child's metric counts (for paired differences between simulations)
 
 
 @dataclass
@@ -299,7 +313,7 @@ class Tally:
 
     def add(self, child: ChildResult, *, keep: bool) -> None:
         self.sessions += 1
-        self.metrics.add_all(child.instances)
+        self.metrics.add_all(child.instances, child=child.index)
         self.outcomes[child.outcome] += 1
         for task, feature in FEATURE_OF_TASK.items():
             self.profiles[task][child.profile[task]] += 1
@@ -326,20 +340,27 @@ class Tally:
 
 def run_chunk(chunk: Chunk) -> Tally:
     """A worker's job: the chunk's sessions, reduced to a Tally."""
-    tally = Tally()
+    tally = Tally(metrics=MetricsTable(per_child=chunk.per_child))
     for i in chunk.indices:
         tally.add(simulate_child(chunk.spec, chunk.profiles, chunk.seed, i), keep=chunk.keep)
     return tally
 
 
 def chunks(
-    spec: SimulationSpec, profiles: ProfileDistribution, seed: int, n: int, workers: int, *, keep: bool
+    spec: SimulationSpec,
+    profiles: ProfileDistribution,
+    seed: int,
+    n: int,
+    workers: int,
+    *,
+    keep: bool,
+    per_child: bool = False,
 ) -> Iterator[Chunk]:
     """Children 0..n-1 in chunks: about four per worker (so a slow one does not hold the end up),
     at most `CHUNK_MAX` children each (so Ctrl-C and a killed worker lose little)."""
     size = max(1, min(CHUNK_MAX, math.ceil(n / (workers * 4))))
     for start in range(0, n, size):
-        yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep)
+        yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep, per_child)
 
 
 class ChunkRunner(Protocol):
@@ -430,11 +451,13 @@ def run_simulation(
     jobs: int = 1,
     runner: ChunkRunner | None = None,
     keep: bool = True,
+    per_child: bool = False,
     progress: Progress | None = None,
 ) -> SimulationResult:
     """N whole sessions; `jobs` > 1 runs them in that many local worker processes, `runner` on
     any ChunkRunner (a Dask cluster). Ctrl-C/SIGTERM stop the workers; the result then holds the
-    chunks completed so far (`interrupted`)."""
+    chunks completed so far (`interrupted`). `per_child`: the metrics keep each child's counts
+    (`MetricsTable.per_child`, for paired differences between simulations of the same children)."""
     if jobs < 1:
         raise UserError("must be at least 1", where="--jobs")
     seed = prepare(spec, n, seed)
@@ -446,7 +469,8 @@ def run_simulation(
     started = time.perf_counter()
     interrupted = False
     try:
-        for part in runner.map_unordered(run_chunk, chunks(spec, profiles, seed, n, runner.workers, keep=keep)):
+        work = chunks(spec, profiles, seed, n, runner.workers, keep=keep, per_child=per_child)
+        for part in runner.map_unordered(run_chunk, work):
             tally.merge(part)
             if progress is not None:
                 progress(part.sessions)

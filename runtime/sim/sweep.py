@@ -18,18 +18,30 @@ A cell is exactly `simulate SCENARIO --children N --seed S` with the cell's `--m
 Every cell is checked — the file's keys, each axis value, each combination (`--params` needs
 mode optimal) — before any session runs. Paths are relative to the sweep file, as a scenario's
 story is relative to the scenario.
+
+Each cell's rows carry the metrics with their 95 % confidence intervals and the expected cost
+(`runtime.analysis.metrics`), and, because every cell sees the same children, the **paired**
+difference of each mode's expected cost from mode optimal's (`REFERENCE_MODE`) on the same
+children: against the optimal row of the same task in the first cell (grid order) that has one
+and the same `profiles` value. For it every cell keeps each child's counts (18 bytes per child,
+mode and task: 360 kB for a 10,000-children cell of two modes' tasks); the cells' own intervals
+come from sums that do not grow with the children. The same per-child counts check the common
+random numbers: `assessment_differs` counts the children whose assessment phase (the same in
+every mode) is not the one they had in the first cell with the same `profiles` — 0 when child i
+really is the same child in every cell.
 """
 
 from __future__ import annotations
 
 import itertools
 import secrets
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import Field
 
+from runtime.analysis.metrics import Metrics, PairedDifference, paired_cost_difference
 from runtime.core.errors import UserError
 from runtime.core.validation import Strict, read_toml, validate
 from runtime.sim.batch import (
@@ -40,12 +52,15 @@ from runtime.sim.batch import (
     SimulationResult,
     SimulationSpec,
     load_spec,
+    objective_of,
     parse_modes,
     parse_profiles,
     run_simulation,
 )
 
 AXES = ("modes", "profiles", "params")  # in this order in the output
+REFERENCE_MODE = "optimal"  # the paired Δ cost is against this mode
+ASSESS_MODE = "assess"  # the assessment phase's rows (the same in every mode)
 
 
 class SweepSection(Strict):
@@ -174,8 +189,53 @@ def run_sweep(
             jobs=jobs,
             runner=runner,
             keep=False,
+            per_child=True,
             progress=progress,
         )
         yield cell, result
         if result.interrupted:
             return
+
+
+@dataclass(frozen=True)
+class SweptCell:
+    """A cell's rows with the sweep's cross-cell figures."""
+
+    cell: Cell
+    result: SimulationResult
+    rows: list[Metrics]
+    paired: dict[tuple[str, str], PairedDifference]  # (mode, task) -> Δ cost vs REFERENCE_MODE
+    assessment_differs: int | None  # None: the first cell of its profiles (nothing to compare)
+
+
+def swept_cells(done: Sequence[tuple[Cell, SimulationResult]]) -> list[SweptCell]:
+    """Every completed cell's rows, paired differences and common-random-numbers check."""
+    out = []
+    for cell, result in done:
+        objective = objective_of(cell.spec)
+        same_children = [r for c, r in done if c.profiles.text == cell.profiles.text]
+        paired: dict[tuple[str, str], PairedDifference] = {}
+        for mode, task in result.metrics.cells():
+            if mode in (REFERENCE_MODE, ASSESS_MODE):
+                continue
+            reference = next((r for r in same_children if (REFERENCE_MODE, task) in r.metrics.cells()), None)
+            if reference is not None:
+                paired[(mode, task)] = paired_cost_difference(
+                    result.metrics.per_child((mode, task)),
+                    reference.metrics.per_child((REFERENCE_MODE, task)),
+                    task,
+                    objective,
+                )
+        first = same_children[0]
+        differs = None if first is result else _assessment_differs(result, first)
+        out.append(SweptCell(cell, result, result.metrics.rows(objective), paired, differs))
+    return out
+
+
+def _assessment_differs(a: SimulationResult, b: SimulationResult) -> int:
+    """Children in both whose assessment-phase counts differ between the two simulations."""
+    differs = 0
+    for key in {k for k in a.metrics.cells() + b.metrics.cells() if k[0] == ASSESS_MODE}:
+        left, right = a.metrics.per_child(key), b.metrics.per_child(key)
+        differs += sum(left[i] != right[i] for i in set(left) & set(right))
+    return differs
