@@ -13,7 +13,8 @@ from runtime.planning import oassistme as planning
 from runtime.cli.main import main as cli_main
 from runtime.core.errors import UserError
 from runtime.core.events import PROFILE, TASK_INSTANCE, TASK_TRIAL, Event
-from runtime.analysis.metrics import MetricsTable, compute_metrics, format_table
+from runtime.analysis.metrics import (Z95, MetricsTable, Objective, compute_metrics, format_table,
+                                      paired_cost_difference)
 from runtime.log.reader import LogContents, read_log
 from runtime.analysis.fit_logs import fit_logs, fit_rows
 from runtime.cli.report_commands import simulated_profile
@@ -79,8 +80,129 @@ def test_no_success_leaves_the_level_undefined_and_the_table_says_so() -> None:
 
 
 def test_merged_tables_equal_one_table_of_everything() -> None:
-    left, right = MetricsTable().add_all(HAND[:3]), MetricsTable().add_all(HAND[3:])
-    assert left.merge(right).rows() == compute_metrics(HAND)
+    children = [HAND[:2], HAND[2:4], HAND[4:]]  # add_all: one child's instances
+    left = MetricsTable().add_all(children[0])
+    right = MetricsTable().add_all(children[1]).add_all(children[2])
+    whole = MetricsTable()
+    for child in children:
+        whole.add_all(child)
+    assert left.merge(right).rows(OBJECTIVE) == whole.rows(OBJECTIVE)
+    assert [(r.n, r.successes) for r in whole.rows()] == [(r.n, r.successes) for r in compute_metrics(HAND)]
+
+
+# --- confidence intervals and the expected cost (child as the unit) ------------------------------
+
+OBJECTIVE = Objective(COSTS, planning.load_params(None).reward)
+
+
+def test_a_two_child_case_by_hand() -> None:
+    """Child A: two JATT instances, both successes; child B: one failure of four level-1 actions.
+    within-T = 2/3; each child's influence (y_i − r·n_i)/n̄ is ±(2/3)/1.5 = ±4/9, so
+    se² = 2·(4/9)² / (2·1) and the CI's half-width is 1.96 · 4/9 (× 100 %)."""
+    a = [instance("JATT", "therapy", [2], 1), instance("JATT", "therapy", [2, 2, 3], 3)]
+    b = [instance("JATT", "therapy", [1, 1, 1, 1], None)]
+    (row,) = MetricsTable().add_all(a).add_all(b).rows(OBJECTIVE)
+    assert (row.children, row.n, row.within_T_pct) == (2, 3, pytest.approx(200 / 3))
+    assert row.within_T_ci == pytest.approx(100 * Z95 * 4 / 9)
+    c1, c2, c3, _ = COSTS["JATT"]
+    r = OBJECTIVE.reward
+    cost_a, cost_b = (c2 - r) + (2 * c2 + c3 - r), 4 * c1  # Σ c(a_t) − R·[success], per child
+    mean = (cost_a + cost_b) / 3
+    influence = [(cost_a - mean * 2) / 1.5, (cost_b - mean * 1) / 1.5]
+    assert row.expected_cost == pytest.approx(mean)
+    assert row.expected_cost_ci == pytest.approx(Z95 * math.sqrt(sum(x * x for x in influence) / 2))
+    assert row.mean_success_level == pytest.approx((2 + 3) / 2)
+    (alone,) = MetricsTable().add_all(a).rows(OBJECTIVE)
+    assert alone.within_T_ci is None and alone.expected_cost_ci is None  # one child: no interval
+
+
+def _by_hand(children: list[list[dict[str, object]]], mode: str, task: str) -> dict[str, tuple[float, float]]:
+    """Each metric's ratio estimate and CI half-width from per-child sums, as
+    scripts/planning_study.py computes them (numpy, influence functions): an independent path."""
+    import numpy as np
+
+    costs, reward = COSTS[task], OBJECTIVE.reward
+    mine = [[i for i in child if i["mode"] == mode and i["task"] == task and not i.get("skipped")]
+            for child in children]
+    n = np.array([len(c) for c in mine], dtype=float)
+    succ = np.array([sum(i["success_trial"] is not None for i in c) for c in mine], dtype=float)
+    sums = {
+        "cost": (np.array([sum(sum(costs[lv - 1] for lv in i["executed"]) - (reward if i["success_trial"] else 0)
+                               for i in c) for c in mine]), n),
+        "within_T": (100 * succ, n),
+        "within_2": (100 * np.array([sum((i["success_trial"] or 9) <= 2 for i in c) for c in mine], dtype=float), n),
+        "trials": (np.array([sum(len(i["executed"]) for i in c) for c in mine], dtype=float), n),
+        "level": (np.array([sum(i["success_level"] or 0 for i in c) for c in mine], dtype=float), succ),
+    }
+    out = {}
+    for name, (y, d) in sums.items():
+        r = y.sum() / d.sum()
+        influence = (y - r * d) / (d.sum() / len(d))
+        out[name] = (float(r), Z95 * math.sqrt(float((influence ** 2).sum()) / (len(d) * (len(d) - 1))))
+    return out
+
+
+def _random_children(seed: int, m: int) -> list[list[dict[str, object]]]:
+    import random
+
+    rng = random.Random(seed)
+    children = []
+    for _ in range(m):
+        child = []
+        for mode in ("optimal", "adaptive"):
+            for _ in range(rng.randint(1, 8)):
+                executed = [rng.randint(1, 4) for _ in range(rng.randint(1, 4))]
+                ok = rng.random() < 0.7
+                child.append(instance("NAME", mode, executed, len(executed) if ok else None))
+        children.append(child)
+    return children
+
+
+def test_intervals_and_cost_equal_an_independent_per_child_computation() -> None:
+    children = _random_children(16, 40)
+    table = MetricsTable(per_child=True)
+    for index, child in enumerate(children):
+        table.add_all(child, child=index)
+    rows = {r.mode: r for r in table.rows(OBJECTIVE)}
+    for mode in ("optimal", "adaptive"):
+        hand, row = _by_hand(children, mode, "NAME"), rows[mode]
+        assert row.children == 40
+        for name, value, ci in [("cost", row.expected_cost, row.expected_cost_ci),
+                                ("within_T", row.within_T_pct, row.within_T_ci),
+                                ("within_2", row.within_2_pct, row.within_2_ci),
+                                ("trials", row.mean_trials, row.mean_trials_ci),
+                                ("level", row.mean_success_level, row.mean_success_level_ci)]:
+            assert (value, ci) == (pytest.approx(hand[name][0], rel=1e-12), pytest.approx(hand[name][1], rel=1e-9)), name
+    # the paired Δ: each child's influence on adaptive's cost minus that on optimal's
+    import numpy as np
+
+    def influence(mode: str) -> tuple[float, np.ndarray]:
+        mine = [[i for i in c if i["mode"] == mode] for c in children]
+        y = np.array([sum(sum(COSTS["NAME"][lv - 1] for lv in i["executed"]) - (OBJECTIVE.reward if i["success_trial"]
+                                                                                  else 0) for i in c) for c in mine])
+        n = np.array([len(c) for c in mine], dtype=float)
+        r = y.sum() / n.sum()
+        return float(r), (y - r * n) / n.mean()
+
+    (ra, ia), (rb, ib) = influence("adaptive"), influence("optimal")
+    paired = paired_cost_difference(table.per_child(("adaptive", "NAME")), table.per_child(("optimal", "NAME")),
+                                    "NAME", OBJECTIVE)
+    assert paired.children == 40
+    assert paired.difference == pytest.approx(ra - rb, rel=1e-12)
+    assert paired.ci == pytest.approx(Z95 * math.sqrt(float(((ia - ib) ** 2).sum()) / (40 * 39)), rel=1e-9)
+
+
+def test_any_merge_order_gives_exactly_the_same_rows() -> None:
+    children = _random_children(3, 30)
+    whole = MetricsTable(per_child=True)
+    for index, child in enumerate(children):
+        whole.add_all(child, child=index)
+    parts = [MetricsTable(per_child=True) for _ in range(3)]
+    for index, child in enumerate(children):
+        parts[index % 3].add_all(child, child=index)
+    merged = MetricsTable().merge(parts[2]).merge(parts[0]).merge(parts[1])
+    assert merged.rows(OBJECTIVE) == whole.rows(OBJECTIVE)  # exact: integer sums
+    assert merged.per_child(("adaptive", "NAME")) == whole.per_child(("adaptive", "NAME"))
 
 
 # --- fit rows: the history predictors of SPEC §4 -----------------------------------------------

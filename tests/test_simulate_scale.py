@@ -237,13 +237,66 @@ def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path
                 "--profiles", cell["profiles"]]
         if "optimal" in cell["modes"]:
             args += ["--params", str(params)]
-        assert cell["metrics"] == _json(nao_session(*args))["metrics"], cell
+        alone = _json(nao_session(*args))["metrics"]
+        assert [{k: row[k] for k in alone[0]} for row in cell["metrics"]] == alone, cell  # sweep adds the Δ
     csv_path = tmp_path / "cells.csv"
     done = nao_session("sweep", str(path), "--csv", str(csv_path))
     assert done.returncode == 0, done.stderr
     lines = csv_path.read_text(encoding="utf-8").splitlines()
     assert lines[0].startswith("modes,profiles,params,mode,task,")
     assert len(lines) - 1 == sum(len(c["metrics"]) for c in cells)
+
+
+def test_the_study_sweep_reports_costs_intervals_and_paired_differences(tmp_path: Path) -> None:
+    """A real `sweep` of the study's four modes (scenarios/adaptive_study.sweep.toml with fewer
+    children) from the CLI: the new columns in --json, --csv and the text; child i is the same
+    child in every cell; --jobs 1 and 2 give the same numbers."""
+    study = (SCENARIOS / "adaptive_study.sweep.toml").read_text(encoding="utf-8")
+    path = tmp_path / "study.sweep.toml"
+    path.write_text(study.replace("children = 10000", "children = 8").replace(
+        'scenario = "planning_study.toml"', f'scenario = "{(SCENARIOS / "planning_study.toml").resolve()}"'),
+        encoding="utf-8")
+    out = _json(nao_session("sweep", str(path), "--json", "--jobs", "2", timeout=300))
+    cells = {c["modes"]: c for c in out["cells"]}
+    assert list(cells) == ["therapy", "explore", "optimal", "adaptive"] and out["children"] == 8
+    rows = {(c, r["mode"], r["task"]): r for c, cell in cells.items() for r in cell["metrics"]}
+    reward = 950
+    for (cell, mode, task), row in rows.items():
+        assert row["children"] == 8 and row["n"] == (4 if mode == "assess" else 8) * 8
+        # Σ c(a_t) − R·[success] per instance: between −R + the cheapest action and 4 × the dearest
+        assert -reward < row["expected_cost"] < 4 * 75 and row["expected_cost_ci"] > 0
+        for key in ("within_2_ci", "mean_trials_ci"):
+            assert row[key] is not None and row[key] >= 0
+        if mode in ("assess", "optimal"):
+            assert row["delta_cost_vs_optimal"] is None
+        else:  # paired on the same children: the Δ is the difference of the two estimates
+            optimal = rows[("optimal", "optimal", task)]
+            assert row["delta_cost_vs_optimal"] == pytest.approx(row["expected_cost"] - optimal["expected_cost"])
+            assert row["delta_cost_vs_optimal_ci"] > 0
+    for mode in ("assess",):  # the assessment is the same children's in every cell
+        for task in ("JATT", "NAME"):
+            assert len({json.dumps(rows[(c, mode, task)]) for c in cells}) == 1
+    assert [c["assessment_differs"] for c in cells.values()] == [None, 0, 0, 0]
+    alone = _json(nao_session("sweep", str(path), "--json", "--jobs", "1", timeout=300))
+    assert [c["metrics"] for c in alone["cells"]] == [c["metrics"] for c in out["cells"]]
+    csv_path = tmp_path / "study.csv"
+    assert nao_session("sweep", str(path), "--csv", str(csv_path), "--jobs", "2", timeout=300).returncode == 0
+    import csv
+
+    table = list(csv.DictReader(csv_path.open(encoding="utf-8")))
+    assert len(table) == len(rows)
+    for line in table:
+        row = rows[(line["modes"], line["mode"], line["task"])]
+        assert float(line["expected_cost"]) == pytest.approx(row["expected_cost"])
+        assert float(line["expected_cost_ci"]) == pytest.approx(row["expected_cost_ci"])
+        assert (line["delta_cost_vs_optimal"] == "") == (row["delta_cost_vs_optimal"] is None)
+    text = nao_session("sweep", str(path), "--jobs", "2", timeout=300)
+    assert text.returncode == 0, text.stderr
+    adaptive = rows[("adaptive", "adaptive", "JATT")]
+    assert f"{adaptive['expected_cost']:.1f} ± {adaptive['expected_cost_ci']:.1f}" in text.stdout
+    assert f"{adaptive['delta_cost_vs_optimal']:+.1f} ± {adaptive['delta_cost_vs_optimal_ci']:.1f}" in text.stdout
+    assert "Δ cost vs optimal (paired)" in text.stdout
+    assert text.stdout.count("(common random numbers): yes") == 3
 
 
 @pytest.mark.parametrize("grid, sweep, message", [
