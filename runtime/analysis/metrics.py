@@ -26,7 +26,7 @@ the same size however many children go in — and every metric's Σy, Σn, Σy²
 
 The paired difference of two modes' costs on the same children (common random numbers, `sweep`)
 needs each child's values in both: `MetricsTable(per_child=True)` also keeps each child's
-vector, 9 small integers (`array('h')`, 18 bytes per child, mode and task) with its index;
+vector, 10 small integers (`array("h")`, 20 bytes per child, mode and task) with its index;
 `paired_cost_difference` aligns two of them by child.
 """
 

@@ -23,9 +23,10 @@ Each cell's rows carry the metrics with their 95 % confidence intervals and the 
 (`runtime.analysis.metrics`), and, because every cell sees the same children, the **paired**
 difference of each mode's expected cost from mode optimal's (`REFERENCE_MODE`) on the same
 children: against the optimal row of the same task in the first cell (grid order) that has one
-and the same `profiles` value. For it every cell keeps each child's counts (18 bytes per child,
-mode and task: 360 kB for a 10,000-children cell of two modes' tasks); the cells' own intervals
-come from sums that do not grow with the children. The same per-child counts check the common
+and the same `profiles` value. For it every cell keeps each child's counts (20 bytes and an
+8-byte index per child, mode and task: ~1.1 MB for a 10,000-children cell of one mode, its two
+tasks and their assessment); the cells' own intervals come from sums that do not grow with the
+children. The same per-child counts check the common
 random numbers: `assessment_differs` counts the children whose assessment phase (the same in
 every mode) is not the one they had in the first cell with the same `profiles` — 0 when child i
 really is the same child in every cell.
