@@ -224,3 +224,42 @@ def test_an_internal_error_still_stops_safely(tmp_path: Path) -> None:
     text = report.read_text()
     assert "ZeroDivisionError" in text and "Quintessa" not in text and "[Name]" in text
     assert "Quintessa" not in str(log.events)
+
+
+def assert_documented_callback_order(log: LogContents) -> None:
+    """docs/design.md: an instance is `instance_started` (with its mode, screen and plan) → its
+    trials → `/task/instance`; a trial is `trial_started` → (`action_done`) → `/task/trial` →
+    `trial_ended` with the trial's outcome. The console and the viewer build their task view from
+    `instance_started`, the simulated child and the coder from the trial events."""
+    instances = log.topic("/task/instance")
+    assert instances
+    for inst in instances:
+        keys = {k: inst[k] for k in ("task", "phase", "index")}
+        own = [(e.topic, e.data) for e in log.events if e.topic in ("/task/progress", "/task/trial", "/task/instance")
+               and all(e.data.get(k) == v for k, v in keys.items())]
+        (first_topic, started), *rest = own
+        assert first_topic == "/task/progress" and started["kind"] == "instance_started", (keys, own[:2])
+        assert (started["mode"], started["screen"], started["plan"]) == (inst["mode"], inst["screen"], inst["plan"])
+        assert rest[-1] == ("/task/instance", inst)
+        trials = [d for t, d in rest if t == "/task/trial"]
+        expected: list[tuple[str, Any]] = []
+        for t in trials:
+            expected.append(("trial_started", (t["trial"], t["level"])))
+            if "action_done" in t:
+                expected.append(("action_done", (t["trial"], t["level"])))
+            expected += [("/task/trial", (t["trial"], t["level"])), ("trial_ended", t["outcome"])]
+        seen = [((d["kind"], d.get("outcome")) if d["kind"] == "trial_ended" else (d["kind"], (d["trial"], d["level"])))
+                if topic == "/task/progress" else (topic, (d["trial"], d["level"])) for topic, d in rest[:-1]]
+        assert seen == expected, keys
+        counted = [t for t in trials if t["outcome"] != "aborted"]
+        assert [t["trial"] for t in counted] == list(range(1, len(counted) + 1))
+        assert [t["level"] for t in counted] == inst["executed"]
+
+
+def test_instances_and_trials_are_logged_in_the_documented_order(tmp_path: Path) -> None:
+    wizard = (ScriptedWizard().at(trial("JATT", 2), 0.1, "pause").at(trial("JATT", 2), 1.0, "resume")
+              .at(trial("NAME", 2), 0.05, "success"))
+    _, log, _ = run(tmp_path, wizard)
+    assert first_instance(log, "NAME")["success_trial"] == 2
+    assert [t["outcome"] for t in trials_of(log, "JATT")][:3] == ["timeout", "aborted", "timeout"]
+    assert_documented_callback_order(log)
