@@ -129,6 +129,18 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 
+def adaptive_scenario(tmp_path: Path) -> Path:
+    """smoke.toml with modes adaptive and therapy (adaptive first), 2 assessment and 4 main parts."""
+    text = (SCENARIOS / "smoke.toml").read_text()
+    text = text.replace('modes = ["therapy", "explore"]', 'modes = ["adaptive", "therapy"]')
+    text = text.replace('first_mode = "therapy"', 'first_mode = "adaptive"')
+    text = text.replace("parts = 2\n", "parts = 4\n").replace("[assessment]\nparts = 1", "[assessment]\nparts = 2")
+    text = text.replace('"../stories/', f'"{(SCENARIOS.parent / "stories").as_posix()}/')
+    path = tmp_path / "adaptive.toml"
+    path.write_text(text)
+    return path
+
+
 def documented_flush_bound() -> float:
     """The crash-safety bound as README and docs/safety.md state it (they must agree): a killed
     runtime loses at most the last N s. Tests hold the recorder to this figure, not to the

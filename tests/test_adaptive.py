@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import SCENARIOS, nao_session, nao_session_here
+from conftest import adaptive_scenario, nao_session, nao_session_here
 from runtime.core.events import TASK_BELIEF, TASK_INSTANCE, TASK_TRIAL
 from runtime.log.reader import read_log
 from runtime.planning import oassistme as planning
@@ -194,19 +194,8 @@ def test_children_far_from_their_assessed_profile_are_found_out(seed: int) -> No
 # --- a whole session from the command line --------------------------------------------------------------
 
 
-def _adaptive_scenario(tmp_path: Path) -> Path:
-    text = (SCENARIOS / "smoke.toml").read_text()
-    text = text.replace('modes = ["therapy", "explore"]', 'modes = ["adaptive", "therapy"]')
-    text = text.replace('first_mode = "therapy"', 'first_mode = "adaptive"')
-    text = text.replace("parts = 2\n", "parts = 4\n").replace("[assessment]\nparts = 1", "[assessment]\nparts = 2")
-    text = text.replace('"../stories/', f'"{(SCENARIOS.parent / "stories").as_posix()}/')
-    path = tmp_path / "adaptive.toml"
-    path.write_text(text)
-    return path
-
-
 def test_a_whole_adaptive_session_from_the_cli(tmp_path: Path) -> None:
-    scenario = _adaptive_scenario(tmp_path)
+    scenario = adaptive_scenario(tmp_path)
     done = nao_session("run", str(scenario), "--wizard", "simulated", "--clock", "virtual", "--seed", "7",
                        "--sim-child", "JATT=4,NAME=4", "--log-dir", str(tmp_path), "--quiet")
     assert done.returncode == 0, done.stderr

@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, adaptive_scenario
 from runtime.session.run import execute
 from runtime.core.events import TASK_PROGRESS, Event
 from runtime.log.reader import LogContents, read_log
@@ -52,9 +52,10 @@ def trial(task: str, n: int, kind: str = "trial_started", phase: str = "assessme
     return lambda d: (d["kind"], d["task"], d["phase"], d["index"], d.get("trial")) == (kind, task, phase, 1, n)
 
 
-def run(tmp_path: Path, wizard: ScriptedWizard, **kw: Any) -> tuple[str, LogContents, SessionParts]:
+def run(tmp_path: Path, wizard: ScriptedWizard, scenario: Path = SCENARIOS / "smoke.toml",
+        **kw: Any) -> tuple[str, LogContents, SessionParts]:
     # A child who never responds on their own: only the script's presses count.
-    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+    options = SessionOptions(program=load_scenario(scenario), wizard="simulated",
                              sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False,
                              seed=1, on_start=lambda parts, runner: _quiet_child(parts, runner, wizard), **kw)
     result = execute(options)
@@ -263,3 +264,23 @@ def test_instances_and_trials_are_logged_in_the_documented_order(tmp_path: Path)
     assert first_instance(log, "NAME")["success_trial"] == 2
     assert [t["outcome"] for t in trials_of(log, "JATT")][:3] == ["timeout", "aborted", "timeout"]
     assert_documented_callback_order(log)
+
+
+def test_an_adaptive_instance_logs_the_plan_it_started_with(tmp_path: Path) -> None:
+    """Mode adaptive re-plans the rest after each failure (docs/planning.md); `/task/instance` logs
+    the plan the instance started with (as `instance_started` did), `executed` what the re-plans
+    made of it. Seed 7's child makes some re-plans change the rest."""
+    options = SessionOptions(program=load_scenario(adaptive_scenario(tmp_path)), wizard="simulated",
+                             sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False, seed=7)
+    log = read_log(execute(options).log_path)
+    assert_documented_callback_order(log)
+    adaptive = [i for i in log.topic("/task/instance") if i["mode"] == "adaptive"]
+    changed = 0
+    for inst in adaptive:
+        current = list(inst["plan"])
+        for b in log.topic("/task/belief"):
+            if (b["task"], b["phase"], b["index"]) == (inst["task"], inst["phase"], inst["index"]) and "plan" in b:
+                current = current[: b["trial"]] + b["plan"]
+        assert inst["executed"] == current[: len(inst["executed"])]
+        changed += current != inst["plan"]
+    assert changed, "no re-plan changed a plan: the test would not tell the first plan from the last"
