@@ -272,7 +272,9 @@ def test_an_adaptive_instance_logs_the_plan_it_started_with(tmp_path: Path) -> N
     made of it. Seed 7's child makes some re-plans change the rest."""
     options = SessionOptions(program=load_scenario(adaptive_scenario(tmp_path)), wizard="simulated",
                              sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False, seed=7)
-    log = read_log(execute(options).log_path)
+    result = execute(options)
+    assert result.outcome == "finished"
+    log = read_log(result.log_path)
     assert_documented_callback_order(log)
     adaptive = [i for i in log.topic("/task/instance") if i["mode"] == "adaptive"]
     changed = 0
