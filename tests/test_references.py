@@ -254,6 +254,34 @@ def _clip_of(log: LogContents, trial: dict[str, Any]) -> str:
     return str(load_scenario(SCENARIOS / "storytelling.toml").story.part(inst["part"]).clip)
 
 
+def _part_of(log: LogContents, trial: dict[str, Any]) -> Any:
+    (inst,) = [i for i in log.topic("/task/instance")
+               if (i["task"], i["phase"], i["index"]) == (trial["task"], trial["phase"], trial["index"])]
+    return load_scenario(SCENARIOS / "storytelling.toml").story.part(inst["part"])
+
+
+def test_jatt_levels_1_and_2_show_the_still_on_both_screens_even_after_a_clip(logs: list[LogContents]) -> None:
+    """Table 2.1: JATT levels 1-2 have a static picture on both screens (the clip's first frame,
+    §2.1.2); after a higher level of the same instance started the clip (Explore's ⟨3, 2, …⟩),
+    the target screen shows the still again before the robot acts (docs/design.md)."""
+    after_a_clip = 0
+    for log in logs:
+        for trial in log.topic("/task/trial"):
+            if trial["task"] != "JATT" or trial["level"] > 2 or "action_done" not in trial:
+                continue
+            still = str(_part_of(log, trial).still)
+            first_robot = next(e.t for e in log.events if e.topic == "/robot/command" and e.t >= trial["t_start"]
+                               and e.data["op"] not in NOT_AN_ELEMENT)
+            for screen in ("left", "right"):
+                shown = [e.data for e in log.events if e.topic == "/screen/command" and e.data["screen"] == screen
+                         and e.t <= first_robot]
+                assert shown[-1]["op"] == "image" and shown[-1]["args"]["media"] == still, (screen, trial)
+            earlier = [t for t in log.topic("/task/trial") if (t["task"], t["phase"], t["index"])
+                       == (trial["task"], trial["phase"], trial["index"]) and t["trial"] < trial["trial"]]
+            after_a_clip += any(t["level"] >= 3 for t in earlier)
+    assert after_a_clip, "no level 1-2 trial after a clip: the still's replacing the clip was not seen"
+
+
 def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogContents]) -> None:
     """Exact sets, not subsets: an extra wave at JATT level 1 or a missing point fails."""
     checked = set()
