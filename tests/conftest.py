@@ -129,16 +129,23 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 
-def adaptive_scenario(tmp_path: Path) -> Path:
-    """smoke.toml with modes adaptive and therapy (adaptive first), 2 assessment and 4 main parts."""
+def smoke_variant(tmp_path: Path, name: str, *replacements: tuple[str, str]) -> Path:
+    """scenarios/smoke.toml with some text replaced, written to `tmp_path/name` (its story found)."""
     text = (SCENARIOS / "smoke.toml").read_text()
-    text = text.replace('modes = ["therapy", "explore"]', 'modes = ["adaptive", "therapy"]')
-    text = text.replace('first_mode = "therapy"', 'first_mode = "adaptive"')
-    text = text.replace("parts = 2\n", "parts = 4\n").replace("[assessment]\nparts = 1", "[assessment]\nparts = 2")
+    for old, new in replacements:
+        assert old in text, old
+        text = text.replace(old, new)
     text = text.replace('"../stories/', f'"{(SCENARIOS.parent / "stories").as_posix()}/')
-    path = tmp_path / "adaptive.toml"
+    path = tmp_path / name
     path.write_text(text)
     return path
+
+
+def adaptive_scenario(tmp_path: Path) -> Path:
+    """smoke.toml with modes adaptive and therapy (adaptive first), 2 assessment and 4 main parts."""
+    return smoke_variant(tmp_path, "adaptive.toml", ('modes = ["therapy", "explore"]', 'modes = ["adaptive", "therapy"]'),
+                         ('first_mode = "therapy"', 'first_mode = "adaptive"'), ("parts = 2\n", "parts = 4\n"),
+                         ("[assessment]\nparts = 1", "[assessment]\nparts = 2"))
 
 
 def documented_flush_bound() -> float:

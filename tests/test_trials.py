@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from conftest import SCENARIOS, adaptive_scenario
+from conftest import SCENARIOS, adaptive_scenario, smoke_variant
 from runtime.session.run import execute
 from runtime.core.events import TASK_PROGRESS, Event
 from runtime.log.reader import LogContents, read_log
@@ -252,6 +252,7 @@ def assert_documented_callback_order(log: LogContents) -> None:
         seen = [((d["kind"], d.get("outcome")) if d["kind"] == "trial_ended" else (d["kind"], (d["trial"], d["level"])))
                 if topic == "/task/progress" else (topic, (d["trial"], d["level"])) for topic, d in rest[:-1]]
         assert seen == expected, keys
+        assert all((t["mode"], t["screen"]) == (inst["mode"], inst["screen"]) for t in trials), keys
         counted = [t for t in trials if t["outcome"] != "aborted"]
         assert [t["trial"] for t in counted] == list(range(1, len(counted) + 1))
         assert [t["level"] for t in counted] == inst["executed"]
@@ -264,6 +265,9 @@ def test_instances_and_trials_are_logged_in_the_documented_order(tmp_path: Path)
     assert first_instance(log, "NAME")["success_trial"] == 2
     assert [t["outcome"] for t in trials_of(log, "JATT")][:3] == ["timeout", "aborted", "timeout"]
     assert_documented_callback_order(log)
+    # docs/rerun.md: every wizard input is logged with its trial (the one running when it came)
+    presses = [(w["action"], w.get("task"), w.get("trial")) for w in log.topic("/wizard") if w["action"] != "imitation"]
+    assert ("pause", "JATT", 2) in presses and ("resume", None, None) in presses and ("success", "NAME", 2) in presses
 
 
 def test_an_adaptive_instance_logs_the_plan_it_started_with(tmp_path: Path) -> None:
@@ -286,3 +290,15 @@ def test_an_adaptive_instance_logs_the_plan_it_started_with(tmp_path: Path) -> N
         assert inst["executed"] == current[: len(inst["executed"])]
         changed += current != inst["plan"]
     assert changed, "no re-plan changed a plan: the test would not tell the first plan from the last"
+
+
+@pytest.mark.parametrize("clip_end, loops", [("hold", False), ("loop", True)])
+def test_clip_end_decides_whether_the_parts_clips_loop(tmp_path: Path, clip_end: str, loops: bool) -> None:
+    """docs/scenarios.md, `[timing] clip_end`: `hold` the last frame or `loop`; the JATT clips of
+    levels 3-4 (the child never responds: every level runs) and the snippet all follow it."""
+    scenario = smoke_variant(tmp_path, "clip_end.toml", ("[timing]\n", f'[timing]\nclip_end = "{clip_end}"\n'))
+    _, log, _ = run(tmp_path, ScriptedWizard(), scenario=scenario)
+    levels = {t["level"] for t in log.topic("/task/trial") if t["task"] == "JATT"}
+    clips = [c for c in log.topic("/screen/command") if c["op"] == "clip"]
+    assert {3, 4} <= levels and clips
+    assert [c["args"]["loop"] for c in clips] == [loops] * len(clips)
