@@ -246,16 +246,23 @@ def assert_documented_callback_order(log: LogContents) -> None:
         expected: list[tuple[str, Any]] = []
         for t in trials:
             expected.append(("trial_started", (t["trial"], t["level"])))
-            if "action_done" in t:
-                expected.append(("action_done", (t["trial"], t["level"])))
+            if "action_done" in t:  # with the timeout's deadline, which the console counts down to
+                expected.append(("action_done", (t["trial"], t["level"], pytest.approx(t["action_done"] + TIMEOUT))))
             expected += [("/task/trial", (t["trial"], t["level"])), ("trial_ended", t["outcome"])]
-        seen = [((d["kind"], d.get("outcome")) if d["kind"] == "trial_ended" else (d["kind"], (d["trial"], d["level"])))
-                if topic == "/task/progress" else (topic, (d["trial"], d["level"])) for topic, d in rest[:-1]]
+        seen = [(topic, (d["trial"], d["level"])) if topic == "/task/trial" else _progress(d) for topic, d in rest[:-1]]
         assert seen == expected, keys
         assert all((t["mode"], t["screen"]) == (inst["mode"], inst["screen"]) for t in trials), keys
         counted = [t for t in trials if t["outcome"] != "aborted"]
         assert [t["trial"] for t in counted] == list(range(1, len(counted) + 1))
         assert [t["level"] for t in counted] == inst["executed"]
+
+
+def _progress(d: dict[str, Any]) -> tuple[str, Any]:
+    if d["kind"] == "trial_ended":
+        return d["kind"], d.get("outcome")
+    if d["kind"] == "action_done":
+        return d["kind"], (d["trial"], d["level"], d.get("deadline"))
+    return d["kind"], (d["trial"], d["level"])
 
 
 def test_instances_and_trials_are_logged_in_the_documented_order(tmp_path: Path) -> None:
@@ -302,3 +309,24 @@ def test_clip_end_decides_whether_the_parts_clips_loop(tmp_path: Path, clip_end:
     clips = [c for c in log.topic("/screen/command") if c["op"] == "clip"]
     assert {3, 4} <= levels and clips
     assert [c["args"]["loop"] for c in clips] == [loops] * len(clips)
+
+
+def test_after_an_early_success_the_robot_finishes_its_sentence_before_it_moves_on(tmp_path: Path) -> None:
+    """docs/design.md: on a success the instance ends and its outcome starts at once, and the
+    robot finishes its sentence: the say is not cut off, and the robot's next command (the NAME
+    task, here right after the snippet starts) waits for it."""
+    scenario = smoke_variant(tmp_path, "no_gap.toml", ("name_task_after_s = 0.5", "name_task_after_s = 0.0"))
+    _, log, _ = run(tmp_path, ScriptedWizard().at(trial("JATT", 1), 0.05, "success"), scenario=scenario)
+    (t1,) = trials_of(log, "JATT")
+    assert t1["outcome"] == "success" and "action_done" not in t1  # the success came while it spoke
+    events = log.events
+    said = next(i for i, e in enumerate(events) if e.topic == "/robot/command" and e.data["op"] == "say"
+                and e.t >= t1["t_start"])
+    said_id = events[said].data["id"]
+    end = next(i for i, e in enumerate(events) if e.topic == "/robot/event" and e.data.get("id") == said_id
+               and e.data["kind"] != "started")
+    assert events[end].data["kind"] == "done" and events[end].t > t1["success_at"]
+    snippet = next(i for i, e in enumerate(events) if e.topic == "/screen/command" and e.t >= t1["success_at"])
+    assert snippet < end  # the outcome did not wait for the sentence
+    after = [e.data["op"] for e in events[said + 1:end] if e.topic == "/robot/command"]
+    assert after == [], f"the robot was sent {after} while it was still saying the prompt"
