@@ -330,3 +330,34 @@ def test_after_an_early_success_the_robot_finishes_its_sentence_before_it_moves_
     assert snippet < end  # the outcome did not wait for the sentence
     after = [e.data["op"] for e in events[said + 1:end] if e.topic == "/robot/command"]
     assert after == [], f"the robot was sent {after} while it was still saying the prompt"
+
+
+def test_a_success_in_the_instant_the_action_ends_counts_and_starts_no_timeout(tmp_path: Path) -> None:
+    """A success counts from the action's start (docs/design.md); one that comes in the very turn
+    the action finishes (here pressed as the robot reports its JATT level-1 prompt said) is a
+    success of that trial: no `action_done`, no timeout deadline."""
+    wizard = ScriptedWizard()
+
+    def press_as_the_prompt_ends(parts: SessionParts, runner: Any) -> None:
+        _quiet_child(parts, runner, wizard)
+        backend = parts.robot.backend
+        execute_for_real = backend.execute
+
+        async def execute(op: str, args: dict[str, Any]) -> dict[str, Any]:
+            result = await execute_for_real(op, args)
+            active = runner.trial
+            if op == "say" and active is not None and (active.instance.task, active.trial) == ("JATT", 1):
+                runner.wizard_input("success")
+            return result
+
+        backend.execute = execute  # type: ignore[method-assign]
+
+    options = SessionOptions(program=load_scenario(SCENARIOS / "smoke.toml"), wizard="simulated",
+                             sim_child={"JATT": 4, "NAME": 4}, clock="virtual", log_dir=tmp_path, console=False,
+                             seed=1, on_start=press_as_the_prompt_ends)
+    log = read_log(execute(options).log_path)
+    (t1,) = trials_of(log, "JATT")
+    assert t1["outcome"] == "success" and "action_done" not in t1, t1
+    assert not [p for p in log.topic("/task/progress") if p["kind"] == "action_done" and p["task"] == "JATT"
+                and p["phase"] == "assessment" and p["trial"] == 1]
+    assert first_instance(log, "JATT")["success_trial"] == 1
