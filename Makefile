@@ -49,7 +49,7 @@ MUTATE ?= 'runtime.provider.assessment.*' 'runtime.provider.modes.*' 'runtime.pr
 
 mutate: $(STAMP)
 	NAO_SESSION_MUTATING=1 $(BIN)/mutmut run --max-children $${MUTATE_JOBS:-2} $(MUTATE)
-	$(BIN)/mutmut results
+	$(BIN)/python scripts/mutation_summary.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
