@@ -22,6 +22,7 @@ from runtime.log.reader import LogContents, read_log
 from runtime.provider.assessment import estimate_feature
 from runtime.provider.counterbalance import assessment_screens, main_screens
 from runtime.provider.modes import assess_plan, explore_plan, plan_for, therapy_plan
+from runtime.robots.naoqi import COLOURS as NAO_LED_COLOURS  # the robot's vocabulary, not a study rule
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
 from runtime.session.run import execute
@@ -308,5 +309,8 @@ def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogConten
             if ("point", "X") in elements:  # the arm on the target's side (screens named from the robot)
                 (point,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "point"]
                 assert point["args"]["arm"] == trial["screen"], trial
+            if ("leds", "blink") in elements:  # lights a NAO can show: an unknown colour fails on the robot
+                (leds,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "leds"]
+                assert leds["args"]["color"] in NAO_LED_COLOURS and leds["args"]["duration_s"] > 0, trial
             checked.add((trial["task"], trial["level"]))
     assert checked == set(TABLE_2_1)  # every level of both tasks was seen whole
