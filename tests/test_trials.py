@@ -287,6 +287,12 @@ def test_an_adaptive_instance_logs_the_plan_it_started_with(tmp_path: Path) -> N
     assert result.outcome == "finished"
     log = read_log(result.log_path)
     assert_documented_callback_order(log)
+    # every trial outcome updates the belief, once and as it was (docs/planning.md); only a failure re-plans
+    trials = [t for t in log.topic("/task/trial") if t["outcome"] != "aborted"]
+    beliefs = log.topic("/task/belief")
+    assert [(b["task"], b["phase"], b["index"], b["trial"], b["level"], b["outcome"]) for b in beliefs] == [
+        (t["task"], t["phase"], t["index"], t["trial"], t["level"], t["outcome"]) for t in trials]
+    assert all(b["outcome"] == "timeout" for b in beliefs if "plan" in b)
     adaptive = [i for i in log.topic("/task/instance") if i["mode"] == "adaptive"]
     changed = 0
     for inst in adaptive:
