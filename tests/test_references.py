@@ -309,8 +309,9 @@ def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogConten
             if ("point", "X") in elements:  # the arm on the target's side (screens named from the robot)
                 (point,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "point"]
                 assert point["args"]["arm"] == trial["screen"], trial
-            if ("leds", "blink") in elements:  # lights a NAO can show: an unknown colour fails on the robot
+            if ("leds", "blink") in elements:  # docs/design.md: white for 1 s, a colour a NAO can show
                 (leds,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "leds"]
-                assert leds["args"]["color"] in NAO_LED_COLOURS and leds["args"]["duration_s"] > 0, trial
+                assert leds["args"]["color"] in NAO_LED_COLOURS, trial  # an unknown colour fails on the robot
+                assert (leds["args"]["color"], leds["args"]["duration_s"]) == ("white", 1.0), trial
             checked.add((trial["task"], trial["level"]))
     assert checked == set(TABLE_2_1)  # every level of both tasks was seen whole
