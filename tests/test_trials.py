@@ -367,3 +367,13 @@ def test_a_success_in_the_instant_the_action_ends_counts_and_starts_no_timeout(t
     assert not [p for p in log.topic("/task/progress") if p["kind"] == "action_done" and p["task"] == "JATT"
                 and p["phase"] == "assessment" and p["trial"] == 1]
     assert first_instance(log, "JATT")["success_trial"] == 1
+
+
+def test_more_than_two_modes_take_turns_in_the_listed_order(tmp_path: Path) -> None:
+    """docs/scenarios.md, `[main] modes`: the modes alternate part by part; with more than two
+    (scenarios/planning_study.toml lists four) each part takes the next listed mode, in order."""
+    scenario = smoke_variant(tmp_path, "three_modes.toml", ('modes = ["therapy", "explore"]', 'modes = ["explore", "optimal", "therapy"]'),
+                             ('first_mode = "therapy"', 'first_mode = "optimal"'), ("parts = 2\n", "parts = 5\n"))
+    _, log, _ = run(tmp_path, ScriptedWizard(), scenario=scenario)
+    main = [i["mode"] for i in log.topic("/task/instance") if i["phase"] == "main" and i["task"] == "JATT"]
+    assert main == ["optimal", "therapy", "explore", "optimal", "therapy"]
