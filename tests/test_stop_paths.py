@@ -126,15 +126,17 @@ def test_a_confirmed_stop_is_logged_done_without_a_warning() -> None:
     assert seen.of(SESSION) == []
 
 
-@pytest.mark.parametrize(("answer", "reason"), [
-    ({"status": "unconfirmed", "reason": "no answer within 1 s"}, "no answer within 1 s"),
-    (ZeroDivisionError("oops"), "ZeroDivisionError: oops"),
+@pytest.mark.parametrize(("answer", "link_up", "reason"), [
+    ({"status": "unconfirmed", "reason": "no answer within 1 s"}, None, "no answer within 1 s"),
+    (ZeroDivisionError("oops"), None, "ZeroDivisionError: oops"),
+    (None, False, "link down"),  # a backend answering None is taken at its link flag (RobotBackend.safe_stop)
 ])
-def test_an_unconfirmed_stop_is_logged_with_its_reason_and_warned(answer: Any, reason: str) -> None:
+def test_an_unconfirmed_stop_is_logged_with_its_reason_and_warned(answer: Any, link_up: bool | None,
+                                                                  reason: str) -> None:
     async def body(robot: Robot, backend: ScriptedBackend) -> Any:
         return await robot.stop()
 
-    outcome, seen = with_robot(lambda: ScriptedBackend(answer), body)
+    outcome, seen = with_robot(lambda: ScriptedBackend(answer, link_up=link_up), body)
     assert outcome == {"status": "unconfirmed", "reason": reason}
     assert seen.of(ROBOT_EVENT) == [{"kind": "unconfirmed", "op": "stop", "id": 1, "reason": reason}]
     assert seen.of(SESSION) == [{"kind": "warning", "reason": f"robot stop not confirmed ({reason}): "
