@@ -147,6 +147,13 @@ def test_main_screens_with_an_odd_count_differ_by_one() -> None:
     assert set(lefts) == {3, 4}  # the extra one drawn at random, on either screen
 
 
+def test_main_screens_for_a_single_instance_and_none() -> None:
+    """A main phase of one part (`[main] parts = 1`) still has its instance's screen, drawn at random."""
+    rng = np.random.default_rng(3)
+    assert {tuple(main_screens(1, rng)) for _ in range(100)} == {("left",), ("right",)}
+    assert main_screens(0, rng) == []
+
+
 def session_log(tmp_path: Path, participant: int, **kw: Any) -> LogContents:
     options = SessionOptions(program=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=tmp_path, console=False,
