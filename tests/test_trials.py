@@ -377,3 +377,15 @@ def test_more_than_two_modes_take_turns_in_the_listed_order(tmp_path: Path) -> N
     _, log, _ = run(tmp_path, ScriptedWizard(), scenario=scenario)
     main = [i["mode"] for i in log.topic("/task/instance") if i["phase"] == "main" and i["task"] == "JATT"]
     assert main == ["optimal", "therapy", "explore", "optimal", "therapy"]
+
+
+def test_without_an_assessment_therapy_uses_the_most_supportive_level(tmp_path: Path) -> None:
+    """docs/design.md: a missing assessment (here every assessment instance skipped) leaves the
+    feature unset; Therapy then plans level 4 throughout and `/profile` says `assessed: false`."""
+    wizard = ScriptedWizard().at(trial("JATT", 1), 0.1, "skip").at(trial("NAME", 1), 0.1, "skip")
+    outcome, log, _ = run(tmp_path, wizard)
+    assert outcome == "finished"
+    assert all(i.get("skipped") for i in log.topic("/task/instance") if i["phase"] == "assessment")
+    assert log.topic("/profile")[0]["assessed"] is False
+    therapy = [i for i in log.topic("/task/instance") if i["mode"] == "therapy"]
+    assert therapy and all(i["plan"] == [4, 4, 4, 4] for i in therapy)
