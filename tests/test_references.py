@@ -22,6 +22,7 @@ from runtime.log.reader import LogContents, read_log
 from runtime.provider.assessment import estimate_feature
 from runtime.provider.counterbalance import assessment_screens, main_screens
 from runtime.provider.modes import assess_plan, explore_plan, plan_for, therapy_plan
+from runtime.robots.naoqi import COLOURS as NAO_LED_COLOURS  # the robot's vocabulary, not a study rule
 from runtime.scenarios import load_scenario
 from runtime.session.contracts import SessionOptions
 from runtime.session.run import execute
@@ -146,6 +147,13 @@ def test_main_screens_with_an_odd_count_differ_by_one() -> None:
     assert set(lefts) == {3, 4}  # the extra one drawn at random, on either screen
 
 
+def test_main_screens_for_a_single_instance_and_none() -> None:
+    """A main phase of one part (`[main] parts = 1`) still has its instance's screen, drawn at random."""
+    rng = np.random.default_rng(3)
+    assert {tuple(main_screens(1, rng)) for _ in range(100)} == {("left",), ("right",)}
+    assert main_screens(0, rng) == []
+
+
 def session_log(tmp_path: Path, participant: int, **kw: Any) -> LogContents:
     options = SessionOptions(program=load_scenario(SCENARIOS / "storytelling.toml"), wizard="simulated",
                              clock="virtual", log_dir=tmp_path, console=False,
@@ -254,6 +262,34 @@ def _clip_of(log: LogContents, trial: dict[str, Any]) -> str:
     return str(load_scenario(SCENARIOS / "storytelling.toml").story.part(inst["part"]).clip)
 
 
+def _part_of(log: LogContents, trial: dict[str, Any]) -> Any:
+    (inst,) = [i for i in log.topic("/task/instance")
+               if (i["task"], i["phase"], i["index"]) == (trial["task"], trial["phase"], trial["index"])]
+    return load_scenario(SCENARIOS / "storytelling.toml").story.part(inst["part"])
+
+
+def test_jatt_levels_1_and_2_show_the_still_on_both_screens_even_after_a_clip(logs: list[LogContents]) -> None:
+    """Table 2.1: JATT levels 1-2 have a static picture on both screens (the clip's first frame,
+    §2.1.2); after a higher level of the same instance started the clip (Explore's ⟨3, 2, …⟩),
+    the target screen shows the still again before the robot acts (docs/design.md)."""
+    after_a_clip = 0
+    for log in logs:
+        for trial in log.topic("/task/trial"):
+            if trial["task"] != "JATT" or trial["level"] > 2 or "action_done" not in trial:
+                continue
+            still = str(_part_of(log, trial).still)
+            first_robot = next(e.t for e in log.events if e.topic == "/robot/command" and e.t >= trial["t_start"]
+                               and e.data["op"] not in NOT_AN_ELEMENT)
+            for screen in ("left", "right"):
+                shown = [e.data for e in log.events if e.topic == "/screen/command" and e.data["screen"] == screen
+                         and e.t <= first_robot]
+                assert shown[-1]["op"] == "image" and shown[-1]["args"]["media"] == still, (screen, trial)
+            earlier = [t for t in log.topic("/task/trial") if (t["task"], t["phase"], t["index"])
+                       == (trial["task"], trial["phase"], trial["index"]) and t["trial"] < trial["trial"]]
+            after_a_clip += any(t["level"] >= 3 for t in earlier)
+    assert after_a_clip, "no level 1-2 trial after a clip: the still's replacing the clip was not seen"
+
+
 def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogContents]) -> None:
     """Exact sets, not subsets: an extra wave at JATT level 1 or a missing point fails."""
     checked = set()
@@ -280,5 +316,9 @@ def test_each_level_sends_exactly_the_elements_of_table_2_1(logs: list[LogConten
             if ("point", "X") in elements:  # the arm on the target's side (screens named from the robot)
                 (point,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "point"]
                 assert point["args"]["arm"] == trial["screen"], trial
+            if ("leds", "blink") in elements:  # docs/design.md: white for 1 s, a colour a NAO can show
+                (leds,) = [e.data for e in window if e.topic == "/robot/command" and e.data["op"] == "leds"]
+                assert leds["args"]["color"] in NAO_LED_COLOURS, trial  # an unknown colour fails on the robot
+                assert (leds["args"]["color"], leds["args"]["duration_s"]) == ("white", 1.0), trial
             checked.add((trial["task"], trial["level"]))
     assert checked == set(TABLE_2_1)  # every level of both tasks was seen whole
