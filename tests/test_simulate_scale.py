@@ -82,11 +82,17 @@ def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], 
 def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_path: Path, how: str,
                                                                            jobs: int) -> None:
     proc, workers = _start_batch(tmp_path, jobs)
-    if how == "ctrl-c":
-        os.killpg(proc.pid, signal.SIGINT)  # what a terminal does: the whole foreground group
-    else:
-        proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=15)
+    try:
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)  # what a terminal does: the whole foreground group
+        else:
+            proc.send_signal(signal.SIGTERM)
+        # Generous: how fast it stops is not what is tested here (a loaded CI machine took > 15 s).
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:  # a test that failed must not leave the batch and its workers running
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     assert "interrupted after" in err and "of 100000 sessions" in err

@@ -151,6 +151,8 @@ class _Session:
         if task.cancelled() or task.exception() is None or self.done.is_set():
             return
         exc = task.exception()
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):  # the process is being stopped, not a part
+            return
         reason = f"the {task.get_name()} stopped ({type(exc).__name__}: {exc}): the session is paused"
         self.bus.publish(SESSION, {"kind": "warning", "reason": reason})
         print(f"nao-session: {reason}", file=sys.stderr, flush=True)

@@ -24,10 +24,13 @@ e.g. `uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import re
 import secrets
+import signal
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -376,12 +379,37 @@ class ChunkRunner(Protocol):
 
 
 class InProcess:
-    """`--jobs 1`: every session in this process, one after the other."""
+    """`--jobs 1`: every session in this process, one after the other.
+
+    Ctrl-C and SIGTERM are held while a chunk runs and act between chunks (a chunk is under a
+    second): a KeyboardInterrupt raised at any bytecode of a virtual session's event loop could
+    kill one of its tasks mid-step, and the session would then wait for a part that is gone."""
 
     workers = 1
 
     def map_unordered(self, work: Callable[[Chunk], Tally], items: Iterable[Chunk]) -> Iterator[Tally]:
-        return map(work, items)
+        for item in items:
+            with _signals_held() as received:
+                tally = work(item)
+            yield tally
+            if received:
+                raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[list[int]]:
+    """SIGINT and SIGTERM recorded, not acted on, inside the block (main thread only)."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda signum, _frame: received.append(signum)) for sig in held}
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # --- the whole simulation ---------------------------------------------------------------------
