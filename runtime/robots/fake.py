@@ -384,14 +384,19 @@ class FakeRobotServer:
         if kind == "hello":
             await self._hello(ident, message)
         elif kind == "heartbeat":
-            if ident == self._controller and self._heartbeat_is_fresh(message.get("t")):
-                self._last_heartbeat = time.monotonic()
+            sent = self._sent_at(message.get("t")) if ident == self._controller else None
+            if sent is not None:
+                self._last_heartbeat = max(self._last_heartbeat, sent)
+                self._trip_if_silent()  # a heartbeat read late shows the controller was silent meanwhile
+            if sent is not None and (not self._tripped or sent >= self._tripped_at):
                 # A controller that stalled past the watchdog and beats again is watched again: else a
                 # runtime that hung once and later died would leave the robot unwatched.
                 self._armed = self._armed or not self._left
                 self._tripped = False
             await self._send(ident, {"type": "heartbeat_ack", "t": message.get("t"), "boot": self.boot})
         elif kind == "command":
+            if ident == self._controller:
+                self._trip_if_silent()  # a command read after a silence longer than the watchdog's
             # `stop` is always obeyed, from anyone who got through (CURVE off loopback): stopping is never a risk.
             if ident != self._controller and message.get("op") != "stop":
                 self.rejected += 1
@@ -405,16 +410,35 @@ class FakeRobotServer:
         else:
             await self._other(ident, kind, message)
 
-    def _heartbeat_is_fresh(self, sent: object) -> bool:
-        """False for a heartbeat the controller sent before the watchdog tripped and that this
-        (starved) process reads only now: it must neither re-arm the watchdog nor let the commands
-        sent with it move the robot after its safe stop. A heartbeat without a time counts as fresh."""
-        if not isinstance(sent, (int, float)) or isinstance(sent, bool) or not math.isfinite(sent):
-            return True
+    def _sent_at(self, t: object) -> float:
+        """When the controller sent a heartbeat stamped `t`, on this process's clock: `t` less the
+        controller's clock offset (the largest `t - received` seen, the beat that waited least). A
+        starved process reads beats late; judged by when they were sent, a beat sent before a trip
+        neither re-arms the watchdog nor lets the commands sent with it move the robot after its
+        safe stop. A heartbeat without a time counts as sent now."""
         now = time.monotonic()
-        offset = sent - now if self._controller_offset is None else max(self._controller_offset, sent - now)
+        if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+            return now
+        offset = t - now if self._controller_offset is None else max(self._controller_offset, t - now)
         self._controller_offset = offset
-        return not self._tripped or sent - offset >= self._tripped_at
+        return min(now, t - offset)
+
+    def _trip_if_silent(self) -> bool:
+        """The watchdog's decision, also taken the moment a message is read: the controller's last
+        heartbeat was sent longer ago than the watchdog allows. Trips at once (commands refused
+        from here on) and starts the safe stop; True if tripped now."""
+        if not self._armed or time.monotonic() - self._last_heartbeat <= self.watchdog_s:
+            return False
+        self._armed = False
+        self._tripped, self._tripped_at = True, time.monotonic()
+        task = asyncio.create_task(self._watchdog_stop())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return True
+
+    async def _watchdog_stop(self) -> None:
+        await self.core.safe_stop(watchdog=True)
+        print("fake-robot: controller heartbeat lost: safe stop (still, silent, standing)", file=sys.stderr, flush=True)
 
     def _controlled_by_another(self, ident: bytes) -> bool:
         """Is a live controller (armed, its heartbeat fresh) someone other than `ident`?"""
@@ -514,14 +538,7 @@ class FakeRobotServer:
             # the watchdog off for more than one more period.
             if int(self._sock.get(zmq.EVENTS)) & zmq.POLLIN and silent <= 2 * self.watchdog_s:
                 continue
-            self._armed = False
-            self._tripped, self._tripped_at = True, time.monotonic()  # before the stop's first await
-            await self.core.safe_stop(watchdog=True)
-            print(
-                "fake-robot: controller heartbeat lost: safe stop (still, silent, standing)",
-                file=sys.stderr,
-                flush=True,
-            )
+            self._trip_if_silent()
 
 
 # --- ZeroMQ client backend ----------------------------------------------------------------------
