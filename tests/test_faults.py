@@ -96,6 +96,13 @@ class FaultDriver:
     async def _pause_then_resume(self, fault: dict[str, Any], since: int) -> None:
         pause = await self.until(lambda e: e.topic == SESSION and e.data["kind"] == "pause", since)
         fault["pause_reason"] = pause.data.get("reason", "")
+        # The trial the pause interrupted: the one the fault hit, or, on a loaded machine where a
+        # warm spare took the command queued for the killed robot and answered it, the next one
+        # (the runtime notices the restart at the spare's first heartbeat answer).
+        running = [e for e in self.events if e.seq < pause.seq and e.topic == TASK_PROGRESS
+                   and e.data["kind"] == "trial_started"]
+        fault["interrupted"] = _trial_keys(running[-1])
+        fault["interrupted_after_target"] = running[-1].seq >= fault["target_seq"]
         restored = await self.until(lambda e: e.topic == SESSION and e.data["kind"] == "link_restored", pause.seq)
         fault["resume_accepted"] = self.runner.wizard_input("resume", source="test")
         resumed = await self.trial_started(restored.seq)
@@ -107,7 +114,8 @@ class FaultDriver:
         how = "at once" if at_once else "from scratch"
         spare = await asyncio.to_thread(lambda: WarmSpare(self.port).start()) if at_once else None
         started = await self.trial_started(**trial)
-        fault = {"kind": f"robot process killed and restarted {how}", "interrupted": _trial_keys(started)}
+        fault = {"kind": f"robot process killed and restarted {how}", "target": _trial_keys(started),
+                 "target_seq": started.seq}
         self.robot.proc.kill()  # type: ignore[union-attr]
         await asyncio.to_thread(self.robot.proc.wait)  # type: ignore[union-attr]
         since = self.events[-1].seq
@@ -125,7 +133,7 @@ class FaultDriver:
     async def freeze(self, trial: dict[str, Any]) -> None:
         """SIGSTOP the robot process mid-trial for FREEZE_S seconds (a link delayed by seconds)."""
         started = await self.trial_started(**trial)
-        fault = {"kind": f"robot link frozen {FREEZE_S} s", "interrupted": _trial_keys(started)}
+        fault = {"kind": f"robot link frozen {FREEZE_S} s", "target": _trial_keys(started), "target_seq": started.seq}
         pid = self.robot.proc.pid  # type: ignore[union-attr]
         os.kill(pid, signal.SIGSTOP)
         asyncio.get_running_loop().call_later(FREEZE_S, os.kill, pid, signal.SIGCONT)
@@ -198,6 +206,7 @@ def test_resumes_from_the_interrupted_trial_on_the_wizards_word(faulty_session: 
     for fault in driver.faults:
         assert fault["resume_accepted"]
         assert fault["resumed_at"] == fault["interrupted"], fault["kind"]
+        assert fault["interrupted_after_target"], fault  # the pause came with the fault, not before it
     trials = log.topic(TASK_TRIAL)
     for fault in driver.faults:
         runs = [t for t in trials if {k: t[k] for k in ("task", "phase", "index", "trial")} == fault["interrupted"]]
