@@ -273,10 +273,17 @@ def drive(proc: subprocess.Popen[str], wizard: Any, coder: Any, timeout: float =
     phase the wizard codes no success and the coder alone taps at JATT's first trial (a disagreement)."""
     done: set[Any] = set()
     started = time.monotonic()
+    resumed_at = 0.0
     while proc.poll() is None and time.monotonic() - started < timeout:
         waiting, task, trial = text_of(wizard, "waiting"), text_of(wizard, "task"), text_of(wizard, "trial")
         phase = text_of(wizard, "phase")
-        if "answer its name" in waiting and "name" not in done:
+        if "robot link" in text_of(wizard, "paused"):
+            # A loaded machine (the suite's other worker, Chromium) can starve the robot process past
+            # the 1 s link timeout: the session pauses, as it must, and the wizard resumes it.
+            if time.monotonic() - resumed_at > 0.5:
+                button(wizard, "Resume").click()
+                resumed_at = time.monotonic()
+        elif "answer its name" in waiting and "name" not in done:
             button(wizard, "Child answered").click()
             done.add("name")
         elif "code the imitation" in waiting and "imitation" not in done:
