@@ -6,13 +6,13 @@ when it has finished executing (the moment the trial's timeout starts).
 
 from __future__ import annotations
 
-import asyncio
 import tomllib
 from collections.abc import Coroutine
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
+from runtime.core.concurrency import run_together
 from runtime.robots.port import Robot
 from runtime.screens.port import Screens
 
@@ -93,20 +93,6 @@ async def _show_still(ctx: ActionContext) -> None:
     showing = ctx.screens.showing[ctx.target_screen]
     if showing.get("op") != "image" or showing.get("media") != ctx.still:
         await ctx.screens.image(ctx.target_screen, ctx.still)
-
-
-async def run_together(commands: list[Coroutine[Any, Any, Any]]) -> None:
-    """Run robot/screen commands at the same time; if one fails or we are cancelled, cancel the rest."""
-    if len(commands) == 1:
-        await commands[0]  # nothing to run beside it: no task, no gather (a third of the calls)
-        return
-    loop = asyncio.get_running_loop()
-    tasks = [loop.create_task(c) for c in commands]  # coroutines: ensure_future's checks are not needed
-    try:
-        await asyncio.gather(*tasks)
-    finally:
-        for task in tasks:
-            task.cancel()
 
 
 def _arm_towards(screen: str) -> str:

@@ -16,8 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from behaviours.action_scales import run_together
 from runtime.adossim.gbs import check_channels
+from runtime.core.concurrency import run_together
 from runtime.core.errors import UserError
 from runtime.robots.port import PLACES, Robot
 

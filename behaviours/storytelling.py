@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from behaviours.action_scales import run_together
+from runtime.core.concurrency import run_together
 from runtime.robots.port import Robot
 
 STORYTELLER_GESTURES = ("explain", "open_hand", "present", "enumerate")

@@ -346,6 +346,11 @@ class SessionClock:
     async def sleep(self, seconds: float) -> None:
         await self.sleep_until(self.now() + seconds)
 
+    def alarm(self, t: float) -> Alarm:
+        """An alarm that rings at session time `t`, armed like `sleep_until` (in two stages on the
+        real clock). Cheaper than a task sleeping until `t`: no task, no coroutine step."""
+        return Alarm(self, t)
+
     async def sleep_until(self, t: float) -> None:
         """Sleep until session time `t`, arming long waits in two stages for accuracy."""
         remaining = t - self.now()
@@ -356,6 +361,38 @@ class SessionClock:
             await sleep(remaining)
         else:
             await asyncio.sleep(0)
+
+
+class Alarm:
+    """`rung` is done at session time `t`; `cancel()` disarms it (and cancels `rung`)."""
+
+    def __init__(self, clock: SessionClock, t: float) -> None:
+        self._clock = clock
+        self._t = t
+        self.rung: asyncio.Future[None] = clock._loop.create_future()
+        self._handle: asyncio.TimerHandle | None = None
+        self._arm()
+
+    def _arm(self) -> None:
+        remaining = self._t - self._clock.now()
+        loop = self._clock._loop
+        if remaining <= 0:
+            self._handle = None
+            self.rung.set_result(None)
+        elif not self._clock.virtual and remaining > 2 * _TWO_STAGE_MARGIN_S:
+            self._handle = loop.call_later(remaining - _TWO_STAGE_MARGIN_S, self._arm)
+        else:
+            self._handle = loop.call_later(remaining, self._ring)
+
+    def _ring(self) -> None:
+        self._handle = None
+        self.rung.set_result(None)
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+        self.rung.cancel()
 
 
 def run_with_clock(main: Callable[[], Awaitable[T]], *, virtual: bool) -> T:

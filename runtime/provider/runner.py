@@ -32,6 +32,7 @@ import numpy as np
 from behaviours.action_scales import ActionContext, ActionScale
 from behaviours.storytelling import tell_line
 from runtime.core.bus import EventBus
+from runtime.core.concurrency import first_done
 from runtime.core.events import (
     FEATURE_OF_TASK,
     NO_SUCCESS,
@@ -679,17 +680,15 @@ class StorytellingRunner:
         action = asyncio.create_task(self.scales[inst.task].perform(level, ctx))
         record: dict[str, Any] = {**base, "mode": inst.mode, "screen": inst.screen, "t_start": active.t_start}
         try:
-            first: set[asyncio.Future[None] | asyncio.Future[float]] = {action, active.success}
-            await asyncio.wait(first, return_when=asyncio.FIRST_COMPLETED)
+            await first_done(action, active.success)
             if action.done() and not active.success.done():
                 action.result()  # a robot failure surfaces here
                 record["action_done"] = done_at = self.clock.now()
                 deadline = done_at + self.cfg.timing.trial_timeout_s
                 self.bus.publish(TASK_PROGRESS, {**base, "kind": "action_done", "deadline": deadline})
-                timer = asyncio.create_task(self.clock.sleep_until(deadline))
+                timer = self.clock.alarm(deadline)
                 try:
-                    then: set[asyncio.Future[None] | asyncio.Future[float]] = {timer, active.success}
-                    await asyncio.wait(then, return_when=asyncio.FIRST_COMPLETED)
+                    await first_done(timer.rung, active.success)
                 finally:
                     timer.cancel()
             succeeded = active.success.done()

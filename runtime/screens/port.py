@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 from runtime.core.bus import EventBus
 from runtime.core.clock import SessionClock
+from runtime.core.concurrency import run_together
 from runtime.core.events import SCREEN_COMMAND, SCREEN_EVENT, SESSION
 
 SCREEN_NAMES = ("left", "right")
@@ -153,7 +154,7 @@ class Screens:
         return media_waiting_text({s: self.backend.missing_media(s, media) for s in SCREEN_NAMES})
 
     async def both(self, op: str, **args: Any) -> None:
-        await asyncio.gather(*(self.command(s, op, **args) for s in SCREEN_NAMES))
+        await run_together([self.command(s, op, **args) for s in SCREEN_NAMES])
 
     async def image(self, screen: str, media: str) -> None:
         await self.command(screen, "image", media=media)

@@ -1,0 +1,117 @@
+"""Running commands side by side, and waiting for the first of two things, at the cost of a
+simulated session's hot path.
+
+A simulated storytelling session runs about a hundred groups of concurrent robot and screen
+commands and a hundred "action done or success, whichever comes first" waits. `asyncio.gather`
+and `asyncio.wait` do both correctly but at a price: a task per command, a gather future and its
+callbacks, sets and checks per wait, and two loop passes between the last command ending and
+the caller going on. These two functions keep the same semantics with less: the first command
+runs in the caller's own task, and the caller is woken directly by what it waits for.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Coroutine, Sequence
+from typing import Any
+
+
+async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
+    """Run `commands` at the same time; return when every one has finished.
+
+    As `asyncio.gather` of them: the first to fail cancels the others (without waiting for them)
+    and its error propagates; cancelling the caller cancels every command and waits until they
+    have unwound (so what they log on cancellation comes before what the caller does next).
+    The first command runs in the caller's task; each other in a task of its own, whose failure
+    interrupts the caller at once.
+    """
+    if not commands:
+        return
+    first, *rest = commands
+    if not rest:
+        await first  # nothing beside it: no task at all
+        return
+    loop = asyncio.get_running_loop()
+    caller = asyncio.current_task()
+    assert caller is not None  # a coroutine run by asyncio always has a task
+    tasks = [loop.create_task(command) for command in rest]
+    watch = _FailureWatch(caller)
+    for task in tasks:
+        task.add_done_callback(watch.on_done)
+    try:
+        await first
+        for task in tasks:
+            await task
+    except asyncio.CancelledError:
+        watch.settled = True  # from here on, a failing command must not cancel the caller again
+        _cancel_all(tasks)
+        failure = watch.take_failure()
+        if failure is not None:
+            raise failure from None
+        await _unwound(tasks)
+        raise
+    except BaseException:
+        watch.settled = True
+        _cancel_all(tasks)
+        raise
+    finally:
+        watch.settled = True
+
+
+class _FailureWatch:
+    """The done callback of `run_together`'s tasks: the first failure cancels the caller once."""
+
+    def __init__(self, caller: asyncio.Task[Any]) -> None:
+        self.caller = caller
+        self.failure: BaseException | None = None
+        self.cancelled_caller = False
+        self.settled = False  # the caller has left run_together: a late callback must not touch it
+
+    def on_done(self, task: asyncio.Task[Any]) -> None:
+        if self.settled or self.failure is not None or task.cancelled():
+            return
+        exc = task.exception()
+        if exc is not None:
+            self.failure = exc
+            self.cancelled_caller = self.caller.cancel()
+
+    def take_failure(self) -> BaseException | None:
+        """The failure that cancelled the caller, with that cancellation taken back; None when the
+        caller was cancelled from outside (then the cancellation goes on)."""
+        if self.failure is None or not self.cancelled_caller:
+            return None
+        if self.caller.uncancel() > 0:  # cancelled from outside as well: that cancellation wins
+            return None
+        return self.failure
+
+
+def _cancel_all(tasks: list[asyncio.Task[Any]]) -> None:
+    for task in tasks:
+        task.cancel()
+
+
+async def _unwound(tasks: list[asyncio.Task[Any]]) -> None:
+    """Wait until every task has finished (cancelled ones included), as a cancelled gather does."""
+    pending = [task for task in tasks if not task.done()]
+    if pending:
+        await asyncio.wait(pending)
+
+
+async def first_done(a: asyncio.Future[Any], b: asyncio.Future[Any]) -> None:
+    """Return as soon as `a` or `b` is done (`asyncio.wait(..., return_when=FIRST_COMPLETED)`
+    for two, without its sets and checks); neither is cancelled."""
+    if a.done() or b.done():
+        return
+    waiter: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def wake(_: asyncio.Future[Any]) -> None:
+        if not waiter.done():
+            waiter.set_result(None)
+
+    a.add_done_callback(wake)
+    b.add_done_callback(wake)
+    try:
+        await waiter
+    finally:
+        a.remove_done_callback(wake)
+        b.remove_done_callback(wake)
