@@ -16,7 +16,7 @@ import asyncio
 import contextlib
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any, Protocol
 
 from runtime.core.clock import SessionClock
@@ -101,34 +101,44 @@ class EventBus:
     def __init__(self, clock: SessionClock, privacy: PrivacyFilter | None = None) -> None:
         self.clock = clock
         self._privacy = privacy or PrivacyFilter(None, keep_name=False)
-        self._subscribers: list[Subscriber] = []
-        self._delivery: tuple[Subscriber, ...] = ()  # a snapshot: subscribing while delivering is safe
+        self._subscribers: list[tuple[Subscriber, frozenset[str] | None]] = []
+        # Per topic, a snapshot of who gets it in subscription order: subscribing while delivering
+        # is safe, and a subscriber that asked for a few topics costs nothing on the others.
+        self._delivery: dict[str, tuple[Subscriber, ...]] = {}
         self._waiters: list[tuple[Predicate, asyncio.Future[Event]]] = []
         self._seq = 0
         self.subscriber_errors = 0
         self._failed: set[str] = set()
 
-    def subscribe(self, subscriber: Subscriber) -> None:
-        self._subscribers.append(subscriber)
-        self._delivery = tuple(self._subscribers)
+    def subscribe(self, subscriber: Subscriber, topics: Collection[str] | None = None) -> None:
+        """`subscriber` gets every event from now on, or only those of `topics`."""
+        self._subscribers.append((subscriber, None if topics is None else frozenset(topics)))
+        self._delivery = {}
 
     def unsubscribe(self, subscriber: Subscriber) -> None:
-        if subscriber in self._subscribers:
-            self._subscribers.remove(subscriber)
-            self._delivery = tuple(self._subscribers)
+        self._subscribers = [(s, topics) for s, topics in self._subscribers if s is not subscriber]
+        self._delivery = {}
+
+    def _delivery_of(self, topic: str) -> tuple[Subscriber, ...]:
+        delivery = tuple(s for s, topics in self._subscribers if topics is None or topic in topics)
+        self._delivery[topic] = delivery
+        return delivery
 
     def publish(self, topic: str, data: dict[str, Any] | None = None, *, t: float | None = None) -> Event:
         # The hot path of every session (about a thousand events in a simulated one): positional
         # fields make a frozen Event in half the time keywords take.
         self._seq += 1
-        clock = self.clock
-        event = Event(topic, clock.now() if t is None else t, self._privacy.apply(data or {}), self._seq, clock.wall())
+        now, wall = self.clock.stamp()
+        event = Event(topic, now if t is None else t, self._privacy.apply(data or {}), self._seq, wall)
         self.deliver(event)
         return event
 
     def deliver(self, event: Event) -> None:
         """Hand an already-built event to subscribers and waiters (used by replay too)."""
-        for subscriber in self._delivery:
+        delivery = self._delivery.get(event.topic)
+        if delivery is None:
+            delivery = self._delivery_of(event.topic)
+        for subscriber in delivery:
             try:
                 subscriber.on_event(event)
             except Exception as exc:  # a broken view must never stop a session

@@ -337,6 +337,11 @@ class SessionClock:
     def now(self) -> float:
         return self._loop.time() - self._t0
 
+    def stamp(self) -> tuple[float, float]:
+        """(`now()`, `wall()`) read together: the stamp of an event."""
+        now = self._loop.time() - self._t0
+        return now, (self._wall0 + now if self.virtual else time.time())
+
     def wall(self) -> float:
         """Wall-clock seconds since the epoch (virtual sessions: start wall time + session time)."""
         if self.virtual:

@@ -343,7 +343,8 @@ class StorytellingRunner:
                 rng=parts.child_rng,
                 timeout_s=self.cfg.timing.trial_timeout_s,
                 model=load_child_model(model_file) if model_file is not None else None,
-            )
+            ),
+            SimulatedChild.TOPICS,
         )
         if parts.options.auto_resume:
             self.bus.subscribe(SimulatedOperator(self.wizard_input))
@@ -594,7 +595,7 @@ class StorytellingRunner:
     def _next_still(self, part: StoryPart) -> str | None:
         parts = self.story.story.parts
         last = self.cfg.assessment.parts + self.cfg.main.parts
-        i = parts.index(part)
+        i = next(k for k, p in enumerate(parts) if p is part)  # identity: pydantic's == compares every field
         if i + 1 == self.cfg.assessment.parts and self.cfg.theme.before_main:
             return None  # the theme song comes first
         return parts[i + 1].still if i + 1 < last else None

@@ -80,6 +80,8 @@ def load_child_model(path: Path) -> ChildModel:
 class SimulatedChild:
     """Subscribes to task progress and presses wizard inputs with the child's response model."""
 
+    TOPICS = frozenset({TASK_PROGRESS, WIZARD_PROMPT})  # what `on_event` reads (subscribe with these)
+
     def __init__(
         self,
         bus: EventBus,
