@@ -80,25 +80,14 @@ class _Handle(asyncio.Handle):
         loop: asyncio.AbstractEventLoop,
         context: contextvars.Context | None = None,
     ) -> None:
-        _init_handle(self, callback, args, loop, context)
-
-
-def _init_handle(
-    handle: asyncio.Handle,
-    callback: Callable[..., object],
-    args: tuple[Any, ...],
-    loop: asyncio.AbstractEventLoop,
-    context: contextvars.Context | None,
-) -> None:
-    """The fields asyncio.Handle.__init__ sets, without its per-handle debug lookup."""
-    # typeshed declares only _args and _cancelled of Handle's slots; the others are missing there.
-    handle._context = contextvars.copy_context() if context is None else context  # type: ignore[attr-defined]
-    handle._loop = loop  # type: ignore[attr-defined]
-    handle._callback = callback  # type: ignore[attr-defined]
-    handle._args = args
-    handle._cancelled = False
-    handle._repr = None  # type: ignore[attr-defined]
-    handle._source_traceback = None  # type: ignore[attr-defined]
+        # The fields asyncio.Handle.__init__ sets (its slots), without its debug lookup.
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
 
 
 class _TimerHandle(asyncio.TimerHandle):
@@ -123,7 +112,7 @@ class _TimerHandle(asyncio.TimerHandle):
         if debug:  # asyncio's own initialiser, with its debug bookkeeping
             super().__init__(when, callback, args, loop, context)
         else:
-            _init_handle(self, callback, args, loop, context)
+            _Handle.__init__(self, callback, args, loop, context)  # type: ignore[arg-type]
             self._when = when
             self._scheduled = False
         self._order = order
@@ -206,9 +195,12 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         if self._debug:
             super()._run_once()  # type: ignore[misc]
             return
-        self._drop_cancelled_timers()
         # TimerHandle's _when and _scheduled slots are missing from typeshed (hence the ignores).
-        ready, scheduled = self._ready, self._scheduled
+        scheduled = self._scheduled
+        if scheduled and (scheduled[0]._cancelled or len(scheduled) > _MIN_SCHEDULED_TIMER_HANDLES):
+            self._drop_cancelled_timers()  # (a call only when it could have anything to do)
+            scheduled = self._scheduled
+        ready = self._ready
         if ready or self._stopping:
             self._busy_passes += 1
             if self._busy_passes >= _BUSY_POLL_EVERY:

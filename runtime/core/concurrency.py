@@ -6,14 +6,18 @@ commands and a hundred "action done or success, whichever comes first" waits. `a
 and `asyncio.wait` do both correctly but at a price: a task per command, a gather future and its
 callbacks, sets and checks per wait, and two loop passes between the last command ending and
 the caller going on. These two functions keep the same semantics with less: the first command
-runs in the caller's own task, and the caller is woken directly by what it waits for.
+runs in the caller's own task, and the caller is woken directly by what it waits for. `Mailbox` is asyncio.Queue for one reader,
+without the queue's task accounting.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 from collections.abc import Coroutine, Sequence
-from typing import Any
+from typing import Any, Generic, TypeVar
+
+T = TypeVar("T")
 
 
 async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
@@ -115,3 +119,29 @@ async def first_done(a: asyncio.Future[Any], b: asyncio.Future[Any]) -> None:
     finally:
         a.remove_done_callback(wake)
         b.remove_done_callback(wake)
+
+
+class Mailbox(Generic[T]):
+    """An unbounded first-in first-out box with one reader: `put` never waits, `get` waits for an
+    item. It wakes its reader exactly as `asyncio.Queue` would (one loop pass after the put)."""
+
+    def __init__(self) -> None:
+        self._items: collections.deque[T] = collections.deque()
+        self._waiter: asyncio.Future[None] | None = None
+
+    def put(self, item: T) -> None:
+        self._items.append(item)
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    async def get(self) -> T:
+        while not self._items:
+            if self._waiter is not None:
+                raise RuntimeError("a Mailbox has one reader: another get() is already waiting")
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        return self._items.popleft()

@@ -22,7 +22,7 @@ import signal
 import sys
 import time
 import weakref
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -254,8 +254,8 @@ class InProcessFakeRobot:
     async def connect(self) -> None:
         return None
 
-    async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
-        return await self.core.execute(op, args)
+    def execute(self, op: str, args: dict[str, Any]) -> Coroutine[Any, Any, dict[str, Any]]:
+        return self.core.execute(op, args)  # the core's coroutine itself: one frame less per command
 
     async def safe_stop(self) -> None:
         await self.core.safe_stop()

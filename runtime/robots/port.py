@@ -151,15 +151,10 @@ class Robot:
         except RobotLinkError as exc:
             self.bus.publish(ROBOT_EVENT, {"kind": "failed", "op": op, "id": command_id, "error": str(exc)})
             raise
-        self.bus.publish(
-            ROBOT_EVENT,
-            {
-                "kind": result.get("status", "done"),
-                "op": op,
-                "id": command_id,
-                **{k: v for k, v in result.items() if k != "status"},
-            },
-        )
+        done = {"kind": result.get("status", "done"), "op": op, "id": command_id}
+        done.update(result)
+        done.pop("status", None)  # reported as the kind
+        self.bus.publish(ROBOT_EVENT, done)
         return result
 
     async def say(self, text: str, **options: Any) -> dict[str, Any]:

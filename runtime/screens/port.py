@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 from runtime.core.bus import EventBus
 from runtime.core.clock import SessionClock
-from runtime.core.concurrency import run_together
+from runtime.core.concurrency import Mailbox, run_together
 from runtime.core.events import SCREEN_COMMAND, SCREEN_EVENT, SESSION
 
 SCREEN_NAMES = ("left", "right")
@@ -181,7 +181,7 @@ class FakeScreens:
 
     def __init__(self, clock: SessionClock) -> None:
         self._clock = clock
-        self._events: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._events: Mailbox[dict[str, Any]] = Mailbox()
         self._clip_end: dict[str, asyncio.TimerHandle] = {}
         self.state: dict[str, dict[str, Any]] = {s: {"op": "black"} for s in SCREEN_NAMES}
 
@@ -228,7 +228,7 @@ class FakeScreens:
             handle.cancel()
 
     def _emit(self, screen: str, kind: str, at: float, command_id: int, **extra: Any) -> None:
-        self._events.put_nowait(
+        self._events.put(
             {"screen": screen, "kind": kind, "presented_at": at, "latency_ms": 0.0, "command_id": command_id, **extra}
         )
 
