@@ -63,6 +63,7 @@ class PrivacyFilter:
     def __init__(self, child_name: str | None, *, keep_name: bool) -> None:
         name = (child_name or "").strip()
         self._pattern = re.compile(rf"\b{re.escape(name)}\b", re.IGNORECASE) if name and not keep_name else None
+        self.active = self._pattern is not None  # False: apply() returns what it is given
 
     def apply(self, value: Any) -> Any:
         """`value` with the name replaced in every string, however deep (a loop with its own stack,
@@ -97,6 +98,9 @@ class PrivacyFilter:
         return {} if isinstance(value, dict) else []
 
 
+_new_event = tuple.__new__
+
+
 class EventBus:
     def __init__(self, clock: SessionClock, privacy: PrivacyFilter | None = None) -> None:
         self.clock = clock
@@ -125,11 +129,15 @@ class EventBus:
         return delivery
 
     def publish(self, topic: str, data: dict[str, Any] | None = None, *, t: float | None = None) -> Event:
-        # The hot path of every session (about a thousand events in a simulated one): positional
-        # fields make a frozen Event in half the time keywords take.
+        # The hot path of every session (about a thousand events in a simulated one): the Event
+        # tuple made in C (NamedTuple's own __new__ is a Python function), the privacy filter
+        # called only when there is a name to filter.
         self._seq += 1
         now, wall = self.clock.stamp()
-        event = Event(topic, now if t is None else t, self._privacy.apply(data or {}), self._seq, wall)
+        data = data or {}
+        if self._privacy.active:
+            data = self._privacy.apply(data)
+        event = _new_event(Event, (topic, now if t is None else t, data, self._seq, wall))
         self.deliver(event)
         return event
 

@@ -19,7 +19,7 @@ import contextvars
 import heapq
 import selectors
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, TypeVar, TypeVarTuple
 
 T = TypeVar("T")
@@ -266,6 +266,23 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         selector.virtual_now += min(max(0, when - selector.virtual_now), _MAXIMUM_SELECT_TIMEOUT)
         return True
 
+    async def sleep(self, delay: float) -> None:
+        """`asyncio.sleep(delay)` on this loop, without suspending when `skip_ahead` may jump.
+        Otherwise the same timer asyncio's sleep sets (the same instant, the same order), without
+        its clean-up of a timer that already fired."""
+        if self.skip_ahead(delay):
+            return
+        if delay <= 0 or self._debug:
+            await asyncio.sleep(delay)
+            return
+        future = self.create_future()
+        timer = self.call_at(self._vselector.virtual_now + delay, _wake, future)
+        try:
+            await future
+        except BaseException:  # cancelled: the timer must not fire any more
+            timer.cancel()
+            raise
+
     def _write_to_self(self) -> None:
         self._self_pipe_written = True  # call_soon_threadsafe and signal wake-ups come through here
         super()._write_to_self()  # type: ignore[misc]
@@ -307,14 +324,19 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
                 handle._scheduled = False  # type: ignore[attr-defined]
 
 
-async def sleep(seconds: float) -> None:
-    """`asyncio.sleep`, without suspending on the virtual loop when nothing could happen meanwhile
-    (`VirtualTimeLoop.skip_ahead`): the same time passes and the same events follow, with no
-    future, timer or loop pass. A simulated session's robot is mostly alone in its sleeps."""
+def sleep(seconds: float) -> Coroutine[Any, Any, None]:
+    """`asyncio.sleep`, for the running loop: on the virtual loop `VirtualTimeLoop.sleep` (which
+    does not even suspend when nothing could happen meanwhile). Call it inside a coroutine, as
+    `await sleep(s)`: the loop is looked up at the call."""
     loop = asyncio.get_running_loop()
-    if isinstance(loop, VirtualTimeLoop) and loop.skip_ahead(seconds):
-        return
-    await asyncio.sleep(seconds)
+    if isinstance(loop, VirtualTimeLoop):
+        return loop.sleep(seconds)
+    return asyncio.sleep(seconds)
+
+
+def _wake(future: asyncio.Future[None]) -> None:
+    if not future.cancelled():  # as asyncio.sleep's own timer callback
+        future.set_result(None)
 
 
 class SessionClock:
@@ -340,8 +362,8 @@ class SessionClock:
             return self._wall0 + self.now()
         return time.time()
 
-    async def sleep(self, seconds: float) -> None:
-        await self.sleep_until(self.now() + seconds)
+    def sleep(self, seconds: float) -> Coroutine[Any, Any, None]:
+        return self.sleep_until(self.now() + seconds)
 
     def alarm(self, t: float) -> Alarm:
         """An alarm that rings at session time `t`, armed like `sleep_until` (in two stages on the

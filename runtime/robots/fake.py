@@ -190,8 +190,8 @@ class FakeRobotCore:
                 state.moving.remove(op)
         return {"status": "done", "duration": duration}
 
-    async def _sleep(self, seconds: float) -> None:
-        await self._raw_sleep(seconds * self.time_scale)
+    def _sleep(self, seconds: float) -> Awaitable[None]:
+        return self._raw_sleep(seconds * self.time_scale)
 
     def _settle(self, op: str) -> None:
         if op == "say":

@@ -36,7 +36,7 @@ Places: screen_left, screen_right, child, familiar, therapist, object, snack_lef
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from typing import Any, Protocol
 
 from runtime.core.bus import EventBus
@@ -56,6 +56,7 @@ PLACES = (
 )
 
 
+Command = Coroutine[Any, Any, dict[str, Any]]  # a robot command not yet awaited
 StopOutcome = dict[str, Any]  # {"status": "done"} | {"status": "unconfirmed", "reason": str}
 STOP_CANCELLED = "cancelled before the robot confirmed the stop"
 RESTOP_TIMEOUT_S = 3.0  # a backend's stop that hangs must not hold up the robot's events for longer
@@ -157,29 +158,30 @@ class Robot:
         self.bus.publish(ROBOT_EVENT, done)
         return result
 
-    async def say(self, text: str, **options: Any) -> dict[str, Any]:
-        return await self.run("say", text=text, **options)
+    # The primitives hand back `run`'s own coroutine (await it): one frame less per command.
+    def say(self, text: str, **options: Any) -> Command:
+        return self.run("say", text=text, **options)
 
-    async def look_at(self, target: str | dict[str, float]) -> dict[str, Any]:
-        return await self.run("look_at", target=target)
+    def look_at(self, target: str | dict[str, float]) -> Command:
+        return self.run("look_at", target=target)
 
-    async def point(self, target: str, arm: str = "auto") -> dict[str, Any]:
-        return await self.run("point", target=target, arm=arm)
+    def point(self, target: str, arm: str = "auto") -> Command:
+        return self.run("point", target=target, arm=arm)
 
-    async def wave(self, arm: str = "right") -> dict[str, Any]:
-        return await self.run("wave", arm=arm)
+    def wave(self, arm: str = "right") -> Command:
+        return self.run("wave", arm=arm)
 
-    async def leds(self, pattern: str, color: str = "white", duration_s: float = 1.0) -> dict[str, Any]:
-        return await self.run("leds", pattern=pattern, color=color, duration_s=duration_s)
+    def leds(self, pattern: str, color: str = "white", duration_s: float = 1.0) -> Command:
+        return self.run("leds", pattern=pattern, color=color, duration_s=duration_s)
 
-    async def gesture(self, name: str, side: str = "right") -> dict[str, Any]:
-        return await self.run("gesture", name=name, side=side)
+    def gesture(self, name: str, side: str = "right") -> Command:
+        return self.run("gesture", name=name, side=side)
 
-    async def breathing(self, enabled: bool) -> dict[str, Any]:
-        return await self.run("breathing", enabled=enabled)
+    def breathing(self, enabled: bool) -> Command:
+        return self.run("breathing", enabled=enabled)
 
-    async def posture(self, name: str) -> dict[str, Any]:
-        return await self.run("posture", name=name)
+    def posture(self, name: str) -> Command:
+        return self.run("posture", name=name)
 
     async def stop(self) -> StopOutcome:
         """Safe stop: logged, then the backend's own safe stop; never raises (except CancelledError).
