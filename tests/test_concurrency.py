@@ -1,6 +1,7 @@
 """`runtime.core.concurrency`: run_together keeps asyncio.gather's promises (concurrent, the first
 failure propagates at once and cancels the rest, a cancelled caller waits for every command to
-unwind), first_done is FIRST_COMPLETED for two, and the session clock's alarm rings on time.
+unwind), run_then calls back from the command's own last step, and the session clock's alarm
+rings on time.
 All on the virtual-time loop, where "at once" and "concurrent" are exact instants."""
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 import pytest
 
 from runtime.core.clock import SessionClock, run_with_clock
-from runtime.core.concurrency import first_done, run_together
+from runtime.core.concurrency import run_then, run_together
 
 
 def virtual(main: Callable[[], Awaitable[Any]]) -> Any:
@@ -138,22 +139,31 @@ def test_a_failure_seen_after_the_caller_left_does_not_cancel_it_later() -> None
     assert virtual(main) == 4.0
 
 
-def test_first_done_returns_with_the_first_and_cancels_neither() -> None:
+def test_run_then_calls_back_from_the_last_step_however_the_command_ended() -> None:
+    """The callback runs before the task is seen done by anyone else, on success, failure and
+    cancellation alike."""
+
     async def main() -> list[Any]:
         loop = asyncio.get_running_loop()
-        slow: asyncio.Future[None] = loop.create_future()
-        quick: asyncio.Future[None] = loop.create_future()
-        loop.call_later(1.0, quick.set_result, None)
-        loop.call_later(3.0, slow.set_result, None)
-        await first_done(slow, quick)
-        at = loop.time()
-        done_then = (slow.done(), quick.done())
-        await first_done(slow, quick)  # one is done already: at once
-        again = loop.time()
-        await slow
-        return [at, done_then, again, slow.cancelled()]
+        seen: list[Any] = []
 
-    assert virtual(main) == [1.0, (False, True), 1.0, False]
+        async def ok() -> None:
+            await asyncio.sleep(1.0)
+
+        async def broken() -> None:
+            await asyncio.sleep(1.0)
+            raise RuntimeError("broken")
+
+        for command in (ok(), broken(), asyncio.sleep(5.0)):
+            task = loop.create_task(run_then(command, lambda: seen.append((loop.time(), asyncio.current_task()))))
+            if command.__qualname__ == "sleep":
+                await asyncio.sleep(0.5)
+                task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            assert seen[-1][1] is task  # called from inside the task's own step
+        return [round(t, 6) for t, _ in seen]
+
+    assert virtual(main) == [1.0, 2.0, 2.5]
 
 
 def test_the_alarm_rings_at_its_session_time_and_a_cancelled_one_never_does() -> None:

@@ -365,10 +365,10 @@ class SessionClock:
     def sleep(self, seconds: float) -> Coroutine[Any, Any, None]:
         return self.sleep_until(self.now() + seconds)
 
-    def alarm(self, t: float) -> Alarm:
-        """An alarm that rings at session time `t`, armed like `sleep_until` (in two stages on the
-        real clock). Cheaper than a task sleeping until `t`: no task, no coroutine step."""
-        return Alarm(self, t)
+    def alarm(self, t: float, *, then: Callable[[], object] | None = None) -> Alarm:
+        """An alarm that rings at session time `t` (and calls `then`), armed like `sleep_until` (in
+        two stages on the real clock). Cheaper than a task sleeping until `t`: no task, no step."""
+        return Alarm(self, t, then)
 
     async def sleep_until(self, t: float) -> None:
         """Sleep until session time `t`, arming long waits in two stages for accuracy."""
@@ -383,11 +383,13 @@ class SessionClock:
 
 
 class Alarm:
-    """`rung` is done at session time `t`; `cancel()` disarms it (and cancels `rung`)."""
+    """`rung` is done at session time `t`, when `then` is called too; `cancel()` disarms it (and
+    cancels `rung`)."""
 
-    def __init__(self, clock: SessionClock, t: float) -> None:
+    def __init__(self, clock: SessionClock, t: float, then: Callable[[], object] | None = None) -> None:
         self._clock = clock
         self._t = t
+        self._then = then
         self.rung: asyncio.Future[None] = clock._loop.create_future()
         self._handle: asyncio.TimerHandle | None = None
         self._arm()
@@ -396,8 +398,7 @@ class Alarm:
         remaining = self._t - self._clock.now()
         loop = self._clock._loop
         if remaining <= 0:
-            self._handle = None
-            self.rung.set_result(None)
+            self._ring()
         elif not self._clock.virtual and remaining > 2 * _TWO_STAGE_MARGIN_S:
             self._handle = loop.call_later(remaining - _TWO_STAGE_MARGIN_S, self._arm)
         else:
@@ -406,6 +407,8 @@ class Alarm:
     def _ring(self) -> None:
         self._handle = None
         self.rung.set_result(None)
+        if self._then is not None:
+            self._then()
 
     def cancel(self) -> None:
         if self._handle is not None:

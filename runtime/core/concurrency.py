@@ -1,12 +1,13 @@
-"""Running commands side by side, and waiting for the first of two things, at the cost of a
+"""Running commands side by side, and hearing at once that one has ended, at the cost of a
 simulated session's hot path.
 
 A simulated storytelling session runs about a hundred groups of concurrent robot and screen
 commands and a hundred "action done or success, whichever comes first" waits. `asyncio.gather`
 and `asyncio.wait` do both correctly but at a price: a task per command, a gather future and its
 callbacks, sets and checks per wait, and two loop passes between the last command ending and
-the caller going on. These two functions keep the same semantics with less: the first command
-runs in the caller's own task, and the caller is woken directly by what it waits for. `Mailbox` is asyncio.Queue for one reader,
+the caller going on. `run_together` keeps gather's semantics with less: the first command runs in
+the caller's own task, and the caller is woken directly by what it waits for (`run_then` lets a
+trial's action wake its runner the same way). `Mailbox` is asyncio.Queue for one reader,
 without the queue's task accounting.
 """
 
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
-from collections.abc import Coroutine, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
@@ -27,7 +28,7 @@ async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
     and its error propagates; cancelling the caller cancels every command and waits until they
     have unwound (so what they log on cancellation comes before what the caller does next).
     The first command runs in the caller's task; each other in a task of its own, whose failure
-    interrupts the caller at once.
+    interrupts the caller at once (from inside the failing step).
     """
     if not commands:
         return
@@ -38,10 +39,8 @@ async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
     loop = asyncio.get_running_loop()
     caller = asyncio.current_task()
     assert caller is not None  # a coroutine run by asyncio always has a task
-    tasks = [loop.create_task(command) for command in rest]
     watch = _FailureWatch(caller)
-    for task in tasks:
-        task.add_done_callback(watch.on_done)
+    tasks = [loop.create_task(_reporting(command, watch)) for command in rest]
     try:
         await first
         for task in tasks:
@@ -63,21 +62,19 @@ async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
 
 
 class _FailureWatch:
-    """The done callback of `run_together`'s tasks: the first failure cancels the caller once."""
+    """What `run_together`'s tasks report: the first failure cancels the caller, once."""
 
     def __init__(self, caller: asyncio.Task[Any]) -> None:
         self.caller = caller
         self.failure: BaseException | None = None
         self.cancelled_caller = False
-        self.settled = False  # the caller has left run_together: a late callback must not touch it
+        self.settled = False  # the caller has left run_together: a late failure must not touch it
 
-    def on_done(self, task: asyncio.Task[Any]) -> None:
-        if self.settled or self.failure is not None or task.cancelled():
+    def failed(self, exc: BaseException) -> None:
+        if self.settled or self.failure is not None:
             return
-        exc = task.exception()
-        if exc is not None:
-            self.failure = exc
-            self.cancelled_caller = self.caller.cancel()
+        self.failure = exc
+        self.cancelled_caller = self.caller.cancel()
 
     def take_failure(self) -> BaseException | None:
         """The failure that cancelled the caller, with that cancellation taken back; None when the
@@ -87,6 +84,16 @@ class _FailureWatch:
         if self.caller.uncancel() > 0:  # cancelled from outside as well: that cancellation wins
             return None
         return self.failure
+
+
+async def _reporting(command: Coroutine[Any, Any, Any], watch: _FailureWatch) -> None:
+    """A command run in a task of its own, its failure told to the caller from inside the failing
+    step (no done callback, no loop pass before the caller hears of it)."""
+    try:
+        await command
+    except Exception as exc:
+        watch.failed(exc)
+        raise
 
 
 def _cancel_all(tasks: list[asyncio.Task[Any]]) -> None:
@@ -99,26 +106,6 @@ async def _unwound(tasks: list[asyncio.Task[Any]]) -> None:
     pending = [task for task in tasks if not task.done()]
     if pending:
         await asyncio.wait(pending)
-
-
-async def first_done(a: asyncio.Future[Any], b: asyncio.Future[Any]) -> None:
-    """Return as soon as `a` or `b` is done (`asyncio.wait(..., return_when=FIRST_COMPLETED)`
-    for two, without its sets and checks); neither is cancelled."""
-    if a.done() or b.done():
-        return
-    waiter: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-
-    def wake(_: asyncio.Future[Any]) -> None:
-        if not waiter.done():
-            waiter.set_result(None)
-
-    a.add_done_callback(wake)
-    b.add_done_callback(wake)
-    try:
-        await waiter
-    finally:
-        a.remove_done_callback(wake)
-        b.remove_done_callback(wake)
 
 
 class Mailbox(Generic[T]):
@@ -145,3 +132,12 @@ class Mailbox(Generic[T]):
             finally:
                 self._waiter = None
         return self._items.popleft()
+
+
+async def run_then(command: Coroutine[Any, Any, Any], when_done: Callable[[], object]) -> None:
+    """`command`, then `when_done()` from inside its last step, however it ended (a task's done
+    callback would come a loop pass later)."""
+    try:
+        await command
+    finally:
+        when_done()

@@ -33,6 +33,10 @@ TRIAL_COLUMNS = (
 class SessionFacts:
     """Collects the facts of a session; usable as a bus subscriber or fed from a log."""
 
+    # What `on_event` keeps (subscribe with these): the robot's and screens' many events are not
+    # facts. A session's last event is its /session end, so `end_t` is the same either way.
+    TOPICS = frozenset({PHASE, TASK_INSTANCE, TASK_TRIAL, TASK_BELIEF, PROFILE, SESSION})
+
     def __init__(self) -> None:
         self.phases: list[tuple[str, float]] = []
         self.instances: list[dict[str, Any]] = []

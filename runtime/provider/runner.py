@@ -32,7 +32,7 @@ import numpy as np
 from behaviours.action_scales import ActionContext, ActionScale
 from behaviours.storytelling import tell_line
 from runtime.core.bus import EventBus
-from runtime.core.concurrency import first_done
+from runtime.core.concurrency import run_then
 from runtime.core.events import (
     FEATURE_OF_TASK,
     NO_SUCCESS,
@@ -125,6 +125,18 @@ class ActiveTrial:
     level: int
     t_start: float
     success: asyncio.Future[float]
+    # Done when the runner has something to look at: a success, the action finished, the timeout.
+    # Whoever causes it wakes the runner directly (no waiter on two futures, one loop pass less).
+    turn: asyncio.Future[None]
+
+    def succeed(self, t: float) -> None:
+        if not self.success.done():
+            self.success.set_result(t)
+        self.wake()
+
+    def wake(self) -> None:
+        if not self.turn.done():
+            self.turn.set_result(None)
 
 
 @dataclass
@@ -382,8 +394,7 @@ class StorytellingRunner:
         if action == "success":
             if self.trial is None:
                 return False, "no trial is running"
-            if not self.trial.success.done():
-                self.trial.success.set_result(self.clock.now())
+            self.trial.succeed(self.clock.now())
             return True, ""
         future = self._waiting.get(action) or (
             self._waiting.get("answer") if action in ("child_answered", "parent_answered") else None
@@ -664,7 +675,7 @@ class StorytellingRunner:
 
     async def _run_trial(self, inst: TaskInstance, trial: int, level: int) -> bool:
         loop = asyncio.get_running_loop()
-        active = ActiveTrial(inst, trial, level, self.clock.now(), loop.create_future())
+        active = ActiveTrial(inst, trial, level, self.clock.now(), loop.create_future(), loop.create_future())
         self.trial = active
         base = {**inst.keys, "trial": trial, "level": level}
         self.bus.publish(TASK_PROGRESS, {**base, "kind": "trial_started"})
@@ -678,18 +689,19 @@ class StorytellingRunner:
             clip_loops=self._clip_loops(),
             speech_options=self._speech,
         )
-        action = asyncio.create_task(self.scales[inst.task].perform(level, ctx))
+        action = loop.create_task(run_then(self.scales[inst.task].perform(level, ctx), active.wake))
         record: dict[str, Any] = {**base, "mode": inst.mode, "screen": inst.screen, "t_start": active.t_start}
         try:
-            await first_done(action, active.success)
+            await active.turn  # the action finished, or a success
             if action.done() and not active.success.done():
                 action.result()  # a robot failure surfaces here
                 record["action_done"] = done_at = self.clock.now()
                 deadline = done_at + self.cfg.timing.trial_timeout_s
                 self.bus.publish(TASK_PROGRESS, {**base, "kind": "action_done", "deadline": deadline})
-                timer = self.clock.alarm(deadline)
+                active.turn = loop.create_future()
+                timer = self.clock.alarm(deadline, then=active.wake)
                 try:
-                    await first_done(timer.rung, active.success)
+                    await active.turn  # the timeout, or a success
                 finally:
                     timer.cancel()
             succeeded = active.success.done()

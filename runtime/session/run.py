@@ -92,7 +92,7 @@ class _Session:
         self.started_utc = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         self.bus = EventBus(self.clock, PrivacyFilter(options.child_name, keep_name=options.log_child_name))
         self.facts = SessionFacts()
-        self.bus.subscribe(self.facts)
+        self.bus.subscribe(self.facts, SessionFacts.TOPICS)
         self.status = SessionStatus(self.clock.now)
         if options.wizard != "simulated" or options.panels is not None:  # the console's and the panels' status
             self.bus.subscribe(self.status)
