@@ -19,7 +19,7 @@ import contextvars
 import heapq
 import selectors
 import time
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Awaitable, Callable, Coroutine, Generator
 from typing import Any, TypeVar, TypeVarTuple
 
 T = TypeVar("T")
@@ -34,6 +34,17 @@ class _VirtualSelector(selectors.DefaultSelector):
     def __init__(self) -> None:
         super().__init__()
         self.virtual_now = 0.0
+        self.watched = 0  # file objects registered (the loop's own wake-up pipe is one)
+
+    def register(self, fileobj: Any, events: int, data: Any = None) -> selectors.SelectorKey:
+        key = super().register(fileobj, events, data)
+        self.watched = len(self.get_map())
+        return key
+
+    def unregister(self, fileobj: Any) -> selectors.SelectorKey:
+        key = super().unregister(fileobj)
+        self.watched = len(self.get_map())
+        return key
 
     def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
         ready = super().select(0)
@@ -180,6 +191,20 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         timer._scheduled = True
         return timer
 
+    def create_task(
+        self,
+        coro: Coroutine[Any, Any, T] | Generator[Any, None, T],
+        *,
+        name: object = None,
+        context: contextvars.Context | None = None,
+    ) -> asyncio.Task[T]:
+        if self._debug or self.get_task_factory() is not None:
+            return super().create_task(coro, name=name, context=context)
+        if self._closed:
+            raise RuntimeError("Event loop is closed")
+        # asyncio's create_task without its checks and name-setting (the task names itself)
+        return asyncio.Task(coro, loop=self, name=None if name is None else str(name), context=context)
+
     def call_later(
         self,
         delay: float,
@@ -253,7 +278,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             or self._ready
             or self._stopping
             or self._self_pipe_written
-            or len(self._vselector.get_map()) > 1
+            or self._vselector.watched > 1
         ):
             return False
         selector = self._vselector
@@ -291,7 +316,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         """Poll the sockets without waiting; True if any I/O callback was scheduled."""
         self._busy_passes = 0
         selector = self._vselector
-        if len(selector.get_map()) <= 1 and not self._self_pipe_written:
+        if selector.watched <= 1 and not self._self_pipe_written:
             return False  # only the loop's own wake-up pipe is registered and nobody wrote to it
         self._self_pipe_written = False
         events = selector.poll_now()
