@@ -38,7 +38,7 @@ bench: $(STAMP)
 # modules are scoped to the functions that hold the rules (trial logic, pause, stop paths, flush).
 MUTATE ?= 'runtime.provider.assessment.*' 'runtime.provider.modes.*' 'runtime.provider.counterbalance.*' \
 	'behaviours.action_scales.xǁActionScaleǁperform*' 'behaviours.action_scales.xǁActionContextǁplace*' \
-	'behaviours.action_scales.x__arm_towards*' 'behaviours.action_scales.x_run_together*' \
+	'behaviours.action_scales.x__arm_towards*' 'runtime.core.concurrency.*' \
 	'runtime.log.writer.xǁMcapRecorderǁon_event*' 'runtime.log.writer.xǁMcapRecorderǁflush*' \
 	'runtime.log.writer.xǁMcapRecorderǁtick*' 'runtime.log.writer.xǁMcapRecorderǁclose*' 'runtime.log.writer.x__ns*' \
 	'runtime.provider.runner.xǁStorytellingRunnerǁ_run_trial__*' 'runtime.provider.runner.xǁStorytellingRunnerǁ_run_instance__*' \
