@@ -36,6 +36,31 @@ def test_help_imports_none_of_the_heavy_libraries() -> None:
     assert "runtime.cli.session_commands" in loaded and "runtime.cli.plan_commands" in loaded
 
 
+def test_each_command_name_builds_the_parser_of_its_own_module_only() -> None:
+    """`main` builds, for a command it is given, only that command's module's sub-parsers (start-up
+    time); the names listed for each module in COMMANDS are exactly the ones it adds."""
+    from runtime.cli.main import COMMANDS, build_parser
+
+    def names(parser: object) -> list[str]:
+        return list(parser._subparsers._group_actions[0].choices)  # type: ignore[attr-defined]
+
+    everything = names(build_parser())
+    assert everything == [name for listed, _ in COMMANDS for name in listed]
+    for listed, adder in COMMANDS:
+        module = adder.partition(":")[0]
+        for name in listed:
+            assert [n for n in names(build_parser(name)) if n in listed] == list(listed), (name, adder)
+            same_module = [n for group, a in COMMANDS if a.partition(":")[0] == module for n in group]
+            assert set(names(build_parser(name))) <= set(same_module), (name, adder)
+    assert names(build_parser("no-such-command")) == everything
+
+
+def test_simulate_imports_no_other_command_module() -> None:
+    loaded = _imported_by("from runtime.cli.main import build_parser\nbuild_parser('simulate').format_help()")
+    commands = sorted(m for m in loaded if m.startswith("runtime.cli.") and m.endswith("_commands"))
+    assert commands == ["runtime.cli.report_commands", "runtime.cli.sim_commands"]  # its output options
+
+
 def test_the_probe_sees_a_heavy_import() -> None:
     assert "numpy" in _imported_by("import runtime.planning.oassistme")
 

@@ -5,52 +5,52 @@ which calls the library packages to do the work; this module only gathers them. 
 module exposes ``add_commands(subparsers)``, which adds its sub-parsers and sets
 ``handler=<callable(args) -> int>`` on each; a module whose commands are not neighbours in
 `--help` exposes one adder per command instead, named as ``"module:adder"``.
+
+`main` imports only the module of the command it is given (`nao-session simulate …` does not
+import the ten other command modules: 30-50 ms of a short batch); `--help`, no command or an
+unknown one build the whole parser.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import pkgutil
 import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, NoReturn
 
 from runtime import __version__
-from runtime.cli import (
-    adossim_commands,
-    keys_commands,
-    log_commands,
-    plan_commands,
-    profiles_commands,
-    report_commands,
-    robot_commands,
-    screens_commands,
-    session_commands,
-    sim_commands,
-)
 from runtime.core.errors import EXIT_USER_ERROR, UserError
 
 if TYPE_CHECKING:
     Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]  # what every command's adder takes
 
-# The sub-commands, in the order they appear in `--help`; each adder adds its sub-parsers and sets
+# The sub-commands, in the order they appear in `--help`: the names each adder adds, and the
+# adder ("module:function" in `runtime.cli`), which adds those sub-parsers and sets
 # `handler=<callable(args) -> int>` on each. The command modules import their heavy libraries
-# inside the handlers, so importing them all here costs little.
-COMMANDS: tuple[Callable[[Subparsers], None], ...] = (
-    session_commands.add_commands,  # run, demo, validate
-    robot_commands.add_commands,  # fake-robot, naoqi-emulator
-    log_commands.add_inspect,  # inspect
-    plan_commands.add_commands,  # plan
-    report_commands.add_commands,  # fit, report
-    sim_commands.add_commands,  # simulate, sweep
-    profiles_commands.add_commands,  # profiles
-    adossim_commands.add_commands,  # ados-sim
-    screens_commands.add_commands,  # screens-check
-    log_commands.add_replay,  # replay
-    keys_commands.add_commands,  # keys
-    log_commands.add_recover,  # recover
+# inside the handlers, so importing them all (`--help`) costs little; a command imports only its own.
+COMMANDS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("run", "demo", "validate"), "session_commands:add_commands"),
+    (("fake-robot", "naoqi-emulator"), "robot_commands:add_commands"),
+    (("inspect",), "log_commands:add_inspect"),
+    (("plan",), "plan_commands:add_commands"),
+    (("fit", "report"), "report_commands:add_commands"),
+    (("simulate", "sweep"), "sim_commands:add_commands"),
+    (("profiles",), "profiles_commands:add_commands"),
+    (("ados-sim",), "adossim_commands:add_commands"),
+    (("screens-check",), "screens_commands:add_commands"),
+    (("replay",), "log_commands:add_replay"),
+    (("keys",), "keys_commands:add_commands"),
+    (("recover",), "log_commands:add_recover"),
 )
+
+
+def _adder(name: str) -> Callable[[Subparsers], None]:
+    """`"module:function"` in `runtime.cli`, imported now (as entry points are named and resolved)."""
+    adder: Callable[[Subparsers], None] = pkgutil.resolve_name(f"runtime.cli.{name}")
+    return adder
 
 
 class _Parser(argparse.ArgumentParser):
@@ -62,19 +62,23 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USER_ERROR)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with `command`, one with only the sub-parsers of that command's module
+    (the same sub-parser, so the same options, help and errors), when it is one."""
     parser = _Parser(prog="nao-session", description="Session runtime for NAO in autism therapy research.")
     parser.add_argument("--version", action="version", version=f"nao-session {__version__}")
     parser.set_defaults(handler=None)
     sub: Subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for add in COMMANDS:
-        add(sub)
+    wanted = [adder for names, adder in COMMANDS if command in names]
+    for adder in wanted or [adder for _, adder in COMMANDS]:
+        _adder(adder)(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(arguments[0] if arguments else None)
+    args = parser.parse_args(arguments)
     if args.handler is None:
         parser.print_help()
         return EXIT_USER_ERROR
