@@ -32,7 +32,6 @@ from runtime.core.events import SCREEN_EVENT, SESSION
 from runtime.core.facts import SessionFacts
 from runtime.core.paths import make_private_folder, open_private
 from runtime.core.security import CurveKeys
-from runtime.log.writer import McapRecorder, sha256_of
 from runtime.robots.factory import make_robot_backend
 from runtime.robots.port import Robot, RobotBackend, RobotLinkError
 from runtime.screens.factory import make_screen_backend
@@ -41,6 +40,7 @@ from runtime.session.console import LineConsole, SessionStatus
 from runtime.session.contracts import Runner, SessionOptions, SessionParts
 
 if TYPE_CHECKING:
+    from runtime.log.writer import McapRecorder
     from runtime.session.panels import WebPanels
     from runtime.viewer.live import RerunView
 
@@ -104,6 +104,8 @@ class _Session:
         self.panels: WebPanels | None = None  # --wizard web / --coder web
 
     def metadata(self, backend: str) -> dict[str, str]:
+        from runtime.log.writer import sha256_of  # the log's (mcap) code only for a session that records
+
         scenario = self.options.program
         files = {f"{label}_path": str(path.resolve()) for label, path in scenario.attachments().items()}
         hashes = {f"{label}_sha256": sha256_of(path) for label, path in scenario.attachments().items()}
@@ -131,6 +133,8 @@ class _Session:
     def start_recorder(self, backend: str) -> None:
         if not self.options.record:
             return
+        from runtime.log.writer import McapRecorder
+
         path = self.options.log_dir / f"{self.session_id}.mcap"
         self.recorder = McapRecorder(
             path,
@@ -246,11 +250,10 @@ async def run_session(options: SessionOptions) -> SessionResult:
 
 def _prepare_panels(session: _Session, screen_backend: ScreenBackend) -> bool:
     """The web panels, if asked for; mounted on the browser screens' server when there is one (True)."""
-    from runtime.screens.browser import BrowserScreens
-
     spec, program = session.options.panels, session.options.program
-    if spec is None:
+    if spec is None:  # the browser screens' code (aiohttp) only for a session that serves pages
         return False
+    from runtime.screens.browser import BrowserScreens
     from runtime.session.panels import WebPanels
 
     session.panels = WebPanels(spec, session.bus, session.status, program.title, program.coder_grace_s() or 0.0)
@@ -262,11 +265,11 @@ def _prepare_panels(session: _Session, screen_backend: ScreenBackend) -> bool:
 
 
 async def _serve_panels(session: _Session, screen_backend: ScreenBackend, mounted: bool) -> None:
-    from runtime.screens.browser import BrowserScreens
-
     panels = session.panels
     if panels is None:
         return
+    from runtime.screens.browser import BrowserScreens
+
     if mounted and isinstance(screen_backend, BrowserScreens):
         panels.served_by(screen_backend.guard, screen_backend.host, screen_backend.port)
     else:

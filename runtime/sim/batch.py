@@ -201,6 +201,7 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
     return loaded.scenario.model_copy(update={"main": new_main})
 
 
+@functools.lru_cache(maxsize=4)
 def objective_of(spec: SimulationSpec) -> Objective:
     """The costs and R the simulation's robot plans with (`[main] params` or `--params`, default
     table 3.2 and R = 950; `[main] reward` overrides R): the expected cost is measured with them,
@@ -465,9 +466,18 @@ def prepare(spec: SimulationSpec, n: int, seed: int | None) -> int:
     if n < 1:
         raise UserError("must be at least 1", where="--children")
     load_spec(spec)  # check the scenario and its params (and warm this process) before any worker starts
-    import runtime.session.run  # noqa: F401 - imported before forking, so workers start warm
-
+    objective_of(spec)  # the report's (cached); before forking, so the workers inherit the planner's code
+    _import_session_code()
     return secrets.randbits(32) if seed is None else seed
+
+
+def _import_session_code() -> None:
+    """Import what a simulated session imports on its first use, before the workers are forked:
+    each of them would otherwise import it again at its first session (about 50 ms each)."""
+    import runtime.provider.runner
+    import runtime.provider.simulated_child
+    import runtime.robots.fake
+    import runtime.session.run  # noqa: F401
 
 
 def run_simulation(

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -103,6 +104,7 @@ class LocalProcesses:
         )
         todo = iter(items)
         pending: set[Future[Result]] = set()
+        gc.freeze()  # what the workers inherit is never scanned by their collector (nor its pages copied for it)
         try:
             while True:
                 for item in todo:
@@ -118,6 +120,8 @@ class LocalProcesses:
             pool.shutdown(wait=False, cancel_futures=True)
             _stop([p for p in multiprocessing.active_children() if p not in before])
             raise
+        finally:
+            gc.unfreeze()
         pool.shutdown(wait=True)
 
 
