@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import pkgutil
 import signal
 import sys
@@ -76,7 +77,18 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    arguments = list(sys.argv[1:] if argv is None else argv)
+    """The command `argv` names (default: this process's arguments), its exit code."""
+    code = _main(list(sys.argv[1:] if argv is None else argv))
+    if argv is None:  # the process's entry point, about to end:
+        # leave what the command built (modules, numpy, pydantic's models: some 40,000 objects)
+        # to the operating system instead of the two full collections of it at interpreter exit
+        # (50-80 ms of a short `simulate`). What the command opened is closed by now (logs, robot
+        # links, pages); streams are still flushed and `atexit` handlers still run.
+        gc.freeze()
+    return code
+
+
+def _main(arguments: list[str]) -> int:
     parser = build_parser(arguments[0] if arguments else None)
     args = parser.parse_args(arguments)
     if args.handler is None:

@@ -57,6 +57,17 @@ class StorytellingProgram(LoadedScenario):
             learner=self.adaptive_planner.session() if self.adaptive_planner is not None else None,
         )
 
+    def prepare_sessions(self) -> None:
+        """Build now what every session of this program reads and keeps (the runner's code, the
+        action scales, the screens' media, the planners): `simulate` calls it before it forks its
+        workers, which then share all of it instead of each building it at its first session."""
+        import runtime.provider.runner  # noqa: F401 - what `build_runner` imports
+
+        self._action_scales  # noqa: B018 - cached_property
+        self.screen_setup()
+        self.adaptive_planner  # noqa: B018 - cached_property
+        self.optimal_planner  # noqa: B018 - cached_property
+
     def vocabulary(self) -> list[str]:
         """The wizard, not the robot, hears the child: the recogniser gets table 5.1's phrases."""
         return list(FALLBACK_VOCABULARY)

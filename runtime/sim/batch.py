@@ -465,7 +465,7 @@ def prepare(spec: SimulationSpec, n: int, seed: int | None) -> int:
     """Check the options and the scenario before any worker starts; the seed to use."""
     if n < 1:
         raise UserError("must be at least 1", where="--children")
-    load_spec(spec)  # check the scenario and its params (and warm this process) before any worker starts
+    load_spec(spec).prepare_sessions()  # check the scenario and its params before any worker starts
     objective_of(spec)  # the report's (cached); before forking, so the workers inherit the planner's code
     _import_session_code()
     return secrets.randbits(32) if seed is None else seed
@@ -473,8 +473,9 @@ def prepare(spec: SimulationSpec, n: int, seed: int | None) -> int:
 
 def _import_session_code() -> None:
     """Import what a simulated session imports on its first use, before the workers are forked:
-    each of them would otherwise import it again at its first session (about 50 ms each)."""
-    import runtime.provider.runner
+    each of them would otherwise import it again at its first session (50-60 ms each)."""
+    import numpy.random  # noqa: F401 - numpy imports it at its first use (the children's seeds)
+
     import runtime.provider.simulated_child
     import runtime.robots.fake
     import runtime.session.run  # noqa: F401
