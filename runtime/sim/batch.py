@@ -360,11 +360,15 @@ def chunks(
     keep: bool,
     per_child: bool = False,
 ) -> Iterator[Chunk]:
-    """Children 0..n-1 in chunks: about four per worker (so a slow one does not hold the end up),
-    at most `CHUNK_MAX` children each (so Ctrl-C and a killed worker lose little)."""
-    size = max(1, min(CHUNK_MAX, math.ceil(n / (workers * 4))))
-    for start in range(0, n, size):
+    """Children 0..n-1 in chunks of at most `CHUNK_MAX` children (so Ctrl-C and a killed worker
+    lose little), each about a quarter of a worker's share of the children still left, down to one
+    child at the end: with equal chunks a worker was still in its last one, up to half a second,
+    while the others had nothing left to do."""
+    start = 0
+    while start < n:
+        size = max(1, min(CHUNK_MAX, math.ceil((n - start) / (workers * 4))))
         yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep, per_child)
+        start += size
 
 
 class ChunkRunner(Protocol):
