@@ -58,7 +58,7 @@ def test_each_command_name_builds_the_parser_of_its_own_module_only() -> None:
 def test_simulate_imports_no_other_command_module() -> None:
     loaded = _imported_by("from runtime.cli.main import build_parser\nbuild_parser('simulate').format_help()")
     commands = sorted(m for m in loaded if m.startswith("runtime.cli.") and m.endswith("_commands"))
-    assert commands == ["runtime.cli.report_commands", "runtime.cli.sim_commands"]  # its output options
+    assert commands == ["runtime.cli.sim_commands"]
 
 
 def test_the_probe_sees_a_heavy_import() -> None:

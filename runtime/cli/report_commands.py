@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 from runtime.analysis.fit_logs import ALL_MODES, DEFAULT_FIT_MODES
 from runtime.analysis.metrics import MetricsTable, format_table, write_csv
+from runtime.cli.options import add_output_options
 from runtime.core.errors import UserError
 from runtime.core.events import PROFILE, TASK_INSTANCE, TRAINING
 from runtime.core.facts import SessionFacts, imitation_text
@@ -35,12 +36,6 @@ if TYPE_CHECKING:
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _add_fit(sub)
     _add_report(sub)
-
-
-def add_output_options(p: argparse.ArgumentParser) -> None:
-    out = p.add_mutually_exclusive_group()
-    out.add_argument("--json", action="store_true", help="print one JSON object")
-    out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per mode and task")
 
 
 def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -89,16 +84,6 @@ def _add_report(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 # --- options ----------------------------------------------------------------------------------
-
-
-def int_option(text: str, option: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise UserError(f"not an integer: {text!r}", where=option) from None
-    if value < low:
-        raise UserError(f"must be at least {low}, got {value}", where=option)
-    return value
 
 
 def _mode_list(text: str, option: str) -> tuple[str, ...]:

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.analysis.metrics import COLUMNS, Metrics, format_table, write_csv
-from runtime.cli.report_commands import add_output_options, int_option
+from runtime.cli.options import add_output_options, int_option
 from runtime.core.errors import UserError
 
 if TYPE_CHECKING:
