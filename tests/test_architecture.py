@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 import subprocess
 import sys
 
@@ -59,6 +60,18 @@ def test_simulate_imports_no_other_command_module() -> None:
     loaded = _imported_by("from runtime.cli.main import build_parser\nbuild_parser('simulate').format_help()")
     commands = sorted(m for m in loaded if m.startswith("runtime.cli.") and m.endswith("_commands"))
     assert commands == ["runtime.cli.sim_commands"]
+
+
+@pytest.mark.parametrize("preset, expected", [(None, "1"), ("3", "3")])
+def test_the_command_uses_one_blas_thread_unless_the_user_set_it(preset: str | None, expected: str) -> None:
+    probe = ("import os, sys\nsys.argv = ['nao-session', 'simulate', '--help']\nfrom runtime.cli.main import main\n"
+             "try:\n    main()\nexcept SystemExit:\n    pass\nprint('blas', os.environ.get('OPENBLAS_NUM_THREADS'))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == f"blas {expected}"
 
 
 def test_the_probe_sees_a_heavy_import() -> None:

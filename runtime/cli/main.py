@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import os
 import pkgutil
 import signal
 import sys
@@ -78,6 +79,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The command `argv` names (default: this process's arguments), its exit code."""
+    if argv is None:  # the process's entry point, before numpy is imported:
+        # one BLAS thread (unless the user says otherwise). The project's arrays are small; a BLAS
+        # thread per CPU, started (and spinning) at numpy's import, cost 60 ms of a short
+        # `simulate` on 2 CPUs, and `--jobs` workers are the parallelism (Dask's workers do the same).
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     code = _main(list(sys.argv[1:] if argv is None else argv))
     if argv is None:  # the process's entry point, about to end:
         # leave what the command built (modules, numpy, pydantic's models: some 40,000 objects)
