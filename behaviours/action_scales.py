@@ -6,6 +6,7 @@ when it has finished executing (the moment the trial's timeout starts).
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from collections.abc import Coroutine
 from dataclasses import dataclass
@@ -52,7 +53,7 @@ class ActionScale:
     goal: str
     levels: dict[int, ActionLevel]
 
-    @property
+    @functools.cached_property
     def top(self) -> int:
         return max(self.levels)
 

@@ -138,7 +138,11 @@ class EventBus:
         if self._privacy.active:
             data = self._privacy.apply(data)
         event = _new_event(Event, (topic, now if t is None else t, data, self._seq, wall))
-        self.deliver(event)
+        delivery = self._delivery.get(topic)
+        if delivery is None:
+            delivery = self._delivery_of(topic)
+        if delivery or self._waiters:  # (most of a simulated session's events have no subscriber)
+            self._hand_over(event, delivery)
         return event
 
     def deliver(self, event: Event) -> None:
@@ -146,6 +150,9 @@ class EventBus:
         delivery = self._delivery.get(event.topic)
         if delivery is None:
             delivery = self._delivery_of(event.topic)
+        self._hand_over(event, delivery)
+
+    def _hand_over(self, event: Event, delivery: tuple[Subscriber, ...]) -> None:
         for subscriber in delivery:
             try:
                 subscriber.on_event(event)

@@ -457,8 +457,9 @@ class StorytellingRunner:
         return text.format(name=self.child_name)
 
     async def _say(self, text: str, part: str, kind: str = "narration") -> None:
-        self.bus.publish(STORY, {"part": part, "kind": kind, "text": self._text(text)})
-        await tell_line(self.robot, self._text(text), self.rng, speed=self.cfg.session.speech_speed)
+        line = self._text(text)
+        self.bus.publish(STORY, {"part": part, "kind": kind, "text": line})
+        await tell_line(self.robot, line, self.rng, speed=self.cfg.session.speech_speed)
 
     async def _greeting(self) -> None:
         greeting = self.story.story.greeting

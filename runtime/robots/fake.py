@@ -109,6 +109,7 @@ DEFAULT_PLACES_DEG: dict[str, tuple[float, float]] = {
 }
 
 
+_PRIMITIVES = frozenset(PRIMITIVES)
 WATCHDOG_TRIPPED = "refused: the robot was stopped by its watchdog (heartbeat lost); send a heartbeat first"
 STOP_UNWIND_S = 1.0  # a stopped command that has not unwound by then is counted stopped anyway
 
@@ -125,7 +126,7 @@ class FakeRobotCore:
         self.perception: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
 
     async def execute(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
-        if op not in PRIMITIVES:
+        if op not in _PRIMITIVES:
             raise ValueError(f"unknown op {op!r}")
         if op == "stop":
             await self.safe_stop()
