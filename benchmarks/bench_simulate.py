@@ -4,7 +4,8 @@ time, recording off, with 1 and 2 worker processes — measured as the whole `na
 2-core machine) — next to a raw baseline in the same run: a fixed pure-Python workload in one
 and in two processes (`simulate.baseline.*`: what the machine gives right now, and how much a
 second process adds); the CPU time of one session; what the virtual loop's building blocks cost
-(an awaited sleep, a task, a gather, a publish: `simulate.asyncio_cost.*`); what planning costs
+(an awaited sleep, a task, a gather and the session's own `run_together`, a publish:
+`simulate.asyncio_cost.*`); what planning costs
 a session in mode "optimal" with and without the per-scenario plan cache; on a Dask LocalCluster
 (issue 19): that its metrics equal `--jobs 1`'s, its sessions/s, and the client's memory growth
 for 10⁴ and 10⁵ children (a one-part scenario, to keep the run short).
@@ -122,12 +123,13 @@ def _cached_call_ms(spec: SimulationSpec, repeats: int = 2000) -> float:
 
 def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
     """What the virtual-time loop's building blocks cost (CPU µs each), to read the session's CPU
-    time against: an awaited virtual sleep, a task created and awaited, a two-way gather, a bus
-    publish with three subscribers."""
+    time against: an awaited virtual sleep, a task created and awaited, a two-way gather and a
+    two-way `run_together`, a bus publish with three subscribers."""
     import asyncio
 
     from runtime.core.bus import EventBus
     from runtime.core.clock import SessionClock, VirtualTimeLoop
+    from runtime.core.concurrency import run_together
 
     async def nothing() -> None:
         return None
@@ -144,6 +146,10 @@ def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
         for _ in range(n):
             await asyncio.gather(nothing(), nothing())
 
+    async def togethers() -> None:  # what the session's concurrent commands use instead of gather
+        for _ in range(n):
+            await run_together([nothing(), nothing()])
+
     class Quiet:
         def on_event(self, event: object) -> None:
             return None
@@ -156,7 +162,9 @@ def _asyncio_costs_us(n: int = 20_000) -> dict[str, float]:
             bus.publish("/robot/command", {"op": "say", "id": i})
 
     costs = {}
-    for name, body in (("virtual_sleep", sleeps), ("task", tasks), ("gather2", gathers), ("publish", publishes)):
+    blocks = (("virtual_sleep", sleeps), ("task", tasks), ("gather2", gathers), ("run_together2", togethers),
+              ("publish", publishes))
+    for name, body in blocks:
         loop = VirtualTimeLoop()
         try:
             t0 = time.process_time()
