@@ -383,9 +383,7 @@ class SessionClock:
 
     def wall(self) -> float:
         """Wall-clock seconds since the epoch (virtual sessions: start wall time + session time)."""
-        if self.virtual:
-            return self._wall0 + self.now()
-        return time.time()
+        return self.stamp()[1]
 
     def sleep(self, seconds: float) -> Coroutine[Any, Any, None]:
         return self.sleep_until(self.now() + seconds)
