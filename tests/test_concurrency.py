@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from runtime.core.clock import SessionClock, run_with_clock
-from runtime.core.concurrency import run_then, run_together
+from runtime.core.concurrency import Mailbox, run_then, run_together
 
 
 def virtual(main: Callable[[], Awaitable[Any]]) -> Any:
@@ -137,6 +137,54 @@ def test_a_failure_seen_after_the_caller_left_does_not_cancel_it_later() -> None
         return loop.time()
 
     assert virtual(main) == 4.0
+
+
+def test_two_failures_at_the_same_instant_raise_the_first_not_a_cancellation() -> None:
+    """The second failure must not cancel the caller a second time (it would then look cancelled
+    from outside and end as CancelledError)."""
+
+    async def main() -> str:
+        log: list[tuple[str, float]] = []
+        try:
+            await run_together(
+                [_step(log, "c0", 5.0), _step(log, "c1", 1.0, fail=True), _step(log, "c2", 1.0, fail=True)]
+            )
+        except RuntimeError as exc:
+            await asyncio.sleep(1.0)  # and the caller is not left cancelled
+            return str(exc)
+        return "no failure"
+
+    assert virtual(main) == "c1"
+
+
+def test_the_mailbox_hands_items_over_in_order_and_wakes_its_waiting_reader() -> None:
+    async def main() -> list[Any]:
+        loop = asyncio.get_running_loop()
+        box: Mailbox[int] = Mailbox()
+        box.put(1)
+        box.put(2)
+        got = [await box.get(), await box.get()]  # ready items: no waiting
+        loop.call_later(2.0, box.put, 3)
+        got.append(await box.get())  # waits until the put
+        got.append(loop.time())
+        return got
+
+    assert virtual(main) == [1, 2, 3, 2.0]
+
+
+def test_the_mailbox_has_one_reader() -> None:
+    async def main() -> str:
+        box: Mailbox[int] = Mailbox()
+        first = asyncio.create_task(box.get())
+        await asyncio.sleep(0)
+        try:
+            await box.get()
+        except RuntimeError as exc:
+            first.cancel()
+            return str(exc)
+        return "no error"
+
+    assert virtual(main) == "a Mailbox has one reader: another get() is already waiting"
 
 
 def test_run_then_calls_back_from_the_last_step_however_the_command_ended() -> None:
