@@ -12,7 +12,10 @@ for 10⁴ and 10⁵ children (a one-part scenario, to keep the run short).
 
 Prints JSON lines ``{"name", "unit", "value"}`` / ``{"name", "unit", "p50", "p99", "n"}``.
 The machine is shared: sessions per second depend on what else runs (the CPU-time line does
-less so).
+less so). The whole-process rate is therefore measured in `WHOLE_PROCESS_ROUNDS` rounds, each
+next to the two-process baseline measured just before it: the line gives the median, the
+slowest and fastest round, every round's rate, and the rate per baseline Mloop/s (a figure that
+moves less with the machine's speed on the day).
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ REPO = Path(__file__).resolve().parent.parent
 SCENARIO = REPO / "scenarios" / "storytelling.toml"
 GOAL_PER_S = 200.0
 WHOLE_PROCESS_CHILDREN = 400
+WHOLE_PROCESS_ROUNDS = 5
 MEMORY_CHILDREN = (10_000, 100_000)
 _BASELINE_LOOPS = 3_000_000
 
@@ -59,6 +63,22 @@ def _whole_process_per_s(jobs: int, n: int = WHOLE_PROCESS_CHILDREN) -> float:
     wall = time.perf_counter() - t0
     assert json.loads(done.stdout)["sessions"] == n
     return n / wall
+
+
+def _whole_process_rounds(jobs: int) -> None:
+    """`WHOLE_PROCESS_ROUNDS` whole processes, each right after the baseline with as many processes."""
+    rates, baselines = [], []
+    for _ in range(WHOLE_PROCESS_ROUNDS):
+        baselines.append(_baseline_mloops_per_s(jobs))
+        rates.append(_whole_process_per_s(jobs))
+    _value(f"simulate.baseline.python_{jobs}proc_mloops_per_s", "Mloops/s", float(np.median(baselines)),
+           rounds=[round(b, 1) for b in baselines])
+    _value(f"simulate.jobs{jobs}.sessions_per_s", "sessions/s", float(np.median(rates)),
+           goal=GOAL_PER_S * jobs / 2, slowest=round(min(rates), 1), fastest=round(max(rates), 1),
+           rounds=[round(r, 1) for r in rates], children=WHOLE_PROCESS_CHILDREN, whole_process=True,
+           cpus=os.cpu_count())
+    _value(f"simulate.jobs{jobs}.sessions_per_baseline_mloop", "sessions/s per Mloop/s",
+           float(np.median([r / b for r, b in zip(rates, baselines, strict=True)])))
 
 
 def _spin(loops: int = _BASELINE_LOOPS) -> int:
@@ -276,10 +296,8 @@ def run() -> None:
     spec = SimulationSpec(scenario=SCENARIO)
     _throughput(spec, 4, 1)  # warm up: imports, scenario, caches
     _spread("simulate.session_cpu_ms", "ms", _session_cpu_ms(spec, 30))
-    for jobs in (1, 2):  # each next to the raw baseline measured just before it
-        _value(f"simulate.baseline.python_{jobs}proc_mloops_per_s", "Mloops/s", _baseline_mloops_per_s(jobs))
-        _value(f"simulate.jobs{jobs}.sessions_per_s", "sessions/s", _whole_process_per_s(jobs),
-               goal=GOAL_PER_S * jobs / 2, children=WHOLE_PROCESS_CHILDREN, whole_process=True, cpus=os.cpu_count())
+    for jobs in (1, 2):
+        _whole_process_rounds(jobs)
     optimal = SimulationSpec(scenario=SCENARIO, modes=("therapy", "explore", "optimal"))
     _throughput(optimal, 2, 1)
     result = run_simulation(optimal, 40, profiles=parse_profiles("uniform"), seed=2020)
