@@ -283,8 +283,10 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             return False
         selector = self._vselector
         when = selector.virtual_now + delay  # as call_later computes it
-        self._drop_cancelled_timers()
         scheduled = self._scheduled
+        if scheduled and (scheduled[0]._cancelled or len(scheduled) > _MIN_SCHEDULED_TIMER_HANDLES):
+            self._drop_cancelled_timers()  # (as in _run_once: a call only when it could do anything)
+            scheduled = self._scheduled
         if scheduled and scheduled[0]._when < when + self._clock_resolution:  # type: ignore[attr-defined]
             return False
         # The jump of _run_once, with its arithmetic (identical floats).

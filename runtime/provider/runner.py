@@ -153,6 +153,11 @@ def _being_cancelled() -> bool:
     return task is not None and task.cancelling() > 0
 
 
+def _settle(future: asyncio.Future[None]) -> None:
+    if not future.done():  # (cancelled when its awaiter was)
+        future.set_result(None)
+
+
 class SessionAborted(Exception):
     """The wizard confirmed an abort."""
 
@@ -305,9 +310,14 @@ class StorytellingRunner:
         while True:
             if self._abort:
                 raise SessionAborted
-            self._step_task = asyncio.create_task(step.run(), name=step.name)
+            ended: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+            self._step_task = asyncio.create_task(run_then(step.run(), lambda: _settle(ended)), name=step.name)
             try:
-                await asyncio.shield(self._step_task)
+                # As `await asyncio.shield(step task)`, one loop pass sooner: woken from the step's
+                # last step, so the step's failure (or pause cancellation) is set when read here,
+                # and cancelling this task leaves the step running until decided below.
+                await ended
+                self._step_task.result()
                 if self._paused.is_set():  # paused just as the step ended: hold before the next one
                     await self._hold_while_paused()
                 return
