@@ -312,7 +312,9 @@ class StorytellingRunner:
             if self._abort:
                 raise SessionAborted
             ended: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-            self._step_task = asyncio.create_task(run_then(step.run(), functools.partial(_settle, ended)), name=step.name)
+            self._step_task = asyncio.create_task(
+                run_then(step.run(), functools.partial(_settle, ended)), name=step.name
+            )
             try:
                 # As `await asyncio.shield(step task)`, one loop pass sooner: woken from the step's
                 # last step, so the step's failure (or pause cancellation) is set when read here,
