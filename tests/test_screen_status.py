@@ -135,7 +135,7 @@ def test_the_waiting_message_is_repeated_until_the_page_is_there() -> None:
             self.clock = clock
             self.up = asyncio.Event()
 
-        def url(self, screen: str) -> str | None:
+        def page_url(self, screen: str) -> str | None:
             return f"http://127.0.0.1:1/screen/{screen}"
 
         def connected(self, screen: str) -> bool:

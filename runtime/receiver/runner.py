@@ -557,26 +557,23 @@ class ReceiverRunner:
 
     # --- perception scripts and the simulated therapist ---------------------------------------------------------
     def _can_inject(self) -> bool:
-        backend = self.robot.backend
-        return hasattr(backend, "inject") or hasattr(backend, "request")
+        return self.robot.backend.perception_input is not None
 
     async def inject(self, event: dict[str, Any]) -> None:
         """Hand a perception event to the fake robot (in-process, or over ZeroMQ)."""
         backend = self.robot.backend
+        perception = backend.perception_input
+        if perception is None:
+            raise RuntimeError(f"the {backend.name} robot cannot take injected perception events")
         self._last_activity = self.clock.now()
-        if not self.link_up or getattr(backend, "link_up", True) is False:
+        if not self.link_up or not perception.link_up:
             self._not_delivered(event, "the robot link is down: not injected")
             return
         self.bus.publish(RECEIVER, {"kind": "injected", "event": event})
-        if hasattr(backend, "inject"):
-            backend.inject(event)
-        elif hasattr(backend, "request"):
-            try:
-                await backend.request({"type": "inject", "event": event}, expect="injected")
-            except (TimeoutError, RobotLinkError) as exc:  # the robot froze or went away meanwhile
-                self._not_delivered(event, f"the robot did not confirm the injection ({exc or 'no answer'})")
-        else:
-            raise RuntimeError(f"the {backend.name} robot cannot take injected perception events")
+        try:
+            await perception.inject_perception(event)
+        except (TimeoutError, RobotLinkError) as exc:  # the robot froze or went away meanwhile
+            self._not_delivered(event, f"the robot did not confirm the injection ({exc or 'no answer'})")
 
     def _not_delivered(self, event: dict[str, Any], reason: str) -> None:
         source = _source({"kind": event.get("event", event.get("kind")), **event})

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from runtime.core.clock import sleep as clock_sleep
 from runtime.core.errors import UserError
 from runtime.robots.perception import validate_perception
-from runtime.robots.port import PRIMITIVES, RobotLinkError
+from runtime.robots.port import PRIMITIVES, PerceptionInput, RobotLinkError
 
 PROTOCOL_VERSION = 1
 SPEECH_CHARS_PER_S = 14.0  # NAO's TTS at normal speed speaks about 14 characters a second
@@ -266,6 +266,17 @@ class InProcessFakeRobot:
             yield await self.core.perception.get()
 
     def inject(self, event: dict[str, Any]) -> None:
+        self.core.inject(event)
+
+    @property
+    def perception_input(self) -> PerceptionInput:
+        return self
+
+    @property
+    def link_up(self) -> bool:
+        return True  # in the session's own process: never lost
+
+    async def inject_perception(self, event: dict[str, Any]) -> None:
         self.core.inject(event)
 
     async def close(self) -> None:
@@ -709,6 +720,13 @@ class ZmqFakeRobot:
                 f"(it answers heartbeats but not this command)"
             ) from None
         return future.result()
+
+    @property
+    def perception_input(self) -> PerceptionInput:
+        return self
+
+    async def inject_perception(self, event: dict[str, Any]) -> None:
+        await self.request({"type": "inject", "event": event}, expect="injected")
 
     async def request(self, message: dict[str, Any], expect: str, timeout_s: float = 2.0) -> dict[str, Any]:
         """Send a non-command message (state, inject) and await its answer."""

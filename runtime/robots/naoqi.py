@@ -294,6 +294,7 @@ class NaoqiRobot:
     """The robot port on NAOqi (a physical NAO, or `nao-session naoqi-emulator`)."""
 
     name = "naoqi"
+    perception_input = None  # NAO perceives for itself: nothing is injected into its world
 
     def __init__(
         self,

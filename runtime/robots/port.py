@@ -66,8 +66,28 @@ class RobotLinkError(RuntimeError):
     """The robot cannot be reached, or the link dropped while a command was running."""
 
 
+class PerceptionInput(Protocol):
+    """Where perception events can be put into a robot's world: the fake robots, for a receiver
+    scenario's script and the simulated therapist. A NAO perceives for itself and has none."""
+
+    @property
+    def link_up(self) -> bool:
+        """False while the link to the robot is down (then nothing is injected)."""
+        ...
+
+    async def inject_perception(self, event: dict[str, Any]) -> None:
+        """Add `event` (see runtime/robots/perception.py) to the robot's world; RobotLinkError or
+        TimeoutError when the robot did not confirm it."""
+        ...
+
+
 class RobotBackend(Protocol):
     name: str
+
+    @property
+    def perception_input(self) -> PerceptionInput | None:
+        """Where perception events can be injected, or None (a robot that perceives for itself)."""
+        ...
 
     async def connect(self) -> None: ...
 

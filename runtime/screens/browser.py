@@ -282,6 +282,9 @@ class BrowserScreens:
         host = f"[{host}]" if ":" in host else host
         return f"http://{host}:{self.port}{self.guard.link(f'/screen/{screen}')}"
 
+    def page_url(self, screen: str) -> str | None:
+        return self.url(screen)
+
     def connected(self, screen: str) -> bool:
         return screen in self._pages
 

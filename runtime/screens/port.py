@@ -45,6 +45,10 @@ class ScreenBackend(Protocol):
 
     def connected(self, screen: str) -> bool: ...
 
+    def page_url(self, screen: str) -> str | None:
+        """The address a screen's page is opened at (None for backends without pages)."""
+        ...
+
     async def wait_connected(self, screen: str) -> None:
         """Return once `screen` has a page connected (at once for backends without pages)."""
         ...
@@ -66,10 +70,7 @@ def waiting_text(backend: ScreenBackend, screen: str) -> str:
 
     A URL's token (pages on a non-loopback address) is left out: the text goes into the log.
     """
-    url = getattr(backend, "url", None)
-    missing = [
-        f"{s} screen" + (f" {_without_token(url(s))}" if url else "") for s in SCREEN_NAMES if not backend.connected(s)
-    ]
+    missing = [f"{s} screen" + _address(backend.page_url(s)) for s in SCREEN_NAMES if not backend.connected(s)]
     return f"waiting for the {screen} screen to connect; not connected: " + ", ".join(missing)
 
 
@@ -77,6 +78,10 @@ def media_waiting_text(missing: dict[str, list[str]]) -> str:
     """'waiting for the screens to load the first part's media; not loaded yet: left screen media/p01.webm'."""
     parts = [f"{screen} screen {', '.join(media)}" for screen, media in missing.items() if media]
     return "waiting for the screens to load the first part's media; not loaded yet: " + "; ".join(parts)
+
+
+def _address(url: str | None) -> str:
+    return f" {_without_token(url)}" if url else ""
 
 
 def _without_token(url: str) -> str:
@@ -190,6 +195,9 @@ class FakeScreens:
 
     def connected(self, screen: str) -> bool:
         return True
+
+    def page_url(self, screen: str) -> str | None:
+        return None  # no pages
 
     async def wait_connected(self, screen: str) -> None:
         return None
