@@ -139,6 +139,32 @@ def test_a_failure_seen_after_the_caller_left_does_not_cancel_it_later() -> None
     assert virtual(main) == 4.0
 
 
+def test_a_command_failing_while_it_unwinds_after_the_caller_left_leaves_the_caller_alone() -> None:
+    """The first command fails; a second one takes a while to unwind from its cancellation and
+    fails then (a robot answering its stop late). The caller has already left with the first
+    failure: the late one must not cancel whatever it does next."""
+
+    async def fails_soon() -> None:
+        await asyncio.sleep(0.5)
+        raise RuntimeError("first")
+
+    async def unwinds_slowly() -> None:
+        try:
+            await asyncio.sleep(10.0)
+        except asyncio.CancelledError:
+            await asyncio.sleep(1.0)
+            raise RuntimeError("late") from None
+
+    async def main() -> float:
+        loop = asyncio.get_running_loop()
+        with pytest.raises(RuntimeError, match="first"):
+            await run_together([fails_soon(), unwinds_slowly()])
+        await asyncio.sleep(3.0)  # the late failure comes at 1.5 s, during this sleep
+        return loop.time()
+
+    assert virtual(main) == 3.5
+
+
 def test_two_failures_at_the_same_instant_raise_the_first_not_a_cancellation() -> None:
     """The second failure must not cancel the caller a second time (it would then look cancelled
     from outside and end as CancelledError)."""
@@ -167,9 +193,12 @@ def test_the_mailbox_hands_items_over_in_order_and_wakes_its_waiting_reader() ->
         loop.call_later(2.0, box.put, 3)
         got.append(await box.get())  # waits until the put
         got.append(loop.time())
+        loop.call_later(1.0, box.put, 4)
+        got.append(await box.get())  # and waits again: the reader is not left registered
+        got.append(loop.time())
         return got
 
-    assert virtual(main) == [1, 2, 3, 2.0]
+    assert virtual(main) == [1, 2, 3, 2.0, 4, 3.0]
 
 
 def test_the_mailbox_has_one_reader() -> None:
