@@ -228,6 +228,32 @@ def _sweep_file(tmp_path: Path, grid: str, sweep: str = "") -> Path:
     return path
 
 
+@pytest.mark.parametrize("jobs", [2, 1])
+def test_a_sweep_cut_short_has_the_same_children_in_every_cell(tmp_path: Path, jobs: int) -> None:
+    """The cells run interleaved, a range of children at a time: Ctrl-C mid-sweep reports every
+    cell with the same children (same count, every assessment as in the first cell), exit 130."""
+    path = tmp_path / "long.toml"
+    path.write_text(f'[sweep]\nscenario = "{SMOKE}"\nchildren = 100000\nseed = 5\n'
+                    '[grid]\nmodes = ["therapy,explore", "explore,therapy", "explore,explore"]\n', encoding="utf-8")
+    proc = subprocess.Popen([*CLI, "sweep", str(path), "--json", "--jobs", str(jobs)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(8.0)  # thousands of the smoke scenario's sessions, even on a loaded machine
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "every cell has the same" in err
+    cells = json.loads(out)["cells"]
+    counts = {c["sessions"] for c in cells}
+    assert len(cells) == 3 and len(counts) == 1, counts
+    assert 0 < counts.pop() < 100000
+    assert [c["assessment_differs"] for c in cells] == [None, 0, 0]
+
+
 def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path) -> None:
     params = (Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
     path = _sweep_file(tmp_path, f'modes = ["therapy,explore", "optimal,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]\n'

@@ -27,7 +27,7 @@ from runtime.core.errors import UserError
 
 if TYPE_CHECKING:
     from runtime.sim.batch import ChunkRunner, Progress, SimulationResult, SimulationSpec
-    from runtime.sim.sweep import Cell, SweptCell
+    from runtime.sim.sweep import SweptCell
 
 INTERRUPTED = 130
 _CLUSTER_HELP = (
@@ -258,27 +258,30 @@ def _sweep_command(args: argparse.Namespace) -> int:
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
     total = sweep.children * len(sweep.cells)
-    done: list[tuple[Cell, SimulationResult]] = []
     with (
         _runner(args, sweep.children, [c.spec for c in sweep.cells]) as (runner, jobs),
         _progress_bar(total) as progress,
     ):
-        done.extend(run_sweep(sweep, jobs=jobs, runner=runner, progress=progress))
-    interrupted = bool(done) and done[-1][1].interrupted
-    swept = swept_cells(done)
+        result = run_sweep(sweep, jobs=jobs, runner=runner, progress=progress)
+    swept = swept_cells(result.cells)
+    timing = {"wall_s": round(result.wall_s, 3), "sessions_per_s": round(result.sessions_per_s, 1)}
     if args.json:
         cells = [_swept_json(c, REFERENCE_MODE) for c in swept]
-        print(json.dumps({"seed": sweep.seed, "children": sweep.children, "cells": cells}, indent=2))
+        print(json.dumps({"seed": sweep.seed, "children": sweep.children, **timing, "cells": cells}, indent=2))
     elif args.csv is not None:
         _write_sweep_csv(args.csv, sweep.axes, swept, REFERENCE_MODE)
-        print(f"swept {len(done)} cell(s) of {sweep.children} children (seed {sweep.seed}); wrote {args.csv}")
+        print(f"swept {len(swept)} cell(s) of {result.children} children (seed {sweep.seed}); wrote {args.csv}")
     else:
-        print(f"sweep of {len(sweep.cells)} cell(s) × {sweep.children} children of {sweep.path}, seed {sweep.seed}")
+        print(
+            f"sweep of {len(sweep.cells)} cell(s) × {sweep.children} children of {sweep.path}, seed {sweep.seed}: "
+            f"{result.sessions} sessions in {result.wall_s:.0f} s, {result.sessions_per_s:.1f} sessions/s"
+        )
         for c in swept:
             print("\n".join(_swept_lines(c, REFERENCE_MODE)), end="\n\n")
-    if interrupted:
+    if result.interrupted:
         print(
-            f"nao-session: interrupted in cell {len(done)} of {len(sweep.cells)} (the last cell is partial)",
+            f"nao-session: interrupted; every cell has the same {result.children} of {sweep.children} children "
+            "(the report above is theirs)",
             file=sys.stderr,
         )
         return INTERRUPTED
@@ -305,8 +308,6 @@ def _swept_json(c: SweptCell, reference: str) -> dict[str, Any]:
     return {
         **c.cell.values,
         "sessions": r.sessions,
-        "wall_s": round(r.wall_s, 3),
-        "sessions_per_s": round(r.sessions_per_s, 1),
         "outcomes": r.outcomes(),
         "assessed_equals_true": r.assessment_agreement(),
         "assessment_differs": c.assessment_differs,
@@ -319,7 +320,7 @@ def _swept_lines(c: SweptCell, reference: str) -> list[str]:
     label = ", ".join(f"{axis} {value}" for axis, value in c.cell.values.items())
     agree = ", ".join(f"{f} {'—' if v is None else f'{100 * v:.1f}%'}" for f, v in r.assessment_agreement().items())
     lines = [
-        f"cell {label}: {r.sessions} sessions in {r.wall_s:.0f} s, {r.sessions_per_s:.1f} sessions/s",
+        f"cell {label}: {r.sessions} sessions",
         f"assessed feature = true profile: {agree}",
     ]
     if c.assessment_differs is not None:

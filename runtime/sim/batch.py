@@ -299,6 +299,7 @@ class Chunk:
     indices: range
     keep: bool = False  # send every ChildResult back too (the library's callers, tests); else only counts
     per_child: bool = False  # keep each child's metric counts (for paired differences between simulations)
+    simulation: int = 0  # which of several simulations run together (a sweep's cell) the chunk is of
 
 
 @dataclass
@@ -314,6 +315,9 @@ class Tally:
     agreement: dict[str, list[int]] = field(default_factory=lambda: {f: [0, 0] for f in FEATURE_OF_TASK.values()})
     logs: list[str] = field(default_factory=list)
     children: list[ChildResult] = field(default_factory=list)
+    # a chunk's own tally says which chunk it is (its simulation and first child): not merged
+    simulation: int = 0
+    first_child: int = 0
 
     def add(self, child: ChildResult, *, keep: bool) -> None:
         self.sessions += 1
@@ -344,7 +348,9 @@ class Tally:
 
 def run_chunk(chunk: Chunk) -> Tally:
     """A worker's job: the chunk's sessions, reduced to a Tally."""
-    tally = Tally(metrics=MetricsTable(per_child=chunk.per_child))
+    tally = Tally(
+        metrics=MetricsTable(per_child=chunk.per_child), simulation=chunk.simulation, first_child=chunk.indices.start
+    )
     for i in chunk.indices:
         tally.add(simulate_child(chunk.spec, chunk.profiles, chunk.seed, i), keep=chunk.keep)
     return tally
@@ -364,10 +370,17 @@ def chunks(
     lose little), each about a quarter of a worker's share of the children still left, down to one
     child at the end: with equal chunks a worker was still in its last one, up to half a second,
     while the others had nothing left to do."""
+    for children in child_ranges(n, workers):
+        yield Chunk(spec, profiles, seed, children, keep, per_child)
+
+
+def child_ranges(n: int, workers: int, simulations: int = 1) -> Iterator[range]:
+    """Children 0..n-1 in consecutive ranges of at most `CHUNK_MAX`, each about a quarter of a
+    worker's share of the sessions still left (`simulations` sessions per child: a sweep's cells)."""
     start = 0
     while start < n:
-        size = max(1, min(CHUNK_MAX, math.ceil((n - start) / (workers * 4))))
-        yield Chunk(spec, profiles, seed, range(start, min(n, start + size)), keep, per_child)
+        size = max(1, min(CHUNK_MAX, math.ceil((n - start) * simulations / (workers * 4))))
+        yield range(start, min(n, start + size))
         start += size
 
 
@@ -485,6 +498,15 @@ def _import_session_code() -> None:
     import runtime.session.run  # noqa: F401
 
 
+def local_runner(jobs: int, n: int) -> ChunkRunner:
+    """This process for one job (or one child), else `jobs` local worker processes."""
+    if jobs < 1:
+        raise UserError("must be at least 1", where="--jobs")
+    from runtime.sim.workers import LocalProcesses
+
+    return InProcess() if jobs == 1 or n == 1 else LocalProcesses(jobs)
+
+
 def run_simulation(
     spec: SimulationSpec,
     n: int,
@@ -504,10 +526,7 @@ def run_simulation(
     if jobs < 1:
         raise UserError("must be at least 1", where="--jobs")
     seed = prepare(spec, n, seed)
-    if runner is None:
-        from runtime.sim.workers import LocalProcesses
-
-        runner = InProcess() if jobs == 1 or n == 1 else LocalProcesses(jobs)
+    runner = runner or local_runner(jobs, n)
     tally = Tally()
     started = time.perf_counter()
     interrupted = False

@@ -14,7 +14,9 @@ params = ["../runtime/planning/study.json", "fitted.json"]
 ```
 
 A cell is exactly `simulate SCENARIO --children N --seed S` with the cell's `--modes`,
-`--profiles` and `--params` (the same `run_simulation`, the same chunks, the same children).
+`--profiles` and `--params` (the same sessions of the same children). The cells run together on
+one set of workers, interleaved a range of children at a time, so a sweep cut short still has
+the same children in every cell (`run_sweep`).
 Every cell is checked — the file's keys, each axis value, each combination (`--params` needs
 mode optimal) — before any session runs. Paths are relative to the sweep file, as a scenario's
 story is relative to the scenario.
@@ -35,8 +37,10 @@ really is the same child in every cell.
 from __future__ import annotations
 
 import itertools
+import math
 import secrets
-from collections.abc import Iterator, Sequence
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,16 +51,21 @@ from runtime.core.errors import UserError
 from runtime.core.validation import Strict, read_toml, validate
 from runtime.sim.batch import (
     PLANNED_MODES,
+    Chunk,
     ChunkRunner,
     ProfileDistribution,
     Progress,
     SimulationResult,
     SimulationSpec,
+    Tally,
+    child_ranges,
     load_spec,
+    local_runner,
     objective_of,
     parse_modes,
     parse_profiles,
-    run_simulation,
+    prepare,
+    run_chunk,
 )
 
 AXES = ("modes", "profiles", "params")  # in this order in the output
@@ -177,25 +186,65 @@ def _modes_of(spec: SimulationSpec) -> list[str]:
     return list(load_spec(spec).scenario.main.modes)
 
 
+@dataclass
+class SweepResult:
+    cells: list[tuple[Cell, SimulationResult]]  # in the grid's order
+    wall_s: float
+    interrupted: bool  # then every cell holds the same children: those completed in every cell
+
+    @property
+    def sessions(self) -> int:
+        return sum(result.sessions for _, result in self.cells)
+
+    @property
+    def children(self) -> int:
+        """Children per cell (the same in every cell)."""
+        return self.cells[0][1].sessions if self.cells else 0
+
+    @property
+    def sessions_per_s(self) -> float:
+        return self.sessions / self.wall_s if self.wall_s > 0 else math.inf
+
+
 def run_sweep(
     sweep: Sweep, *, jobs: int = 1, runner: ChunkRunner | None = None, progress: Progress | None = None
-) -> Iterator[tuple[Cell, SimulationResult]]:
-    """Each cell's simulation, in the grid's order (an interrupted one is the last)."""
-    for cell in sweep.cells:
-        result = run_simulation(
-            cell.spec,
-            sweep.children,
-            profiles=cell.profiles,
-            seed=sweep.seed,
-            jobs=jobs,
-            runner=runner,
-            keep=False,
-            per_child=True,
-            progress=progress,
-        )
-        yield cell, result
-        if result.interrupted:
-            return
+) -> SweepResult:
+    """Every cell's simulation, on one set of workers, the cells interleaved children range by
+    children range (`child_ranges`): cells 1..K of children 0-24, then of 25-49, and so on. A cell
+    is still exactly `simulate` with its options (the same children; merging is exact in any
+    order). Cut short (Ctrl-C, SIGTERM), every cell keeps only the ranges completed in every
+    cell, so the cells stay comparable child for child."""
+    n = sweep.children
+    for cell in sweep.cells:  # every cell checked (and its planner warmed) before any worker starts
+        prepare(cell.spec, n, sweep.seed)
+    runner = runner or local_runner(jobs, n)
+    cells = sweep.cells
+    work = (
+        Chunk(cell.spec, cell.profiles, sweep.seed, children, keep=False, per_child=True, simulation=k)
+        for children in child_ranges(n, runner.workers, len(cells))
+        for k, cell in enumerate(cells)
+    )
+    tallies = [Tally() for _ in cells]  # as run_simulation's
+    waiting: dict[int, dict[int, Tally]] = {}  # first child of a range -> cell -> its tally, until every cell has it
+    started = time.perf_counter()
+    interrupted = False
+    try:
+        for part in runner.map_unordered(run_chunk, work):
+            parts = waiting.setdefault(part.first_child, {})
+            parts[part.simulation] = part
+            if len(parts) == len(cells):
+                for k, cell_part in waiting.pop(part.first_child).items():
+                    tallies[k].merge(cell_part)
+            if progress is not None:
+                progress(part.sessions)
+    except KeyboardInterrupt:
+        interrupted = True
+    wall = time.perf_counter() - started
+    results = [
+        (cell, SimulationResult(tally, n, sweep.seed, runner.workers, wall, cell.profiles, interrupted))
+        for cell, tally in zip(cells, tallies, strict=True)
+    ]
+    return SweepResult(results, wall, interrupted)
 
 
 @dataclass(frozen=True)
