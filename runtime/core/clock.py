@@ -101,6 +101,9 @@ class _Handle(asyncio.Handle):
         self._source_traceback = None
 
 
+_new_handle = object.__new__
+
+
 class _TimerHandle(asyncio.TimerHandle):
     """A timer of the virtual loop. Timers due at the same instant run in the order they were
     set (asyncio leaves that order to the heap's shape, which depends on every timer set before):
@@ -158,6 +161,11 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     def time(self) -> float:
         return self._vselector.virtual_now
 
+    @property
+    def virtual_time(self) -> _VirtualSelector:
+        """What holds the loop's time (its `virtual_now`), for readers on the hot path."""
+        return self._vselector
+
     def call_soon(
         self,
         callback: Callable[[*_Ts], object],
@@ -168,7 +176,16 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             return super().call_soon(callback, *args, context=context)
         if self._closed:
             raise RuntimeError("Event loop is closed")
-        handle = _Handle(callback, args, self, context)
+        # _Handle(callback, args, self, context), its fields set here (one Python call less on the
+        # loop's busiest path: about 500 a simulated session).
+        handle = _new_handle(_Handle)
+        handle._context = contextvars.copy_context() if context is None else context
+        handle._loop = self
+        handle._callback = callback
+        handle._args = args
+        handle._cancelled = False
+        handle._repr = None
+        handle._source_traceback = None
         self._ready.append(handle)
         return handle
 
@@ -374,12 +391,22 @@ class SessionClock:
         self.virtual = virtual
         self._t0 = loop.time()
         self._wall0 = time.time()
+        # On the virtual loop its time is read where it is kept (the loop's time() is one call more,
+        # and a simulated session reads the clock about 1,600 times).
+        self._virtual_time = loop.virtual_time if isinstance(loop, VirtualTimeLoop) else None
 
     def now(self) -> float:
+        virtual_time = self._virtual_time
+        if virtual_time is not None:
+            return virtual_time.virtual_now - self._t0
         return self._loop.time() - self._t0
 
     def stamp(self) -> tuple[float, float]:
         """(`now()`, `wall()`) read together: the stamp of an event."""
+        virtual_time = self._virtual_time
+        if virtual_time is not None:
+            now = virtual_time.virtual_now - self._t0
+            return now, (self._wall0 + now if self.virtual else time.time())
         now = self._loop.time() - self._t0
         return now, (self._wall0 + now if self.virtual else time.time())
 

@@ -172,8 +172,7 @@ class Robot:
         except RobotLinkError as exc:
             self.bus.publish(ROBOT_EVENT, {"kind": "failed", "op": op, "id": command_id, "error": str(exc)})
             raise
-        done = {"kind": result.get("status", "done"), "op": op, "id": command_id}
-        done.update(result)
+        done = {"kind": result.get("status", "done"), "op": op, "id": command_id, **result}
         done.pop("status", None)  # reported as the kind
         self.bus.publish(ROBOT_EVENT, done)
         return result
