@@ -80,56 +80,46 @@ _MAXIMUM_SELECT_TIMEOUT = 24 * 3600
 
 
 class _Handle(asyncio.Handle):
-    """asyncio's Handle without the per-handle debug lookup (made only outside debug mode)."""
+    """asyncio's Handle, made by `_made_handle` (outside debug mode only)."""
 
     __slots__ = ()
 
-    def __init__(
-        self,
-        callback: Callable[..., object],
-        args: tuple[Any, ...],
-        loop: asyncio.AbstractEventLoop,
-        context: contextvars.Context | None = None,
-    ) -> None:
-        # The fields asyncio.Handle.__init__ sets (its slots), without its debug lookup.
-        self._context = contextvars.copy_context() if context is None else context
-        self._loop = loop
-        self._callback = callback
-        self._args = args
-        self._cancelled = False
-        self._repr = None
-        self._source_traceback = None
+
+_AnyHandle = TypeVar("_AnyHandle", bound=asyncio.Handle)
 
 
-_new_handle = object.__new__
+def _made_handle(
+    cls: type[_AnyHandle],
+    callback: Callable[..., object],
+    args: tuple[Any, ...],
+    loop: asyncio.AbstractEventLoop,
+    context: contextvars.Context | None,
+) -> _AnyHandle:
+    """A `cls` with the fields asyncio.Handle.__init__ sets (its slots), without its per-handle
+    debug lookup, and made by a plain call rather than a class call and an `__init__`: the virtual
+    loop makes about 700 handles a simulated session (3.6 % of its instructions)."""
+    handle = object.__new__(cls)
+    handle._context = contextvars.copy_context() if context is None else context  # type: ignore[attr-defined]
+    handle._loop = loop  # type: ignore[attr-defined]
+    handle._callback = callback  # type: ignore[attr-defined]
+    handle._args = args
+    handle._cancelled = False
+    handle._repr = None  # type: ignore[attr-defined]
+    handle._source_traceback = None  # type: ignore[attr-defined]
+    return handle
 
 
 class _TimerHandle(asyncio.TimerHandle):
     """A timer of the virtual loop. Timers due at the same instant run in the order they were
     set (asyncio leaves that order to the heap's shape, which depends on every timer set before):
     a simulated session is then the same whatever else was scheduled, and a sleep skipped by
-    `skip_ahead` changes nothing."""
+    `skip_ahead` changes nothing. Made by `VirtualTimeLoop.call_at`."""
 
     __slots__ = ("_order",)
-
-    def __init__(
-        self,
-        when: float,
-        callback: Callable[..., object],
-        args: tuple[Any, ...],
-        loop: asyncio.AbstractEventLoop,
-        context: contextvars.Context | None,
-        order: int,
-        *,
-        debug: bool = False,
-    ) -> None:
-        if debug:  # asyncio's own initialiser, with its debug bookkeeping
-            super().__init__(when, callback, args, loop, context)
-        else:
-            _Handle.__init__(self, callback, args, loop, context)  # type: ignore[arg-type]
-            self._when = when
-            self._scheduled = False
-        self._order = order
+    # asyncio.TimerHandle's slots that typeshed leaves out, and ours (declarations only)
+    _when: float
+    _scheduled: bool
+    _order: int
 
     def __lt__(self, other: object) -> bool:
         if not isinstance(other, _TimerHandle):
@@ -176,16 +166,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             return super().call_soon(callback, *args, context=context)
         if self._closed:
             raise RuntimeError("Event loop is closed")
-        # _Handle(callback, args, self, context), its fields set here (one Python call less on the
-        # loop's busiest path: about 500 a simulated session).
-        handle = _new_handle(_Handle)
-        handle._context = contextvars.copy_context() if context is None else context
-        handle._loop = self
-        handle._callback = callback
-        handle._args = args
-        handle._cancelled = False
-        handle._repr = None
-        handle._source_traceback = None
+        handle = _made_handle(_Handle, callback, args, self, context)
         self._ready.append(handle)
         return handle
 
@@ -203,7 +184,13 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         elif self._closed:
             raise RuntimeError("Event loop is closed")
         self._timers_set += 1
-        timer = _TimerHandle(when, callback, args, self, context, self._timers_set, debug=self._debug)
+        if self._debug:  # asyncio's own initialiser, with its debug bookkeeping
+            timer = object.__new__(_TimerHandle)
+            asyncio.TimerHandle.__init__(timer, when, callback, args, self, context)
+        else:
+            timer = _made_handle(_TimerHandle, callback, args, self, context)
+            timer._when = when
+        timer._order = self._timers_set
         heapq.heappush(self._scheduled, timer)
         timer._scheduled = True
         return timer
