@@ -265,9 +265,6 @@ class InProcessFakeRobot:
         while True:
             yield await self.core.perception.get()
 
-    def inject(self, event: dict[str, Any]) -> None:
-        self.core.inject(event)
-
     @property
     def perception_input(self) -> PerceptionInput:
         return self

@@ -523,10 +523,8 @@ def run_simulation(
     any ChunkRunner (a Dask cluster). Ctrl-C/SIGTERM stop the workers; the result then holds the
     chunks completed so far (`interrupted`). `per_child`: the metrics keep each child's counts
     (`MetricsTable.per_child`, for paired differences between simulations of the same children)."""
-    if jobs < 1:
-        raise UserError("must be at least 1", where="--jobs")
-    seed = prepare(spec, n, seed)
     runner = runner or local_runner(jobs, n)
+    seed = prepare(spec, n, seed)
     tally = Tally()
     started = time.perf_counter()
     interrupted = False

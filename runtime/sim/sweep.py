@@ -215,9 +215,9 @@ def run_sweep(
     order). Cut short (Ctrl-C, SIGTERM), every cell keeps only the ranges completed in every
     cell, so the cells stay comparable child for child."""
     n = sweep.children
+    runner = runner or local_runner(jobs, n)
     for cell in sweep.cells:  # every cell checked (and its planner warmed) before any worker starts
         prepare(cell.spec, n, sweep.seed)
-    runner = runner or local_runner(jobs, n)
     cells = sweep.cells
     work = (
         Chunk(cell.spec, cell.profiles, sweep.seed, children, keep=False, per_child=True, simulation=k)
