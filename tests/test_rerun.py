@@ -346,7 +346,12 @@ def test_a_killed_session_leaves_a_readable_rrd_and_no_view_process(tmp_path: Pa
     # second to pass it on, so the live recording has at least that trial (an empty set would
     # pass a bare subset check).
     assert logged and got, (logged, got)
-    assert got <= logged
+    # The live view shows no trial the log contradicts. The killed session's log may lack its
+    # newest records (flushed in order, within the crash-safety bound: docs/safety.md), so a trial
+    # the view has and the log lacks must be newer than every trial the log has (seen in CI: the
+    # view had trial 2, 1.8 s after trial 1, and the log had not flushed it yet).
+    newest_logged = max(t_start for t_start, _ in logged)
+    assert all(trial in logged or trial[0] > newest_logged for trial in got), (got, logged)
 
 
 def _trials_written(folder: Path) -> bool:
