@@ -254,6 +254,18 @@ def test_a_sweep_cut_short_has_the_same_children_in_every_cell(tmp_path: Path, j
     assert [c["assessment_differs"] for c in cells] == [None, 0, 0]
 
 
+def test_a_sweep_on_a_local_cluster_equals_the_sweep_in_one_process(tmp_path: Path) -> None:
+    """The interleaved cells' chunks go to Dask workers and come back tagged with their cell."""
+    path = tmp_path / "cells.toml"
+    path.write_text(f'[sweep]\nscenario = "{SMOKE}"\nchildren = 30\nseed = 4\n'
+                    '[grid]\nmodes = ["therapy,explore", "explore,explore"]\n', encoding="utf-8")
+    cluster = _json(nao_session("sweep", str(path), "--json", "--cluster", "local:2", timeout=180))
+    alone = _json(nao_session("sweep", str(path), "--json", "--jobs", "1"))
+    assert [c["sessions"] for c in cluster["cells"]] == [30, 30]
+    assert [c["metrics"] for c in cluster["cells"]] == [c["metrics"] for c in alone["cells"]]
+    assert [c["assessment_differs"] for c in cluster["cells"]] == [None, 0]
+
+
 def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path) -> None:
     params = (Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
     path = _sweep_file(tmp_path, f'modes = ["therapy,explore", "optimal,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]\n'
