@@ -287,10 +287,8 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             return False
         selector = self._vselector
         when = selector.virtual_now + delay  # as call_later computes it
+        self._drop_cancelled_timers()
         scheduled = self._scheduled
-        if scheduled and (scheduled[0]._cancelled or len(scheduled) > _MIN_SCHEDULED_TIMER_HANDLES):
-            self._drop_cancelled_timers()  # (as in _run_once: a call only when it could do anything)
-            scheduled = self._scheduled
         if scheduled and scheduled[0]._when < when + self._clock_resolution:  # type: ignore[attr-defined]
             return False
         # The jump of _run_once, with its arithmetic (identical floats).
@@ -384,17 +382,13 @@ class SessionClock:
 
     def now(self) -> float:
         virtual_time = self._virtual_time
-        if virtual_time is not None:
-            return virtual_time.virtual_now - self._t0
-        return self._loop.time() - self._t0
+        return (self._loop.time() if virtual_time is None else virtual_time.virtual_now) - self._t0
 
     def stamp(self) -> tuple[float, float]:
-        """(`now()`, `wall()`) read together: the stamp of an event."""
+        """(`now()`, `wall()`) read together: the stamp of an event (`now()` written out: one
+        call less on the bus's hot path)."""
         virtual_time = self._virtual_time
-        if virtual_time is not None:
-            now = virtual_time.virtual_now - self._t0
-            return now, (self._wall0 + now if self.virtual else time.time())
-        now = self._loop.time() - self._t0
+        now = (self._loop.time() if virtual_time is None else virtual_time.virtual_now) - self._t0
         return now, (self._wall0 + now if self.virtual else time.time())
 
     def wall(self) -> float:

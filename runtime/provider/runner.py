@@ -119,6 +119,11 @@ class TaskInstance:
         return {"task": self.task, "phase": self.phase, "index": self.index}
 
 
+def _settle(future: asyncio.Future[None]) -> None:
+    if not future.done():  # (cancelled when its awaiter was)
+        future.set_result(None)
+
+
 @dataclass
 class ActiveTrial:
     instance: TaskInstance
@@ -136,8 +141,7 @@ class ActiveTrial:
         self.wake()
 
     def wake(self) -> None:
-        if not self.turn.done():
-            self.turn.set_result(None)
+        _settle(self.turn)
 
 
 @dataclass
@@ -152,11 +156,6 @@ def _being_cancelled() -> bool:
     """Whether the current task itself has been asked to stop (not just something it awaited)."""
     task = asyncio.current_task()
     return task is not None and task.cancelling() > 0
-
-
-def _settle(future: asyncio.Future[None]) -> None:
-    if not future.done():  # (cancelled when its awaiter was)
-        future.set_result(None)
 
 
 class SessionAborted(Exception):
