@@ -138,6 +138,14 @@ def test_optimal_plans_follow_the_assessed_profile() -> None:
     (["--children", "2", "--modes", "assess"], "--modes"),
     (["--children", "2", "--profiles", "JATT=9"], "--profiles"),
     (["--children", "2", "--params", "/nonexistent.json", "--modes", "optimal"], "parameter file not found"),
+    (["--children", "2", "--profiles", ""], "--profiles: is empty"),
+    (["--children", "2", "--profiles", "JATT=1:0.5,1:0.5"], "--profiles: JATT: level 1 is given twice"),
+    (["--children", "2", "--record", ""], "--record: is empty"),
+    (["--children", "2", "--record", "/sys/kernel"], "/sys/kernel: --record: cannot write into it"),
+    (["--children", "2", "--csv", "/nonexistent/metrics.csv"], "--csv: its folder /nonexistent does not exist"),
+    (["--children", "2", "--csv", "/tmp"], "/tmp: --csv: is a folder"),
+    (["--children", "2", "--cluster", "tls://127.0.0.1:8786"], "--cluster: tls:// schedulers need certificates"),
+    (["--children", "2", "--cluster", "tcp://127.0.0.1:99999"], "--cluster: port 99999 is not a TCP port"),
 ])
 def test_bad_simulate_options_are_user_errors(extra: list[str], message: str,
                                               capsys: pytest.CaptureFixture[str]) -> None:
@@ -157,6 +165,40 @@ def test_simulate_refuses_what_it_cannot_run(tmp_path: Path, capsys: pytest.Capt
     assert cli_main(["simulate", str(STORYTELLING), "--children", "1", "--modes", "optimal",
                      "--params", str(no_basic)]) == 2
     assert "no model 'basic'" in capsys.readouterr().err
+    assert cli_main(["simulate", "/proc/self/mem", "--children", "1"]) == 2  # a file even root cannot read
+    assert "cannot read" in capsys.readouterr().err
+
+
+def _params_file(path: Path, model: str, predictors: list[str], weights: list[float]) -> Path:
+    path.write_text(json.dumps({"tasks": {t: {"costs": [1, 2, 3, 4], "models": {model: {
+        "predictors": predictors, "weights": weights}}} for t in ("JATT", "NAME")}}), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("modes", ["optimal", "adaptive"])
+def test_weights_no_plan_can_be_made_with_are_refused_before_any_session(modes: str, tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    hopeless = _params_file(tmp_path / "p0.json", "basic", ["const", "profile", "action"], [-1000.0, 0.0, 0.0])
+    assert cli_main(["simulate", str(STORYTELLING), "--children", "2", "--modes", modes,
+                     "--params", str(hopeless)]) == 2
+    err = capsys.readouterr().err
+    assert f"{hopeless}: cannot plan with these weights" in err and "Traceback" not in err
+    assert not (Path.cwd() / "logs").exists() or not list((Path.cwd() / "logs").glob("*crash*"))
+
+
+def test_a_child_model_the_simulated_child_cannot_compute_is_refused(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    colour = _params_file(tmp_path / "colour.json", "trial", ["const", "profile", "action", "colour"], [1, 1, 1, 1])
+    assert cli_main(["simulate", str(STORYTELLING), "--children", "2", "--child-model", str(colour)]) == 2
+    err = capsys.readouterr().err
+    assert "tasks.JATT.models.trial.predictors: history predictor(s) colour unknown" in err
+
+
+def test_a_child_who_can_never_succeed_gives_no_warning_and_no_success() -> None:
+    from runtime.provider.simulated_child import logistic
+
+    assert logistic([-1e6, 0.0, 0.0], 1, 1) == 0.0  # exp would overflow: the probability is 0, not an error
+    assert logistic([0.0, 0.0, 0.0], 1, 1) == 0.5
 
 
 # --- the virtual-time loop's fast path ---------------------------------------------------------

@@ -3,6 +3,7 @@ with their parent), the same sessions on Dask (a LocalCluster, a real `dask sche
 worker`s, a killed worker), sweeps, the progress bar, and `--child-model`."""
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -102,6 +103,28 @@ def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_p
     assert wait_until(lambda: _gone(workers), timeout=5), "a worker outlived the stop"
 
 
+def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback() -> None:
+    """The terminal sends SIGINT to the whole group, the cluster's worker processes included: they
+    must leave it to this process (no KeyboardInterrupt traceback of theirs on the user's terminal)."""
+    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2", "--seed",
+                             "3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    parent = psutil.Process(proc.pid)
+    try:
+        assert wait_until(lambda: len(parent.children(recursive=True)) >= 3, timeout=90), "no cluster started"
+        workers = [c.pid for c in parent.children(recursive=True)]
+        time.sleep(3.0)  # the workers at work
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert "interrupted" in err
+    assert wait_until(lambda: _gone(workers), timeout=15), "a cluster process outlived the stop"
+
+
 def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:
     proc, workers = _start_batch(tmp_path)
     proc.kill()  # SIGKILL: no handler, no cleanup in the parent
@@ -160,10 +183,14 @@ def test_an_existing_scheduler_runs_the_same_sessions_and_records_where_told(das
 
     with DaskCluster(parse_cluster(dask_scheduler)) as cluster:  # waits for a worker
         assert wait_until(lambda: cluster.workers == 2, timeout=60)
-        with pytest.raises(UserError, match="not a writable folder on this worker"):
+        with pytest.raises(UserError, match="nowhere is not a folder on this worker"):
             cluster.check_paths([SMOKE], [tmp_path / "nowhere"])
-        with pytest.raises(UserError, match="not a file on this worker"):
+        with pytest.raises(UserError, match="kernel cannot write into it: .* on this worker"):
+            cluster.check_paths([SMOKE], [Path("/sys/kernel")])  # refused even to root, as a read-only share
+        with pytest.raises(UserError, match="none.toml is not a file on this worker"):
             cluster.check_paths([tmp_path / "none.toml"], [])
+        with pytest.raises(UserError, match="mem cannot read: .* on this worker"):
+            cluster.check_paths([Path("/proc/self/mem")], [])  # a file even root cannot read
     args = ["simulate", str(SMOKE), "--children", "12", "--seed", "5", "--json"]
     alone = _json(nao_session(*args))
     logs = tmp_path / "logs"
@@ -193,20 +220,38 @@ def test_a_killed_worker_changes_nothing() -> None:
                 os.kill(killed[0], signal.SIGKILL)
 
         result = run_simulation(spec, 120, profiles=UNIFORM, seed=8, runner=cluster, keep=False, progress=kill_once)
-    assert killed and not psutil.pid_exists(killed[0]) or _gone(killed)
+    assert len(killed) == 1 and _gone(killed), "no worker was killed, or it survived"
     assert result.sessions == 120 and not result.interrupted
     assert result.metrics.rows() == alone.metrics.rows()
     assert result.outcomes() == alone.outcomes() and result.profile_counts() == alone.profile_counts()
 
 
-def test_an_unreachable_scheduler_is_a_clear_error_soon() -> None:
-    from runtime.sim.cluster import CONNECT_TIMEOUT_S
+@pytest.mark.parametrize("peer", ["nobody", "silent", "http"])
+def test_an_unreachable_scheduler_is_a_clear_error_soon(peer: str) -> None:
+    """Nothing listening; a listener that accepts and never answers (distributed alone waits for its
+    handshake for ever); a port that answers something else (an HTTP server, such as a dashboard)."""
+    import http.server
+    import socket
+    import threading
 
-    assert CONNECT_TIMEOUT_S < 10
-    port = free_port()  # nothing listens there
-    done = nao_session("simulate", str(SMOKE), "--children", "2", "--cluster", f"tcp://127.0.0.1:{port}", timeout=30)
+    with contextlib.ExitStack() as stack:
+        if peer == "nobody":
+            port = free_port()
+        elif peer == "silent":
+            listener = stack.enter_context(socket.create_server(("127.0.0.1", 0)))
+            port = listener.getsockname()[1]
+        else:
+            server = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+            threading.Thread(target=server.serve_forever, daemon=True).start()
+            stack.callback(server.shutdown)
+            port = server.server_address[1]
+        started = time.monotonic()
+        done = nao_session("simulate", str(SMOKE), "--children", "2", "--cluster", f"tcp://127.0.0.1:{port}",
+                           timeout=60)
+        elapsed = time.monotonic() - started
     assert done.returncode == 2, done.stderr
     assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in done.stderr and "Traceback" not in done.stderr
+    assert elapsed < 10 + 5, elapsed  # the issue's 10 s, plus a loaded machine's interpreter start and imports
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -222,9 +267,15 @@ def test_bad_cluster_options(extra: list[str], message: str) -> None:
 # --- 3. sweeps ---------------------------------------------------------------------------------------
 
 def _sweep_file(tmp_path: Path, grid: str, sweep: str = "") -> Path:
+    """A sweep of the storytelling scenario, 6 children, seed 3; `sweep`: more [sweep] lines, or
+    lines that replace those two."""
+    keys = {"children": "children = 6", "seed": "seed = 3"}
+    lines = [line for line in sweep.splitlines() if line.strip()]
+    for line in lines:
+        keys.pop(line.split("=")[0].strip(), None)
+    head = "\n".join([f'scenario = "{STORYTELLING}"', *keys.values(), *lines])
     path = tmp_path / "sweep.toml"
-    path.write_text(f'[sweep]\nscenario = "{STORYTELLING}"\nchildren = 6\nseed = 3\n{sweep}\n[grid]\n{grid}\n',
-                    encoding="utf-8")
+    path.write_text(f"[sweep]\n{head}\n[grid]\n{grid}\n", encoding="utf-8")
     return path
 
 
@@ -247,10 +298,13 @@ def test_a_sweep_cut_short_has_the_same_children_in_every_cell(tmp_path: Path, j
             proc.communicate()
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "every cell has the same" in err
-    cells = json.loads(out)["cells"]
+    report = json.loads(out)
+    cells = report["cells"]
     counts = {c["sessions"] for c in cells}
     assert len(cells) == 3 and len(counts) == 1, counts
-    assert 0 < counts.pop() < 100000
+    done = counts.pop()
+    assert 0 < done < 100000
+    assert (report["children"], report["interrupted_after"], report["requested"]) == (done, done, 100000)
     assert [c["assessment_differs"] for c in cells] == [None, 0, 0]
 
 
@@ -352,8 +406,13 @@ def test_the_study_sweep_reports_costs_intervals_and_paired_differences(tmp_path
     ('profiles = ["uniform", "JATT=7"]', "", "grid.profiles[1]: 'JATT=7'"),
     ('params = ["nothing.json"]', "", "grid.params[0]"),
     ('params = ["../../runtime/planning/study.json"]', "", "grid.params: no cell plans with them"),
+    ('modes = ["therapy", "explore", "therapy"]', "", "grid.modes[2]: 'therapy' is given twice"),
+    ('modes = ["therapy"]', 'child_model = "corrupt.json"', "sweep.toml: sweep.child_model: "),
+    ('modes = ["therapy"]', "children = 0", "sweep.children"),
+    ('modes = ["therapy"]', "seed = -1", "sweep.seed"),
 ])
 def test_bad_sweeps_are_refused_before_any_session(tmp_path: Path, grid: str, sweep: str, message: str) -> None:
+    (tmp_path / "corrupt.json").write_text("{oops", encoding="utf-8")
     path = _sweep_file(tmp_path, grid, sweep)
     if "study.json" in grid:  # a real file, in a grid whose (default) modes have no optimal
         path.write_text(path.read_text().replace("../../runtime/planning/study.json", str(

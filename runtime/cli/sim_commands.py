@@ -31,9 +31,9 @@ if TYPE_CHECKING:
 
 INTERRUPTED = 130
 _CLUSTER_HELP = (
-    "run on Dask: local[:N] (a LocalCluster of N worker processes, default one per CPU) or "
-    "tcp://HOST:PORT (an existing `dask scheduler`; workers need nao-session installed and the "
-    "scenario, --params, --child-model and --record paths shared)"
+    "run on Dask: local[:N] (a LocalCluster of N worker processes, default one per CPU; capped as "
+    "--jobs is) or tcp://HOST:PORT (an existing `dask scheduler`; workers need nao-session installed "
+    "and the paths of {shared} shared, which is checked before the start)"
 )
 
 
@@ -42,15 +42,15 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     _add_sweep(sub)
 
 
-def _add_where(p: argparse.ArgumentParser) -> None:
+def _add_where(p: argparse.ArgumentParser, shared: str) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument(
         "--jobs",
         default="1",
         metavar="J",
-        help="worker processes on this machine (default 1; capped at the children and 2 × the CPUs)",
+        help="worker processes on this machine (default 1; capped at the sessions and 2 × the CPUs)",
     )
-    where.add_argument("--cluster", metavar="local[:N]|tcp://HOST:PORT", help=_CLUSTER_HELP)
+    where.add_argument("--cluster", metavar="local[:N]|tcp://HOST:PORT", help=_CLUSTER_HELP.format(shared=shared))
     p.add_argument(
         "--child-model",
         type=Path,
@@ -83,10 +83,9 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--params", type=Path, metavar="FILE", help="planning parameters for modes optimal and adaptive (e.g. from fit)"
     )
     p.add_argument("--seed", metavar="S", help="seed: the same seed gives the same sessions (default: random, printed)")
-    _add_where(p)
+    _add_where(p, "the scenario, its story, --params, --child-model and --record")
     p.add_argument(
         "--record",
-        type=Path,
         metavar="DIR",
         help="write every session's MCAP log into DIR (default: none); with --cluster, DIR must be a "
         "folder every worker shares (checked before the start)",
@@ -103,7 +102,7 @@ def _add_sweep(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "seed, child_model; [grid] modes, profiles, params), every cell with the same children.",
     )
     p.add_argument("sweep", type=Path, metavar="SWEEP.toml")
-    _add_where(p)
+    _add_where(p, "the scenario, its story, the params files and the child model")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help='print {"cells": [{axes…, "metrics": […]}]}')
     out.add_argument("--csv", type=Path, metavar="FILE", help="write one row per cell, mode and task")
@@ -115,23 +114,42 @@ def _add_sweep(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 @contextlib.contextmanager
 def _runner(
-    args: argparse.Namespace, children: int, specs: list[SimulationSpec]
+    args: argparse.Namespace, sessions: int, specs: list[SimulationSpec]
 ) -> Iterator[tuple[ChunkRunner | None, int]]:
     """The Dask cluster (`--cluster`), or None and the capped `--jobs` for local processes."""
-    if args.cluster is None:
-        from runtime.sim.workers import cap_jobs
+    from runtime.sim.workers import cap_jobs
 
-        jobs, why = cap_jobs(int_option(args.jobs, "--jobs", 1), children)
-        if why:
-            print(f"nao-session: {why}", file=sys.stderr)
+    if args.cluster is None:
+        jobs, why = cap_jobs(int_option(args.jobs, "--jobs", 1), sessions)
+        _say(why)
         yield None, jobs
         return
-    from runtime.sim.cluster import DaskCluster, parse_cluster
+    from runtime.sim.cluster import ClusterAddress, DaskCluster, parse_cluster
 
-    with DaskCluster(parse_cluster(args.cluster)) as cluster:
-        files = {s.scenario for s in specs} | {p for s in specs for p in (s.params, s.child_model) if p is not None}
-        cluster.check_paths(sorted(files), sorted({s.record for s in specs if s.record is not None}))
+    where = parse_cluster(args.cluster)
+    if where.local_workers is not None:  # this machine's processes: capped as --jobs is
+        workers, why = cap_jobs(where.local_workers, sessions, asked=f"--cluster {where.text}")
+        _say(why)
+        where = ClusterAddress(workers)
+    with DaskCluster(where) as cluster:
+        cluster.check_paths(_shared_files(specs), sorted({s.record for s in specs if s.record is not None}))
         yield cluster, 1
+
+
+def _say(note: str | None) -> None:
+    if note:
+        print(f"nao-session: {note}", file=sys.stderr)
+
+
+def _shared_files(specs: list[SimulationSpec]) -> list[Path]:
+    """What every worker reads: the scenarios, their stories and media, the parameter files."""
+    from runtime.sim.batch import load_spec
+
+    files = {s.scenario for s in specs} | {p for s in specs for p in (s.params, s.child_model) if p is not None}
+    for spec in specs:
+        story = load_spec(spec).story
+        files |= {story.path, *story.screen_media().files.values()}
+    return sorted(files)
 
 
 @contextlib.contextmanager
@@ -159,13 +177,13 @@ def _simulate_command(args: argparse.Namespace) -> int:
     n = int_option(args.children, "--children", 1)
     seed = int_option(args.seed, "--seed", 0) if args.seed is not None else None
     profiles = parse_profiles(args.profiles)
-    if args.record is not None:
-        _prepare_dir(args.record)
+    record = _prepare_dir(args.record) if args.record is not None else None
+    _check_output(args.csv)
     spec = SimulationSpec(
         scenario=args.scenario.resolve(),
         modes=parse_modes(args.modes),
         params=args.params.resolve() if args.params is not None else None,
-        record=args.record.resolve() if args.record is not None else None,
+        record=record,
         child_model=_child_model(args.child_model),
     )
     seed = prepare(spec, n, seed)
@@ -173,11 +191,14 @@ def _simulate_command(args: argparse.Namespace) -> int:
         result = run_simulation(
             spec, n, profiles=profiles, seed=seed, jobs=jobs, runner=runner, keep=False, progress=progress
         )
+    if result.interrupted and not result.sessions:
+        print("nao-session: interrupted before any session was completed", file=sys.stderr)
+        return INTERRUPTED
     rows = result.metrics.rows(objective_of(spec))
     if args.json:
         print(json.dumps(_simulation_json(result, spec, rows), indent=2))
     elif args.csv is not None:
-        write_csv(args.csv, rows)
+        _write_or_print(args.csv, rows)
         print(
             f"simulated {result.sessions} sessions (seed {result.seed}); wrote {len(rows)} rows (mode × task) to {args.csv}"
         )
@@ -201,13 +222,42 @@ def _child_model(path: Path | None) -> Path | None:
     return path.resolve()
 
 
-def _prepare_dir(path: Path) -> None:
+def _prepare_dir(text: str) -> Path:
+    """`--record DIR`, made if missing and checked writable: the folder, resolved."""
+    from runtime.core.paths import unwritable_folder
+
+    if not text.strip():
+        raise UserError("is empty: give the folder to write the logs into", where="--record")
+    path = Path(text)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create the directory: {exc.strerror or exc}", file=path, where="--record") from None
-    if not path.is_dir():
-        raise UserError("is not a directory", file=path, where="--record")
+    problem = unwritable_folder(path)
+    if problem:
+        raise UserError(problem, file=path, where="--record")
+    return path.resolve()
+
+
+def _check_output(path: Path | None) -> None:
+    """`--csv FILE` checked before any session runs: a run of hours must not end unwritable."""
+    from runtime.core.paths import unwritable_file
+
+    problem = unwritable_file(path) if path is not None else None
+    if problem:
+        raise UserError(problem, file=path, where="--csv")
+
+
+def _write_or_print(path: Path, rows: list[Metrics]) -> None:
+    """The rows into `path`; if that fails after all (the disk filled meanwhile), on stdout
+    instead, so that what the sessions found is not lost, then the error."""
+    try:
+        write_csv(path, rows)
+    except UserError as exc:
+        writer = csv.DictWriter(sys.stdout, fieldnames=list(COLUMNS))
+        writer.writeheader()
+        writer.writerows(r.as_dict() for r in rows)
+        raise UserError(f"{exc.problem} (the rows are on stdout above)", file=path, where="--csv") from None
 
 
 def _simulation_summary(result: SimulationResult, spec: SimulationSpec) -> dict[str, Any]:
@@ -257,17 +307,24 @@ def _sweep_command(args: argparse.Namespace) -> int:
     from runtime.sim.sweep import REFERENCE_MODE, load_sweep, run_sweep, swept_cells
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
+    _check_output(args.csv)
     total = sweep.children * len(sweep.cells)
     with (
-        _runner(args, sweep.children, [c.spec for c in sweep.cells]) as (runner, jobs),
+        _runner(args, total, [c.spec for c in sweep.cells]) as (runner, jobs),
         _progress_bar(total) as progress,
     ):
         result = run_sweep(sweep, jobs=jobs, runner=runner, progress=progress)
+    if result.interrupted and not result.children:
+        print("nao-session: interrupted before every cell had a child completed", file=sys.stderr)
+        return INTERRUPTED
     swept = swept_cells(result.cells)
     timing = {"wall_s": round(result.wall_s, 3), "sessions_per_s": round(result.sessions_per_s, 1)}
+    if result.interrupted:  # as simulate's: the children each cell has, of those asked for
+        timing |= {"interrupted_after": result.children, "requested": sweep.children}
     if args.json:
         cells = [_swept_json(c, REFERENCE_MODE) for c in swept]
-        print(json.dumps({"seed": sweep.seed, "children": sweep.children, **timing, "cells": cells}, indent=2))
+        children = result.children if result.interrupted else sweep.children
+        print(json.dumps({"seed": sweep.seed, "children": children, **timing, "cells": cells}, indent=2))
     elif args.csv is not None:
         _write_sweep_csv(args.csv, sweep.axes, swept, REFERENCE_MODE)
         print(f"swept {len(swept)} cell(s) of {result.children} children (seed {sweep.seed}); wrote {args.csv}")
@@ -285,7 +342,8 @@ def _sweep_command(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return INTERRUPTED
-    return 0
+    failed = {outcome for _, r in result.cells for outcome in r.outcomes()} - {"finished"}
+    return 1 if failed else 0  # as simulate: a session that did not finish is not a result
 
 
 def _delta_columns(reference: str) -> tuple[str, str]:

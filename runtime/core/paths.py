@@ -25,6 +25,45 @@ def is_file(path: Path) -> bool:
         return False
 
 
+def unwritable_folder(folder: Path) -> str | None:
+    """Why nothing can be written into `folder` (None: something can): a file made and removed
+    there, which is the only test that holds for root, read-only mounts and /sys alike."""
+    import tempfile
+
+    if not is_folder(folder):
+        return "is not a folder"
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return None
+    except OSError as exc:
+        return f"cannot write into it: {exc.strerror or exc}"
+
+
+def unwritable_file(path: Path) -> str | None:
+    """Why `path` cannot be written as an output file (None: it can), found before the work that
+    fills it: its folder must exist and take a file, and it must not be a folder itself."""
+    if is_folder(path):
+        return "is a folder, expected a file to write"
+    folder = path.parent
+    if not is_folder(folder):
+        return f"its folder {folder} does not exist"
+    if path.exists():
+        return None if os.access(path, os.W_OK) else "cannot write: permission denied"
+    return unwritable_folder(folder)
+
+
+def unreadable_file(path: Path) -> str | None:
+    """Why `path` cannot be read as an input file (None: it can)."""
+    if not is_file(path):
+        return "is not a file"
+    try:
+        with path.open("rb") as handle:
+            handle.read(1)
+    except OSError as exc:
+        return f"cannot read: {exc.strerror or exc}"
+    return None
+
+
 # --- private files: logs and crash reports are about a child ---------------------------------
 PRIVATE_FILE = 0o600
 PRIVATE_FOLDER = 0o700

@@ -47,6 +47,8 @@ def read_toml(path: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise UserError(f"not UTF-8 text (byte {exc.start})", file=path) from None
+    except OSError as exc:  # unreadable: permissions, a vanished network share
+        raise UserError(f"cannot read: {exc.strerror or exc}", file=path) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

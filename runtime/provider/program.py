@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
 from runtime.core.validation import file_at
+from runtime.provider.modes import LEVELS
 from runtime.provider.scenario import LoadedScenario, Scenario, read_storytelling
 from runtime.robots.vocabulary import FALLBACK_VOCABULARY
 from runtime.screens.spec import ScreenSetup
@@ -153,10 +154,25 @@ def load_storytelling(path: Path, raw: dict[str, Any]) -> StorytellingProgram:
     return program
 
 
+def _planner_of(path: Path, reward: float | None) -> OptimalPlanner:
+    """Plans with the parameter file at `path`, uncached (mode 'adaptive' plans from its posterior)."""
+    from runtime.planning import oassistme as planning
+
+    params = planning.load_params(path)
+
+    def plan(task: str, profile: int, horizon: int) -> list[int]:
+        return list(
+            planning.plan(params.task(task), profile, horizon, params.reward if reward is None else reward).sequence
+        )
+
+    return plan
+
+
 def check_params(program: StorytellingProgram) -> None:
     """`[main] params` is loaded exactly as a session loads it (and planned with once per task), so
     `validate` catches what `run` would only find at the first task in mode 'optimal'."""
-    relative = program.scenario.main.params
+    main = program.scenario.main
+    relative = main.params
     if relative is None:
         return
     params_path = file_at(program.path.parent, relative)
@@ -165,13 +181,17 @@ def check_params(program: StorytellingProgram) -> None:
     from runtime.planning import oassistme as planning
 
     try:
-        program.adaptive_planner  # noqa: B018 - builds the grids: refuses a file mode 'adaptive' cannot learn on
-        planner = program.optimal_planner
-        if planner is None:  # mode 'optimal' is not used, but the file it names must still be right
+        adaptive = program.adaptive_planner  # builds the grids: refuses a file mode 'adaptive' cannot learn on
+        planner = program.optimal_planner  # (cached: the plans made here are the sessions' own)
+        if planner is None and adaptive is None:  # no mode plans, but the file named must still be right
             planning.load_params(params_path)
             return
-        for task in PLANNED_TASKS:
-            planner(task, 1, program.scenario.timing.horizon)
+        plan = planner or _planner_of(params_path, main.reward)
+        for task in PLANNED_TASKS:  # every profile a session may plan for
+            for profile in range(1, LEVELS + 1):
+                plan(task, profile, program.scenario.timing.horizon)
+    except ValueError as exc:  # weights no plan can be made with (a probability of 0 or 1)
+        raise UserError(f"cannot plan with these weights: {exc}", file=params_path) from None
     except UserError as exc:
         if exc.file is not None:
             raise

@@ -23,12 +23,14 @@ from typing import Any
 import numpy as np
 
 from runtime.core.bus import EventBus
+from runtime.core.errors import UserError
 from runtime.core.events import TASK_PROGRESS, TASKS, WIZARD_PROMPT, Event
-from runtime.planning.oassistme import history_features, load_params
+from runtime.planning.oassistme import KNOWN_HISTORY_PREDICTORS, history_features, load_params
 from runtime.session.wizard_control import Press
 
 DURING_ACTION_SHARE = 0.25  # share of successes that come while the robot still acts
 MIN_RESPONSE_S = 0.3
+_EXP_LIMIT = 709.0  # math.exp overflows above about 709.78
 
 
 def study_weights(model: str = "basic") -> dict[str, list[float]]:
@@ -47,6 +49,8 @@ def logistic(weights: Sequence[float], profile: int, level: int, history: Sequen
     z = weights[0] + weights[1] * profile + weights[2] * level
     for weight, feature in zip(weights[3:], history, strict=True):
         z += weight * feature
+    if z < -_EXP_LIMIT:  # exp(-z) would overflow; p is below 1e-308 there
+        return 0.0
     return 1.0 / (1.0 + math.exp(-z))
 
 
@@ -72,7 +76,15 @@ def load_child_model(path: Path) -> ChildModel:
     model: dict[str, TaskResponse] = {}
     for task in TASKS:
         spec = params.task(task)
-        first = next(iter(spec.models.values()))
+        name, first = next(iter(spec.models.items()))
+        unknown = [h for h in first.history_predictors if h not in KNOWN_HISTORY_PREDICTORS]
+        if unknown:  # the simulated child computes only these (a planner may take its own feature)
+            raise UserError(
+                f"history predictor(s) {', '.join(unknown)} unknown to the simulated child: "
+                f"known are {', '.join(KNOWN_HISTORY_PREDICTORS)}",
+                file=path,
+                where=f"tasks.{task}.models.{name}.predictors",
+            )
         model[task] = TaskResponse(first.weights, first.history_predictors, spec.costs)
     return MappingProxyType(model)
 

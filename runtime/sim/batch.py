@@ -77,7 +77,9 @@ PROBABILITY_TOLERANCE = 1e-6
 
 def parse_profiles(text: str | None) -> ProfileDistribution:
     """`uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform` (see the module docstring)."""
-    spec = (text or "uniform").strip()
+    spec = "uniform" if text is None else text.strip()
+    if not spec:
+        raise UserError("is empty: give uniform, or TASK=SPEC items such as JATT=2,NAME=3", where=_WHERE)
     weights = dict.fromkeys(TASKS, _UNIFORM)
     if spec.lower() == "uniform":
         return ProfileDistribution(weights, "uniform")
@@ -102,11 +104,15 @@ def _task_weights(task: str, value: str) -> tuple[float, ...]:
     if ":" not in value:
         return tuple(1.0 if level == _level(task, value) else 0.0 for level in LEVELS)
     raw = dict.fromkeys(LEVELS, 0.0)
+    given: set[int] = set()
     for pair in (p.strip() for p in value.split(",")):
         level_text, sep, weight_text = pair.partition(":")
         if not sep:
             raise UserError(f"{task}: expected LEVEL:PROBABILITY pairs, got {pair!r}", where=_WHERE)
         level = _level(task, level_text)
+        if level in given:
+            raise UserError(f"{task}: level {level} is given twice (in {value!r})", where=_WHERE)
+        given.add(level)
         try:
             weight = float(weight_text)
         except ValueError:
@@ -115,7 +121,7 @@ def _task_weights(task: str, value: str) -> tuple[float, ...]:
             ) from None
         if not math.isfinite(weight) or weight < 0:
             raise UserError(f"{task}: probabilities must be numbers ≥ 0, got {weight_text.strip()!r}", where=_WHERE)
-        raw[level] += weight
+        raw[level] = weight
     total = sum(raw.values())
     if abs(total - 1.0) > PROBABILITY_TOLERANCE:
         raise UserError(
@@ -153,7 +159,7 @@ def parse_modes(text: str | None) -> tuple[str, ...] | None:
     bad = [m for m in modes if m not in MAIN_MODES]
     if not modes or bad:
         raise UserError(f"expected a comma-separated list of {', '.join(MAIN_MODES)}, got {text!r}", where="--modes")
-    return modes
+    return modes  # a mode given twice runs twice, as in a scenario's [main] modes
 
 
 @functools.lru_cache(maxsize=4)

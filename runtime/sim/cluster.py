@@ -8,7 +8,11 @@
   then released on the cluster: the client's memory does not grow with the number of items.
 * A worker that dies mid-run: the scheduler reruns its items elsewhere (the work is a pure function
   of the item, so the result is the same).
-* An unreachable scheduler is a `UserError` within `CONNECT_TIMEOUT_S`.
+* An unreachable scheduler is a `UserError` within `CONNECT_TIMEOUT_S`, also one that accepts the
+  connection and never answers (a wrong port: distributed's own handshake would wait for ever).
+* A local cluster's worker processes never see Ctrl-C (SIGINT is blocked in the threads that start
+  them, and child processes inherit the mask): the terminal sends it to the whole process group, and it is
+  this process's to handle, by cancelling the work and closing the cluster (no worker tracebacks).
 
 dask and distributed are imported only when a cluster is asked for (`--help` stays light).
 """
@@ -16,7 +20,6 @@ dask and distributed are imported only when a cluster is asked for (`--help` sta
 from __future__ import annotations
 
 import itertools
-import os
 import re
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -35,6 +38,7 @@ WORKERS_TIMEOUT_S = 30.0  # a reachable scheduler with no worker at all
 IN_FLIGHT_PER_WORKER = 4
 _WHERE = "--cluster"
 _LOCAL = re.compile(r"local(?::(\d+))?")
+_LAST_PORT = 65535
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -60,7 +64,16 @@ def parse_cluster(text: str) -> ClusterAddress:
         if count < 1:
             raise UserError(f"a local cluster needs at least 1 worker, got {value!r}", where=_WHERE)
         return ClusterAddress(count)
-    if re.fullmatch(r"(tcp|tls)://[^\s:/]+:\d{1,5}", value):
+    remote = re.fullmatch(r"(tcp|tls)://[^\s:/]+:(\d{1,5})", value)
+    if remote and remote.group(1) == "tls":
+        raise UserError(
+            "tls:// schedulers need certificates, which nao-session does not pass on: use tcp:// "
+            "(on a network the lab trusts, or through an SSH tunnel)",
+            where=_WHERE,
+        )
+    if remote and not 1 <= int(remote.group(2)) <= _LAST_PORT:
+        raise UserError(f"port {remote.group(2)} is not a TCP port (1-{_LAST_PORT})", where=_WHERE)
+    if remote:
         return ClusterAddress(None, value)
     raise UserError(f"expected local, local:N or tcp://HOST:PORT (a Dask scheduler), got {text!r}", where=_WHERE)
 
@@ -74,10 +87,14 @@ class DaskCluster:
         self._client: Client | None = None
 
     def __enter__(self) -> DaskCluster:
-        if self.where.local_workers is not None:
-            self._start_local(self.where.local_workers)
-        else:
-            self._connect(self.where.address)
+        try:
+            if self.where.local_workers is not None:
+                self._start_local(self.where.local_workers)
+            else:
+                self._connect(self.where.address)
+        except BaseException:  # a refused scheduler, Ctrl-C while the cluster starts: close what started
+            self.__exit__(None, None, None)
+            raise
         return self
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
@@ -88,24 +105,36 @@ class DaskCluster:
 
     def _start_local(self, workers: int) -> None:
         import logging
+        import signal
+        from multiprocessing import resource_tracker
 
         from distributed import Client, LocalCluster
 
-        self._cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,  # the sessions are CPU-bound Python: one per process
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
-        self._client = Client(self._cluster)
+        # Blocked while the cluster's threads start: they keep the mask, and so do the worker
+        # processes they start (also those a nanny restarts later). A Ctrl-C meanwhile waits
+        # until the mask is lifted below, and then interrupts this process as usual. The
+        # resource tracker first: starting it unblocks the signals of the thread that starts it.
+        resource_tracker.ensure_running()
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            self._cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,  # the sessions are CPU-bound Python: one per process
+                processes=True,
+                dashboard_address=":0",  # any free port: never a warning that 8787 is taken
+                silence_logs=logging.ERROR,
+            )
+            self._client = Client(self._cluster)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
     def _connect(self, address: str) -> None:
         from distributed import Client
 
         try:
+            _handshake(address, CONNECT_TIMEOUT_S)
             self._client = Client(address, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError) as exc:
+        except Exception as exc:  # refused, silent, not a Dask scheduler (an HTTP port, say)
             raise UserError(
                 f"cannot reach the Dask scheduler at {address} within {CONNECT_TIMEOUT_S:.0f} s "
                 f"({type(exc).__name__}); is `dask scheduler` running there?",
@@ -129,8 +158,8 @@ class DaskCluster:
         return max(1, len(self.client.scheduler_info(n_workers=-1)["workers"]))
 
     def check_paths(self, files: Iterable[Path], folders: Iterable[Path]) -> None:
-        """Every worker must see the files (the scenario, its parameters) and be able to write
-        into the folders (`--record DIR`): paths they share with this machine."""
+        """Every worker must be able to read the files (the scenario, its story and media, the
+        parameters) and to write into the folders (`--record DIR`): paths they share with this machine."""
         try:
             answers: dict[str, list[str]] = self.client.run(_path_problems, list(files), list(folders))
         except (ImportError, ModuleNotFoundError) as exc:
@@ -170,12 +199,24 @@ class DaskCluster:
             raise
 
 
+def _handshake(address: str, timeout: float) -> None:
+    """Connect to `address` and exchange distributed's handshake, all within `timeout` seconds
+    (distributed's own connect bounds the connection but waits for the handshake's answer for ever)."""
+    import asyncio
+
+    from distributed.comm.core import connect
+
+    async def greet() -> None:
+        comm = await asyncio.wait_for(connect(address, timeout=timeout), timeout)
+        await comm.close()
+
+    asyncio.run(greet())
+
+
 def _path_problems(files: list[Path], folders: list[Path]) -> list[str]:
-    """Run on each worker: what is missing or not writable there."""
-    problems = [f"{path} is not a file on this worker" for path in files if not path.is_file()]
-    problems += [
-        f"{path} is not a writable folder on this worker"
-        for path in folders
-        if not (path.is_dir() and os.access(path, os.W_OK | os.X_OK))
-    ]
+    """Run on each worker: what it cannot read or write there."""
+    from runtime.core.paths import unreadable_file, unwritable_folder
+
+    problems = [f"{path} {why} on this worker" for path in files if (why := unreadable_file(path))]
+    problems += [f"{path} {why} on this worker" for path in folders if (why := unwritable_folder(path))]
     return problems

@@ -58,6 +58,7 @@ from runtime.sim.batch import (
     SimulationResult,
     SimulationSpec,
     Tally,
+    check_child_model,
     child_ranges,
     load_spec,
     local_runner,
@@ -120,6 +121,10 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
     scenario = _file(base, parsed.sweep.scenario, path, "sweep.scenario")
     if child_model is None and parsed.sweep.child_model is not None:
         child_model = _file(base, parsed.sweep.child_model, path, "sweep.child_model")
+        try:
+            check_child_model(child_model)
+        except UserError as exc:
+            raise UserError(exc.format(), file=path, where="sweep.child_model") from None
     axes = {axis: values for axis in AXES if (values := getattr(parsed.grid, axis)) is not None}
     if not axes:
         raise UserError(f"the grid is empty: give at least one of {', '.join(AXES)}", file=path, where="grid")
@@ -128,6 +133,13 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
             raise UserError(
                 "is an empty list: give at least one value, or leave the axis out", file=path, where=f"grid.{axis}"
             )
+        for i, value in enumerate(values):
+            if value in values[:i]:
+                raise UserError(
+                    f"{value!r} is given twice (first as grid.{axis}[{values.index(value)}])",
+                    file=path,
+                    where=f"grid.{axis}[{i}]",
+                )
     every = (
         _cell(path, base, scenario, child_model, dict(zip(axes, combo, strict=True)))
         for combo in itertools.product(*(list(enumerate(values)) for values in axes.values()))
@@ -215,7 +227,7 @@ def run_sweep(
     order). Cut short (Ctrl-C, SIGTERM), every cell keeps only the ranges completed in every
     cell, so the cells stay comparable child for child."""
     n = sweep.children
-    runner = runner or local_runner(jobs, n)
+    runner = runner or local_runner(jobs, n * len(sweep.cells))
     for cell in sweep.cells:  # every cell checked (and its planner warmed) before any worker starts
         prepare(cell.spec, n, sweep.seed)
     cells = sweep.cells

@@ -1,6 +1,6 @@
 """Local worker processes for `simulate --jobs J` / `sweep --jobs J` that behave.
 
-* `--jobs` is capped (`cap_jobs`): at the number of children (a worker per child at most) and at
+* `--jobs` is capped (`cap_jobs`): at the number of sessions (a worker per session at most) and at
   `JOBS_PER_CPU` × the CPUs this process may use (the sessions are CPU-bound: more processes only
   add memory and switching); the CLI says when it capped.
 * Ctrl-C and SIGTERM reach the parent (workers ignore SIGINT, which a terminal sends to the whole
@@ -41,16 +41,18 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def cap_jobs(jobs: int, children: int) -> tuple[int, str | None]:
-    """The number of worker processes to start for `jobs` asked, and why it is fewer (or None)."""
+def cap_jobs(jobs: int, sessions: int, asked: str | None = None) -> tuple[int, str | None]:
+    """The number of worker processes to start for `jobs` asked (`asked`: how the user wrote it,
+    default `--jobs J`) for `sessions` sessions, and why it is fewer (or None)."""
     cpus = usable_cpus()
     limit = JOBS_PER_CPU * cpus
-    if jobs > children and children <= limit:
-        return children, f"--jobs {jobs} capped at {children}: one worker per child is the most that helps"
+    option = asked or f"--jobs {jobs}"
+    if jobs > sessions and sessions <= limit:
+        return sessions, f"{option} capped at {sessions}: one worker per session is the most that helps"
     if jobs > limit:
         return (
             limit,
-            f"--jobs {jobs} capped at {limit} ({JOBS_PER_CPU} × the {cpus} CPUs this process may use): "
+            f"{option} capped at {limit} ({JOBS_PER_CPU} × the {cpus} CPUs this process may use): "
             "the sessions are CPU-bound, more processes would only compete",
         )
     return jobs, None
