@@ -8,6 +8,7 @@ import fcntl
 import json
 import os
 import pty
+import re
 import signal
 import socket
 import struct
@@ -59,6 +60,27 @@ def test_jobs_are_capped_at_the_children_and_a_multiple_of_the_cpus() -> None:
     jobs, why = cap_jobs(10_000, 100_000)
     assert jobs == limit and why is not None and "CPUs" in why
     assert cap_jobs(2, 100) == (2, None)
+    assert cap_jobs(limit, 100_000) == (limit, None)  # the limit itself is allowed
+    jobs, why = cap_jobs(3 * limit, 2 * limit)  # more jobs than sessions, more sessions than the limit
+    assert jobs == limit and why is not None and "CPUs" in why
+    assert cap_jobs(8, 3, asked="--cluster local:8") == (3, "--cluster local:8 capped at 3: one worker per session "
+                                                         "is the most that helps")
+    with pytest.raises(UserError, match="--jobs: must be at least 1"):
+        run_simulation(SimulationSpec(scenario=SMOKE), 2, profiles=UNIFORM, jobs=0)  # the library's own check
+
+
+def test_the_tally_counts_what_each_child_did() -> None:
+    """Outcomes, true profiles and the assessment's agreement, against the children themselves."""
+    result = run_simulation(SimulationSpec(scenario=SMOKE), 40, profiles=UNIFORM, seed=6, jobs=2)
+    children = result.children
+    assert [c.index for c in children] == list(range(40))
+    assert result.outcomes() == {"finished": 40}
+    for task, feature in (("JATT", "RJA"), ("NAME", "RNA")):
+        same = sum(c.assessed is not None and c.assessed[feature] == c.profile[task] for c in children)
+        assert result.assessment_agreement()[feature] == same / 40
+        levels = [c.profile[task] for c in children]
+        assert result.profile_counts()[task] == {level: levels.count(level) for level in sorted(set(levels))}
+    assert 0 < result.assessment_agreement()["RJA"] < 1  # neither all nor none: the comparison is seen to work
 
 
 def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], list[int]]:
@@ -322,19 +344,22 @@ def test_a_sweep_on_a_local_cluster_equals_the_sweep_in_one_process(tmp_path: Pa
 
 def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path) -> None:
     params = (Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
+    other = tmp_path / "other.json"  # the same weights under another name: a second value of the axis
+    other.write_text(params.read_text(encoding="utf-8"), encoding="utf-8")
     path = _sweep_file(tmp_path, f'modes = ["therapy,explore", "optimal,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]\n'
-                                 f'params = ["{params}"]')
+                                 f'params = ["{params}", "{other}"]')
     out = _json(nao_session("sweep", str(path), "--json", "--jobs", "2"))
     cells = out["cells"]
     # --params plans mode optimal only: the cells without it run once, with "params" null
     assert [(c["modes"], c["profiles"], c["params"]) for c in cells] == [
         ("therapy,explore", "uniform", None), ("therapy,explore", "JATT=4,NAME=4", None),
-        ("optimal,explore", "uniform", str(params)), ("optimal,explore", "JATT=4,NAME=4", str(params))]
+        ("optimal,explore", "uniform", str(params)), ("optimal,explore", "uniform", str(other)),
+        ("optimal,explore", "JATT=4,NAME=4", str(params)), ("optimal,explore", "JATT=4,NAME=4", str(other))]
     for cell in cells:
         args = ["simulate", str(STORYTELLING), "--children", "6", "--seed", "3", "--json", "--modes", cell["modes"],
                 "--profiles", cell["profiles"]]
         if "optimal" in cell["modes"]:
-            args += ["--params", str(params)]
+            args += ["--params", cell["params"]]
         alone = _json(nao_session(*args))["metrics"]
         assert [{k: row[k] for k in alone[0]} for row in cell["metrics"]] == alone, cell  # sweep adds the Δ
     csv_path = tmp_path / "cells.csv"
@@ -343,6 +368,58 @@ def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path
     lines = csv_path.read_text(encoding="utf-8").splitlines()
     assert lines[0].startswith("modes,profiles,params,mode,task,")
     assert len(lines) - 1 == sum(len(c["metrics"]) for c in cells)
+
+
+def test_paired_differences_are_against_the_optimal_cell_of_the_same_children(tmp_path: Path) -> None:
+    """Each cell's Δ cost is against mode optimal's row of the cell with the same profiles, child
+    for child (the paired mean of the differences is the difference of the two cells' costs)."""
+    path = _sweep_file(tmp_path, 'modes = ["optimal,explore", "therapy,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]')
+    cells = _json(nao_session("sweep", str(path), "--json", "--jobs", "2"))["cells"]
+    assert [c["assessment_differs"] for c in cells] == [None, None, 0, 0]
+    optimal = {(c["profiles"], row["task"]): row["expected_cost"]
+               for c in cells for row in c["metrics"] if row["mode"] == "optimal"}
+    checked = 0
+    for cell in cells:
+        for row in cell["metrics"]:
+            if row["mode"] in ("optimal", "assess"):
+                assert row["delta_cost_vs_optimal"] is None
+                continue
+            reference = optimal[(cell["profiles"], row["task"])]
+            assert row["delta_cost_vs_optimal"] == pytest.approx(row["expected_cost"] - reference, abs=1e-6), row
+            checked += 1
+    assert checked == 12  # per profiles: explore beside optimal, therapy and explore beside it; two tasks each
+
+
+def test_children_who_differ_are_seen_to_differ() -> None:
+    """The common-random-numbers check can fail: two simulations of other children differ."""
+    from runtime.sim.sweep import Cell, swept_cells
+
+    spec = SimulationSpec(scenario=SMOKE)
+    one, other = (run_simulation(spec, 12, profiles=UNIFORM, seed=seed, keep=False, per_child=True) for seed in (1, 2))
+    cell = Cell({"modes": None}, spec, UNIFORM)
+    first, second = swept_cells([(cell, one), (cell, other)])
+    assert first.assessment_differs is None and second.assessment_differs is not None
+    assert 0 < second.assessment_differs <= 12  # children, not children × tasks
+    same = run_simulation(spec, 12, profiles=UNIFORM, seed=1, keep=False, per_child=True)
+    assert swept_cells([(cell, one), (cell, same)])[1].assessment_differs == 0
+
+
+def test_a_sweeps_child_model_is_every_cells_and_the_command_line_overrides_it(tmp_path: Path) -> None:
+    study = Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json"
+    harder = json.loads(study.read_text(encoding="utf-8"))
+    for task in harder["tasks"].values():
+        task["models"]["basic"]["weights"][0] -= 2.0  # every child far less likely to respond
+    model = tmp_path / "harder.json"
+    model.write_text(json.dumps(harder), encoding="utf-8")
+    path = _sweep_file(tmp_path, 'modes = ["therapy,explore"]', 'child_model = "harder.json"')
+    swept = _json(nao_session("sweep", str(path), "--json"))["cells"][0]["metrics"]
+    simulate = ["simulate", str(STORYTELLING), "--children", "6", "--seed", "3", "--json", "--modes", "therapy,explore"]
+    alone = _json(nao_session(*simulate, "--child-model", str(model)))["metrics"]
+    default = _json(nao_session(*simulate))["metrics"]
+    assert alone != default  # the model matters
+    assert [{k: row[k] for k in alone[0]} for row in swept] == alone
+    overridden = _json(nao_session("sweep", str(path), "--json", "--child-model", str(study)))["cells"][0]["metrics"]
+    assert [{k: row[k] for k in default[0]} for row in overridden] == default
 
 
 def test_the_study_sweep_reports_costs_intervals_and_paired_differences(tmp_path: Path) -> None:
@@ -428,7 +505,7 @@ def test_bad_sweeps_are_refused_before_any_session(tmp_path: Path, grid: str, sw
 # --- 5. the progress bar --------------------------------------------------------------------------------
 
 def test_progress_bar_on_a_terminal_only() -> None:
-    args = [*CLI, "simulate", str(SMOKE), "--children", "30", "--seed", "1", "--jobs", "2", "--json"]
+    args = [*CLI, "simulate", str(SMOKE), "--children", "300", "--seed", "1", "--jobs", "2", "--json"]
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal has a size
     seen: list[bytes] = []
@@ -452,9 +529,11 @@ def test_progress_bar_on_a_terminal_only() -> None:
         reader.join(timeout=10)
     finally:
         os.close(master)
-    assert proc.returncode == 0 and json.loads(out)["sessions"] == 30
+    assert proc.returncode == 0 and json.loads(out)["sessions"] == 300
     bar = b"".join(seen).decode("utf-8", "replace")
-    assert "/30" in bar and "session" in bar and "%" in bar, bar
+    assert "/300" in bar and "session" in bar and "%" in bar, bar
+    shown = [int(n) for n in re.findall(r"\b(\d+)/300\b", bar)]
+    assert max(shown) > 0, bar  # the bar moved: sessions were counted as their chunks came in
     piped = nao_session("simulate", str(SMOKE), "--children", "30", "--seed", "1", "--jobs", "2", "--json")
     assert piped.returncode == 0 and piped.stderr == ""
 

@@ -295,9 +295,10 @@ def swept_cells(done: Sequence[tuple[Cell, SimulationResult]]) -> list[SweptCell
 
 
 def _assessment_differs(a: SimulationResult, b: SimulationResult) -> int:
-    """Children in both whose assessment-phase counts differ between the two simulations."""
-    differs = 0
+    """Children in both whose assessment-phase counts differ between the two simulations (in
+    either task: a child is counted once)."""
+    differ: set[int] = set()
     for key in {k for k in a.metrics.cells() + b.metrics.cells() if k[0] == ASSESS_MODE}:
         left, right = a.metrics.per_child(key), b.metrics.per_child(key)
-        differs += sum(left[i] != right[i] for i in set(left) & set(right))
-    return differs
+        differ |= {i for i in set(left) & set(right) if left[i] != right[i]}
+    return len(differ)
