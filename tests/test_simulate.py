@@ -44,9 +44,15 @@ def test_same_seed_same_sessions_whatever_the_number_of_jobs() -> None:
     assert [c.index for c in two.children] == list(range(6))
 
 
-def test_a_simulated_child_is_the_session_run_would_give(tmp_path: Path) -> None:
-    """Child i of simulate = `nao-session run` with its seed, participant and profile (the same code)."""
-    spec = SimulationSpec(scenario=STORYTELLING, record=tmp_path / "sim")
+@pytest.mark.parametrize("child_model", [None, "trial"])
+def test_a_simulated_child_is_the_session_run_would_give(tmp_path: Path, child_model: str | None) -> None:
+    """Child i of simulate = `nao-session run` with its seed, participant and profile (the same code),
+    and with the same `--child-model`."""
+    model = None
+    if child_model is not None:
+        model = _params_file(tmp_path / "trial.json", "trial", ["const", "profile", "action", "trial"],
+                             [0.6, -0.98, 0.79, 0.6])
+    spec = SimulationSpec(scenario=STORYTELLING, record=tmp_path / "sim", child_model=model)
     (tmp_path / "sim").mkdir()
     result = run_simulation(spec, 3, profiles=UNIFORM, seed=7)
     child = result.children[2]
@@ -54,7 +60,7 @@ def test_a_simulated_child_is_the_session_run_would_give(tmp_path: Path) -> None
     sim_child = ",".join(f"{k}={v}" for k, v in child.profile.items())
     done = nao_session("run", str(STORYTELLING), "--wizard", "simulated", "--clock", "virtual", "--seed",
                        str(session_seed), "--participant", "3", "--sim-child", sim_child, "--log-dir",
-                       str(tmp_path / "run"), "--quiet")
+                       str(tmp_path / "run"), "--quiet", *(["--child-model", str(model)] if model else []))
     assert done.returncode == 0, done.stderr
     (run_log,) = (tmp_path / "run").glob("*.mcap")
     simulated = read_log(Path(child.log_path or ""))
@@ -62,6 +68,16 @@ def test_a_simulated_child_is_the_session_run_would_give(tmp_path: Path) -> None
     assert simulated.session["sim_child"] == sim_child and simulated.session["participant"] == "3"
     assert simulated.topic("/task/instance") == logged.topic("/task/instance")
     assert [(e.topic, e.t) for e in simulated.events] == [(e.topic, e.t) for e in logged.events]
+    assert logged.session.get("sim_child_model") == (str(model) if model else None)
+
+
+def test_run_takes_a_child_model_only_for_a_simulated_storytelling_child(capsys: pytest.CaptureFixture[str]) -> None:
+    study = str(Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
+    assert cli_main(["run", str(STORYTELLING), "--wizard", "web", "--child-model", study]) == 2
+    assert "--child-model: is the simulated child's: use it with --wizard simulated" in capsys.readouterr().err
+    assert cli_main(["run", str(SCENARIOS / "receiver_training.toml"), "--wizard", "simulated",
+                     "--child-model", study]) == 2
+    assert "only storytelling scenarios have a simulated child" in capsys.readouterr().err
 
 
 def test_profiles_are_drawn_from_the_distribution() -> None:

@@ -15,7 +15,7 @@ from runtime.core.paths import make_private_folder
 
 if TYPE_CHECKING:
     from runtime.screens.spec import ScreensSpec
-    from runtime.session.contracts import PanelSpec, SessionOptions, WizardKind
+    from runtime.session.contracts import PanelSpec, Program, SessionOptions, WizardKind
     from runtime.session.run import SessionResult
 
 DEMO_SCENARIO = Path("scenarios") / "storytelling.toml"
@@ -135,6 +135,14 @@ def _add_session_options(p: argparse.ArgumentParser) -> None:
         help=f"storytelling scenarios: the simulated child's true response profile, 1-4 per task "
         f"(default {DEFAULT_SIM_CHILD})",
     )
+    p.add_argument(
+        "--child-model",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="with --wizard simulated: how the simulated child answers, a parameter file written by `fit` "
+        "(as simulate --child-model); default the study's basic weights",
+    )
     p.add_argument("--child-name", default=None, help="the name the robot uses (kept out of logs); default 'friend'")
     p.add_argument("--participant", type=int, default=1, help="participant number (counterbalancing)")
     p.add_argument("--seed", type=int, default=None, help="seed: the same seed reproduces the session")
@@ -232,6 +240,7 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         wizard=wizard,
         panels=panels,
         sim_child=parse_sim_child(args.sim_child or DEFAULT_SIM_CHILD),
+        child_model=_child_model(args.child_model, wizard, program),
         child_name=check_child_name(args.child_name),
         participant=args.participant,
         seed=args.seed,
@@ -246,6 +255,22 @@ def options_from_args(args: argparse.Namespace) -> SessionOptions:
         perception_script=args.perception_script,
         auto_resume=True,
     )
+
+
+def _child_model(path: Path | None, wizard: str, program: Program) -> Path | None:
+    """`--child-model FILE`, checked: only a simulated storytelling child answers with one."""
+    if path is None:
+        return None
+    if wizard != "simulated":
+        raise UserError("is the simulated child's: use it with --wizard simulated", where="--child-model")
+    if program.kind != "storytelling":
+        raise UserError(
+            f"only storytelling scenarios have a simulated child (this one is {program.kind})", where="--child-model"
+        )
+    from runtime.sim.batch import check_child_model
+
+    check_child_model(path.resolve())
+    return path.resolve()
 
 
 def bundled(relative: Path) -> Path:
