@@ -24,7 +24,7 @@ from typing import Any
 import psutil
 import pytest
 
-from conftest import CLI, SCENARIOS, free_port, nao_session, wait_until
+from conftest import CLI, REPO, SCENARIOS, free_port, nao_session, wait_until
 from runtime.core.errors import UserError
 from runtime.sim.batch import CHUNK_MAX, SimulationSpec, parse_profiles, run_simulation
 from runtime.sim.workers import JOBS_PER_CPU, cap_jobs, usable_cpus
@@ -32,6 +32,7 @@ from runtime.sim.workers import JOBS_PER_CPU, cap_jobs, usable_cpus
 SMOKE = (SCENARIOS / "smoke.toml").resolve()
 STORYTELLING = (SCENARIOS / "storytelling.toml").resolve()
 UNIFORM = parse_profiles("uniform")
+STUDY = REPO / "runtime" / "planning" / "study.json"
 
 
 def _json(done: subprocess.CompletedProcess[str]) -> dict[str, Any]:
@@ -53,10 +54,11 @@ def _gone(pids: list[int]) -> bool:
 # --- 4. workers that behave ------------------------------------------------------------------------
 
 def test_jobs_are_capped_at_the_children_and_a_multiple_of_the_cpus() -> None:
-    done = nao_session("simulate", str(SMOKE), "--children", "4", "--jobs", "10000", "--seed", "1", "--json")
-    assert "--jobs 10000 capped at 4" in done.stderr
-    assert _json(done)["jobs"] == 4 and _json(done)["sessions"] == 4
     limit = JOBS_PER_CPU * usable_cpus()
+    done = nao_session("simulate", str(SMOKE), "--children", "4", "--jobs", "10000", "--seed", "1", "--json")
+    capped = min(4, limit)  # at the children, or at the CPUs on a 1-CPU machine
+    assert f"--jobs 10000 capped at {capped}" in done.stderr
+    assert _json(done)["jobs"] == capped and _json(done)["sessions"] == 4
     jobs, why = cap_jobs(10_000, 100_000)
     assert jobs == limit and why is not None and "CPUs" in why
     assert cap_jobs(2, 100) == (2, None)
@@ -83,10 +85,36 @@ def test_the_tally_counts_what_each_child_did() -> None:
     assert 0 < result.assessment_agreement()["RJA"] < 1  # neither all nor none: the comparison is seen to work
 
 
+@contextlib.contextmanager
+def _in_own_group(*args: str) -> Iterator[subprocess.Popen[str]]:
+    """The command in a process group of its own, as a terminal runs it; whatever happens in the
+    test, nothing of it is left running afterwards."""
+    proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+
+
+def _interrupt(proc: subprocess.Popen[str], how: str = "ctrl-c") -> tuple[str, str]:
+    """Ctrl-C as a terminal sends it (to the whole foreground group), or SIGTERM to the command;
+    its output once it has stopped. Generous: how fast it stops is not what is tested (a loaded
+    CI machine took > 15 s)."""
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=90)
+
+
 def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], list[int]]:
     """A long simulate in its own process group (as a terminal runs it), once its workers are up
-    and at least one chunk is complete (each worker has at most one chunk under way, so a chunk is
-    complete once more logs than that are written)."""
+    and a chunk is complete and handed back: each worker has at most one chunk under way, whose
+    logs appear as its sessions start, so after `jobs` chunks' worth of logs one chunk is complete;
+    one chunk's worth more is the time to hand it back."""
     logs = tmp_path / "logs"
     proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3",
                              "--record", str(logs)],
@@ -96,8 +124,8 @@ def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], 
     if jobs > 1:  # --jobs 1 runs the sessions in the process itself
         assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
         workers = [c.pid for c in parent.children()]
-    one_chunk_done = jobs * (CHUNK_MAX - 1) + 1
-    assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > one_chunk_done, timeout=120, interval=0.2)
+    one_chunk_back = (jobs + 1) * CHUNK_MAX
+    assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > one_chunk_back, timeout=120, interval=0.2)
     return proc, workers
 
 
@@ -106,12 +134,7 @@ def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_p
                                                                            jobs: int) -> None:
     proc, workers = _start_batch(tmp_path, jobs)
     try:
-        if how == "ctrl-c":
-            os.killpg(proc.pid, signal.SIGINT)  # what a terminal does: the whole foreground group
-        else:
-            proc.send_signal(signal.SIGTERM)
-        # Generous: how fast it stops is not what is tested here (a loaded CI machine took > 15 s).
-        out, err = proc.communicate(timeout=90)
+        out, err = _interrupt(proc, how)
     finally:
         if proc.poll() is None:  # a test that failed must not leave the batch and its workers running
             os.killpg(proc.pid, signal.SIGKILL)
@@ -128,19 +151,12 @@ def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_p
 def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback() -> None:
     """The terminal sends SIGINT to the whole group, the cluster's worker processes included: they
     must leave it to this process (no KeyboardInterrupt traceback of theirs on the user's terminal)."""
-    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2", "--seed",
-                             "3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    parent = psutil.Process(proc.pid)
-    try:
+    with _in_own_group("simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2", "--seed", "3") as proc:
+        parent = psutil.Process(proc.pid)
         assert wait_until(lambda: len(parent.children(recursive=True)) >= 3, timeout=90), "no cluster started"
         workers = [c.pid for c in parent.children(recursive=True)]
         time.sleep(3.0)  # the workers at work
-        os.killpg(proc.pid, signal.SIGINT)
-        out, err = proc.communicate(timeout=90)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+        out, err = _interrupt(proc)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert "interrupted" in err
@@ -150,8 +166,13 @@ def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback() -> None
 def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:
     proc, workers = _start_batch(tmp_path)
     proc.kill()  # SIGKILL: no handler, no cleanup in the parent
-    proc.communicate(timeout=10)
-    assert wait_until(lambda: _gone(workers), timeout=5), "workers were orphaned"
+    try:
+        proc.wait(timeout=10)  # (not communicate: orphaned workers would hold its pipes open)
+        assert wait_until(lambda: _gone(workers), timeout=5), "workers were orphaned"
+    finally:
+        for pid in workers:  # a failed test must not leave them running the 100,000 children
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 # --- 2. the same sessions on Dask ---------------------------------------------------------------------
@@ -308,16 +329,9 @@ def test_a_sweep_cut_short_has_the_same_children_in_every_cell(tmp_path: Path, j
     path = tmp_path / "long.toml"
     path.write_text(f'[sweep]\nscenario = "{SMOKE}"\nchildren = 100000\nseed = 5\n'
                     '[grid]\nmodes = ["therapy,explore", "explore,therapy", "explore,explore"]\n', encoding="utf-8")
-    proc = subprocess.Popen([*CLI, "sweep", str(path), "--json", "--jobs", str(jobs)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
+    with _in_own_group("sweep", str(path), "--json", "--jobs", str(jobs)) as proc:
         time.sleep(8.0)  # thousands of the smoke scenario's sessions, even on a loaded machine
-        os.killpg(proc.pid, signal.SIGINT)
-        out, err = proc.communicate(timeout=90)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+        out, err = _interrupt(proc)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "every cell has the same" in err
     report = json.loads(out)
@@ -343,7 +357,7 @@ def test_a_sweep_on_a_local_cluster_equals_the_sweep_in_one_process(tmp_path: Pa
 
 
 def test_every_cell_of_a_sweep_is_the_simulation_with_its_options(tmp_path: Path) -> None:
-    params = (Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")
+    params = STUDY
     other = tmp_path / "other.json"  # the same weights under another name: a second value of the axis
     other.write_text(params.read_text(encoding="utf-8"), encoding="utf-8")
     path = _sweep_file(tmp_path, f'modes = ["therapy,explore", "optimal,explore"]\nprofiles = ["uniform", "JATT=4,NAME=4"]\n'
@@ -405,7 +419,7 @@ def test_children_who_differ_are_seen_to_differ() -> None:
 
 
 def test_a_sweeps_child_model_is_every_cells_and_the_command_line_overrides_it(tmp_path: Path) -> None:
-    study = Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json"
+    study = STUDY
     harder = json.loads(study.read_text(encoding="utf-8"))
     for task in harder["tasks"].values():
         task["models"]["basic"]["weights"][0] -= 2.0  # every child far less likely to respond
@@ -492,8 +506,7 @@ def test_bad_sweeps_are_refused_before_any_session(tmp_path: Path, grid: str, sw
     (tmp_path / "corrupt.json").write_text("{oops", encoding="utf-8")
     path = _sweep_file(tmp_path, grid, sweep)
     if "study.json" in grid:  # a real file, in a grid whose (default) modes have no optimal
-        path.write_text(path.read_text().replace("../../runtime/planning/study.json", str(
-            Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json")), encoding="utf-8")
+        path.write_text(path.read_text().replace("../../runtime/planning/study.json", str(STUDY)), encoding="utf-8")
     text = path.read_text(encoding="utf-8").replace("children = 6", "children = 100000")  # any session: a timeout
     path.write_text(text, encoding="utf-8")
     done = nao_session("sweep", str(path), "--json", timeout=60)
@@ -543,7 +556,7 @@ def test_progress_bar_on_a_terminal_only() -> None:
 def test_child_model_from_fit(tmp_path: Path) -> None:
     default = ["simulate", str(SMOKE), "--children", "20", "--seed", "4", "--json"]
     basic = _json(nao_session(*default))
-    study = Path(__file__).resolve().parent.parent / "runtime" / "planning" / "study.json"
+    study = STUDY
     assert _json(nao_session(*default, "--child-model", str(study)))["metrics"] == basic["metrics"]  # its first: basic
     logs = tmp_path / "logs"
     _json(nao_session("simulate", str(STORYTELLING), "--children", "40", "--seed", "2", "--record", str(logs),
