@@ -163,6 +163,37 @@ def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback() -> None
     assert wait_until(lambda: _gone(workers), timeout=15), "a cluster process outlived the stop"
 
 
+def _stuck(item: int) -> int:
+    """A worker's item that never ends and ignores SIGTERM (a session hung in a C call, say)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    while True:
+        time.sleep(1.0)
+
+
+def test_a_stopped_run_kills_a_worker_that_does_not_stop_when_asked() -> None:
+    from runtime.sim.workers import STOP_GRACE_S, LocalProcesses
+
+    me = psutil.Process()
+    workers: list[int] = []
+
+    def interrupt(signum: int, frame: object) -> None:
+        workers.extend(c.pid for c in me.children() if "resource_tracker" not in " ".join(c.cmdline()))
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            signal.setitimer(signal.ITIMER_REAL, 3.0)  # Ctrl-C while the parent waits for results
+            list(LocalProcesses(2).map_unordered(_stuck, range(4)))
+        stopped = time.monotonic()
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert len(workers) == 2, workers
+    assert wait_until(lambda: _gone(workers), timeout=STOP_GRACE_S + 5), "a stuck worker outlived the stop"
+    assert time.monotonic() - stopped < STOP_GRACE_S + 5
+
+
 def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:
     proc, workers = _start_batch(tmp_path)
     proc.kill()  # SIGKILL: no handler, no cleanup in the parent
