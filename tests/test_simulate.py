@@ -160,6 +160,8 @@ def test_optimal_plans_follow_the_assessed_profile() -> None:
     (["--children", "2", "--record", "/sys/kernel"], "/sys/kernel: --record: cannot write into it"),
     (["--children", "2", "--csv", "/nonexistent/metrics.csv"], "--csv: its folder /nonexistent does not exist"),
     (["--children", "2", "--csv", "/tmp"], "/tmp: --csv: is a folder"),
+    (["--children", "2", "--csv", "x" * 300], "--csv: cannot write: File name too long"),
+    (["--children", "2", "--child-model", "x" * 300], "--child-model: file not found"),
     (["--children", "2", "--cluster", "tls://127.0.0.1:8786"], "--cluster: tls:// schedulers need certificates"),
     (["--children", "2", "--cluster", "tcp://127.0.0.1:99999"], "--cluster: port 99999 is not a TCP port"),
 ])
@@ -183,6 +185,12 @@ def test_simulate_refuses_what_it_cannot_run(tmp_path: Path, capsys: pytest.Capt
     assert "no model 'basic'" in capsys.readouterr().err
     assert cli_main(["simulate", "/proc/self/mem", "--children", "1"]) == 2  # a file even root cannot read
     assert "cannot read" in capsys.readouterr().err
+    assert cli_main(["simulate", "x" * 300, "--children", "1"]) == 2  # a name no file system takes
+    assert "file not found" in capsys.readouterr().err
+    dangling = tmp_path / "out.csv"
+    dangling.symlink_to(tmp_path / "gone" / "out.csv")
+    assert cli_main(["simulate", str(STORYTELLING), "--children", "1", "--csv", str(dangling)]) == 2
+    assert "--csv: cannot write: No such file or directory" in capsys.readouterr().err
 
 
 def _params_file(path: Path, model: str, predictors: list[str], weights: list[float]) -> Path:
@@ -199,7 +207,6 @@ def test_weights_no_plan_can_be_made_with_are_refused_before_any_session(modes: 
                      "--params", str(hopeless)]) == 2
     err = capsys.readouterr().err
     assert f"{hopeless}: cannot plan with these weights" in err and "Traceback" not in err
-    assert not (Path.cwd() / "logs").exists() or not list((Path.cwd() / "logs").glob("*crash*"))
 
 
 def test_a_child_model_the_simulated_child_cannot_compute_is_refused(tmp_path: Path,

@@ -110,35 +110,30 @@ def _interrupt(proc: subprocess.Popen[str], how: str = "ctrl-c") -> tuple[str, s
     return proc.communicate(timeout=90)
 
 
-def _start_batch(tmp_path: Path, jobs: int = 2) -> tuple[subprocess.Popen[str], list[int]]:
+@contextlib.contextmanager
+def _batch(tmp_path: Path, jobs: int = 2) -> Iterator[tuple[subprocess.Popen[str], list[int]]]:
     """A long simulate in its own process group (as a terminal runs it), once its workers are up
     and a chunk is complete and handed back: each worker has at most one chunk under way, whose
     logs appear as its sessions start, so after `jobs` chunks' worth of logs one chunk is complete;
     one chunk's worth more is the time to hand it back."""
     logs = tmp_path / "logs"
-    proc = subprocess.Popen([*CLI, "simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3",
-                             "--record", str(logs)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    parent = psutil.Process(proc.pid)
-    workers: list[int] = []
-    if jobs > 1:  # --jobs 1 runs the sessions in the process itself
-        assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
-        workers = [c.pid for c in parent.children()]
-    one_chunk_back = (jobs + 1) * CHUNK_MAX
-    assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > one_chunk_back, timeout=120, interval=0.2)
-    return proc, workers
+    with _in_own_group("simulate", str(SMOKE), "--children", "100000", "--jobs", str(jobs), "--seed", "3",
+                       "--record", str(logs)) as proc:
+        parent = psutil.Process(proc.pid)
+        workers: list[int] = []
+        if jobs > 1:  # --jobs 1 runs the sessions in the process itself
+            assert wait_until(lambda: len(parent.children()) == jobs, timeout=60), "the workers did not start"
+            workers = [c.pid for c in parent.children()]
+        one_chunk_back = (jobs + 1) * CHUNK_MAX
+        assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > one_chunk_back, timeout=120, interval=0.2)
+        yield proc, workers
 
 
 @pytest.mark.parametrize("how, jobs", [("ctrl-c", 2), ("sigterm", 2), ("ctrl-c", 1), ("sigterm", 1)])
 def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_path: Path, how: str,
                                                                            jobs: int) -> None:
-    proc, workers = _start_batch(tmp_path, jobs)
-    try:
+    with _batch(tmp_path, jobs) as (proc, workers):
         out, err = _interrupt(proc, how)
-    finally:
-        if proc.poll() is None:  # a test that failed must not leave the batch and its workers running
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     assert "interrupted after" in err and "of 100000 sessions" in err
@@ -148,14 +143,16 @@ def test_ctrl_c_and_sigterm_stop_every_worker_and_print_what_was_completed(tmp_p
     assert wait_until(lambda: _gone(workers), timeout=5), "a worker outlived the stop"
 
 
-def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback() -> None:
+def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback(tmp_path: Path) -> None:
     """The terminal sends SIGINT to the whole group, the cluster's worker processes included: they
     must leave it to this process (no KeyboardInterrupt traceback of theirs on the user's terminal)."""
-    with _in_own_group("simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2", "--seed", "3") as proc:
+    logs = tmp_path / "logs"
+    with _in_own_group("simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2", "--seed", "3",
+                       "--record", str(logs)) as proc:
         parent = psutil.Process(proc.pid)
-        assert wait_until(lambda: len(parent.children(recursive=True)) >= 3, timeout=90), "no cluster started"
+        assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > 2 * CHUNK_MAX, timeout=120, interval=0.2), \
+            "no sessions ran on the cluster"  # the workers at work
         workers = [c.pid for c in parent.children(recursive=True)]
-        time.sleep(3.0)  # the workers at work
         out, err = _interrupt(proc)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
@@ -171,13 +168,17 @@ def _stuck(item: int) -> int:
 
 
 def test_a_stopped_run_kills_a_worker_that_does_not_stop_when_asked() -> None:
+    import multiprocessing
+
     from runtime.sim.workers import STOP_GRACE_S, LocalProcesses
 
-    me = psutil.Process()
+    before = set(multiprocessing.active_children())
     workers: list[int] = []
+    interrupted: list[float] = []
 
     def interrupt(signum: int, frame: object) -> None:
-        workers.extend(c.pid for c in me.children() if "resource_tracker" not in " ".join(c.cmdline()))
+        workers.extend(p.pid for p in multiprocessing.active_children() if p not in before)
+        interrupted.append(time.monotonic())
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGALRM, interrupt)
@@ -185,25 +186,24 @@ def test_a_stopped_run_kills_a_worker_that_does_not_stop_when_asked() -> None:
         with pytest.raises(KeyboardInterrupt):
             signal.setitimer(signal.ITIMER_REAL, 3.0)  # Ctrl-C while the parent waits for results
             list(LocalProcesses(2).map_unordered(_stuck, range(4)))
-        stopped = time.monotonic()
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
     assert len(workers) == 2, workers
     assert wait_until(lambda: _gone(workers), timeout=STOP_GRACE_S + 5), "a stuck worker outlived the stop"
-    assert time.monotonic() - stopped < STOP_GRACE_S + 5
+    assert time.monotonic() - interrupted[0] < STOP_GRACE_S + 5
 
 
 def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:
-    proc, workers = _start_batch(tmp_path)
-    proc.kill()  # SIGKILL: no handler, no cleanup in the parent
-    try:
-        proc.wait(timeout=10)  # (not communicate: orphaned workers would hold its pipes open)
-        assert wait_until(lambda: _gone(workers), timeout=5), "workers were orphaned"
-    finally:
-        for pid in workers:  # a failed test must not leave them running the 100,000 children
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+    with _batch(tmp_path) as (proc, workers):
+        proc.kill()  # SIGKILL: no handler, no cleanup in the parent
+        try:
+            proc.wait(timeout=10)  # (not communicate: orphaned workers would hold its pipes open)
+            assert wait_until(lambda: _gone(workers), timeout=5), "workers were orphaned"
+        finally:
+            for pid in workers:  # a failed test must not leave them running the 100,000 children
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
 
 
 # --- 2. the same sessions on Dask ---------------------------------------------------------------------
@@ -444,7 +444,10 @@ def test_children_who_differ_are_seen_to_differ() -> None:
     cell = Cell({"modes": None}, spec, UNIFORM)
     first, second = swept_cells([(cell, one), (cell, other)])
     assert first.assessment_differs is None and second.assessment_differs is not None
-    assert 0 < second.assessment_differs <= 12  # children, not children × tasks
+    assess = [key for key in one.metrics.cells() if key[0] == "assess"]
+    differ = {i for key in assess for i, counts in one.metrics.per_child(key).items()
+              if other.metrics.per_child(key).get(i) != counts}
+    assert second.assessment_differs == len(differ) > 0  # children, not children × tasks
     same = run_simulation(spec, 12, profiles=UNIFORM, seed=1, keep=False, per_child=True)
     assert swept_cells([(cell, one), (cell, same)])[1].assessment_differs == 0
 

@@ -38,7 +38,7 @@ from array import array
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from runtime.core.errors import UserError
 from runtime.core.events import TASKS
@@ -378,11 +378,16 @@ def write_csv(path: Path, rows: list[Metrics]) -> None:
     """One row per mode and task, the columns of `COLUMNS` (`report --csv`, `simulate --csv`)."""
     try:
         with path.open("w", newline="", encoding="utf-8") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(COLUMNS))
-            writer.writeheader()
-            writer.writerows(r.as_dict() for r in rows)
+            write_rows(handle, rows)
     except OSError as exc:
         raise UserError(f"cannot write: {exc.strerror or exc}", file=path) from None
+
+
+def write_rows(handle: TextIO, rows: list[Metrics]) -> None:
+    """`write_csv`'s table into an open text stream."""
+    writer = csv.DictWriter(handle, fieldnames=list(COLUMNS))
+    writer.writeheader()
+    writer.writerows(r.as_dict() for r in rows)
 
 
 _ROW_LABELS = (

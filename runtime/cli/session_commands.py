@@ -269,8 +269,7 @@ def _child_model(path: Path | None, wizard: str, program: Program) -> Path | Non
         )
     from runtime.sim.batch import check_child_model
 
-    check_child_model(path.resolve())
-    return path.resolve()
+    return check_child_model(path)
 
 
 def bundled(relative: Path) -> Path:

@@ -15,13 +15,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import json
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
-from runtime.analysis.metrics import COLUMNS, Metrics, format_table, write_csv
+from runtime.analysis.metrics import COLUMNS, Metrics, format_table, write_rows
 from runtime.cli.options import add_output_options, int_option
 from runtime.core.errors import UserError
 
@@ -128,7 +129,7 @@ def _runner(
 
     where = parse_cluster(args.cluster)
     if where.local_workers is not None:  # this machine's processes: capped as --jobs is
-        workers, why = cap_jobs(where.local_workers, sessions, asked=f"--cluster {where.text}")
+        workers, why = cap_jobs(where.local_workers, sessions, asked=f"--cluster {args.cluster}")
         _say(why)
         where = ClusterAddress(workers)
     with DaskCluster(where) as cluster:
@@ -145,10 +146,12 @@ def _shared_files(specs: list[SimulationSpec]) -> list[Path]:
     """What every worker reads: the scenarios, their stories and media, the parameter files."""
     from runtime.sim.batch import load_spec
 
-    files = {s.scenario for s in specs} | {p for s in specs for p in (s.params, s.child_model) if p is not None}
+    files = {s.scenario for s in specs} | {s.child_model for s in specs if s.child_model is not None}
     for spec in specs:
-        story = load_spec(spec).story
-        files |= {story.path, *story.screen_media().files.values()}
+        program = load_spec(spec)  # its [main] params: the scenario's own, or --params
+        if program.scenario.main.params is not None:
+            files.add(program.resolve(program.scenario.main.params))
+        files |= {program.story.path, *program.story.screen_media().files.values()}
     return sorted(files)
 
 
@@ -198,7 +201,7 @@ def _simulate_command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_simulation_json(result, spec, rows), indent=2))
     elif args.csv is not None:
-        _write_or_print(args.csv, rows)
+        _write_or_print(args.csv, functools.partial(write_rows, rows=rows))
         print(
             f"simulated {result.sessions} sessions (seed {result.seed}); wrote {len(rows)} rows (mode × task) to {args.csv}"
         )
@@ -214,12 +217,9 @@ def _simulate_command(args: argparse.Namespace) -> int:
 
 
 def _child_model(path: Path | None) -> Path | None:
-    if path is None:
-        return None
     from runtime.sim.batch import check_child_model
 
-    check_child_model(path.resolve())
-    return path.resolve()
+    return None if path is None else check_child_model(path)
 
 
 def _prepare_dir(text: str) -> Path:
@@ -248,16 +248,17 @@ def _check_output(path: Path | None) -> None:
         raise UserError(problem, file=path, where="--csv")
 
 
-def _write_or_print(path: Path, rows: list[Metrics]) -> None:
-    """The rows into `path`; if that fails after all (the disk filled meanwhile), on stdout
+def _write_or_print(path: Path, write: Callable[[TextIO], None]) -> None:
+    """`write` into `path`; if that fails after all (the disk filled meanwhile), into stdout
     instead, so that what the sessions found is not lost, then the error."""
     try:
-        write_csv(path, rows)
-    except UserError as exc:
-        writer = csv.DictWriter(sys.stdout, fieldnames=list(COLUMNS))
-        writer.writeheader()
-        writer.writerows(r.as_dict() for r in rows)
-        raise UserError(f"{exc.problem} (the rows are on stdout above)", file=path, where="--csv") from None
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            write(handle)
+    except OSError as exc:
+        write(sys.stdout)
+        raise UserError(
+            f"cannot write: {exc.strerror or exc} (the rows are on stdout above)", file=path, where="--csv"
+        ) from None
 
 
 def _simulation_summary(result: SimulationResult, spec: SimulationSpec) -> dict[str, Any]:
@@ -326,7 +327,9 @@ def _sweep_command(args: argparse.Namespace) -> int:
         children = result.children if result.interrupted else sweep.children
         print(json.dumps({"seed": sweep.seed, "children": children, **timing, "cells": cells}, indent=2))
     elif args.csv is not None:
-        _write_sweep_csv(args.csv, sweep.axes, swept, REFERENCE_MODE)
+        _write_or_print(
+            args.csv, functools.partial(_sweep_rows, axes=sweep.axes, swept=swept, reference=REFERENCE_MODE)
+        )
         print(f"swept {len(swept)} cell(s) of {result.children} children (seed {sweep.seed}); wrote {args.csv}")
     else:
         print(
@@ -396,12 +399,8 @@ def _swept_lines(c: SweptCell, reference: str) -> list[str]:
     return lines + format_table(c.rows, extra)
 
 
-def _write_sweep_csv(path: Path, axes: tuple[str, ...], swept: list[SweptCell], reference: str) -> None:
-    try:
-        with path.open("w", newline="", encoding="utf-8") as handle:
-            writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS, *_delta_columns(reference)])
-            writer.writeheader()
-            for c in swept:
-                writer.writerows({**c.cell.values, **_swept_row(c, row, reference)} for row in c.rows)
-    except OSError as exc:
-        raise UserError(f"cannot write: {exc.strerror or exc}", file=path, where="--csv") from None
+def _sweep_rows(handle: TextIO, axes: tuple[str, ...], swept: list[SweptCell], reference: str) -> None:
+    writer = csv.DictWriter(handle, fieldnames=[*axes, *COLUMNS, *_delta_columns(reference)])
+    writer.writeheader()
+    for c in swept:
+        writer.writerows({**c.cell.values, **_swept_row(c, row, reference)} for row in c.rows)

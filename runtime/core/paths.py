@@ -35,21 +35,35 @@ def unwritable_folder(folder: Path) -> str | None:
     try:
         with tempfile.TemporaryFile(dir=folder):
             return None
-    except OSError as exc:
-        return f"cannot write into it: {exc.strerror or exc}"
+    except (OSError, ValueError) as exc:
+        return f"cannot write into it: {getattr(exc, 'strerror', None) or exc}"
 
 
 def unwritable_file(path: Path) -> str | None:
     """Why `path` cannot be written as an output file (None: it can), found before the work that
-    fills it: its folder must exist and take a file, and it must not be a folder itself."""
+    fills it, by opening that very name: its folder must exist and take it (a dangling link, a
+    loop of links, a name the file system refuses all fail here), or the file exist writable."""
     if is_folder(path):
         return "is a folder, expected a file to write"
-    folder = path.parent
-    if not is_folder(folder):
-        return f"its folder {folder} does not exist"
-    if path.exists():
-        return None if os.access(path, os.W_OK) else "cannot write: permission denied"
-    return unwritable_folder(folder)
+    if not is_folder(path.parent):
+        return f"its folder {path.parent} does not exist"
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, PRIVATE_FILE)
+    except FileExistsError:  # there already (or a dangling link): writable as it is?
+        return _unappendable(path)
+    except (OSError, ValueError) as exc:
+        return f"cannot write: {getattr(exc, 'strerror', None) or exc}"
+    os.close(fd)
+    os.unlink(path)
+    return None
+
+
+def _unappendable(path: Path) -> str | None:
+    try:
+        with path.open("a"):
+            return None
+    except OSError as exc:
+        return f"cannot write: {exc.strerror or exc}"
 
 
 def unreadable_file(path: Path) -> str | None:
@@ -59,8 +73,8 @@ def unreadable_file(path: Path) -> str | None:
     try:
         with path.open("rb") as handle:
             handle.read(1)
-    except OSError as exc:
-        return f"cannot read: {exc.strerror or exc}"
+    except (OSError, ValueError) as exc:
+        return f"cannot read: {getattr(exc, 'strerror', None) or exc}"
     return None
 
 

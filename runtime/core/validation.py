@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from runtime.core.errors import UserError
+from runtime.core.paths import is_file, is_folder
 
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
@@ -39,10 +40,10 @@ class Strict(BaseModel):
 
 
 def read_toml(path: Path) -> dict[str, Any]:
-    if not path.exists():
-        raise UserError("file not found", file=path)
-    if path.is_dir():
+    if is_folder(path):
         raise UserError("is a directory, expected a TOML file", file=path)
+    if not is_file(path):  # missing, a name no file system accepts, a device
+        raise UserError("file not found", file=path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:

@@ -154,23 +154,10 @@ def load_storytelling(path: Path, raw: dict[str, Any]) -> StorytellingProgram:
     return program
 
 
-def _planner_of(path: Path, reward: float | None) -> OptimalPlanner:
-    """Plans with the parameter file at `path`, uncached (mode 'adaptive' plans from its posterior)."""
-    from runtime.planning import oassistme as planning
-
-    params = planning.load_params(path)
-
-    def plan(task: str, profile: int, horizon: int) -> list[int]:
-        return list(
-            planning.plan(params.task(task), profile, horizon, params.reward if reward is None else reward).sequence
-        )
-
-    return plan
-
-
 def check_params(program: StorytellingProgram) -> None:
-    """`[main] params` is loaded exactly as a session loads it (and planned with once per task), so
-    `validate` catches what `run` would only find at the first task in mode 'optimal'."""
+    """`[main] params` is loaded exactly as a session loads it and planned with as a session plans
+    (mode 'optimal': every task at every profile; mode 'adaptive': every task's first plan), so
+    `validate` catches what `run` would only find at the first task in a planned mode."""
     main = program.scenario.main
     relative = main.params
     if relative is None:
@@ -186,11 +173,14 @@ def check_params(program: StorytellingProgram) -> None:
         if planner is None and adaptive is None:  # no mode plans, but the file named must still be right
             planning.load_params(params_path)
             return
-        plan = planner or _planner_of(params_path, main.reward)
-        for task in PLANNED_TASKS:  # every profile a session may plan for
-            for profile in range(1, LEVELS + 1):
-                plan(task, profile, program.scenario.timing.horizon)
-    except ValueError as exc:  # weights no plan can be made with (a probability of 0 or 1)
+        horizon = program.scenario.timing.horizon
+        for task in PLANNED_TASKS:
+            if planner is not None:  # every profile a session may plan for
+                for profile in range(1, LEVELS + 1):
+                    planner(task, profile, horizon)
+            if adaptive is not None:  # its first plan, on the prior over the profile
+                adaptive.session().plan(task, horizon)
+    except ValueError as exc:  # weights no plan can be made with (a probability of 0)
         raise UserError(f"cannot plan with these weights: {exc}", file=params_path) from None
     except UserError as exc:
         if exc.file is not None:

@@ -30,7 +30,6 @@ from runtime.session.wizard_control import Press
 
 DURING_ACTION_SHARE = 0.25  # share of successes that come while the robot still acts
 MIN_RESPONSE_S = 0.3
-_EXP_LIMIT = 709.0  # math.exp overflows above about 709.78
 
 
 def study_weights(model: str = "basic") -> dict[str, list[float]]:
@@ -49,9 +48,10 @@ def logistic(weights: Sequence[float], profile: int, level: int, history: Sequen
     z = weights[0] + weights[1] * profile + weights[2] * level
     for weight, feature in zip(weights[3:], history, strict=True):
         z += weight * feature
-    if z < -_EXP_LIMIT:  # exp(-z) would overflow; p is below 1e-308 there
+    try:
+        return 1.0 / (1.0 + math.exp(-z))
+    except OverflowError:  # z below about -709.78: p is below 1e-308
         return 0.0
-    return 1.0 / (1.0 + math.exp(-z))
 
 
 @dataclass(frozen=True)

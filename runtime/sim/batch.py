@@ -24,13 +24,10 @@ e.g. `uniform`, `JATT=2,NAME=3`, `JATT=1:0.5,2:0.5;NAME=uniform`.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import re
 import secrets
-import signal
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -41,6 +38,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 from runtime.analysis.metrics import MetricsTable, Objective
 from runtime.core.errors import UserError
 from runtime.core.events import FEATURE_OF_TASK, TASKS
+from runtime.core.paths import is_file
+from runtime.sim.workers import signals_held
 
 if TYPE_CHECKING:
     import numpy as np
@@ -189,7 +188,7 @@ def _with_main(loaded: StorytellingProgram, spec: SimulationSpec) -> Scenario:
         if main["first_mode"] not in spec.modes:
             main["first_mode"] = "counterbalanced"
     if spec.params is not None:
-        if not spec.params.is_file():
+        if not is_file(spec.params):
             raise UserError("parameter file not found", file=spec.params, where="--params")
         if not PLANNED_MODES & set(main["modes"]):  # an option without effect is refused, not ignored
             raise UserError(
@@ -221,16 +220,19 @@ def objective_of(spec: SimulationSpec) -> Objective:
     return Objective({task: tuple(params.task(task).costs) for task in TASKS}, reward)
 
 
-def check_child_model(path: Path) -> None:
-    """`--child-model FILE`: a parameter file with a model for every task (checked before any session)."""
+def check_child_model(path: Path) -> Path:
+    """`--child-model FILE`: a parameter file with a model for every task (checked before any
+    session); the file, resolved."""
     from runtime.provider.simulated_child import load_child_model
 
-    if not path.is_file():
+    path = path.resolve()
+    if not is_file(path):
         raise UserError("file not found", file=path, where="--child-model")
     try:
         load_child_model(path)
     except UserError as exc:
         raise UserError(exc.problem, file=exc.file or path, where=exc.where or "--child-model") from None
+    return path
 
 
 # --- one child, a chunk of children -------------------------------------------------------
@@ -413,27 +415,11 @@ class InProcess:
 
     def map_unordered(self, work: Callable[[Chunk], Tally], items: Iterable[Chunk]) -> Iterator[Tally]:
         for item in items:
-            with _signals_held() as received:
+            with signals_held() as received:
                 tally = work(item)
             yield tally
             if received:
                 raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def _signals_held() -> Iterator[list[int]]:
-    """SIGINT and SIGTERM recorded, not acted on, inside the block (main thread only)."""
-    received: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield received
-        return
-    held = (signal.SIGINT, signal.SIGTERM)
-    previous = {sig: signal.signal(sig, lambda signum, _frame: received.append(signum)) for sig in held}
-    try:
-        yield received
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 # --- the whole simulation ---------------------------------------------------------------------

@@ -28,7 +28,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, TypeVar
 
 from runtime.core.errors import UserError
-from runtime.sim.workers import usable_cpus
+from runtime.sim.workers import signals_held, usable_cpus
 
 if TYPE_CHECKING:
     from distributed import Client, LocalCluster
@@ -98,10 +98,12 @@ class DaskCluster:
         return self
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
-        if self._client is not None:
-            self._client.close(timeout=5)
-        if self._cluster is not None:
-            self._cluster.close(timeout=10)
+        try:
+            if self._client is not None:
+                self._client.close(timeout=5)
+        finally:
+            if self._cluster is not None:
+                self._cluster.close(timeout=10)
 
     def _start_local(self, workers: int) -> None:
         import logging
@@ -110,23 +112,28 @@ class DaskCluster:
 
         from distributed import Client, LocalCluster
 
-        # Blocked while the cluster's threads start: they keep the mask, and so do the worker
-        # processes they start (also those a nanny restarts later). A Ctrl-C meanwhile waits
-        # until the mask is lifted below, and then interrupts this process as usual. The
-        # resource tracker first: starting it unblocks the signals of the thread that starts it.
+        # SIGINT blocked while the cluster's threads start: they keep the mask, and so do the
+        # worker processes they start (also those a nanny restarts later). The resource tracker
+        # first: starting it unblocks the signals of the thread that starts it. A thread that was
+        # there before may still take a Ctrl-C (or SIGTERM), so both are held meanwhile too, and
+        # act once the cluster stands (then closed by __enter__ as on any failure).
         resource_tracker.ensure_running()
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            self._cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,  # the sessions are CPU-bound Python: one per process
-                processes=True,
-                dashboard_address=":0",  # any free port: never a warning that 8787 is taken
-                silence_logs=logging.ERROR,
-            )
-            self._client = Client(self._cluster)
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        with signals_held() as received:
+            unmasked = signal.pthread_sigmask(signal.SIG_BLOCK, set())
+            try:
+                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                self._cluster = LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,  # the sessions are CPU-bound Python: one per process
+                    processes=True,
+                    dashboard_address=":0",  # any free port: never a warning that 8787 is taken
+                    silence_logs=logging.ERROR,
+                )
+                self._client = Client(self._cluster)
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, unmasked)
+        if received:
+            raise KeyboardInterrupt
 
     def _connect(self, address: str) -> None:
         from distributed import Client
@@ -201,16 +208,20 @@ class DaskCluster:
 
 def _handshake(address: str, timeout: float) -> None:
     """Connect to `address` and exchange distributed's handshake, all within `timeout` seconds
-    (distributed's own connect bounds the connection but waits for the handshake's answer for ever)."""
+    (distributed's own connect bounds the connection but waits for the handshake's answer for
+    ever). On a thread of its own: the caller may be running an event loop of its own."""
     import asyncio
+    from concurrent.futures import ThreadPoolExecutor
 
     from distributed.comm.core import connect
 
     async def greet() -> None:
-        comm = await asyncio.wait_for(connect(address, timeout=timeout), timeout)
-        await comm.close()
+        async with asyncio.timeout(timeout):
+            comm = await connect(address, timeout=timeout)
+            await comm.close()
 
-    asyncio.run(greet())
+    with ThreadPoolExecutor(1, thread_name_prefix="dask-handshake") as pool:
+        pool.submit(lambda: asyncio.run(greet())).result()
 
 
 def _path_problems(files: list[Path], folders: list[Path]) -> list[str]:
