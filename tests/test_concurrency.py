@@ -79,6 +79,39 @@ def test_the_first_failure_propagates_at_once_and_cancels_the_others(failing: in
     assert not [name for name, _ in log if name.endswith("done")]
 
 
+def test_a_command_that_never_started_is_closed_not_left_unawaited() -> None:
+    """The first command fails at its first step: the others' tasks are cancelled before they
+    ran, so their commands never start (nothing is sent) and are closed, without Python's
+    "coroutine … was never awaited" warning at their collection."""
+    import gc
+    import inspect
+    import warnings
+
+    started: list[str] = []
+
+    async def refused() -> None:
+        raise RuntimeError("refused at once")
+
+    async def command(name: str) -> None:
+        started.append(name)
+        await asyncio.sleep(1.0)
+
+    async def main() -> list[Any]:
+        others = [command("a"), command("b")]
+        with pytest.raises(RuntimeError, match="refused at once"):
+            await run_together([refused(), *others])
+        await asyncio.sleep(0.5)  # the cancelled tasks have run their (only) step
+        return others
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        others = virtual(main)
+        gc.collect()
+    assert started == []
+    assert [inspect.getcoroutinestate(c) for c in others] == [inspect.CORO_CLOSED] * 2
+    assert not [w for w in seen if "never awaited" in str(w.message)], [str(w.message) for w in seen]
+
+
 def test_a_cancelled_caller_waits_until_every_command_has_unwound() -> None:
     log: list[tuple[str, float]] = []
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import inspect
 from collections.abc import Callable, Coroutine, Sequence
 from typing import Any, Generic, TypeVar
 
@@ -47,7 +48,7 @@ async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
             await task
     except asyncio.CancelledError:
         watch.settled = True  # from here on, a failing command must not cancel the caller again
-        _cancel_all(tasks)
+        _cancel_all(tasks, rest)
         failure = watch.take_failure()
         if failure is not None:
             raise failure from None
@@ -55,7 +56,7 @@ async def run_together(commands: Sequence[Coroutine[Any, Any, Any]]) -> None:
         raise
     except BaseException:
         watch.settled = True
-        _cancel_all(tasks)
+        _cancel_all(tasks, rest)
         raise
     finally:
         watch.settled = True
@@ -96,9 +97,14 @@ async def _reporting(command: Coroutine[Any, Any, Any], watch: _FailureWatch) ->
         raise
 
 
-def _cancel_all(tasks: list[asyncio.Task[Any]]) -> None:
+def _cancel_all(tasks: list[asyncio.Task[Any]], commands: list[Coroutine[Any, Any, Any]]) -> None:
+    """Cancel every task; a command whose task had not started yet (the first command failed at
+    once) never will: closed, so that it is not reported as a coroutine never awaited."""
     for task in tasks:
         task.cancel()
+    for command in commands:
+        if inspect.getcoroutinestate(command) == inspect.CORO_CREATED:
+            command.close()
 
 
 async def _unwound(tasks: list[asyncio.Task[Any]]) -> None:
