@@ -199,14 +199,24 @@ def _params_file(path: Path, model: str, predictors: list[str], weights: list[fl
     return path
 
 
-@pytest.mark.parametrize("modes", ["optimal", "adaptive"])
-def test_weights_no_plan_can_be_made_with_are_refused_before_any_session(modes: str, tmp_path: Path,
+@pytest.mark.parametrize("modes, weights", [("optimal", [-1000.0, 0.0, 0.0]), ("adaptive", [-1000.0, 0.0, 0.0]),
+                                             ("optimal", [-740.0, 0.0, 0.0])])  # p = 0; p so small c / p overflows
+def test_weights_no_plan_can_be_made_with_are_refused_before_any_session(modes: str, weights: list[float],
+                                                                        tmp_path: Path,
                                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    hopeless = _params_file(tmp_path / "p0.json", "basic", ["const", "profile", "action"], [-1000.0, 0.0, 0.0])
+    hopeless = _params_file(tmp_path / "p0.json", "basic", ["const", "profile", "action"], weights)
     assert cli_main(["simulate", str(STORYTELLING), "--children", "2", "--modes", modes,
                      "--params", str(hopeless)]) == 2
     err = capsys.readouterr().err
     assert f"{hopeless}: cannot plan with these weights" in err and "Traceback" not in err
+
+
+def test_mode_adaptive_learns_with_extreme_weights_without_failing(tmp_path: Path) -> None:
+    """Weights that make every p exactly 1 (or a posterior's predictive round past 1, or to 0):
+    the robot's belief stays a probability and every session finishes (they all failed before)."""
+    certain = _params_file(tmp_path / "certain.json", "basic", ["const", "profile", "action"], [800.0, 0.0, 0.0])
+    spec = SimulationSpec(scenario=SCENARIOS / "planning_study.toml", modes=("adaptive",), params=certain)
+    assert run_simulation(spec, 6, profiles=UNIFORM, seed=1).outcomes() == {"finished": 6}
 
 
 def test_a_child_model_the_simulated_child_cannot_compute_is_refused(tmp_path: Path,

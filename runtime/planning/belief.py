@@ -103,6 +103,9 @@ class BeliefGrid:
         return len(self.costs)
 
 
+P_FLOOR = 1e-12  # a success probability below it is no chance at all, and c / p must stay finite
+
+
 def _logsumexp(x: np.ndarray) -> float:
     top = float(np.max(x))
     return top + math.log(float(np.sum(np.exp(x - top))))
@@ -132,8 +135,10 @@ class ChildPosterior:
         return self._weights
 
     def predictive(self) -> np.ndarray:
-        """P(success | level l, the outcomes so far) for l = 1..N: the posterior mean of p(l)."""
-        predicted: np.ndarray = self.grid.prob @ self._weights
+        """P(success | level l, the outcomes so far) for l = 1..N: the posterior mean of p(l),
+        kept within [P_FLOOR, 1]: with extreme weights the sum may round to just above 1, or a
+        posterior that has left every grid point giving p > 0 to exactly 0, which no plan takes."""
+        predicted: np.ndarray = np.clip(self.grid.prob @ self._weights, P_FLOOR, 1.0)
         return predicted
 
     def plan(self, horizon: int, reward: float) -> list[int]:
@@ -166,6 +171,15 @@ class AdaptivePlanner:
 
     def session(self) -> SessionBelief:
         return SessionBelief(self)
+
+    def check(self) -> None:
+        """A ValueError if some level of some task has (almost) no chance of success before any
+        outcome is seen: the parameters are no model of a child a session could plan for."""
+        for name, grid in self.grids.items():
+            prior = grid.prob @ np.exp(grid.log_prior)
+            for level, p in enumerate(prior, start=1):
+                if not p >= P_FLOOR:
+                    raise ValueError(f"task {name}, level {level}: a success probability of {p:.3g} before any outcome")
 
 
 class SessionBelief:
