@@ -100,11 +100,14 @@ def _in_own_group(*args: str) -> Iterator[subprocess.Popen[str]]:
 
 
 def _interrupt(proc: subprocess.Popen[str], how: str = "ctrl-c") -> tuple[str, str]:
-    """Ctrl-C as a terminal sends it (to the whole foreground group), or SIGTERM to the command;
+    """Ctrl-C as a terminal sends it (to the whole foreground group), SIGTERM to the group (as
+    `timeout` sends it) or to the command;
     its output once it has stopped. Generous: how fast it stops is not what is tested (a loaded
     CI machine took > 15 s)."""
     if how == "ctrl-c":
         os.killpg(proc.pid, signal.SIGINT)
+    elif how == "group-sigterm":
+        os.killpg(proc.pid, signal.SIGTERM)
     else:
         proc.send_signal(signal.SIGTERM)
     return proc.communicate(timeout=90)
@@ -153,7 +156,10 @@ def test_ctrl_c_on_a_local_cluster_stops_it_without_a_worker_traceback(tmp_path:
         assert wait_until(lambda: len(list(logs.glob("*.mcap"))) > 2 * CHUNK_MAX, timeout=120, interval=0.2), \
             "no sessions ran on the cluster"  # the workers at work
         workers = [c.pid for c in parent.children(recursive=True)]
+        listening = {c.laddr.ip for p in (parent, *parent.children(recursive=True))
+                     for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
         out, err = _interrupt(proc)
+    assert listening == {"127.0.0.1"}, listening  # scheduler, workers and dashboard: loopback only
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert "interrupted" in err
@@ -192,6 +198,19 @@ def test_a_stopped_run_kills_a_worker_that_does_not_stop_when_asked() -> None:
     assert len(workers) == 2, workers
     assert wait_until(lambda: _gone(workers), timeout=STOP_GRACE_S + 5), "a stuck worker outlived the stop"
     assert time.monotonic() - interrupted[0] < STOP_GRACE_S + 5
+
+
+def test_sigterm_to_the_group_while_a_local_cluster_starts_is_an_interruption() -> None:
+    """`timeout` and batch systems signal the whole group: the cluster's workers die as they start;
+    the command says it was interrupted (exit 130), no traceback, nothing left."""
+    with _in_own_group("simulate", str(SMOKE), "--children", "100000", "--cluster", "local:2") as proc:
+        parent = psutil.Process(proc.pid)
+        assert wait_until(lambda: len(parent.children(recursive=True)) >= 2, timeout=60, interval=0.05)
+        started = [c.pid for c in parent.children(recursive=True)]
+        out, err = _interrupt(proc, "group-sigterm")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err, err
+    assert wait_until(lambda: _gone(started), timeout=15)
 
 
 def test_workers_die_with_their_parent_even_when_it_is_killed(tmp_path: Path) -> None:

@@ -39,6 +39,7 @@ IN_FLIGHT_PER_WORKER = 4
 _WHERE = "--cluster"
 _LOCAL = re.compile(r"local(?::(\d+))?")
 _LAST_PORT = 65535
+_LOOPBACK = "127.0.0.1"
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -126,10 +127,15 @@ class DaskCluster:
                     n_workers=workers,
                     threads_per_worker=1,  # the sessions are CPU-bound Python: one per process
                     processes=True,
-                    dashboard_address=":0",  # any free port: never a warning that 8787 is taken
-                    silence_logs=logging.ERROR,
+                    host=_LOOPBACK,  # the scheduler and the workers: this machine only
+                    dashboard_address=f"{_LOOPBACK}:0",  # any free port (never a warning that 8787 is taken)
+                    silence_logs=logging.CRITICAL,  # a worker's failure comes back as its chunk's error
                 )
                 self._client = Client(self._cluster)
+            except Exception:
+                if not received:
+                    raise
+                # a SIGTERM to the whole group (`timeout`, a batch system) killed the workers as they started
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, unmasked)
         if received:
