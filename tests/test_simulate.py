@@ -161,6 +161,7 @@ def test_optimal_plans_follow_the_assessed_profile() -> None:
     (["--children", "2", "--csv", "/nonexistent/metrics.csv"], "--csv: its folder /nonexistent does not exist"),
     (["--children", "2", "--csv", "/tmp"], "/tmp: --csv: is a folder"),
     (["--children", "2", "--csv", "x" * 300], "--csv: cannot write: File name too long"),
+    (["--children", "2", "--csv", str(STORYTELLING)], "--csv: is one of this run's own input files"),
     (["--children", "2", "--child-model", "x" * 300], "--child-model: file not found"),
     (["--children", "2", "--cluster", "tls://127.0.0.1:8786"], "--cluster: tls:// schedulers need certificates"),
     (["--children", "2", "--cluster", "tcp://127.0.0.1:99999"], "--cluster: port 99999 is not a TCP port"),
@@ -187,6 +188,9 @@ def test_simulate_refuses_what_it_cannot_run(tmp_path: Path, capsys: pytest.Capt
     assert "cannot read" in capsys.readouterr().err
     assert cli_main(["simulate", "x" * 300, "--children", "1"]) == 2  # a name no file system takes
     assert "file not found" in capsys.readouterr().err
+    never_made = tmp_path / "logs" / "of" / "a" / "run"
+    assert cli_main(["simulate", str(tmp_path / "none.toml"), "--children", "1", "--record", str(never_made)]) == 2
+    assert "file not found" in capsys.readouterr().err and not (tmp_path / "logs").exists()  # nothing made first
     dangling = tmp_path / "out.csv"
     dangling.symlink_to(tmp_path / "gone" / "out.csv")
     assert cli_main(["simulate", str(STORYTELLING), "--children", "1", "--csv", str(dangling)]) == 2

@@ -180,16 +180,17 @@ def _simulate_command(args: argparse.Namespace) -> int:
     n = int_option(args.children, "--children", 1)
     seed = int_option(args.seed, "--seed", 0) if args.seed is not None else None
     profiles = parse_profiles(args.profiles)
-    record = _prepare_dir(args.record) if args.record is not None else None
-    _check_output(args.csv)
     spec = SimulationSpec(
         scenario=args.scenario.resolve(),
         modes=parse_modes(args.modes),
         params=args.params.resolve() if args.params is not None else None,
-        record=record,
+        record=_record_dir(args.record) if args.record is not None else None,
         child_model=_child_model(args.child_model),
     )
-    seed = prepare(spec, n, seed)
+    seed = prepare(spec, n, seed)  # the scenario and the options checked before anything is made
+    _check_output(args.csv, _shared_files([spec]))
+    if spec.record is not None:
+        _prepare_dir(spec.record)
     with _runner(args, n, [spec]) as (runner, jobs), _progress_bar(n) as progress:
         result = run_simulation(
             spec, n, profiles=profiles, seed=seed, jobs=jobs, runner=runner, keep=False, progress=progress
@@ -222,13 +223,17 @@ def _child_model(path: Path | None) -> Path | None:
     return None if path is None else check_child_model(path)
 
 
-def _prepare_dir(text: str) -> Path:
-    """`--record DIR`, made if missing and checked writable: the folder, resolved."""
-    from runtime.core.paths import unwritable_folder
-
+def _record_dir(text: str) -> Path:
+    """`--record DIR` as given (not made yet: nothing is made before every check has passed)."""
     if not text.strip():
         raise UserError("is empty: give the folder to write the logs into", where="--record")
-    path = Path(text)
+    return Path(text).resolve()
+
+
+def _prepare_dir(path: Path) -> None:
+    """`--record DIR` made if missing, and checked writable."""
+    from runtime.core.paths import unwritable_folder
+
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -236,14 +241,20 @@ def _prepare_dir(text: str) -> Path:
     problem = unwritable_folder(path)
     if problem:
         raise UserError(problem, file=path, where="--record")
-    return path.resolve()
 
 
-def _check_output(path: Path | None) -> None:
-    """`--csv FILE` checked before any session runs: a run of hours must not end unwritable."""
+def _check_output(path: Path | None, inputs: list[Path]) -> None:
+    """`--csv FILE` checked before any session runs: a run of hours must not end unwritable, nor
+    write over one of its own inputs (the scenario, the sweep file, a parameter file…)."""
     from runtime.core.paths import unwritable_file
 
-    problem = unwritable_file(path) if path is not None else None
+    if path is None:
+        return
+    if path.resolve() in {p.resolve() for p in inputs}:
+        raise UserError(
+            "is one of this run's own input files: give another file for the rows", file=path, where="--csv"
+        )
+    problem = unwritable_file(path)
     if problem:
         raise UserError(problem, file=path, where="--csv")
 
@@ -308,7 +319,7 @@ def _sweep_command(args: argparse.Namespace) -> int:
     from runtime.sim.sweep import REFERENCE_MODE, load_sweep, run_sweep, swept_cells
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
-    _check_output(args.csv)
+    _check_output(args.csv, [args.sweep, *_shared_files([c.spec for c in sweep.cells])])
     total = sweep.children * len(sweep.cells)
     with (
         _runner(args, total, [c.spec for c in sweep.cells]) as (runner, jobs),
