@@ -133,10 +133,12 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
             raise UserError(
                 "is an empty list: give at least one value, or leave the axis out", file=path, where=f"grid.{axis}"
             )
-        for i, value in enumerate(values):
-            if value in values[:i]:
+        meanings = [_meaning(axis, value, base) for value in values]
+        for i, meaning in enumerate(meanings):
+            if meaning in meanings[:i]:
+                first = meanings.index(meaning)
                 raise UserError(
-                    f"{value!r} is given twice (first as grid.{axis}[{values.index(value)}])",
+                    f"{values[i]!r} is {values[first]!r} again (grid.{axis}[{first}]): the same cell twice",
                     file=path,
                     where=f"grid.{axis}[{i}]",
                 )
@@ -154,6 +156,19 @@ def load_sweep(path: Path, child_model: Path | None = None) -> Sweep:
         )
     seed = secrets.randbits(32) if parsed.sweep.seed is None else parsed.sweep.seed  # one seed for every cell
     return Sweep(path, parsed.sweep.children, seed, cells)
+
+
+def _meaning(axis: str, value: str, base: Path) -> object:
+    """What simulate makes of an axis value (so "Therapy" and "therapy", or two spellings of one
+    distribution, are one value); the text itself when simulate would refuse it (`_cell` says why)."""
+    try:
+        if axis == "modes":
+            return parse_modes(value)
+        if axis == "profiles":
+            return sorted(parse_profiles(value).weights.items())
+    except UserError:
+        return value
+    return (base / value).resolve()  # params: the file
 
 
 def _file(base: Path, relative: str, path: Path, where: str) -> Path:
