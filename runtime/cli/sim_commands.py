@@ -129,7 +129,7 @@ def _runner(
 
     where = parse_cluster(args.cluster)
     if where.local_workers is not None:  # this machine's processes: capped as --jobs is
-        workers, why = cap_jobs(where.local_workers, sessions, asked=f"--cluster {args.cluster}")
+        workers, why = cap_jobs(where.local_workers, sessions, asked=f"--cluster {args.cluster.strip()}")
         _say(why)
         where = ClusterAddress(workers)
     with DaskCluster(where) as cluster:

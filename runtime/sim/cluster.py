@@ -65,7 +65,7 @@ def parse_cluster(text: str) -> ClusterAddress:
         if count < 1:
             raise UserError(f"a local cluster needs at least 1 worker, got {value!r}", where=_WHERE)
         return ClusterAddress(count)
-    remote = re.fullmatch(r"(tcp|tls)://[^\s:/]+:(\d{1,5})", value)
+    remote = re.fullmatch(r"(tcp|tls)://(?:[^\s:/\[\]]+|\[[0-9A-Fa-f:.]+\]):(\d{1,5})", value)  # a name, IPv4, [IPv6]
     if remote and remote.group(1) == "tls":
         raise UserError(
             "tls:// schedulers need certificates, which nao-session does not pass on: use tcp:// "
