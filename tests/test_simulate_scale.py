@@ -347,12 +347,6 @@ def test_an_unreachable_scheduler_is_a_clear_error_soon(peer: str) -> None:
     assert elapsed < 10 + 5, elapsed  # the 10 s, plus a loaded machine's interpreter start and imports
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--cluster", "lokal:2"], "expected local, local:N or tcp://HOST:PORT"),
-    (["--cluster", "local:0"], "at least 1 worker"),
-    (["--cluster", "local", "--jobs", "2"], "not allowed with argument"),
-    (["--cluster", "tcp://[::1:8786"], "expected local, local:N or tcp://HOST:PORT"),
-])
 def test_scheduler_addresses_a_lab_writes_are_understood() -> None:
     from runtime.sim.cluster import parse_cluster
 
@@ -361,6 +355,12 @@ def test_scheduler_addresses_a_lab_writes_are_understood() -> None:
     assert parse_cluster("local:3").local_workers == 3
 
 
+@pytest.mark.parametrize("extra, message", [
+    (["--cluster", "lokal:2"], "expected local, local:N or tcp://HOST:PORT"),
+    (["--cluster", "local:0"], "at least 1 worker"),
+    (["--cluster", "local", "--jobs", "2"], "not allowed with argument"),
+    (["--cluster", "tcp://[::1:8786"], "expected local, local:N or tcp://HOST:PORT"),
+])
 def test_bad_cluster_options(extra: list[str], message: str) -> None:
     done = nao_session("simulate", str(SMOKE), "--children", "2", *extra)
     assert done.returncode == 2 and message in done.stderr, done.stderr
