@@ -188,7 +188,7 @@ def _simulate_command(args: argparse.Namespace) -> int:
         child_model=_child_model(args.child_model),
     )
     seed = prepare(spec, n, seed)  # the scenario and the options checked before anything is made
-    _check_output(args.csv, _shared_files([spec]))
+    _check_output(args.csv, [spec])
     if spec.record is not None:
         _prepare_dir(spec.record)
     with _runner(args, n, [spec]) as (runner, jobs), _progress_bar(n) as progress:
@@ -243,14 +243,14 @@ def _prepare_dir(path: Path) -> None:
         raise UserError(problem, file=path, where="--record")
 
 
-def _check_output(path: Path | None, inputs: list[Path]) -> None:
+def _check_output(path: Path | None, specs: list[SimulationSpec], *inputs: Path) -> None:
     """`--csv FILE` checked before any session runs: a run of hours must not end unwritable, nor
     write over one of its own inputs (the scenario, the sweep file, a parameter file…)."""
     from runtime.core.paths import unwritable_file
 
     if path is None:
         return
-    if path.resolve() in {p.resolve() for p in inputs}:
+    if path.resolve() in {p.resolve() for p in (*inputs, *_shared_files(specs))}:
         raise UserError(
             "is one of this run's own input files: give another file for the rows", file=path, where="--csv"
         )
@@ -319,7 +319,7 @@ def _sweep_command(args: argparse.Namespace) -> int:
     from runtime.sim.sweep import REFERENCE_MODE, load_sweep, run_sweep, swept_cells
 
     sweep = load_sweep(args.sweep, _child_model(args.child_model))
-    _check_output(args.csv, [args.sweep, *_shared_files([c.spec for c in sweep.cells])])
+    _check_output(args.csv, [c.spec for c in sweep.cells], args.sweep)
     total = sweep.children * len(sweep.cells)
     with (
         _runner(args, total, [c.spec for c in sweep.cells]) as (runner, jobs),

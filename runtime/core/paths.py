@@ -36,7 +36,7 @@ def unwritable_folder(folder: Path) -> str | None:
         with tempfile.TemporaryFile(dir=folder):
             return None
     except (OSError, ValueError) as exc:
-        return f"cannot write into it: {getattr(exc, 'strerror', None) or exc}"
+        return f"cannot write into it: {_reason(exc)}"
 
 
 def unwritable_file(path: Path) -> str | None:
@@ -52,7 +52,7 @@ def unwritable_file(path: Path) -> str | None:
     except FileExistsError:  # there already (or a dangling link): writable as it is?
         return _unappendable(path)
     except (OSError, ValueError) as exc:
-        return f"cannot write: {getattr(exc, 'strerror', None) or exc}"
+        return f"cannot write: {_reason(exc)}"
     os.close(fd)
     os.unlink(path)
     return None
@@ -63,7 +63,7 @@ def _unappendable(path: Path) -> str | None:
         with path.open("a"):
             return None
     except OSError as exc:
-        return f"cannot write: {exc.strerror or exc}"
+        return f"cannot write: {_reason(exc)}"
 
 
 def unreadable_file(path: Path) -> str | None:
@@ -74,8 +74,13 @@ def unreadable_file(path: Path) -> str | None:
         with path.open("rb") as handle:
             handle.read(1)
     except (OSError, ValueError) as exc:
-        return f"cannot read: {getattr(exc, 'strerror', None) or exc}"
+        return f"cannot read: {_reason(exc)}"
     return None
+
+
+def _reason(exc: Exception) -> str:
+    """An OSError's own words ("Permission denied"), else the exception (a NUL byte's ValueError)."""
+    return (exc.strerror if isinstance(exc, OSError) else None) or str(exc)
 
 
 # --- private files: logs and crash reports are about a child ---------------------------------
