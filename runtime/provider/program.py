@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
-from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 from runtime.core.errors import UserError
@@ -168,11 +167,9 @@ def check_params(program: StorytellingProgram) -> None:
         raise UserError(f"parameter file not found: {relative}", file=program.path, where="main.params")
     import numpy as np
 
-    from runtime.planning import oassistme as planning
-
     try:
         with np.errstate(over="raise", invalid="raise", divide="raise"):  # weights too extreme to plan with
-            _plan_as_sessions_do(program, params_path, planning)
+            _plan_as_sessions_do(program, params_path)
     except (ValueError, FloatingPointError) as exc:  # a probability of 0, or numbers past float's range
         raise UserError(f"cannot plan with these weights: {exc}", file=params_path) from None
     except UserError as exc:
@@ -184,19 +181,22 @@ def check_params(program: StorytellingProgram) -> None:
         ) from None
 
 
-def _plan_as_sessions_do(program: StorytellingProgram, params_path: Path, planning: ModuleType) -> None:
-    """Mode 'optimal': every task at every profile; mode 'adaptive': every task's first plan,
-    on the prior over the profile (and every level with some chance on that prior)."""
+def _plan_as_sessions_do(program: StorytellingProgram, params_path: Path) -> None:
+    """Mode 'optimal': every task at every profile; mode 'adaptive': every level with some chance
+    on the prior over the profile, and every task's first plan."""
+    from runtime.planning import oassistme as planning
+
     adaptive = program.adaptive_planner  # builds the grids: refuses a file mode 'adaptive' cannot learn on
     planner = program.optimal_planner  # (cached: the plans made here are the sessions' own)
     if planner is None and adaptive is None:  # no mode plans, but the file named must still be right
         planning.load_params(params_path)
         return
+    if adaptive is not None:
+        adaptive.check()
     horizon = program.scenario.timing.horizon
     for task in PLANNED_TASKS:
         if planner is not None:
             for profile in range(1, LEVELS + 1):
                 planner(task, profile, horizon)
         if adaptive is not None:
-            adaptive.check()
             adaptive.session().plan(task, horizon)
