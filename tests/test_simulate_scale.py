@@ -558,6 +558,7 @@ def test_the_study_sweep_reports_costs_intervals_and_paired_differences(tmp_path
     ('modes = ["therapy", "fastest"]', "", "grid.modes[1]: 'fastest'"),
     ('profiles = ["uniform", "JATT=7"]', "", "grid.profiles[1]: 'JATT=7'"),
     ('params = ["nothing.json"]', "", "grid.params[0]"),
+    (f'modes = ["optimal"]\nparams = ["{"x" * 300}"]', "", "grid.params[0]: file not found"),  # a name too long
     ('params = ["../../runtime/planning/study.json"]', "", "grid.params: no cell plans with them"),
     ('modes = ["therapy", "explore", "therapy"]', "", "grid.modes[2]: 'therapy' is 'therapy' again (grid.modes[0])"),
     ('modes = ["therapy, explore", "Therapy,Explore"]', "", "grid.modes[1]: 'Therapy,Explore' is 'therapy, explore'"),

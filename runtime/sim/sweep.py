@@ -48,7 +48,7 @@ from pydantic import Field
 
 from runtime.analysis.metrics import Metrics, PairedDifference, paired_cost_difference
 from runtime.core.errors import UserError
-from runtime.core.validation import Strict, read_toml, validate
+from runtime.core.validation import Strict, file_at, read_toml, validate
 from runtime.sim.batch import (
     PLANNED_MODES,
     Chunk,
@@ -168,13 +168,13 @@ def _meaning(axis: str, value: str, base: Path) -> object:
             return sorted(parse_profiles(value).weights.items())
     except UserError:
         return value
-    return (base / value).resolve()  # params: the file
+    return file_at(base, value) or value  # params: the file (a missing one: `_cell` says so)
 
 
 def _file(base: Path, relative: str, path: Path, where: str) -> Path:
-    found = (base / relative).resolve()
-    if not found.is_file():
-        raise UserError(f"file not found: {found}", file=path, where=where)
+    found = file_at(base, relative)
+    if found is None:
+        raise UserError(f"file not found: {base / relative}", file=path, where=where)
     return found
 
 
